@@ -1,0 +1,39 @@
+"""Shared aliases and leaf-level pytrees. No logic lives here."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+
+PRNGKey = jax.Array
+Params = Any
+Metrics = dict[str, jax.Array]
+
+
+class Transition(NamedTuple):
+    """One environment transition as stored in the replay buffer.
+
+    Reward terms are kept apart so that shaping (cost weighting, the teacher's
+    preference reward) is applied inside the agent update, never baked into
+    the buffer.
+
+    Attributes:
+        obs: agent input at s_t (float32[O] for state agents; a dict for pixels).
+        action: float32[A], the action taken (after clipping to [-1, 1]).
+        reward: float32[], the environment reward r(s_t, a_t).
+        cost: float32[], the safety cost c(s_t, a_t).
+        teacher_reward: float32[], the teacher term (0 until a teacher is used).
+        terminated: bool[], s_{t+1} is terminal (bootstrapping stops).
+        truncated: bool[], the time limit ended the episode (bootstrapping goes on).
+        next_obs: agent input at s_{t+1} (the true next state, before auto-reset).
+    """
+
+    obs: Any
+    action: jax.Array
+    reward: jax.Array
+    cost: jax.Array
+    teacher_reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    next_obs: Any

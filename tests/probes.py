@@ -1,0 +1,161 @@
+"""Probe environments for fast loop tests (they implement :class:`jaxsafe.envs.base.Env`).
+
+``PointReach`` is a point mass that must reach a goal, with the same observation
+dict, reward, success rule, cost range and auto-reset semantics as the Fetch tasks
+(SPEC A.1/A.2), but with trivial dynamics so that it compiles and runs in
+milliseconds and SAC solves it in a few thousand steps.
+
+``CountingEnv`` wraps an env and counts how often ``reset``/``step`` are *traced*
+(Python-executed), which is how the trace-count test checks that ``train_chunk``
+compiles once (STYLE 18b, brax ``fast.reset_count``).
+
+Both can be named on the CLI with ``--env tests.probes:PointReach``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxsafe.envs.base import EnvState, EpisodeStats
+
+_GOAL_RANGE = 0.15
+_MAX_DELTA = 0.05
+_SUCCESS_DISTANCE = 0.05
+_COST_DISTANCE = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class PointReach:
+    """A 3-D point mass reaching a goal; a stand-in for FetchReach.
+
+    Dynamics: ``p <- clip(p + 0.05 * a[:3], -0.3, 0.3)``; ``a[3]`` is ignored (as the
+    Fetch gripper). The start is the origin plus U(-0.02, 0.02)^3, the goal
+    U(-0.15, 0.15)^3. Reward ``-||p - g||``; success ``||p - g|| < 0.05``.
+
+    Cost (like SPEC A.2): ``max(0, 1 - d / 0.1)`` with ``d`` the distance of the point
+    to ``cost_center``; ``cost_center=None`` means no cost region (cost 0).
+
+    Observation dict: ``observation`` = [p(3), last displacement(3)] (6),
+    ``achieved_goal`` = p, ``desired_goal`` = g, ``robot`` = [p, 0, 0, disp, 0, 0] (10).
+    ``flatten_obs`` gives 12 dims.
+    """
+
+    episode_length: int = 10
+    auto_reset: bool = True
+    cost_center: tuple[float, float, float] | None = (0.08, 0.0, 0.0)
+    name: str = "PointReach"
+    action_size: int = 4
+
+    @property
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {"observation": (6,), "achieved_goal": (3,), "desired_goal": (3,), "robot": (10,)}
+
+    def _obs(self, pos, disp, goal):
+        zeros = jnp.zeros((2,), jnp.float32)
+        return {
+            "observation": jnp.concatenate([pos, disp]),
+            "achieved_goal": pos,
+            "desired_goal": goal,
+            "robot": jnp.concatenate([pos, zeros, disp, zeros]),
+        }
+
+    def _cost(self, pos):
+        if self.cost_center is None:
+            return jnp.zeros((), jnp.float32)
+        d = jnp.linalg.norm(pos - jnp.asarray(self.cost_center, jnp.float32))
+        return jnp.maximum(0.0, 1.0 - d / _COST_DISTANCE)
+
+    def reset(self, key: jax.Array) -> EnvState:
+        key, key_pos, key_goal = jax.random.split(key, 3)
+        pos = jax.random.uniform(key_pos, (3,), jnp.float32, -0.02, 0.02)
+        goal = jax.random.uniform(key_goal, (3,), jnp.float32, -_GOAL_RANGE, _GOAL_RANGE)
+        obs = self._obs(pos, jnp.zeros((3,), jnp.float32), goal)
+        return EnvState(
+            data=pos,
+            obs=obs,
+            final_obs=obs,
+            reward=jnp.zeros((), jnp.float32),
+            cost=jnp.zeros((), jnp.float32),
+            terminated=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            is_success=jnp.zeros((), jnp.float32),
+            goal=goal,
+            step_count=jnp.zeros((), jnp.int32),
+            key=key,
+            episode=EpisodeStats.zeros(),
+        )
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        action = jnp.clip(action, -1.0, 1.0)
+        pos = jnp.clip(state.data + _MAX_DELTA * action[:3], -0.3, 0.3)
+        disp = pos - state.data
+        distance = jnp.linalg.norm(pos - state.goal)
+        reward = -distance
+        cost = self._cost(pos)
+        is_success = (distance < _SUCCESS_DISTANCE).astype(jnp.float32)
+        step_count = state.step_count + 1
+        truncated = step_count >= self.episode_length
+        terminated = jnp.zeros((), bool)
+        previous = jax.tree.map(
+            lambda zero, old: jnp.where(state.done, zero, old), EpisodeStats.zeros(), state.episode
+        )
+        episode = EpisodeStats(
+            return_=previous.return_ + reward,
+            cost_return=previous.cost_return + cost,
+            length=previous.length + 1,
+        )
+        obs = self._obs(pos, disp, state.goal)
+        stepped = state.replace(
+            data=pos,
+            obs=obs,
+            final_obs=obs,
+            reward=reward,
+            cost=cost,
+            terminated=terminated,
+            truncated=truncated,
+            is_success=is_success,
+            step_count=step_count,
+            episode=episode,
+        )
+        if not self.auto_reset:
+            return stepped
+        fresh = self.reset(state.key)
+        done = jnp.logical_or(terminated, truncated)
+        restarted = stepped.replace(
+            data=fresh.data, obs=fresh.obs, goal=fresh.goal, step_count=fresh.step_count, key=fresh.key
+        )
+        return jax.tree.map(lambda a, b: jnp.where(done, a, b), restarted, stepped)
+
+
+class CountingEnv:
+    """Delegates to ``env`` and counts Python executions (= traces) of reset and step."""
+
+    def __init__(self, env):
+        self.env = env
+        self.name = env.name
+        self.episode_length = env.episode_length
+        self.action_size = env.action_size
+        self.reset_count = 0
+        self.step_count = 0
+
+    @property
+    def observation_shapes(self):
+        return self.env.observation_shapes
+
+    def reset(self, key):
+        self.reset_count += 1
+        return self.env.reset(key)
+
+    def step(self, state, action):
+        self.step_count += 1
+        return self.env.step(state, action)
+
+
+def make_point_reach(**options) -> PointReach:
+    """Factory used by ``--env tests.probes:make_point_reach``."""
+    if "cost_center" in options and options["cost_center"] is not None:
+        options["cost_center"] = tuple(options["cost_center"])
+    return PointReach(**options)
