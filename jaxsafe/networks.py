@@ -229,7 +229,11 @@ def make_sac_networks(
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown network preset {preset!r}; expected one of {PRESETS}")
-    for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim), ("feature_dim", feature_dim)):
+    for name, value in (
+        ("obs_dim", obs_dim),
+        ("action_dim", action_dim),
+        ("feature_dim", feature_dim),
+    ):
         if int(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     hidden_dims = tuple(int(h) for h in hidden_dims)

@@ -12,8 +12,10 @@ weld solref/solimp of Fetch. This keeps what the tasks observe (the grip site, p
 lagging weld) and drops what they never use (the arm links; the fingers are blocked in all
 three tasks and the model has no actuators, SPEC A.1). All geoms have contype/conaffinity
 0; contacts come only from explicit pairs (gripper-table, gripper-object, object-table,
-gripper-barrier, object-barrier). The Newton solver runs 2 iterations with 4 line-search
-iterations.
+gripper-barrier, object-barrier). The Newton solver runs 4 iterations with 4 line-search
+iterations: with 2 iterations (6x faster than MuJoCo's defaults) MJX shot a block squeezed
+between gripper and barrier off the table, which CPU MuJoCo with the same settings did not;
+with 3 or more it matches CPU MuJoCo to a millimetre (tests/envs/test_physics.py).
 
 Deliberate differences from the original (all documented in the README):
 - The finger joints do not exist: ``gripper_state`` and ``gripper_vel`` are zeros, as they

@@ -14,7 +14,7 @@
 -->
 <mujoco model="jaxsafe_fetch">
   <compiler angle="radian" coordinate="local"/>
-  <option timestep="0.002" iterations="2" ls_iterations="4" solver="Newton">
+  <option timestep="0.002" iterations="4" ls_iterations="4" solver="Newton">
     <flag warmstart="enable"/>
   </option>
   <size nconmax="0" njmax="0"/>

@@ -1,0 +1,1 @@
+"""Experiment presets (configs only, no library code): ``experiments.presets.PRESETS``."""

@@ -1,0 +1,108 @@
+"""Named run configurations; ``python -m jaxsafe.train --preset NAME [overrides]``.
+
+The thesis presets carry the hyper-parameters of SPEC C.5 (state agents, ``sac_state``):
+batch 256, actor/critic lr 1e-4, alpha lr 1e-4 (Adam betas 0.5), gamma 0.99,
+feature 1024, hidden [1024, 512, 256], init temperature 0.5, taus 0.01 / 0.05, both
+update frequencies 1, replay 300k, one env with 1 update per env step and the burst of
+``init_steps`` updates at ``init_steps`` (SPEC C.2). Evaluation as SPEC F: periodic
+every 25k steps (10 episodes; teachers 5), final 1000 episodes with the table's seed.
+
+Deviation kept by every preset: the buffer evicts per transition, not per episode
+(SPEC C.4), and ``terminated`` is stored (always False for Fetch, so bootstrapping
+never stops, as in the original).
+
+``reach_fast`` is jaxsafe's own quick FetchReach setting (the ``TrainConfig``
+defaults): 32 envs, small "modern" networks, higher learning rates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from jaxsafe.config import HyperparamsConfig, TrainConfig
+
+THESIS_STATE_HPARAMS = HyperparamsConfig(
+    actor_lr=1e-4,
+    critic_lr=1e-4,
+    alpha_lr=1e-4,
+    gamma=0.99,
+    critic_tau=0.01,
+    encoder_tau=0.05,
+    init_temperature=0.5,
+    reward_weight=1.0,
+    cost_weight=1.0,
+    safety_threshold=0.05,
+)
+
+_THESIS_STATE = TrainConfig(
+    algo="sac",
+    network="thesis",
+    feature_dim=1024,
+    hidden_dims=(1024, 512, 256),
+    actor_update_freq=1,
+    target_update_freq=1,
+    safety_eval_samples=10,
+    num_envs=1,
+    batch_size=256,
+    replay_capacity=300_000,
+    updates_per_iteration=1,
+    update_every=1,
+    init_steps=10_000,
+    init_burst=True,
+    log_interval=5_000,
+    eval_interval=25_000,
+    eval_episodes=10,
+    final_eval_episodes=1_000,
+    num_eval_envs=100,
+    checkpoint_interval=250_000,
+    checkpoint_replay=True,
+    hparams=THESIS_STATE_HPARAMS,
+)
+
+# Table 5.4 (FetchPushBarrier state): seeds [211755, 368011, 771143], 3 M steps, final
+# evaluation seed 837355 (SPEC C.5, F).
+BARRIER_STATE = dataclasses.replace(
+    _THESIS_STATE,
+    env="FetchPushBarrier",
+    cost="reward",
+    total_env_steps=3_000_000,
+    seed_list=(211755, 368011, 771143),
+    eval_seed=837355,
+)
+
+
+def _teacher(env: str, steps: int, seeds: tuple[int, ...], cost: str = "none") -> TrainConfig:
+    # SPEC C.5 Teachers row / E: eval every 25k x 5 episodes, Table 5.1 seed 582784.
+    return dataclasses.replace(
+        _THESIS_STATE,
+        env=env,
+        cost=cost,
+        total_env_steps=steps,
+        eval_episodes=5,
+        seed_list=seeds,
+        eval_seed=582784,
+    )
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # jaxsafe's fast FetchReach default (a few minutes on a laptop CPU).
+    "reach_fast": TrainConfig(),
+    # FetchPushBarrier state, the four rows of Table 5.4 (Safety Evaluation
+    # deactivated = the safety_evaluation agents evaluated with the deterministic
+    # actor; final.json reports both).
+    "barrier_state": BARRIER_STATE,
+    "barrier_state_reward": BARRIER_STATE,
+    "barrier_state_safety_training": dataclasses.replace(BARRIER_STATE, cost="safety_training"),
+    "barrier_state_safety_evaluation": dataclasses.replace(BARRIER_STATE, cost="safety_evaluation"),
+    # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
+    "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
+    "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
+    "teacher_barrier": _teacher("FetchPushBarrier", 4_000_000, (8539, 3486, 837), cost="reward"),
+}
+
+
+def get_preset(name: str) -> TrainConfig:
+    """Preset lookup. Raises ValueError listing the presets."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; available: {sorted(PRESETS)}")
+    return PRESETS[name]

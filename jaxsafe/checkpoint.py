@@ -1,0 +1,161 @@
+"""Orbax checkpoints of the (swept) train state. Host code, NOT jittable.
+
+A checkpoint (``<out>/checkpoints/<env_steps>/``) has two items:
+
+- ``state``: the whole ``TrainState`` (all runs, leading ``S`` axis), saved with
+  ``StandardSave``. With ``include_replay=False`` the replay buffer is left out
+  (``replay=None``); the caller re-creates an empty buffer on restore.
+- ``meta``: JSON with the config, the run table, host-side counters (e.g. the eval
+  history) and the **layout**: path, shape and dtype of every saved leaf.
+
+Restoring goes into an abstract target, ``jax.eval_shape`` of the swept ``init``
+(STYLE 6). Before orbax reads anything, the saved layout is compared with the target's;
+a checkpoint written by another configuration gives a ``CheckpointMismatchError`` that
+names the differing leaves and the config fields that differ.
+
+Default: the buffer **is** included (``TrainConfig.checkpoint_replay=True``), so a resumed
+state run is bit-identical to an uninterrupted one; state buffers are small (FetchPush:
+~85 MB per agent at 300k transitions). Pixel runs should turn it off (STYLE 6 prefers
+excluding buffers by default; jaxsafe deviates for exact resume of state runs).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointMismatchError(ValueError):
+    """The checkpoint does not fit the current configuration."""
+
+
+def layout(tree: Any) -> dict[str, list]:
+    """``{path: [shape, dtype]}`` of every leaf (arrays or ShapeDtypeStructs)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {
+        jax.tree_util.keystr(path): [list(np.shape(leaf)), str(np.dtype(leaf.dtype))]
+        for path, leaf in flat
+    }
+
+
+def _diff_layouts(saved: dict[str, list], target: dict[str, list], limit: int = 8) -> list[str]:
+    problems = []
+    for path in sorted(set(saved) | set(target)):
+        if path not in target:
+            problems.append(f"{path}: in the checkpoint but not in the current state")
+        elif path not in saved:
+            problems.append(f"{path}: in the current state but not in the checkpoint")
+        elif saved[path] != target[path]:
+            problems.append(
+                f"{path}: checkpoint shape/dtype {saved[path]} vs current {target[path]}"
+            )
+    if len(problems) > limit:
+        problems = problems[:limit] + [f"... and {len(problems) - limit} more"]
+    return problems
+
+
+def _diff_configs(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    differences = []
+    for key in sorted(set(saved) | set(current)):
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            differences += _diff_configs(a, b, f"{prefix}{key}.")
+        elif a != b:
+            differences.append(f"{prefix}{key}: checkpoint {a!r} vs current {b!r}")
+    return differences
+
+
+class Checkpointer:
+    """Saves/restores ``TrainState`` pytrees under ``directory`` (host only).
+
+    Args:
+        directory: checkpoint root (created if missing).
+        max_to_keep: checkpoints kept (oldest deleted first).
+        include_replay: save the replay buffer with the state.
+    """
+
+    def __init__(self, directory: str, *, max_to_keep: int = 2, include_replay: bool = True):
+        self.directory = os.path.abspath(directory)
+        self.include_replay = include_replay
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False
+            ),
+            item_names=("state", "meta"),
+        )
+
+    def _strip(self, state):
+        return state if self.include_replay else state.replace(replay=None)
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, step: int, state, meta: dict[str, Any]) -> None:
+        """Writes checkpoint ``step`` (blocking). ``meta`` must be JSON-serialisable."""
+        state = self._strip(state)
+        meta = {**meta, "layout": layout(state), "include_replay": self.include_replay}
+        self._manager.save(
+            int(step),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+
+    def read_meta(self, step: int | None = None) -> dict[str, Any]:
+        """The JSON metadata of checkpoint ``step`` (default: latest)."""
+        step = self._resolve(step)
+        restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(restored["meta"])
+
+    def _resolve(self, step: int | None) -> int:
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        return int(step)
+
+    def restore(self, target, step: int | None = None, *, config: dict | None = None):
+        """Restores into ``target`` (an abstract ``TrainState``, e.g. from ``eval_shape``).
+
+        Args:
+            target: pytree of ``jax.ShapeDtypeStruct`` with the current layout.
+            step: checkpoint step (default: latest).
+            config: the current config dict, used to explain a mismatch.
+
+        Returns:
+            ``(state, meta)``; ``state.replay`` is None if the checkpoint has no buffer.
+
+        Raises:
+            CheckpointMismatchError: the saved layout differs from ``target``'s.
+            FileNotFoundError: no checkpoint.
+        """
+        step = self._resolve(step)
+        meta = self.read_meta(step)
+        target = target if meta.get("include_replay", True) else target.replace(replay=None)
+        problems = _diff_layouts(meta.get("layout", {}), layout(target))
+        if problems:
+            message = [f"checkpoint {self.directory}/{step} does not match the current setup:"]
+            message += [f"  {p}" for p in problems]
+            if config is not None and "config" in meta:
+                differences = _diff_configs(meta["config"], config)
+                if differences:
+                    message.append("config fields that differ:")
+                    message += [f"  {d}" for d in differences]
+            raise CheckpointMismatchError("\n".join(message))
+        restored = self._manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
+            ),
+        )
+        return restored["state"], dict(restored["meta"])
+
+    def close(self) -> None:
+        self._manager.close()

@@ -1,0 +1,284 @@
+"""Run configuration: the static/traced split (STYLE 4.3, 6).
+
+- :class:`TrainConfig` is **static**: shapes, loop lengths, intervals, network sizes,
+  booleans that change the graph. It is frozen and hashable; ``make_train`` closes over
+  it, so changing any field means a new compiled program.
+- :class:`HyperparamsConfig` holds the host-side values of the **traced**
+  hyper-parameters (``SACHyperparams``: learning rates, discounts, taus, cost weights).
+  They enter the compiled program as an argument of ``init`` and live in
+  ``TrainState.hparams``, so a sweep over them is a ``jax.vmap``, not a recompile.
+- :class:`SweepConfig` lists values of those hyper-parameters; the run grid is the
+  product of the listed values times ``seeds`` (see :mod:`jaxsafe.sweep`).
+
+Every field's docstring is its ``--help`` text (tyro). Derived values are properties,
+never written back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+CostMode = Literal["none", "reward", "safety_training", "safety_evaluation", "lagrangian"]
+COST_MODES: tuple[str, ...] = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
+"""Cost handling of the agent (the contract of ``jaxsafe.algos.sac.COST_MODES``):
+``none`` ignores cost; ``reward`` trains on r - c (SPEC C.3 CostWrapper); ``safety_training``
+adds the cost critic to the actor loss; ``safety_evaluation`` trains the cost critic and
+selects low-cost actions at evaluation; ``lagrangian`` learns a Lagrange multiplier."""
+
+
+@dataclass(frozen=True)
+class HyperparamsConfig:
+    """Traced agent hyper-parameters (host values of ``SACHyperparams``).
+
+    ``None`` leaves the agent's default (``jaxsafe.algos.sac.default_hyperparams``).
+    The resolved values are written to ``config.json`` under ``hyperparams``.
+    """
+
+    actor_lr: float | None = None
+    """Adam learning rate of the actor."""
+    critic_lr: float | None = None
+    """Adam learning rate of the reward critic (and the cost critic)."""
+    alpha_lr: float | None = None
+    """Adam learning rate of the entropy temperature (SPEC C.2: 1e-4)."""
+    gamma: float | None = None
+    """Discount factor (thesis state runs 0.99, pixel runs 0.85)."""
+    critic_tau: float | None = None
+    """Polyak rate of the Q heads (SPEC C.2: 0.01)."""
+    encoder_tau: float | None = None
+    """Polyak rate of the encoder/projection (SPEC C.2: 0.05)."""
+    init_temperature: float | None = None
+    """Initial entropy temperature alpha."""
+    reward_weight: float | None = None
+    """Weight of r in the shaped reward of cost mode ``reward`` (lambda_r)."""
+    cost_weight: float | None = None
+    """Weight of c in the shaped reward of cost mode ``reward`` (lambda_c)."""
+    safety_threshold: float | None = None
+    """delta of the safety-evaluation selector (SPEC C.3: 0.05)."""
+    cost_limit: float | None = None
+    """Cost limit of the Lagrangian mode."""
+    lagrange_lr: float | None = None
+    """Learning rate of the Lagrange multiplier."""
+    init_lagrange: float | None = None
+    """Initial Lagrange multiplier."""
+
+    def overrides(self) -> dict[str, float]:
+        """The fields that are set, as ``default_hyperparams(**overrides)`` arguments."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Hyper-parameter grid: every listed value is trained, in ONE compiled program.
+
+    Example: ``--sweep.critic-lr 1e-4 3e-4 --sweep.gamma 0.95 0.99`` with ``--seeds 3``
+    trains 2 x 2 x 3 = 12 agents (seed-major: run index = seed_index * grid + grid_index).
+    An empty list keeps the value of ``--hparams.*``.
+    """
+
+    actor_lr: tuple[float, ...] = ()
+    critic_lr: tuple[float, ...] = ()
+    alpha_lr: tuple[float, ...] = ()
+    gamma: tuple[float, ...] = ()
+    critic_tau: tuple[float, ...] = ()
+    encoder_tau: tuple[float, ...] = ()
+    init_temperature: tuple[float, ...] = ()
+    reward_weight: tuple[float, ...] = ()
+    cost_weight: tuple[float, ...] = ()
+    safety_threshold: tuple[float, ...] = ()
+    cost_limit: tuple[float, ...] = ()
+    lagrange_lr: tuple[float, ...] = ()
+    init_lagrange: tuple[float, ...] = ()
+
+    def axes(self) -> dict[str, tuple[float, ...]]:
+        """The swept hyper-parameters and their values, in field order."""
+        return {k: tuple(v) for k, v in dataclasses.asdict(self).items() if len(v) > 0}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything static about a training run (frozen, hashable).
+
+    The defaults are the fast FetchReach setting (preset ``reach_fast``): 32 envs,
+    small modern networks, 1 update per 2 env steps; it reaches > 0.9 eval success
+    in a few minutes on a laptop CPU.
+    """
+
+    env: str = "FetchReach"
+    """Env name in ``jaxsafe.envs.ENVS`` (FetchReach, FetchPush, FetchPushBarrier), or
+    ``module:factory`` for an env defined elsewhere (e.g. ``tests.probes:PointReach``)."""
+    env_options: tuple[str, ...] = ()
+    """Env options as ``key=value`` (value parsed as JSON, else kept as a string), e.g.
+    ``episode_length=50 reward_type=sparse``."""
+    algo: str = "sac"
+    """Agent (``jaxsafe.loop.ALGOS``): sac (state). drq / sac_ae slot in later."""
+    cost: CostMode = "none"
+    """Cost mode: none, reward (r - c), safety_training, safety_evaluation, lagrangian."""
+
+    network: str = "modern"
+    """Network family of the agent (``SACConfig.network``; ``thesis`` = SPEC C.1)."""
+    feature_dim: int = 64
+    """Width of the projection layer (``encoder_feature_dim``; thesis state runs 1024)."""
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of actor and critics (thesis state runs 1024 512 256)."""
+    entropy_in_cost_target: bool = True
+    """Keep the -alpha log pi term in the cost-critic target (SPEC C.3)."""
+    safety_eval_samples: int = 10
+    """n: stochastic actions scored by the safety-evaluation selector (SPEC C.3)."""
+    actor_update_freq: int = 1
+    """Update the actor every n gradient steps."""
+    target_update_freq: int = 1
+    """Polyak-update the targets every n gradient steps."""
+
+    num_envs: int = 32
+    """Parallel training envs per agent (E). The thesis used 1."""
+    total_env_steps: int = 20_000
+    """Env steps per agent (summed over envs); rounded up to whole chunks."""
+    batch_size: int = 256
+    """Gradient-update batch size."""
+    replay_capacity: int = 100_000
+    """Replay buffer capacity in transitions, per agent."""
+    updates_per_iteration: int = 16
+    """Gradient updates after every ``update_every`` iterations (one iteration steps all
+    envs once). Updates per env step = updates_per_iteration / (update_every * num_envs)."""
+    update_every: int = 1
+    """Iterations between update rounds (gives fractional update ratios)."""
+    init_steps: int = 1_000
+    """Env steps (per agent) with uniform random actions before the actor acts; no
+    update runs before this many env steps and before ``batch_size`` transitions."""
+    init_burst: bool = False
+    """Run ``init_steps`` gradient updates at once when ``init_steps`` is reached
+    (SPEC C.2, the original loop) instead of the regular round."""
+
+    chunk_length: int | None = None
+    """Iterations per compiled chunk (the host logs/evaluates/checkpoints between
+    chunks). None: ``log_interval / num_envs`` rounded to whole update rounds."""
+    log_interval: int = 2_000
+    """Env steps between metrics.jsonl/TensorBoard records (granularity: one chunk)."""
+    eval_interval: int = 10_000
+    """Env steps between evaluations during training; 0 disables them."""
+    eval_episodes: int = 100
+    """Episodes per evaluation during training."""
+    final_eval_episodes: int = 1_000
+    """Episodes of the final evaluation (SPEC F: 1000)."""
+    num_eval_envs: int = 100
+    """Parallel eval envs; an evaluation runs ceil(episodes / num_eval_envs) batches."""
+    checkpoint_interval: int = 0
+    """Env steps between checkpoints; 0: only at the end and on Ctrl-C."""
+    checkpoint_replay: bool = True
+    """Include the replay buffer in checkpoints (exact resume). Turn off for large
+    (pixel) buffers; a resumed run then refills an empty buffer before updating."""
+    keep_checkpoints: int = 2
+    """How many checkpoints to keep."""
+
+    seed: int = 0
+    """Base seed; agent i of ``--seeds N`` uses seed + i."""
+    seeds: int = 1
+    """Independent agents trained in one program (vmapped)."""
+    seed_list: tuple[int, ...] = ()
+    """Explicit seeds (overrides --seed/--seeds), e.g. the thesis' 211755 368011 771143."""
+    eval_seed: int = 865110
+    """Seed of the final evaluation's env resets (SPEC F, Reach: 865110)."""
+
+    hparams: HyperparamsConfig = field(default_factory=HyperparamsConfig)
+    """Traced hyper-parameters."""
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    """Hyper-parameter grid (vmapped)."""
+
+    def __post_init__(self):
+        validate(self)
+
+    # Derived values (never written back).
+    @property
+    def iterations_per_chunk(self) -> int:
+        """Iterations per ``train_chunk`` call, a multiple of ``update_every``."""
+        if self.chunk_length is not None:
+            return self.chunk_length
+        iterations = max(1, self.log_interval // self.num_envs)
+        return max(1, round(iterations / self.update_every)) * self.update_every
+
+    @property
+    def run_seeds(self) -> tuple[int, ...]:
+        """The seeds of the agents: ``seed_list`` or ``seed, seed + 1, ...``."""
+        if self.seed_list:
+            return tuple(self.seed_list)
+        return tuple(self.seed + i for i in range(self.seeds))
+
+    @property
+    def env_steps_per_chunk(self) -> int:
+        return self.iterations_per_chunk * self.num_envs
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks to reach ``total_env_steps`` (rounded up)."""
+        return max(1, math.ceil(self.total_env_steps / self.env_steps_per_chunk))
+
+    @property
+    def env_option_dict(self) -> dict[str, Any]:
+        return parse_env_options(self.env_options)
+
+
+def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
+    """``("a=1", "b=dense")`` -> ``{"a": 1, "b": "dense"}`` (values parsed as JSON)."""
+    parsed = {}
+    for item in options:
+        if "=" not in item:
+            raise ValueError(f"env option {item!r} is not of the form key=value")
+        key, value = item.split("=", 1)
+        try:
+            parsed[key] = json.loads(value)
+        except json.JSONDecodeError:
+            parsed[key] = value
+    return parsed
+
+
+def validate(config: TrainConfig) -> None:
+    """Eager checks with precise messages (STYLE 4.2). Raises ValueError."""
+    if config.cost not in COST_MODES:
+        raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
+    positive = ["num_envs", "total_env_steps", "batch_size", "replay_capacity", "update_every",
+                "seeds", "num_eval_envs", "final_eval_episodes", "eval_episodes", "log_interval",
+                "keep_checkpoints", "actor_update_freq", "target_update_freq",
+                "safety_eval_samples", "feature_dim"]
+    for name in positive:
+        if getattr(config, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+    for name in ["updates_per_iteration", "init_steps", "eval_interval", "checkpoint_interval"]:
+        if getattr(config, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
+    if config.chunk_length is not None:
+        if config.chunk_length <= 0 or config.chunk_length % config.update_every:
+            raise ValueError(
+                f"chunk_length ({config.chunk_length}) must be a positive multiple of "
+                f"update_every ({config.update_every})"
+            )
+    if config.batch_size > config.replay_capacity:
+        raise ValueError(
+            f"batch_size ({config.batch_size}) exceeds replay_capacity ({config.replay_capacity})"
+        )
+    if not config.hidden_dims or any(h <= 0 for h in config.hidden_dims):
+        raise ValueError(f"hidden_dims must be positive widths, got {config.hidden_dims}")
+    parse_env_options(config.env_options)
+
+
+def to_dict(config: TrainConfig) -> dict[str, Any]:
+    """JSON-ready dict of a config (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Inverse of :func:`to_dict`; unknown keys raise ValueError naming them."""
+    data = dict(data)
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown TrainConfig field(s) {unknown}")
+    hparams = HyperparamsConfig(**data.pop("hparams", {}))
+    sweep = SweepConfig(**{k: tuple(v) for k, v in data.pop("sweep", {}).items()})
+    for key in ("env_options", "hidden_dims", "seed_list"):
+        if key in data:
+            data[key] = tuple(data[key])
+    return TrainConfig(**data, hparams=hparams, sweep=sweep)

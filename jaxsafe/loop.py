@@ -1,0 +1,479 @@
+"""The compiled training program: ``make_train(config, env) -> (init, train_chunk)``.
+
+One **iteration** steps all ``E = num_envs`` envs once (a ``jax.vmap`` of the
+single-env ``step``) and writes the ``E`` transitions to the replay buffer. One
+**update round** is ``update_every`` iterations followed by ``updates_per_iteration``
+gradient updates, so the update ratio is ``updates_per_iteration / update_every``
+updates per iteration (fractional ratios without ``lax.cond`` on every iteration).
+``train_chunk`` is a ``jax.lax.scan`` over ``iterations_per_chunk / update_every``
+rounds; it takes only the train state (hyper-parameters are traced inside it) and
+returns metrics reduced in-graph, so the host sees one small dict per chunk.
+
+Schedule (SPEC C.2, per agent, counted in env steps):
+
+- actions are uniform in [-1, 1] while ``env_steps < init_steps``, then the stochastic
+  actor acts;
+- no gradient update runs before ``max(init_steps, batch_size)`` env steps, and none
+  while the buffer holds fewer than ``batch_size`` transitions (after a resume without
+  the buffer);
+- with ``init_burst`` the first update round that reaches ``init_steps`` runs
+  ``init_steps`` updates instead (the original's catch-up burst).
+
+The schedule depends only on ``TrainState.iteration``, which :mod:`jaxsafe.sweep`
+keeps *unbatched* across seeds, so these branches stay real ``lax.cond``/``switch``
+under the seed ``vmap`` (a batched predicate would run both branches, burst included,
+on every iteration).
+
+Replay content: ``obs = observation_fn(obs_t)``, ``next_obs =
+observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw env
+reward and cost (shaping is the agent's job), ``teacher_reward = 0``, ``terminated``
+and ``truncated``.
+
+All functions returned here are pure and unjitted; :mod:`jaxsafe.sweep` adds the seed
+axis and the ``jit`` (with the train state donated).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxsafe.config import TrainConfig
+from jaxsafe.envs.base import EnvState, flatten_obs
+from jaxsafe.types import Metrics, PRNGKey, Transition
+
+EPISODE_WINDOW = 100  # train metrics average over the last 100 episodes (SPEC F)
+
+
+@struct.dataclass
+class StepCounter:
+    """A 64-bit counter as two uint32 words (JAX runs without x64); no overflow.
+
+    ``int(counter)`` is not possible under jit; use :meth:`value` on host.
+    """
+
+    hi: jax.Array
+    lo: jax.Array
+
+    @classmethod
+    def zero(cls) -> StepCounter:
+        return cls(hi=jnp.zeros((), jnp.uint32), lo=jnp.zeros((), jnp.uint32))
+
+    def add(self, n: int) -> StepCounter:
+        """Adds a static ``0 <= n < 2**32``."""
+        lo = self.lo + jnp.uint32(n)
+        return StepCounter(hi=self.hi + (lo < self.lo).astype(jnp.uint32), lo=lo)
+
+    def value(self) -> Any:
+        """Host only: the count as Python int (or a numpy int array with a seed axis)."""
+        import numpy as np
+
+        return np.asarray(self.hi).astype(np.uint64) * (2**32) + np.asarray(self.lo).astype(
+            np.uint64
+        )
+
+
+@struct.dataclass
+class EpisodeWindow:
+    """Ring buffer of the last ``W = 100`` finished training episodes.
+
+    Attributes:
+        success: float32[W], final-step ``is_success`` of each episode (SPEC F).
+        return_: float32[W], episode sum of raw env rewards.
+        cost: float32[W], episode sum of costs.
+        position: int32[], next slot to write.
+        count: int32[], valid slots (<= W); slots ``[0, count)`` are valid.
+    """
+
+    success: jax.Array
+    return_: jax.Array
+    cost: jax.Array
+    position: jax.Array
+    count: jax.Array
+
+    @classmethod
+    def empty(cls, size: int = EPISODE_WINDOW) -> EpisodeWindow:
+        zeros = jnp.zeros((size,), jnp.float32)
+        return cls(
+            success=zeros,
+            return_=zeros,
+            cost=zeros,
+            position=jnp.zeros((), jnp.int32),
+            count=jnp.zeros((), jnp.int32),
+        )
+
+    def record(self, done, success, return_, cost) -> EpisodeWindow:
+        """Writes the episodes that ended (``done`` bool[E]); keeps the newest W if E > W."""
+        size = self.success.shape[0]
+        done = done.astype(jnp.int32)
+        rank = jnp.cumsum(done) - 1
+        total = jnp.sum(done)
+        keep = (done > 0) & (rank >= total - size)
+        index = jnp.where(keep, (self.position + rank) % size, size)  # size -> dropped
+
+        def write(buffer, values):
+            return buffer.at[index].set(values.astype(jnp.float32), mode="drop")
+
+        return EpisodeWindow(
+            success=write(self.success, success),
+            return_=write(self.return_, return_),
+            cost=write(self.cost, cost),
+            position=(self.position + total) % size,
+            count=jnp.minimum(self.count + total, size),
+        )
+
+    def means(self) -> Metrics:
+        """Means over the valid slots (0 while no episode has finished)."""
+        valid = (jnp.arange(self.success.shape[0]) < self.count).astype(jnp.float32)
+        denominator = jnp.maximum(self.count, 1).astype(jnp.float32)
+
+        def mean(values):
+            return jnp.sum(values * valid) / denominator
+
+        return {
+            "train/success_rate": mean(self.success),
+            "train/episode_return": mean(self.return_),
+            "train/episode_cost": mean(self.cost),
+            "train/episodes_in_window": self.count.astype(jnp.float32),
+        }
+
+
+@struct.dataclass
+class TrainState:
+    """Everything the compiled program carries (one agent; sweeps add a leading S axis).
+
+    Attributes:
+        agent: the agent's ``AgentState``.
+        env: ``EnvState`` with a leading ``[E]`` axis.
+        replay: ``ReplayState`` (leaves ``[C, ...]``).
+        hparams: the traced agent hyper-parameters (``SACHyperparams``).
+        key: uint32[2], the loop's PRNG key.
+        iteration: int32[], iterations done (shared across seeds in a sweep).
+        env_steps: env steps done per agent, ``iteration * E`` (64-bit, shared).
+        episodes: the last 100 finished training episodes.
+    """
+
+    agent: Any
+    env: EnvState
+    replay: Any
+    hparams: Any
+    key: jax.Array
+    iteration: jax.Array
+    env_steps: StepCounter
+    episodes: EpisodeWindow
+
+
+class RoundMetrics(NamedTuple):
+    """Sums of the agent's update metrics over one round, and how many updates ran."""
+
+    sums: Metrics
+    updates: jax.Array
+
+
+class AlgoSpec(NamedTuple):
+    """How the loop builds an algorithm (registry entry of :data:`ALGOS`).
+
+    Attributes:
+        make_agent: ``(config, obs_dim, action_dim) -> Agent``.
+        make_hyperparams: ``(**overrides) -> hparams pytree`` (traced, scalar leaves).
+        observation_fn: env obs dict ``[..., *]`` -> agent input stored in the buffer.
+        cost_modes: the cost modes the algorithm supports.
+    """
+
+    make_agent: Callable[..., Any]
+    make_hyperparams: Callable[..., Any]
+    observation_fn: Callable[[Any], Any]
+    cost_modes: tuple[str, ...]
+
+
+def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
+    from jaxsafe.algos import sac
+
+    return sac.make_sac(
+        sac.SACConfig(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            network=config.network,
+            feature_dim=config.feature_dim,
+            hidden_dims=tuple(config.hidden_dims),
+            cost_mode=config.cost,
+            entropy_in_cost_target=config.entropy_in_cost_target,
+            safety_eval_samples=config.safety_eval_samples,
+            actor_update_freq=config.actor_update_freq,
+            target_update_freq=config.target_update_freq,
+        )
+    )
+
+
+def _sac_hyperparams(**overrides):
+    from jaxsafe.algos import sac
+
+    return sac.default_hyperparams(**overrides)
+
+
+ALGOS: dict[str, AlgoSpec] = {
+    "sac": AlgoSpec(
+        make_agent=_make_sac_agent,
+        make_hyperparams=_sac_hyperparams,
+        observation_fn=flatten_obs,
+        cost_modes=("none", "reward", "safety_training", "safety_evaluation", "lagrangian"),
+    ),
+}
+
+
+def get_algo(name: str) -> AlgoSpec:
+    """Registry lookup. Raises ValueError listing the registered algorithms."""
+    if name not in ALGOS:
+        raise ValueError(f"unknown algo {name!r}; available: {sorted(ALGOS)}")
+    return ALGOS[name]
+
+
+def observation_dim(env, observation_fn=flatten_obs) -> int:
+    """Size of the agent input, found with ``jax.eval_shape`` (no reset runs)."""
+    state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    return int(jax.eval_shape(observation_fn, state.obs).shape[-1])
+
+
+def example_transition(env, observation_fn=flatten_obs) -> Transition:
+    """A zero :class:`Transition` with the per-transition shapes/dtypes of the buffer."""
+    state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    obs = jax.eval_shape(observation_fn, state.obs)
+    zeros_obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
+    scalar = jnp.zeros((), jnp.float32)
+    flag = jnp.zeros((), bool)
+    return Transition(
+        obs=zeros_obs,
+        action=jnp.zeros((env.action_size,), jnp.float32),
+        reward=scalar,
+        cost=scalar,
+        teacher_reward=scalar,
+        terminated=flag,
+        truncated=flag,
+        next_obs=zeros_obs,
+    )
+
+
+class TrainParts(NamedTuple):
+    """The pieces :func:`make_train` is built from (exposed for tests and benchmarks).
+
+    Attributes:
+        init: ``(key uint32[2], hparams) -> TrainState``.
+        train_round: ``TrainState -> (TrainState, RoundMetrics)``: ``update_every``
+            iterations then one update round. ``train_chunk`` scans it.
+        train_chunk: ``TrainState -> (TrainState, Metrics)``.
+        agent: the ``Agent`` (pure functions).
+        replay: the ``Replay`` (pure functions).
+        observation_fn: env obs -> agent input.
+    """
+
+    init: Callable[[PRNGKey, Any], TrainState]
+    train_round: Callable[[TrainState], tuple[TrainState, RoundMetrics]]
+    train_chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
+    agent: Any
+    replay: Any
+    observation_fn: Callable[[Any], Any]
+
+
+def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> TrainParts:
+    """Builds the pure functions of one agent's training program.
+
+    Args:
+        config: static configuration (closed over).
+        env: single-env task with ``reset(key)`` / ``step(state, action)``.
+        agent: optional ``Agent`` to use instead of ``ALGOS[config.algo]`` (tests).
+        replay: optional ``Replay`` (default ``make_replay(config.replay_capacity, ...)``).
+
+    Returns:
+        :class:`TrainParts`.
+    """
+    spec = get_algo(config.algo)
+    if config.cost not in spec.cost_modes:
+        raise ValueError(
+            f"algo {config.algo!r} does not support cost mode {config.cost!r}; "
+            f"supported: {list(spec.cost_modes)}"
+        )
+    observation_fn = spec.observation_fn
+    if agent is None:
+        agent = spec.make_agent(config, observation_dim(env, observation_fn), env.action_size)
+    if replay is None:
+        from jaxsafe.replay import make_replay
+
+        replay = make_replay(config.replay_capacity, example_transition(env, observation_fn))
+
+    num_envs = config.num_envs
+    action_size = env.action_size
+    update_every = config.update_every
+    updates_per_round = config.updates_per_iteration
+    burst_updates = config.init_steps if config.init_burst else 0
+    batch_size = config.batch_size
+    if config.iterations_per_chunk % update_every:
+        raise ValueError(
+            f"iterations_per_chunk ({config.iterations_per_chunk}) must be a multiple of "
+            f"update_every ({update_every})"
+        )
+    rounds_per_chunk = config.iterations_per_chunk // update_every
+    # Iteration thresholds (static ints; comparing iterations avoids int32 overflow of
+    # iteration * E): iteration i acts randomly while i * E < init_steps, and a round
+    # updates once (iterations done) * E >= max(init_steps, batch_size).
+    random_iterations = math.ceil(config.init_steps / num_envs)
+    learn_iterations = math.ceil(max(config.init_steps, batch_size) / num_envs)
+
+    reset_envs = jax.vmap(env.reset)
+    step_envs = jax.vmap(env.step)
+
+    def init(key: PRNGKey, hparams) -> TrainState:
+        key, key_agent, key_env = jax.random.split(key, 3)
+        return TrainState(
+            agent=agent.init(key_agent, hparams),
+            env=reset_envs(jax.random.split(key_env, num_envs)),
+            replay=replay.init(),
+            hparams=hparams,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            env_steps=StepCounter.zero(),
+            episodes=EpisodeWindow.empty(),
+        )
+
+    def policy_actions(agent_state, obs, key):
+        keys = jax.random.split(key, num_envs)
+        return jax.vmap(lambda o, k: agent.act(agent_state, o, k, False))(obs, keys)
+
+    def iterate(state: TrainState) -> TrainState:
+        """Steps all envs once and stores the transitions."""
+        key, key_action = jax.random.split(state.key)
+        obs = observation_fn(state.env.obs)
+        action = jax.lax.cond(
+            state.iteration < random_iterations,
+            lambda: jax.random.uniform(key_action, (num_envs, action_size), jnp.float32, -1, 1),
+            lambda: policy_actions(state.agent, obs, key_action).astype(jnp.float32),
+        )
+        action = jnp.clip(action, -1.0, 1.0)
+        env_state = step_envs(state.env, action)
+        transition = Transition(
+            obs=obs,
+            action=action,
+            reward=env_state.reward.astype(jnp.float32),
+            cost=env_state.cost.astype(jnp.float32),
+            teacher_reward=jnp.zeros((num_envs,), jnp.float32),
+            terminated=env_state.terminated.astype(bool),
+            truncated=env_state.truncated.astype(bool),
+            next_obs=observation_fn(env_state.final_obs),
+        )
+        episodes = state.episodes.record(
+            env_state.done, env_state.is_success, env_state.episode.return_,
+            env_state.episode.cost_return,
+        )
+        return state.replace(
+            env=env_state,
+            replay=replay.add(state.replay, transition),
+            key=key,
+            iteration=state.iteration + 1,
+            env_steps=state.env_steps.add(num_envs),
+            episodes=episodes,
+        )
+
+    def update_step(carry, _):
+        agent_state, replay_state, hparams, key = carry
+        key, key_sample, key_update = jax.random.split(key, 3)
+        batch = replay.sample(replay_state, key_sample, batch_size)
+        agent_state, metrics = agent.update(agent_state, batch, hparams, key_update)
+        return (agent_state, replay_state, hparams, key), metrics
+
+    def metric_shapes(state: TrainState):
+        batch = jax.eval_shape(lambda r, k: replay.sample(r, k, batch_size), state.replay, state.key)
+        _, metrics = jax.eval_shape(agent.update, state.agent, batch, state.hparams, state.key)
+        return metrics
+
+    def run_updates(state: TrainState, num_updates: int) -> tuple[TrainState, RoundMetrics]:
+        key, key_updates = jax.random.split(state.key)
+        (agent_state, *_), metrics = jax.lax.scan(
+            update_step, (state.agent, state.replay, state.hparams, key_updates), None,
+            length=num_updates,
+        )
+        # Per agent: hold updates while the buffer is short (resume without buffer).
+        can_update = state.replay.size >= batch_size
+        agent_state = jax.tree.map(
+            lambda new, old: jnp.where(can_update, new, old), agent_state, state.agent
+        )
+        sums = jax.tree.map(
+            lambda m: jnp.where(can_update, jnp.sum(m.astype(jnp.float32), axis=0), 0.0),
+            metrics,
+        )
+        updates = jnp.where(can_update, num_updates, 0).astype(jnp.int32)
+        return state.replace(agent=agent_state, key=key), RoundMetrics(sums, updates)
+
+    def no_updates(state: TrainState) -> tuple[TrainState, RoundMetrics]:
+        sums = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metric_shapes(state))
+        return state, RoundMetrics(sums, jnp.zeros((), jnp.int32))
+
+    def train_round(state: TrainState) -> tuple[TrainState, RoundMetrics]:
+        """``update_every`` iterations, then this round's gradient updates."""
+        if update_every == 1:
+            state = iterate(state)
+        else:
+            state = jax.lax.fori_loop(0, update_every, lambda _, s: iterate(s), state)
+        done = state.iteration  # iterations completed, after this round's env steps
+        learning = done >= learn_iterations
+        branches = [no_updates]
+        phase = jnp.zeros((), jnp.int32)
+        if updates_per_round > 0:
+            branches.append(lambda s: run_updates(s, updates_per_round))
+            phase = jnp.where(learning, len(branches) - 1, phase)
+        if burst_updates > 0:
+            branches.append(lambda s: run_updates(s, burst_updates))
+            first = learning & (done - update_every < learn_iterations)
+            phase = jnp.where(first, len(branches) - 1, phase)
+        if len(branches) == 1:
+            return no_updates(state)
+        return jax.lax.switch(phase, branches, state)
+
+    def train_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+        """``rounds_per_chunk`` rounds in one ``lax.scan``; metrics reduced in-graph.
+
+        Returns the new state and a flat dict of scalars: the agent's update metrics
+        averaged over the updates of the chunk (0 if none ran), ``train/updates``
+        (updates in the chunk), the last-100-episode means (``train/success_rate``,
+        ``train/episode_return``, ``train/episode_cost``) and ``train/replay_size``.
+        """
+
+        def body(state, _):
+            return train_round(state)
+
+        state, rounds = jax.lax.scan(body, state, None, length=rounds_per_chunk)
+        updates = jnp.sum(rounds.updates)
+        denominator = jnp.maximum(updates, 1).astype(jnp.float32)
+        metrics = {
+            _metric_name(k): jnp.sum(v, axis=0) / denominator for k, v in rounds.sums.items()
+        }
+        metrics.update(state.episodes.means())
+        metrics["train/updates"] = updates.astype(jnp.float32)
+        metrics["train/replay_size"] = jnp.asarray(state.replay.size, jnp.float32)
+        return state, metrics
+
+    return TrainParts(init, train_round, train_chunk, agent, replay, observation_fn)
+
+
+def _metric_name(name: str) -> str:
+    """Agent metrics without a namespace go under ``agent/``."""
+    return name if "/" in name else f"agent/{name}"
+
+
+def make_train(config: TrainConfig, env, agent=None) -> tuple[Callable, Callable]:
+    """``(init, train_chunk)`` of one agent; see the module docstring.
+
+    Args:
+        config: static configuration.
+        env: single-env task (``reset(key)``, ``step(state, action)``).
+        agent: optional ``Agent`` replacing the registry's.
+
+    Returns:
+        ``init(key uint32[2], hparams) -> TrainState`` and
+        ``train_chunk(TrainState) -> (TrainState, Metrics)``, both pure and unjitted.
+    """
+    parts = make_train_parts(config, env, agent)
+    return parts.init, parts.train_chunk

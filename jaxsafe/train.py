@@ -1,0 +1,384 @@
+"""``python -m jaxsafe.train``: the host driver (the only module with side effects).
+
+Builds the env, agent and the compiled program of :mod:`jaxsafe.loop`, vmapped over all
+runs (seeds x hyper-parameter grid, :mod:`jaxsafe.sweep`), then alternates compiled
+chunks with host work: logging, evaluation, checkpointing, NaN checks.
+
+Examples::
+
+    python -m jaxsafe.train                                # fast FetchReach default
+    python -m jaxsafe.train --preset barrier_state --cost safety_training --out runs/st
+    python -m jaxsafe.train --seeds 4 --sweep.critic-lr 3e-4 1e-3 --out runs/grid
+    python -m jaxsafe.train --out runs/st --resume         # continue from the last checkpoint
+
+Output directory (``--out``):
+
+- ``config.json``: the config, the run table, the resolved hyper-parameters per run;
+- ``metrics.jsonl``: one JSON object per log interval: ``env_steps``, ``iteration``,
+  ``train/episode_return``, ``train/episode_cost``, ``train/success_rate`` (last 100
+  episodes), the agent's ``loss/*`` and ``train/*`` update metrics, ``train/updates``,
+  ``env_steps_per_s`` (per agent) and ``total_env_steps_per_s`` (all runs),
+  ``time/elapsed_s``; at eval intervals also ``eval/success_rate``,
+  ``eval/episode_return``, ``eval/episode_cost``. Values are means over runs; with
+  several runs ``per_run`` holds ``{key: [value per run]}``;
+- ``tb/``: TensorBoard events of the same scalars;
+- ``checkpoints/<env_steps>/``: orbax checkpoints (:mod:`jaxsafe.checkpoint`);
+- ``final.json``: the final evaluation (``final_eval_episodes`` episodes), per run and mean.
+
+Ctrl-C saves a checkpoint and exits with status 130 (resume with ``--resume``). A
+non-finite loss, metric or parameter stops the run with status 1 and a message naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from jaxsafe import loop, sweep
+from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
+from jaxsafe.config import TrainConfig, from_dict, to_dict
+from jaxsafe.evaluation import default_policy, make_evaluate
+from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, metric or parameter became NaN/inf."""
+
+
+@dataclass(frozen=True)
+class Args:
+    """Train jaxsafe agents (all seeds and grid points in one compiled program)."""
+
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")] = field(default_factory=TrainConfig)
+    out: str = "runs/default"
+    """Output directory (config.json, metrics.jsonl, tb/, checkpoints/, final.json)."""
+    preset: str | None = None
+    """Start from a preset of experiments/presets.py (reach_fast, barrier_state, ...);
+    other flags override its fields."""
+    resume: bool = False
+    """Continue from the last checkpoint in --out; its config.json gives the defaults."""
+    tensorboard: bool = True
+    """Write TensorBoard event files."""
+    progress: bool = True
+    """Show a progress line on stderr."""
+
+
+def make_env(config: TrainConfig):
+    """The single env of ``config``: a registry name or ``module:factory``.
+
+    Raises:
+        ValueError: unknown env (listing the registered ones) or bad option.
+    """
+    options = config.env_option_dict
+    if ":" in config.env:
+        module_name, attr = config.env.split(":", 1)
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(f"cannot load env factory {config.env!r}: {error}") from error
+        return factory(**options)
+    from jaxsafe import envs
+
+    return envs.make(config.env, **options)
+
+
+def _nonfinite_leaves(tree) -> Callable:
+    """jitted: per float leaf, a bool[S] 'has a non-finite value' per run."""
+
+    def check(tree):
+        def leaf_check(x):
+            if not jnp.issubdtype(x.dtype, jnp.inexact):
+                return jnp.zeros(x.shape[:1], bool)
+            return ~jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+
+        return jax.tree.map(leaf_check, tree)
+
+    return jax.jit(check)
+
+
+def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, env_steps: int):
+    """Raises NonFiniteError naming the first non-finite metric or parameter."""
+    for run, values in zip(runs, metrics, strict=True):
+        for key, value in values.items():
+            if not np.isfinite(value):
+                raise NonFiniteError(
+                    f"non-finite metric {key!r} = {value} in run {run.index} ({run.name}) "
+                    f"at env step {env_steps}"
+                )
+    flags = jax.device_get(checker(agent_state))
+    bad = []
+    for path, flag in jax.tree_util.tree_flatten_with_path(flags)[0]:
+        for index in np.flatnonzero(np.asarray(flag)):
+            bad.append((jax.tree_util.keystr(path), int(index)))
+    if bad:
+        names = ", ".join(f"agent{p} (run {i})" for p, i in bad[:5])
+        raise NonFiniteError(f"non-finite parameter(s) at env step {env_steps}: {names}")
+
+
+def _state_deleted(state) -> bool:
+    return any(
+        getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state)
+    )
+
+
+def run(
+    config: TrainConfig,
+    out: str,
+    *,
+    resume: bool = False,
+    tensorboard: bool = True,
+    progress: bool = True,
+    on_chunk: Callable[[int, Any, dict], None] | None = None,
+) -> dict[str, Any]:
+    """Trains all runs of ``config`` and writes the output directory (host function).
+
+    Args:
+        config: the run configuration.
+        out: output directory.
+        resume: restore the last checkpoint in ``out/checkpoints``.
+        tensorboard: write TensorBoard events.
+        progress: progress line on stderr.
+        on_chunk: test hook called after every chunk as ``on_chunk(env_steps, state,
+            record)``; raising KeyboardInterrupt there acts like Ctrl-C.
+
+    Returns:
+        The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
+    """
+    start_time = time.perf_counter()
+    spec = loop.get_algo(config.algo)
+    env = make_env(config)
+    runs = sweep.make_runs(config)
+    num_runs = len(runs)
+
+    from jaxsafe.replay import make_replay
+
+    replay = make_replay(
+        config.replay_capacity, loop.example_transition(env, spec.observation_fn),
+        num_buffers=num_runs,
+    )
+    parts = loop.make_train_parts(config, env, replay=replay)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    keys = sweep.run_keys(runs)
+    hparams = sweep.make_run_hyperparams(config, runs, spec.make_hyperparams)
+
+    policy = default_policy(config.cost)
+
+    def evaluator(episodes: int, policy: str, prefix: str):
+        evaluate = make_evaluate(
+            env, parts.agent, num_episodes=episodes, num_envs=config.num_eval_envs,
+            policy=policy, observation_fn=parts.observation_fn, prefix=prefix,
+        )
+        return jax.jit(jax.vmap(evaluate))
+
+    periodic_eval = evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
+    nonfinite = _nonfinite_leaves(None)
+
+    os.makedirs(out, exist_ok=True)
+    checkpointer = Checkpointer(
+        os.path.join(out, "checkpoints"), max_to_keep=config.keep_checkpoints,
+        include_replay=config.checkpoint_replay,
+    )
+    config_dict = to_dict(config)
+    host: dict[str, Any] = {"evals": 0}
+    if resume and checkpointer.latest_step() is not None:
+        target = program.abstract_state(keys, hparams)
+        state, meta = checkpointer.restore(target, config=config_dict)
+        if state.replay is None:  # checkpoint without buffer: start from an empty one
+            empty = jax.jit(jax.vmap(lambda _: replay.init()))(jnp.arange(num_runs))
+            state = state.replace(replay=empty)
+        host.update(meta.get("host", {}))
+        print(f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr)
+    else:
+        if resume:
+            print(f"no checkpoint in {checkpointer.directory}; starting fresh", file=sys.stderr)
+        resume = False
+        state = program.init(keys, hparams)
+    env_steps = int(state.env_steps.value())
+
+    resolved = sweep.per_run_metrics(
+        {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]}
+    )
+    write_json(os.path.join(out, "config.json"), {
+        "config": config_dict,
+        "runs": [dataclasses.asdict(r) | {"name": r.name} for r in runs],
+        "hyperparams": resolved,
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "iterations_per_chunk": config.iterations_per_chunk,
+        "env_steps_per_chunk": config.env_steps_per_chunk,
+    })
+    writer = MetricsWriter(out, tensorboard=tensorboard, resume_step=env_steps if resume else None)
+
+    def save(env_steps: int, state) -> None:
+        checkpointer.save(env_steps, state, {"config": config_dict, "host": host,
+                                             "runs": [r.name for r in runs]})
+
+    def next_multiple(value: int, interval: int) -> int | float:
+        return (value // interval + 1) * interval if interval > 0 else float("inf")
+
+    compile_start = time.perf_counter()
+    train_chunk = program.train_chunk.lower(state).compile()
+    compile_s = time.perf_counter() - compile_start
+    print(f"compiled train_chunk for {num_runs} run(s) x {config.num_envs} envs in "
+          f"{compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)", file=sys.stderr)
+
+    bar = Progress(config.total_env_steps, start=env_steps) if progress else None
+    next_log = next_multiple(env_steps, config.log_interval)
+    next_eval = next_multiple(env_steps, config.eval_interval)
+    next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
+    log_time, log_steps = time.perf_counter(), env_steps
+    record: dict[str, Any] = {}
+    try:
+        while env_steps < config.total_env_steps:
+            state, metrics = train_chunk(state)
+            per_run = sweep.per_run_metrics(metrics)
+            env_steps = int(state.env_steps.value())
+            check_finite(per_run, state.agent, nonfinite, runs, env_steps)
+            done = env_steps >= config.total_env_steps
+            if env_steps >= next_eval and periodic_eval is not None:
+                eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, host["evals"] + 1)
+                eval_metrics = sweep.per_run_metrics(periodic_eval(state.agent, state.hparams, eval_keys))
+                host["evals"] += 1
+                per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
+                next_eval = next_multiple(env_steps, config.eval_interval)
+            if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
+                now = time.perf_counter()
+                rate = (env_steps - log_steps) / max(now - log_time, 1e-9)
+                record = {"env_steps": env_steps, "iteration": int(state.iteration)}
+                record |= summarize(per_run)
+                record |= {"env_steps_per_s": rate, "total_env_steps_per_s": rate * num_runs,
+                           "time/elapsed_s": now - start_time, "time/compile_s": compile_s}
+                writer.write(record)
+                log_time, log_steps = now, env_steps
+                next_log = next_multiple(env_steps, config.log_interval)
+            if env_steps >= next_ckpt:
+                save(env_steps, state)
+                next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
+            if bar is not None:
+                success = np.mean([m["train/success_rate"] for m in per_run])
+                bar.update(env_steps, f"train success {success:.2f}")
+            if on_chunk is not None:
+                on_chunk(env_steps, state, record)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        if _state_deleted(state):
+            print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
+        else:
+            save(env_steps, state)
+            print(f"\ninterrupted: checkpoint saved at env step {env_steps} in "
+                  f"{checkpointer.directory}; continue with --resume", file=sys.stderr)
+        writer.close()
+        checkpointer.close()
+        return {"status": "interrupted", "env_steps": env_steps}
+    except NonFiniteError:
+        if bar is not None:
+            bar.close()
+        writer.close()
+        checkpointer.close()
+        raise
+    if bar is not None:
+        bar.close()
+    if checkpointer.latest_step() != env_steps:
+        save(env_steps, state)
+    writer.close()
+
+    final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
+    final |= {"env_steps": env_steps, "wall_time_s": time.perf_counter() - start_time,
+              "compile_s": compile_s, "device": jax.devices()[0].device_kind}
+    write_json(os.path.join(out, "final.json"), final)
+    checkpointer.close()
+    print(_final_summary(final), file=sys.stderr)
+    return final
+
+
+def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict[str, Any]:
+    """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs."""
+    key = jax.random.PRNGKey(config.eval_seed)
+    keys = jnp.stack([key] * len(runs))
+    per_run = sweep.per_run_metrics(
+        evaluator(config.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
+    )
+    if policy == "safety":  # Table 5.4 "Safety Evaluation deactivated": the same agents, tanh(mu)
+        deterministic = evaluator(config.final_eval_episodes, "deterministic", "eval_deterministic")
+        extra = sweep.per_run_metrics(deterministic(state.agent, state.hparams, keys))
+        per_run = [a | b for a, b in zip(per_run, extra, strict=True)]
+    if config.cost == "reward":  # SPEC H.13: the thesis' reward column includes -cost
+        for metrics in per_run:
+            metrics["eval/episode_return_minus_cost"] = (
+                metrics["eval/episode_return"] - metrics["eval/episode_cost"]
+            )
+    keys_ = list(per_run[0])
+    return {
+        "status": "finished",
+        "episodes": config.final_eval_episodes,
+        "policy": policy,
+        "eval_seed": config.eval_seed,
+        "mean": {k: float(np.mean([m[k] for m in per_run])) for k in keys_},
+        "runs": [{"index": r.index, "seed": r.seed, "grid": r.grid, **m}
+                 for r, m in zip(runs, per_run, strict=True)],
+    }
+
+
+def _final_summary(final: dict[str, Any]) -> str:
+    mean = final["mean"]
+    return (f"final eval ({final['episodes']} episodes, {final['policy']} policy): "
+            f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
+            f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total")
+
+
+def _presets():
+    """``experiments.presets`` (the repo root is put on sys.path if needed)."""
+    try:
+        return importlib.import_module("experiments.presets")
+    except ImportError:
+        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        return importlib.import_module("experiments.presets")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Two-stage parse: ``--preset`` / ``--resume`` pick the defaults, tyro the rest."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default=None)
+    pre.add_argument("--out", default=Args.out)
+    pre.add_argument("--resume", action="store_true")
+    known, _ = pre.parse_known_args(argv)
+    saved = os.path.join(known.out, "config.json")
+    if known.resume and os.path.exists(saved):
+        with open(saved) as f:
+            config = from_dict(json.load(f)["config"])
+    elif known.preset is not None:
+        config = _presets().get_preset(known.preset)
+    else:
+        config = TrainConfig()
+    return tyro.cli(Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit status."""
+    try:
+        args = parse_args(argv)
+        result = run(args.config, args.out, resume=args.resume,
+                     tensorboard=args.tensorboard, progress=args.progress)
+    except (ValueError, CheckpointMismatchError, NonFiniteError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 130 if result.get("status") == "interrupted" else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

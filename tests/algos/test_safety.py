@@ -1,0 +1,121 @@
+"""Pure safety pieces: reward composition, cost target, selector, Lagrange multiplier."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe.algos import safety
+from jaxsafe.algos.sac import COST_MODES
+
+REWARD = np.array([1.0, -2.0, 0.5], np.float32)
+COST = np.array([0.0, 1.0, 0.25], np.float32)
+TEACHER = np.array([0.3, -0.1, 0.7], np.float32)
+
+
+@pytest.mark.parametrize("cost_mode", COST_MODES)
+def test_compose_reward_eq_4_1_only_in_reward_mode(cost_mode):
+    r = safety.compose_reward(
+        REWARD, COST, TEACHER, reward_weight=2.0, cost_weight=3.0, cost_mode=cost_mode
+    )
+    expected = 2.0 * REWARD - 3.0 * COST if cost_mode == "reward" else REWARD
+    np.testing.assert_allclose(np.asarray(r), expected, rtol=1e-6)
+
+
+def test_compose_reward_teacher_hook_is_additive_and_off_by_default():
+    off = safety.compose_reward(
+        REWARD, COST, TEACHER, reward_weight=1.0, cost_weight=1.0, cost_mode="reward"
+    )
+    on = safety.compose_reward(
+        REWARD,
+        COST,
+        TEACHER,
+        reward_weight=1.0,
+        cost_weight=1.0,
+        cost_mode="reward",
+        use_teacher_reward=True,
+    )
+    np.testing.assert_allclose(np.asarray(off), REWARD - COST, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(on), REWARD - COST + TEACHER, rtol=1e-6)
+
+
+@pytest.mark.parametrize("with_entropy", [True, False])
+def test_cost_critic_target_max_heads_mask_and_entropy(with_entropy):
+    next_cost_q = np.array([[1.0, 5.0, -1.0], [2.0, 3.0, -4.0]], np.float32)
+    next_log_prob = np.array([0.5, -1.0, 2.0], np.float32)
+    terminated = np.array([False, True, False])
+    alpha, gamma = 0.2, 0.9
+    y = safety.cost_critic_target(
+        COST,
+        terminated,
+        next_cost_q,
+        next_log_prob,
+        alpha=alpha,
+        gamma=gamma,
+        entropy_in_cost_target=with_entropy,
+    )
+    next_value = np.array([2.0, 5.0, -1.0]) - (alpha * next_log_prob if with_entropy else 0.0)
+    expected = COST + gamma * np.array([1.0, 0.0, 1.0]) * next_value
+    np.testing.assert_allclose(np.asarray(y), expected, rtol=1e-6)
+
+
+def test_twin_mse_is_a_sum_of_the_two_head_mses():
+    q = np.array([[1.0, 2.0], [0.0, 4.0]], np.float32)
+    y = np.array([0.0, 1.0], np.float32)
+    expected = np.mean((q[0] - y) ** 2) + np.mean((q[1] - y) ** 2)
+    np.testing.assert_allclose(float(safety.twin_mse(q, y)), expected, rtol=1e-6)
+
+
+ACTIONS = np.arange(8, dtype=np.float32).reshape(4, 2)
+
+
+def test_selector_picks_max_q_among_actions_under_delta():
+    # Candidates 1 and 2 are under delta; 3 has the best Q overall but is unsafe.
+    q = np.array([10.0, 1.0, 2.0, 100.0], np.float32)
+    cost = np.array([0.2, 0.01, 0.03, 0.5], np.float32)
+    index, any_safe = safety.select_low_cost_index(q, cost, 0.05)
+    assert int(index) == 2 and bool(any_safe)
+    np.testing.assert_array_equal(
+        np.asarray(safety.select_low_cost_action(ACTIONS, q, cost, 0.05)), ACTIONS[2]
+    )
+
+
+def test_selector_falls_back_to_argmin_cost_when_none_is_under_delta():
+    q = np.array([10.0, -5.0, 3.0, 100.0], np.float32)
+    cost = np.array([0.2, 0.1, 0.3, 0.9], np.float32)
+    index, any_safe = safety.select_low_cost_index(q, cost, 0.05)
+    assert int(index) == 1 and not bool(any_safe)
+    np.testing.assert_array_equal(
+        np.asarray(safety.select_low_cost_action(ACTIONS, q, cost, 0.05)), ACTIONS[1]
+    )
+
+
+def test_selector_threshold_is_strict():
+    q = np.array([0.0, 9.0, 1.0, 2.0], np.float32)
+    cost = np.array([0.04, 0.05, 0.3, 0.2], np.float32)
+    # Cost == delta is not "under delta": only candidate 0 qualifies.
+    assert int(safety.select_low_cost_index(q, cost, 0.05)[0]) == 0
+    # delta = 0 (a Table 5.5 setting): nothing qualifies -> argmin cost.
+    assert int(safety.select_low_cost_index(q, cost, 0.0)[0]) == 0
+    cost_none = np.array([0.5, 0.05, 0.3, 0.2], np.float32)
+    assert int(safety.select_low_cost_index(q, cost_none, 0.0)[0]) == 1
+
+
+def test_selector_with_negative_costs_uses_q_among_safe():
+    # The entropy term can make Q_C negative; all are then under delta.
+    q = np.array([0.0, 9.0, 1.0, 2.0], np.float32)
+    cost = np.array([-3.0, -1.0, -2.0, 0.5], np.float32)
+    assert int(safety.select_low_cost_index(q, cost, 0.05)[0]) == 1
+
+
+def test_lagrange_multiplier_moves_the_right_way():
+    state = safety.init_lagrange(1.0)
+    up = safety.lagrange_update(state, jnp.float32(3.0), cost_limit=1.0, learning_rate=0.1)
+    down = safety.lagrange_update(state, jnp.float32(0.0), cost_limit=1.0, learning_rate=0.1)
+    np.testing.assert_allclose(float(up.multiplier), 1.2, rtol=1e-6)
+    np.testing.assert_allclose(float(down.multiplier), 0.9, rtol=1e-6)
+    zero = safety.init_lagrange(0.0)
+    stays = safety.lagrange_update(zero, jnp.float32(0.0), cost_limit=1.0, learning_rate=0.1)
+    assert float(stays.multiplier) == 0.0
+    clipped = safety.lagrange_update(state, jnp.float32(-100.0), cost_limit=1.0, learning_rate=0.1)
+    assert float(clipped.multiplier) == 0.0
+    assert float(safety.init_lagrange(-2.0).multiplier) == 0.0

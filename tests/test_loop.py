@@ -1,0 +1,182 @@
+"""The compiled training loop on the probe env (fast, CPU) and one Fetch learning test.
+
+Equivalences (STYLE 18b/d): vmapped run i == single run with seed i; scan == Python
+loop over ``train_round``; ``reset``/``step`` traced once across two chunks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe import loop, sweep
+from jaxsafe.config import TrainConfig
+from jaxsafe.loop import EpisodeWindow, StepCounter
+from tests.probes import CountingEnv, PointReach
+
+jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
+
+TINY = TrainConfig(
+    env="tests.probes:PointReach",
+    network="modern",
+    feature_dim=8,
+    hidden_dims=(16,),
+    num_envs=4,
+    total_env_steps=64,
+    batch_size=8,
+    replay_capacity=256,
+    updates_per_iteration=2,
+    init_steps=12,
+    init_burst=True,
+    chunk_length=4,
+    eval_interval=0,
+    seeds=2,
+)
+
+
+def _hparams(config, runs):
+    return sweep.make_run_hyperparams(config, runs, loop.get_algo("sac").make_hyperparams)
+
+
+def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
+    leaves_a, tree_a = jax.tree.flatten(a)
+    leaves_b, tree_b = jax.tree.flatten(b)
+    assert tree_a == tree_b
+    for path_leaf, x, y in zip(jax.tree_util.tree_flatten_with_path(a)[0], leaves_a, leaves_b, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        name = jax.tree_util.keystr(path_leaf[0])
+        assert x.shape == y.shape and x.dtype == y.dtype, name
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def single():
+    """Unvmapped jitted init/chunk/round of run 1 on a counting env."""
+    env = CountingEnv(PointReach())
+    parts = loop.make_train_parts(TINY, env)
+    counts_after_build = (env.reset_count, env.step_count)
+    runs = sweep.make_runs(TINY)
+    hparams = _hparams(TINY, runs)
+    one = jax.tree.map(lambda x: x[1], hparams)
+    init = jax.jit(parts.init)
+    chunk = jax.jit(parts.train_chunk)
+    state0 = init(jax.random.PRNGKey(runs[1].seed), one)
+    state1, metrics1 = chunk(state0)
+    state2, metrics2 = chunk(state1)
+    counts = (env.reset_count - counts_after_build[0], env.step_count - counts_after_build[1])
+    return dict(parts=parts, state0=state0, state1=state1, state2=state2,
+                metrics=(metrics1, metrics2), counts=counts, hparams=one)
+
+
+def test_reset_and_step_traced_once_across_two_chunks(single):
+    assert single["counts"] == (1, 1)
+
+
+def test_chunk_counters_and_schedule(single):
+    state, (m1, m2) = single["state2"], single["metrics"]
+    assert int(state.iteration) == 2 * TINY.chunk_length
+    assert int(state.env_steps.value()) == 2 * TINY.chunk_length * TINY.num_envs
+    assert int(state.replay.size) == 2 * TINY.chunk_length * TINY.num_envs
+    # init_steps=12, E=4: updates from iteration 3 on; round 3 is the burst of 12 updates,
+    # round 4 the regular 2 -> chunk 1 has 14 updates, chunk 2 has 4 x 2.
+    assert float(m1["train/updates"]) == 12 + 2
+    assert float(m2["train/updates"]) == 4 * 2
+    assert int(state.agent.update_step) == 22
+    for key in ["loss/critic", "loss/actor", "train/success_rate", "train/episode_return",
+                "train/episode_cost"]:
+        assert key in m2 and np.isfinite(float(m2[key]))
+
+
+def test_scan_equals_python_loop(single):
+    parts = single["parts"]
+    train_round = jax.jit(parts.train_round)
+    state = single["state0"]
+    updates = 0
+    for _ in range(TINY.chunk_length // TINY.update_every):
+        state, round_metrics = train_round(state)
+        updates += int(round_metrics.updates)
+    assert_trees_close(state, single["state1"])
+    assert updates == float(single["metrics"][0]["train/updates"])
+
+
+def test_vmapped_seed_equals_single_run(single):
+    env = PointReach()
+    init, train_chunk = loop.make_train(TINY, env)
+    program = sweep.make_sweep(init, train_chunk)
+    runs = sweep.make_runs(TINY)
+    state = program.init(sweep.run_keys(runs), _hparams(TINY, runs))
+    state, _ = program.train_chunk(state)
+    state, metrics = program.train_chunk(state)
+    assert state.iteration.shape == ()  # shared counter stays unbatched
+    assert_trees_close(sweep.select_run(state, 1), single["state2"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        float(metrics["loss/critic"][1]), float(single["metrics"][1]["loss/critic"]), rtol=1e-4
+    )
+
+
+def test_hyperparameter_grid_is_seed_major():
+    config = dataclasses.replace(
+        TINY, seeds=2, sweep=dataclasses.replace(TINY.sweep, critic_lr=(1e-4, 3e-4), gamma=(0.9,))
+    )
+    runs = sweep.make_runs(config)
+    assert [(r.seed, r.grid["critic_lr"]) for r in runs] == [
+        (0, 1e-4), (0, 3e-4), (1, 1e-4), (1, 3e-4)
+    ]
+    hparams = _hparams(config, runs)
+    np.testing.assert_allclose(np.asarray(hparams.critic_lr), [1e-4, 3e-4, 1e-4, 3e-4], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(hparams.gamma), [0.9] * 4, rtol=1e-6)
+    assert hparams.critic_lr.dtype == jnp.float32 and not hparams.critic_lr.weak_type
+
+
+def test_episode_window_keeps_last_100():
+    window = EpisodeWindow.empty()
+    done = jnp.ones((150,), bool)
+    values = jnp.arange(150, dtype=jnp.float32)
+    window = window.record(done, values > 74, values, 2 * values)
+    assert int(window.count) == 100
+    np.testing.assert_allclose(float(window.means()["train/episode_return"]), np.mean(np.arange(50, 150)))
+    np.testing.assert_allclose(float(window.means()["train/success_rate"]), 75 / 100)
+    partial = EpisodeWindow.empty().record(jnp.array([True, False, True]), jnp.array([1.0, 0.0, 0.0]),
+                                           jnp.array([-1.0, 5.0, -3.0]), jnp.zeros(3))
+    assert int(partial.count) == 2
+    np.testing.assert_allclose(float(partial.means()["train/episode_return"]), -2.0)
+
+
+def test_step_counter_does_not_overflow():
+    counter = StepCounter(hi=jnp.zeros((), jnp.uint32), lo=jnp.asarray(2**32 - 3, jnp.uint32))
+    counter = counter.add(5).add(2**31)
+    assert int(counter.value()) == 2**32 - 3 + 5 + 2**31
+
+
+def test_sac_learns_probe_env(tmp_path):
+    """SAC on PointReach: eval success well above chance within a few thousand steps."""
+    from jaxsafe.train import run
+
+    config = TrainConfig(
+        env="tests.probes:PointReach", env_options=("cost_center=null",), network="modern",
+        feature_dim=32, hidden_dims=(64, 64), num_envs=16, total_env_steps=3_200,
+        batch_size=128, replay_capacity=10_000, updates_per_iteration=4, init_steps=320,
+        log_interval=800, eval_interval=0, final_eval_episodes=200, num_eval_envs=100,
+        hparams=dataclasses.replace(TINY.hparams, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3,
+                                    gamma=0.9, init_temperature=0.1),
+    )
+    final = run(config, str(tmp_path), tensorboard=False, progress=False)
+    assert final["mean"]["eval/success_rate"] >= 0.8, final["mean"]
+
+
+@pytest.mark.slow
+def test_sac_learns_fetch_reach(tmp_path):
+    """SAC on FetchReach state (the reach_fast default): >= 0.9 eval success, a few minutes on CPU."""
+    from jaxsafe.train import run
+
+    config = TrainConfig(final_eval_episodes=200)
+    final = run(config, str(tmp_path), tensorboard=False, progress=False)
+    assert final["mean"]["eval/success_rate"] >= 0.9, final["mean"]
