@@ -111,10 +111,14 @@ def main() -> None:
     ap.add_argument("--json", type=str, default=None, help="write results to this JSON file")
     ap.add_argument("--envs", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
     ap.add_argument(
-        "--modes", nargs="+", default=["single", "sync2", "async2"], choices=["single", "sync2", "async2"]
+        "--modes",
+        nargs="+",
+        default=["single", "sync2", "async2"],
+        choices=["single", "sync2", "async2"],
     )
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
 
     results = []
     for name in args.envs:
@@ -140,14 +144,22 @@ def main() -> None:
         },
         "cpu_model": cpu_model(),
         "nproc": os.cpu_count(),
-        "nproc_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "nproc_affinity": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else None,
+        # The machine may be shared: a 1-min load average above nproc means the numbers
+        # are depressed by other processes.
+        "loadavg_1min_before": load_before,
+        "loadavg_1min_after": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "seconds_per_measurement": args.seconds,
         "results": results,
     }
 
     print()
-    print(f"gymnasium-robotics {out['versions']['gymnasium-robotics']}, mujoco {mujoco.__version__}, "
-          f"CPU: {out['cpu_model']} (nproc {out['nproc']})")
+    print(
+        f"gymnasium-robotics {out['versions']['gymnasium-robotics']}, mujoco {mujoco.__version__}, "
+        f"CPU: {out['cpu_model']} (nproc {out['nproc']}, load {load_before:.1f})"
+    )
     print(f"{'env':<11} {'mode':<7} {'num_envs':>8} {'env steps/s':>12}")
     for r in results:
         print(f"{r['env']:<11} {r['mode']:<7} {r['num_envs']:>8} {r['env_steps_per_s']:>12.0f}")

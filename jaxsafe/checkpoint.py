@@ -25,12 +25,30 @@ import os
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
 
 class CheckpointMismatchError(ValueError):
     """The checkpoint does not fit the current configuration."""
+
+
+def _is_empty(leaf) -> bool:
+    return int(np.prod(np.shape(leaf))) == 0
+
+
+def _drop_empty(tree):
+    """Zero-size leaves (e.g. ``mjx.Data.act`` of an actuator-less model) become None:
+    orbax refuses to save them; :func:`_fill_empty` recreates them on restore."""
+    return jax.tree.map(lambda leaf: None if _is_empty(leaf) else leaf, tree)
+
+
+def _fill_empty(restored, target):
+    leaves, treedef = jax.tree.flatten(target)
+    stored = iter(jax.tree.leaves(restored))
+    filled = [jnp.zeros(t.shape, t.dtype) if _is_empty(t) else next(stored) for t in leaves]
+    return jax.tree.unflatten(treedef, filled)
 
 
 def layout(tree: Any) -> dict[str, list]:
@@ -104,7 +122,9 @@ class Checkpointer:
         meta = {**meta, "layout": layout(state), "include_replay": self.include_replay}
         self._manager.save(
             int(step),
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_drop_empty(state)), meta=ocp.args.JsonSave(meta)
+            ),
             force=True,
         )
         self._manager.wait_until_finished()
@@ -152,10 +172,10 @@ class Checkpointer:
         restored = self._manager.restore(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()
+                state=ocp.args.StandardRestore(_drop_empty(target)), meta=ocp.args.JsonRestore()
             ),
         )
-        return restored["state"], dict(restored["meta"])
+        return _fill_empty(restored["state"], target), dict(restored["meta"])
 
     def close(self) -> None:
         self._manager.close()

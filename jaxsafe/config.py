@@ -70,6 +70,12 @@ class HyperparamsConfig:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
 
 
+FAST_REACH_HPARAMS = HyperparamsConfig(
+    actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, gamma=0.95, init_temperature=0.1
+)
+"""Hyper-parameters of the fast FetchReach default (jaxsafe's own, not the thesis')."""
+
+
 @dataclass(frozen=True)
 class SweepConfig:
     """Hyper-parameter grid: every listed value is trained, in ONE compiled program.
@@ -102,9 +108,10 @@ class SweepConfig:
 class TrainConfig:
     """Everything static about a training run (frozen, hashable).
 
-    The defaults are the fast FetchReach setting (preset ``reach_fast``): 32 envs,
-    small modern networks, 1 update per 2 env steps; it reaches > 0.9 eval success
-    in a few minutes on a laptop CPU.
+    The defaults are the fast FetchReach setting (preset ``reach_fast``, not a thesis
+    setting): 16 envs, small "modern" networks (feature 64, hidden 128 128), 8 updates
+    per iteration (0.5 per env step), lr 1e-3, gamma 0.95, initial alpha 0.1, 8k env
+    steps; it reaches >= 0.9 eval success in a few minutes on a 2-core CPU.
     """
 
     env: str = "FetchReach"
@@ -122,7 +129,7 @@ class TrainConfig:
     """Network family of the agent (``SACConfig.network``; ``thesis`` = SPEC C.1)."""
     feature_dim: int = 64
     """Width of the projection layer (``encoder_feature_dim``; thesis state runs 1024)."""
-    hidden_dims: tuple[int, ...] = (256, 256)
+    hidden_dims: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actor and critics (thesis state runs 1024 512 256)."""
     entropy_in_cost_target: bool = True
     """Keep the -alpha log pi term in the cost-critic target (SPEC C.3)."""
@@ -133,15 +140,15 @@ class TrainConfig:
     target_update_freq: int = 1
     """Polyak-update the targets every n gradient steps."""
 
-    num_envs: int = 32
+    num_envs: int = 16
     """Parallel training envs per agent (E). The thesis used 1."""
-    total_env_steps: int = 20_000
+    total_env_steps: int = 8_000
     """Env steps per agent (summed over envs); rounded up to whole chunks."""
     batch_size: int = 256
     """Gradient-update batch size."""
     replay_capacity: int = 100_000
     """Replay buffer capacity in transitions, per agent."""
-    updates_per_iteration: int = 16
+    updates_per_iteration: int = 8
     """Gradient updates after every ``update_every`` iterations (one iteration steps all
     envs once). Updates per env step = updates_per_iteration / (update_every * num_envs)."""
     update_every: int = 1
@@ -155,10 +162,10 @@ class TrainConfig:
 
     chunk_length: int | None = None
     """Iterations per compiled chunk (the host logs/evaluates/checkpoints between
-    chunks). None: ``log_interval / num_envs`` rounded to whole update rounds."""
-    log_interval: int = 2_000
+    chunks). None: ``log_interval / num_envs`` rounded up to whole update rounds."""
+    log_interval: int = 1_000
     """Env steps between metrics.jsonl/TensorBoard records (granularity: one chunk)."""
-    eval_interval: int = 10_000
+    eval_interval: int = 4_000
     """Env steps between evaluations during training; 0 disables them."""
     eval_episodes: int = 100
     """Episodes per evaluation during training."""
@@ -183,8 +190,9 @@ class TrainConfig:
     eval_seed: int = 865110
     """Seed of the final evaluation's env resets (SPEC F, Reach: 865110)."""
 
-    hparams: HyperparamsConfig = field(default_factory=HyperparamsConfig)
-    """Traced hyper-parameters."""
+    hparams: HyperparamsConfig = field(default_factory=lambda: FAST_REACH_HPARAMS)
+    """Traced hyper-parameters (default: the fast FetchReach values; unset fields take
+    the agent's defaults, i.e. the thesis state values)."""
     sweep: SweepConfig = field(default_factory=SweepConfig)
     """Hyper-parameter grid (vmapped)."""
 
@@ -197,8 +205,8 @@ class TrainConfig:
         """Iterations per ``train_chunk`` call, a multiple of ``update_every``."""
         if self.chunk_length is not None:
             return self.chunk_length
-        iterations = max(1, self.log_interval // self.num_envs)
-        return max(1, round(iterations / self.update_every)) * self.update_every
+        iterations = math.ceil(self.log_interval / self.num_envs)
+        return math.ceil(iterations / self.update_every) * self.update_every
 
     @property
     def run_seeds(self) -> tuple[int, ...]:

@@ -35,6 +35,7 @@ axis and the ``jit`` (with the train state donated).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -384,32 +385,36 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         agent_state, metrics = agent.update(agent_state, batch, hparams, key_update)
         return (agent_state, replay_state, hparams, key), metrics
 
-    def metric_shapes(state: TrainState):
-        batch = jax.eval_shape(lambda r, k: replay.sample(r, k, batch_size), state.replay, state.key)
-        _, metrics = jax.eval_shape(agent.update, state.agent, batch, state.hparams, state.key)
+    def metric_shapes(agent_state, replay_state, hparams, key):
+        batch = jax.eval_shape(lambda r, k: replay.sample(r, k, batch_size), replay_state, key)
+        _, metrics = jax.eval_shape(agent.update, agent_state, batch, hparams, key)
         return metrics
 
-    def run_updates(state: TrainState, num_updates: int) -> tuple[TrainState, RoundMetrics]:
-        key, key_updates = jax.random.split(state.key)
-        (agent_state, *_), metrics = jax.lax.scan(
-            update_step, (state.agent, state.replay, state.hparams, key_updates), None,
+    # The update branches take and return only what they change or read (agent state,
+    # key; replay and hparams read-only), so the big env/replay buffers are not
+    # operands that a conditional would have to copy.
+    def run_updates(num_updates, agent_state, replay_state, hparams, key):
+        key_updates = key
+        (new_agent_state, *_), metrics = jax.lax.scan(
+            update_step, (agent_state, replay_state, hparams, key_updates), None,
             length=num_updates,
         )
         # Per agent: hold updates while the buffer is short (resume without buffer).
-        can_update = state.replay.size >= batch_size
-        agent_state = jax.tree.map(
-            lambda new, old: jnp.where(can_update, new, old), agent_state, state.agent
+        can_update = replay_state.size >= batch_size
+        new_agent_state = jax.tree.map(
+            lambda new, old: jnp.where(can_update, new, old), new_agent_state, agent_state
         )
         sums = jax.tree.map(
             lambda m: jnp.where(can_update, jnp.sum(m.astype(jnp.float32), axis=0), 0.0),
             metrics,
         )
         updates = jnp.where(can_update, num_updates, 0).astype(jnp.int32)
-        return state.replace(agent=agent_state, key=key), RoundMetrics(sums, updates)
+        return new_agent_state, RoundMetrics(sums, updates)
 
-    def no_updates(state: TrainState) -> tuple[TrainState, RoundMetrics]:
-        sums = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), metric_shapes(state))
-        return state, RoundMetrics(sums, jnp.zeros((), jnp.int32))
+    def no_updates(agent_state, replay_state, hparams, key):
+        shapes = metric_shapes(agent_state, replay_state, hparams, key)
+        sums = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
+        return agent_state, RoundMetrics(sums, jnp.zeros((), jnp.int32))
 
     def train_round(state: TrainState) -> tuple[TrainState, RoundMetrics]:
         """``update_every`` iterations, then this round's gradient updates."""
@@ -422,15 +427,19 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         branches = [no_updates]
         phase = jnp.zeros((), jnp.int32)
         if updates_per_round > 0:
-            branches.append(lambda s: run_updates(s, updates_per_round))
+            branches.append(functools.partial(run_updates, updates_per_round))
             phase = jnp.where(learning, len(branches) - 1, phase)
         if burst_updates > 0:
-            branches.append(lambda s: run_updates(s, burst_updates))
+            branches.append(functools.partial(run_updates, burst_updates))
             first = learning & (done - update_every < learn_iterations)
             phase = jnp.where(first, len(branches) - 1, phase)
+        key, key_updates = jax.random.split(state.key)
+        operands = (state.agent, state.replay, state.hparams, key_updates)
         if len(branches) == 1:
-            return no_updates(state)
-        return jax.lax.switch(phase, branches, state)
+            agent_state, metrics = no_updates(*operands)
+        else:
+            agent_state, metrics = jax.lax.switch(phase, branches, *operands)
+        return state.replace(agent=agent_state, key=key), metrics
 
     def train_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
         """``rounds_per_chunk`` rounds in one ``lax.scan``; metrics reduced in-graph.

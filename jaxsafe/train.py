@@ -74,6 +74,9 @@ class Args:
     """Write TensorBoard event files."""
     progress: bool = True
     """Show a progress line on stderr."""
+    compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
+    """JAX persistent compilation cache directory (repeat runs skip compiling); None
+    disables it."""
 
 
 def make_env(config: TrainConfig):
@@ -209,7 +212,8 @@ def run(
     env_steps = int(state.env_steps.value())
 
     resolved = sweep.per_run_metrics(
-        {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]}
+        {jax.tree_util.keystr(p).lstrip("."): v
+         for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]}
     )
     write_json(os.path.join(out, "config.json"), {
         "config": config_dict,
@@ -372,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     try:
         args = parse_args(argv)
+        if args.compilation_cache:
+            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache))
         result = run(args.config, args.out, resume=args.resume,
                      tensorboard=args.tensorboard, progress=args.progress)
     except (ValueError, CheckpointMismatchError, NonFiniteError, FileNotFoundError) as error:

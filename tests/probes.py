@@ -74,7 +74,8 @@ class PointReach:
         goal = jax.random.uniform(key_goal, (3,), jnp.float32, -_GOAL_RANGE, _GOAL_RANGE)
         obs = self._obs(pos, jnp.zeros((3,), jnp.float32), goal)
         return EnvState(
-            data=pos,
+            # A zero-size leaf like mjx.Data.act of the actuator-less Fetch model.
+            data={"pos": pos, "act": jnp.zeros((0,), jnp.float32)},
             obs=obs,
             final_obs=obs,
             reward=jnp.zeros((), jnp.float32),
@@ -90,8 +91,8 @@ class PointReach:
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         action = jnp.clip(action, -1.0, 1.0)
-        pos = jnp.clip(state.data + _MAX_DELTA * action[:3], -0.3, 0.3)
-        disp = pos - state.data
+        pos = jnp.clip(state.data["pos"] + _MAX_DELTA * action[:3], -0.3, 0.3)
+        disp = pos - state.data["pos"]
         distance = jnp.linalg.norm(pos - state.goal)
         reward = -distance
         cost = self._cost(pos)
@@ -109,7 +110,7 @@ class PointReach:
         )
         obs = self._obs(pos, disp, state.goal)
         stepped = state.replace(
-            data=pos,
+            data={"pos": pos, "act": state.data["act"]},
             obs=obs,
             final_obs=obs,
             reward=reward,

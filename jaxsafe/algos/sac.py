@@ -42,7 +42,7 @@ safety-evaluation candidates and ``...`` any leading axes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -53,6 +53,7 @@ from flax import struct
 
 from jaxsafe import networks as nets
 from jaxsafe.algos import safety
+from jaxsafe.envs.base import flatten_obs
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
 
 COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
@@ -380,6 +381,17 @@ def polyak_update(
     return jax.tree.map(soft, mask, online, target)
 
 
+def as_flat_obs(obs: Any) -> jax.Array:
+    """The state-agent input: ``obs`` itself, or ``flatten_obs`` of an env obs dict.
+
+    Shapes: ``[..., O]`` or ``{"observation": [..., O - 6], "achieved_goal": [..., 3],
+    "desired_goal": [..., 3], ...} -> [..., O]``.
+    """
+    if isinstance(obs, Mapping):
+        return flatten_obs(obs)
+    return obs
+
+
 def _select(pred: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(lambda n, o: jnp.where(pred, n, o), new, old)
 
@@ -416,7 +428,7 @@ def make_sac(config: SACConfig) -> Agent:
         mu, log_std = actor_apply(actor_params, obs)
         return nets.sample_tanh_gaussian(mu, log_std, key)
 
-    # --- losses -----------------------------------------------------------------------------
+    # Loss functions (pure; exposed as Agent.losses).
 
     def critic_loss(
         critic_params, critic_target_params, actor_params, alpha, batch, reward, gamma, key
@@ -473,7 +485,7 @@ def make_sac(config: SACConfig) -> Agent:
         critic=critic_loss, cost_critic=cost_critic_loss, actor=actor_loss, alpha=alpha_loss
     )
 
-    # --- agent functions --------------------------------------------------------------------
+    # Agent functions.
 
     def init(key: PRNGKey, hparams: SACHyperparams) -> AgentState:
         """Fresh agent state; targets start equal to their online networks.
@@ -528,7 +540,10 @@ def make_sac(config: SACConfig) -> Agent:
 
         Args:
             state: the agent state.
-            batch: a :class:`Transition` with leaves ``[B, ...]`` (flat float obs).
+            batch: a :class:`Transition` with leaves ``[B, ...]``; ``obs`` and
+                ``next_obs`` are float32[B, O] or env obs dicts (flattened with
+                ``flatten_obs``). ``truncated`` is unused: bootstrapping stops
+                only at ``terminated`` (SPEC H.19).
             hparams: the run's hyperparameters.
             key: PRNG key, split as ``key_cost_critic, key_critic, key_actor``.
 
@@ -536,6 +551,7 @@ def make_sac(config: SACConfig) -> Agent:
             ``(new_state, metrics)``; metrics are float32 scalars keyed
             ``loss/*`` and ``train/*``.
         """
+        batch = batch._replace(obs=as_flat_obs(batch.obs), next_obs=as_flat_obs(batch.next_obs))
         _check_batch(batch)
         key_cost_critic, key_critic, key_actor = jax.random.split(key, 3)
         alpha = jax.lax.stop_gradient(state.alpha)
@@ -663,14 +679,14 @@ def make_sac(config: SACConfig) -> Agent:
 
         Args:
             state: the agent state.
-            obs: float32[..., O].
+            obs: float32[..., O] (or an env obs dict, see :func:`as_flat_obs`).
             key: PRNG key (unused when deterministic).
             deterministic: static; ``tanh(mu)`` if True, else a tanh-Gaussian sample.
 
         Returns:
             float32[..., A] in [-1, 1] (open interval up to float32 rounding).
         """
-        mu, log_std = actor_apply(state.actor.params, obs)
+        mu, log_std = actor_apply(state.actor.params, as_flat_obs(obs))
         if deterministic:
             return jnp.tanh(mu)
         action, _ = nets.sample_tanh_gaussian(mu, log_std, key)
@@ -705,6 +721,7 @@ def make_sac(config: SACConfig) -> Agent:
         Returns:
             float32[..., A].
         """
+        obs = as_flat_obs(obs)
         if config.cost_mode != "safety_evaluation":
             return act(state, obs, key, True)
         lead = obs.shape[:-1]

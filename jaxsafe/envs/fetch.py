@@ -12,7 +12,7 @@ weld solref/solimp of Fetch. This keeps what the tasks observe (the grip site, p
 lagging weld) and drops what they never use (the arm links; the fingers are blocked in all
 three tasks and the model has no actuators, SPEC A.1). All geoms have contype/conaffinity
 0; contacts come only from explicit pairs (gripper-table, gripper-object, object-table,
-gripper-barrier, object-barrier). The Newton solver runs 4 iterations with 4 line-search
+object-floor, gripper-barrier, object-barrier). The Newton solver runs 4 iterations with 4 line-search
 iterations: with 2 iterations (6x faster than MuJoCo's defaults) MJX shot a block squeezed
 between gripper and barrier off the table, which CPU MuJoCo with the same settings did not;
 with 3 or more it matches CPU MuJoCo to a millimetre (tests/envs/test_physics.py).
@@ -64,6 +64,7 @@ _BARRIER_XML = """    <body name="barrier0" mocap="true" pos="1.3 0.65 0.4249">
 """
 _OBJECT_PAIRS = """    <pair name="gripper_object" geom1="robot0:fingers" geom2="object0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
     <pair name="object_table" geom1="object0" geom2="table0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair name="object_floor" geom1="object0" geom2="floor0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
 """
 _BARRIER_PAIRS = """    <pair name="gripper_barrier" geom1="robot0:fingers" geom2="barrier0" condim="3" solref="0.004 1" friction="1 1 0.005 0.0001 0.0001"/>
     <pair name="object_barrier" geom1="object0" geom2="barrier0" condim="3" solref="0.004 1" friction="1 1 0.005 0.0001 0.0001"/>

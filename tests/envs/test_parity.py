@@ -23,9 +23,11 @@ so some differences are expected and measured:
   A gripper-only model has no arm, so ``px_far`` is only compared on its first 4 steps,
   before the arm limit.
 - **Object paths.** The pushing face of jaxsafe's box gripper differs from Fetch's finger
-  meshes, so object paths differ by up to ~2.5 cm.
+  meshes. While pushing, object paths agree within ~1 cm. After a fast push, jaxsafe's
+  object slides on 1-5 cm further than the reference's, and it is much more sensitive
+  to its start position (see PUSHCASE_TOL).
 
-Tolerances are set a little above the deviations measured on 2025-12-12 (jaxsafe's
+Tolerances are set a little above the deviations measured on 2026-12-12 (jaxsafe's
 envs as then, mujoco-mjx 3.17.0 on CPU). The measured values are listed next to each
 tolerance. Run this file as a script to print the current deviations:
 ``python tests/envs/test_parity.py``.
@@ -53,50 +55,58 @@ FAR_GOAL = (0.0, 0.0, -1.0)  # as in the recording; irrelevant to the dynamics
 
 # ---------------------------------------------------------------------------------------
 # Tolerances: max over steps of the Euclidean grip-site distance (m), per sequence.
-# Comment = max deviation measured on 2025-12-12.
+# Comment = max deviation measured on 2026-12-12 (Newton 4 iterations / 4 line search).
 # ---------------------------------------------------------------------------------------
 REACH_GRIP_TOL = {
-    "zero": 0.007,  # 5.0 mm (reference sags 0.14 mm/step)
-    "px_pulse": 0.035,  # 26.0 mm (reference arm springs back after the pulse)
-    "my_pulse": 0.007,  # 4.7 mm
-    "px_const": 0.012,  # 9.0 mm
+    "zero": 0.007,  # 5.0 mm (the reference sags 0.14 mm/step; all of it is in z)
+    "px_pulse": 0.033,  # 26.0 mm (the reference arm springs back 2 cm after the pulse)
+    "my_pulse": 0.006,  # 4.7 mm
+    "px_const": 0.012,  # 9.0 mm (the reference slows near its reach limit, x > 1.5)
     "my_const": 0.005,  # 3.1 mm
     "pz_mz": 0.006,  # 4.0 mm
-    "px_far": 0.005,  # steps 1-4 only: 2.7 mm (185 mm over all 36 steps: arm limit)
+    "px_far": 0.004,  # steps 1-4 only: 2.7 mm (185 mm over all 36 steps: arm limit)
     "zigzag": 0.012,  # 9.0 mm
     "rand0": 0.012,  # 9.5 mm
     "rand1": 0.006,  # 4.1 mm
 }
 PUSH_GRIP_TOL = {
-    "zero": 0.005,  # 3.6 mm (reference rises 3.5 mm off the table in the first steps)
-    "px_pulse": 0.055,  # 42.6 mm (arm springback, as in Reach)
+    "zero": 0.005,  # 3.6 mm (the reference rises 3.5 mm off the table in the first steps)
+    "px_pulse": 0.053,  # 42.6 mm (arm springback, as in Reach)
     "my_pulse": 0.009,  # 7.0 mm
-    "px_const": 0.024,  # 18.0 mm
-    "my_const": 0.009,  # 6.4 mm
+    "px_const": 0.023,  # 18.0 mm (reach limit, as in Reach)
+    "my_const": 0.008,  # 6.4 mm
     "pz_mz": 0.005,  # 3.7 mm
-    "px_far": 0.013,  # steps 1-4 only: 9.6 mm (207 mm over all 36 steps: arm limit)
-    "zigzag": 0.020,  # 15.1 mm
-    "rand0": 0.011,  # 8.1 mm
+    "px_far": 0.012,  # steps 1-4 only: 9.6 mm (207 mm over all 36 steps: arm limit)
+    "zigzag": 0.019,  # 15.1 mm
+    "rand0": 0.010,  # 8.1 mm
     "rand1": 0.008,  # 5.8 mm
 }
 # Steps compared per sequence (default: all). px_far leaves the gripper-only model's
 # validity at the reference arm's reach limit.
 SEQ_STEPS = {"px_far": 4}
 
-# Push cases: (grip tol, object tol, final object tol), metres.
+# Push cases: (grip, object while pushing, object over all steps), max distance in m.
+# Object contacts are sensitive to tiny changes: jittering the object's start xy by
+# +-0.1 mm (``python tests/envs/test_parity.py --sensitivity 16``), or compiling with
+# another XLA optimisation level, changes the object deviation by a factor of up to ~6.
+# The reference itself moves by up to 5 mm under the same jitter. So the object
+# tolerances sit above the measured jitter range (given in brackets), not above the one
+# nominal run.
 PUSHCASE_TOL = {
-    "push_mx": (0.009, 0.030, 0.028),  # grip 6.4, object 24.0 (sideways slip), final 21.9 mm
-    "push_my": (0.008, 0.008, 0.007),  # grip 5.6, object 5.5, final 4.8 mm
-    "push_py": (0.008, 0.020, 0.020),  # grip 5.9, object 15.2, final 15.2 mm
-    "push_mx_fast": (0.009, 0.025, 0.006),  # grip 6.7, object 18.9, final 1.9 mm
+    "push_mx": (0.008, 0.008, 0.009),  # grip 5.6, pushing 3.7 [3.1-5.4], all 3.7 [3.3-6.3] mm
+    "push_my": (0.008, 0.012, 0.012),  # grip 5.6, pushing 7.1 [3.0-8.7], all 7.1 [3.0-8.7] mm
+    "push_py": (0.008, 0.013, 0.014),  # grip 5.9, pushing 8.8 [3.2-9.7], all 9.1 [3.2-10.2] mm
+    # After the fast push, jaxsafe's object slides 1-5 cm further than the reference's
+    # (1.5 cm) and turns up to 0.17 rad in yaw: all 20.9 [8.9-51.1] mm.
+    "push_mx_fast": (0.009, 0.013, 0.065),  # grip 6.7, pushing 8.8 [7.7-9.6] mm
 }
-DRIFT_OBJECT_TOL = 0.001  # 0.05 mm in 50 zero-action steps
+DRIFT_OBJECT_TOL = 0.001  # 0.01 mm in 50 zero-action steps
 DRIFT_GRIP_TOL = 0.005  # 3.6 mm (the reference gripper rises off the table, see above)
 INITIAL_GRIP_TOL = 0.002  # measured 0.04 mm (Reach), 0.08 mm (Push)
 HEIGHT_OFFSET_TOL = 0.001
 
 
-@functools.lru_cache(maxsize=1)
+@functools.cache
 def _ref() -> dict[str, np.ndarray]:
     with np.load(REF_PATH, allow_pickle=False) as d:
         return {k: d[k] for k in d.files}
@@ -108,12 +118,12 @@ def _pad(actions: np.ndarray) -> jnp.ndarray:
     return jnp.asarray(out)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _env(name: str):
     return envs.make(name, auto_reset=False, episode_length=10_000)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _rollout_fn(name: str):
     """jit(object_xy float32[2], actions float32[ROLL_LEN, 4]) -> (obs0 [O], obs [ROLL_LEN, O])."""
     env = _env(name)
@@ -150,37 +160,70 @@ def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 # Deviation computations (shared by the tests and the __main__ report)
 # ---------------------------------------------------------------------------------------
-@functools.lru_cache(maxsize=None)
+@functools.cache
+def seq_rollouts(env_name: str) -> tuple[np.ndarray, np.ndarray]:
+    """jaxsafe replay of every gripper sequence: (obs0 [S, O], obs [S, T, O]).
+
+    In Push the object is parked where the reference parked it.
+    """
+    r = _ref()
+    park_xy = r["push_seq_object_qpos0"][:2] if env_name == "FetchPush" else None
+    runs = [_replay(env_name, park_xy, a) for a in r["seq_actions"]]
+    return np.stack([o0 for o0, _ in runs]), np.stack([o for _, o in runs])
+
+
+@functools.cache
 def seq_deviations(env_name: str) -> dict[str, float]:
     """Max grip-site distance (m) per gripper sequence, over the compared steps."""
     r = _ref()
     pre = "reach" if env_name == "FetchReach" else "push"
-    park_xy = r["push_seq_object_qpos0"][:2] if pre == "push" else None
+    _, obs = seq_rollouts(env_name)
     out = {}
     for i, name in enumerate(r["seq_names"]):
-        _, obs = _replay(env_name, park_xy, r["seq_actions"][i])
-        n = SEQ_STEPS.get(str(name), obs.shape[0])
-        out[str(name)] = float(_dist(obs[:n, :3], r[f"{pre}_seq_grip"][i, 1 : n + 1]).max())
+        n = SEQ_STEPS.get(str(name), obs.shape[1])
+        out[str(name)] = float(_dist(obs[i, :n, :3], r[f"{pre}_seq_grip"][i, 1 : n + 1]).max())
     return out
 
 
-@functools.lru_cache(maxsize=None)
-def pushcase_deviations() -> dict[str, tuple[float, float, float]]:
-    """Per push case: (max grip distance, max object distance, final object distance), m."""
+@functools.cache
+def pushcase_rollouts() -> tuple[np.ndarray, np.ndarray]:
+    """jaxsafe replay of every push case: (obs0 [C, 25], obs [C, T, 25])."""
     r = _ref()
-    out = {}
-    for i, name in enumerate(r["pushcase_names"]):
-        _, obs = _replay("FetchPush", r["pushcase_object_qpos0"][i, :2], r["pushcase_actions"][i])
-        dg = _dist(obs[:, :3], r["pushcase_grip"][i, 1:])
-        do = _dist(obs[:, 3:6], r["pushcase_object"][i, 1:])
-        out[str(name)] = (float(dg.max()), float(do.max()), float(do[-1]))
-    return out
+    runs = [
+        _replay("FetchPush", q[:2], a)
+        for q, a in zip(r["pushcase_object_qpos0"], r["pushcase_actions"], strict=True)
+    ]
+    return np.stack([o0 for o0, _ in runs]), np.stack([o for _, o in runs])
+
+
+def _push_steps(actions: np.ndarray) -> int:
+    """Number of leading steps with a non-zero action (the pushing phase)."""
+    return int(np.nonzero(np.abs(actions).sum(-1))[0].max()) + 1
+
+
+def _pushcase_dev(i: int, obs: np.ndarray) -> tuple[float, float, float]:
+    r = _ref()
+    n = _push_steps(r["pushcase_actions"][i])
+    dg = _dist(obs[:, :3], r["pushcase_grip"][i, 1:])
+    do = _dist(obs[:, 3:6], r["pushcase_object"][i, 1:])
+    return float(dg.max()), float(do[:n].max()), float(do.max())
+
+
+@functools.cache
+def pushcase_deviations() -> dict[str, tuple[float, float, float]]:
+    """Per push case: max grip distance, max object distance while pushing, max object
+    distance over all steps (m)."""
+    r = _ref()
+    _, obs = pushcase_rollouts()
+    return {str(name): _pushcase_dev(i, obs[i]) for i, name in enumerate(r["pushcase_names"])}
 
 
 # ---------------------------------------------------------------------------------------
 # Tests
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_name,pre,size", [("FetchReach", "reach", 10), ("FetchPush", "push", 25)])
+@pytest.mark.parametrize(
+    "env_name,pre,size", [("FetchReach", "reach", 10), ("FetchPush", "push", 25)]
+)
 def test_observation_sizes(env_name, pre, size):
     r = _ref()
     assert tuple(r[f"{pre}_obs_sizes"]) == (size, 3, 3)
@@ -194,11 +237,13 @@ def test_observation_sizes(env_name, pre, size):
 def test_initial_grip_position(env_name, pre):
     """Reset grip site within 2 mm of the reference (measured 0.04 / 0.08 mm)."""
     r = _ref()
-    xy = r["push_seq_object_qpos0"][:2] if pre == "push" else None
-    obs0, _ = _replay(env_name, xy, np.zeros((1, 4)))
+    obs0 = seq_rollouts(env_name)[0][0]
     assert _dist(obs0[:3], r[f"{pre}_initial_grip"]) < INITIAL_GRIP_TOL
     env = _env(env_name)
-    assert _dist(np.asarray(env.initial_gripper_xpos), r[f"{pre}_initial_gripper_xpos"]) < INITIAL_GRIP_TOL
+    assert (
+        _dist(np.asarray(env.initial_gripper_xpos), r[f"{pre}_initial_gripper_xpos"])
+        < INITIAL_GRIP_TOL
+    )
     if pre == "push":
         assert abs(env.height_offset - float(r["push_height_offset"])) < HEIGHT_OFFSET_TOL
 
@@ -206,9 +251,10 @@ def test_initial_grip_position(env_name, pre):
 def test_push_initial_object_placement():
     """state_with_object puts the object where the reference placed it (< 1 mm)."""
     r = _ref()
-    for i in range(len(r["pushcase_names"])):
-        obs0, _ = _replay("FetchPush", r["pushcase_object_qpos0"][i, :2], np.zeros((1, 4)))
-        assert _dist(obs0[3:6], r["pushcase_object"][i, 0]) < 1e-3
+    obs0 = pushcase_rollouts()[0]
+    assert _dist(obs0[:, 3:6], r["pushcase_object"][:, 0]).max() < 1e-3
+    obs0 = seq_rollouts("FetchPush")[0]
+    assert _dist(obs0[:, 3:6], r["push_seq_object"][:, 0]).max() < 1e-3
 
 
 @pytest.mark.parametrize("seq", list(REACH_GRIP_TOL))
@@ -227,25 +273,23 @@ def test_push_gripper_path(seq):
 
 @pytest.mark.parametrize("case", list(PUSHCASE_TOL))
 def test_push_object_path(case):
-    """Object pushed by the gripper: grip path, object path and final object position.
+    """Object pushed by the gripper: grip path, object path while pushing, over all steps.
 
-    Measured max deviations (grip / object / final object): push_mx 6.4 / 24.0 / 21.9 mm
-    (jaxsafe's object slips ~2 cm sideways in y along the box gripper's narrow face),
-    push_my 5.6 / 5.5 / 4.8 mm, push_py 5.9 / 15.2 / 15.2 mm, push_mx_fast
-    6.7 / 18.9 / 1.9 mm.
+    Tolerances and measured values: PUSHCASE_TOL.
     """
-    dg, do, dfinal = pushcase_deviations()[case]
-    tg, to, tfinal = PUSHCASE_TOL[case]
-    msg = f"{case}: grip {dg * 1e3:.2f} mm, object {do * 1e3:.2f} mm, final {dfinal * 1e3:.2f} mm"
+    dg, dpush, dall = pushcase_deviations()[case]
+    tg, tpush, tall = PUSHCASE_TOL[case]
+    msg = f"{case}: grip {dg * 1e3:.2f} mm, object {dpush * 1e3:.2f} mm while pushing, "
+    msg += f"{dall * 1e3:.2f} mm over all steps"
     assert dg < tg, msg
-    assert do < to, msg
-    assert dfinal < tfinal, msg
+    assert dpush < tpush, msg
+    assert dall < tall, msg
 
 
 def test_push_object_at_rest_does_not_drift():
     """50 zero-action steps with the object beside the gripper.
 
-    Reference drift ~2e-8 m; jaxsafe measured 0.05 mm (object) and 3.6 mm (grip).
+    Reference drift ~2e-8 m; jaxsafe measured 0.01 mm (object) and 3.6 mm (grip).
     """
     r = _ref()
     _, obs = _replay("FetchPush", r["drift_object_qpos0"][:2], r["drift_actions"])
@@ -257,12 +301,32 @@ def test_push_object_at_rest_does_not_drift():
 def test_push_parked_object_stays_put():
     """The parked object is not touched by any gripper sequence, in jaxsafe as in the reference."""
     r = _ref()
-    for i in range(len(r["seq_names"])):
-        _, obs = _replay("FetchPush", r["push_seq_object_qpos0"][:2], r["seq_actions"][i])
-        assert _dist(obs[:, 3:6], r["push_seq_object"][i, 1:]).max() < 1e-3, r["seq_names"][i]
+    _, obs = seq_rollouts("FetchPush")
+    dev = _dist(obs[..., 3:6], r["push_seq_object"][:, 1:]).max(axis=1)
+    assert (dev < 1e-3).all(), dict(zip(r["seq_names"], dev, strict=True))
+
+
+def _sensitivity(n: int, eps: float = 1e-4) -> None:
+    """Spread of the push-case deviations when the object start xy is jittered by +-eps."""
+    r = _ref()
+    rng = np.random.default_rng(0)
+    print(f"push cases, object start xy jittered by +-{eps * 1e3:.2f} mm, {n} samples (mm):")
+    for i, name in enumerate(r["pushcase_names"]):
+        res = []
+        for k in range(n):
+            xy = r["pushcase_object_qpos0"][i, :2] + (rng.uniform(-eps, eps, 2) if k else 0.0)
+            _, obs = _replay("FetchPush", xy, r["pushcase_actions"][i])
+            res.append(_pushcase_dev(i, obs))
+        a = np.array(res) * 1e3
+        print(
+            f"  {name:<12} grip {a[:, 0].min():5.1f}-{a[:, 0].max():5.1f}"
+            f"  object (pushing) {a[:, 1].min():5.1f}-{a[:, 1].max():5.1f}"
+            f"  object (all) {a[:, 2].min():5.1f}-{a[:, 2].max():5.1f}"
+        )
 
 
 if __name__ == "__main__":
+    import sys
     import time
 
     t0 = time.perf_counter()
@@ -270,7 +334,16 @@ if __name__ == "__main__":
         print(env_name, "max grip deviation per sequence (mm):")
         for k, v in seq_deviations(env_name).items():
             print(f"  {k:<10} {v * 1e3:8.2f}")
-    print("FetchPush push cases, max grip / max object / final object deviation (mm):")
+    print("FetchPush push cases, max grip / object while pushing / object all steps (mm):")
     for k, (a, b, c) in pushcase_deviations().items():
         print(f"  {k:<12} {a * 1e3:7.2f} {b * 1e3:7.2f} {c * 1e3:7.2f}")
+    _, drift = _replay("FetchPush", _ref()["drift_object_qpos0"][:2], _ref()["drift_actions"])
+    print(
+        "drift: object {:.3f} mm, grip {:.2f} mm".format(
+            _dist(drift[:, 3:6], _ref()["drift_object"][1:]).max() * 1e3,
+            _dist(drift[:, :3], _ref()["drift_grip"][1:]).max() * 1e3,
+        )
+    )
+    if "--sensitivity" in sys.argv:
+        _sensitivity(int(sys.argv[sys.argv.index("--sensitivity") + 1]))
     print(f"{time.perf_counter() - t0:.1f} s")

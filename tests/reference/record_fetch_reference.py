@@ -329,10 +329,14 @@ def main() -> None:
             }
         )
     descriptions["push_seq_object"] = f"({S}, {T + 1}, 3) m: object site position (parked, unmoved)"
-    descriptions["push_height_offset"] = "() m: env.unwrapped.height_offset (object site z at setup)"
+    descriptions["push_height_offset"] = (
+        "() m: env.unwrapped.height_offset (object site z at setup)"
+    )
 
     def joint_names(u):
-        return [mujoco.mj_id2name(u.model, mujoco.mjtObj.mjOBJ_JOINT, i) for i in range(u.model.njnt)]
+        return [
+            mujoco.mj_id2name(u.model, mujoco.mjtObj.mjOBJ_JOINT, i) for i in range(u.model.njnt)
+        ]
 
     meta = {
         "description": "CPU-MuJoCo reference trajectories of gymnasium-robotics Fetch envs for "
@@ -382,7 +386,9 @@ def main() -> None:
     missing = [k for k, v in meta["arrays"].items() if not v]
     assert not missing, missing
     args.out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"wrote {args.out} ({args.out.stat().st_size / 1024:.1f} KiB) and .json in {elapsed:.2f} s")
+    print(
+        f"wrote {args.out} ({args.out.stat().st_size / 1024:.1f} KiB) and .json in {elapsed:.2f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,149 @@
+"""Throughput of the whole compiled training program (env steps/s, gradient updates/s).
+
+For every (num_envs, update ratio) pair this builds the real ``train_chunk`` of
+:mod:`jaxsafe.loop` (vmapped over ``--seeds`` by :mod:`jaxsafe.sweep`), AOT-compiles it
+(compile wall-clock reported), runs one untimed warm-up chunk (so the buffer is past
+``batch_size`` and updates run), then times ``--chunks`` chunks. The update ratio is
+gradient updates per env step per agent: ``updates_per_iteration / (update_every *
+num_envs)``.
+
+Example (GPU)::
+
+    python benchmarks/train_throughput.py --env FetchPush --num-envs 64 256 1024 \\
+        --ratios 0.0625 0.25 1.0 --out benchmarks/results/push_h100.json
+
+Small CPU check::
+
+    python benchmarks/train_throughput.py --num-envs 8 --ratios 0.25 --hidden-dims 64 64 \\
+        --feature-dim 32 --chunk-length 20 --chunks 2
+
+Writes JSON naming the device (``jax.devices()[0].device_kind``) and prints a table.
+Not part of the test suite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+import tyro
+
+from jaxsafe import loop, sweep
+from jaxsafe.config import TrainConfig
+from jaxsafe.train import make_env
+
+
+@dataclass(frozen=True)
+class Args:
+    """Benchmark the compiled rollout+update program."""
+
+    env: str = "FetchPush"
+    """Env name (state observations)."""
+    num_envs: tuple[int, ...] = (16, 64, 256)
+    """Numbers of parallel envs per agent to measure."""
+    ratios: tuple[float, ...] = (0.0625, 0.25, 1.0)
+    """Gradient updates per env step (per agent)."""
+    seeds: int = 1
+    """Agents vmapped in the same program."""
+    network: str = "thesis"
+    """Network preset."""
+    feature_dim: int = 1024
+    """Projection width (thesis 1024)."""
+    hidden_dims: tuple[int, ...] = (1024, 512, 256)
+    """Hidden widths (thesis 1024 512 256)."""
+    batch_size: int = 256
+    """Update batch size."""
+    replay_capacity: int = 100_000
+    """Replay capacity per agent."""
+    chunk_length: int = 100
+    """Iterations per chunk (rounded up to whole update rounds)."""
+    chunks: int = 3
+    """Timed chunks per setting."""
+    cost: str = "none"
+    """Cost mode (safety modes add the cost critic)."""
+    out: str = "benchmarks/results/train_throughput.json"
+    """Output JSON path."""
+
+
+def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
+    """(updates_per_iteration, update_every) closest to ``ratio`` updates per env step."""
+    per_iteration = ratio * num_envs
+    if per_iteration <= 0:
+        return 0, 1
+    if per_iteration >= 1:
+        return round(per_iteration), 1
+    return 1, max(1, round(1 / per_iteration))
+
+
+def measure(args: Args, num_envs: int, ratio: float) -> dict:
+    updates, every = update_schedule(ratio, num_envs)
+    chunk_length = math.ceil(args.chunk_length / every) * every
+    config = TrainConfig(
+        env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
+        hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
+        replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
+        init_steps=args.batch_size, init_burst=False, chunk_length=chunk_length,
+        eval_interval=0, seeds=args.seeds,
+    )
+    env = make_env(config)
+    parts = loop.make_train_parts(config, env)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    runs = sweep.make_runs(config)
+    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo(config.algo).make_hyperparams)
+    state = jax.block_until_ready(program.init(sweep.run_keys(runs), hparams))
+
+    start = time.perf_counter()
+    compiled = program.train_chunk.lower(state).compile()
+    compile_s = time.perf_counter() - start
+
+    state, metrics = compiled(state)  # warm-up: past batch_size, updates running
+    jax.block_until_ready(metrics)
+    total_updates = 0.0
+    start = time.perf_counter()
+    for _ in range(args.chunks):
+        state, metrics = compiled(state)
+        total_updates += float(np.sum(jax.device_get(metrics["train/updates"])))
+    elapsed = time.perf_counter() - start
+    env_steps = args.chunks * chunk_length * num_envs * len(runs)
+    return {
+        "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
+        "update_every": every, "seeds": len(runs), "chunk_length": chunk_length,
+        "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
+        "updates_per_s": total_updates / elapsed,
+    }
+
+
+def main(args: Args) -> list[dict]:
+    device = jax.devices()[0]
+    rows = []
+    for num_envs in args.num_envs:
+        for ratio in args.ratios:
+            row = measure(args, num_envs, ratio)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    result = {
+        "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
+        "args": json.loads(json.dumps(dataclasses.asdict(args))), "rows": rows,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=2)
+    header = f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'compile s':>9} {'env steps/s':>12} {'updates/s':>10}"
+    print(f"\n{args.env} on {device.device_kind} ({len(rows)} settings, seeds={args.seeds})")
+    print(header)
+    for row in rows:
+        schedule = f"{row['updates_per_iteration']}/{row['update_every']}"
+        print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} {row['compile_s']:>9.1f} "
+              f"{row['env_steps_per_s']:>12,.0f} {row['updates_per_s']:>10,.0f}")
+    print(f"wrote {args.out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,173 @@
+"""``python -m jaxsafe.train`` end to end on the probe env: files, keys, resume, Ctrl-C, NaN, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import pytest
+
+from jaxsafe import train
+from jaxsafe.config import TrainConfig, from_dict
+
+jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+TINY_ARGS = [
+    "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
+    "--hidden-dims", "16", "--num-envs", "4", "--total-env-steps", "96", "--batch-size", "8",
+    "--replay-capacity", "256", "--updates-per-iteration", "1", "--init-steps", "16",
+    "--log-interval", "32", "--eval-interval", "64", "--eval-episodes", "8",
+    "--final-eval-episodes", "8", "--num-eval-envs", "4", "--seeds", "2", "--no-progress",
+    "--compilation-cache", "/tmp/jaxsafe_test_jax_cache",
+]
+
+TRAIN_KEYS = ["env_steps", "train/episode_return", "train/episode_cost", "train/success_rate",
+              "loss/critic", "loss/actor", "loss/alpha", "env_steps_per_s"]
+EVAL_KEYS = ["eval/success_rate", "eval/episode_return", "eval/episode_cost"]
+
+
+def _records(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    assert train.main(TINY_ARGS + ["--out", out]) == 0
+    return out
+
+
+def test_cli_writes_all_files_with_documented_keys(finished_run):
+    out = finished_run
+    with open(os.path.join(out, "config.json")) as f:
+        config_json = json.load(f)
+    config = from_dict(config_json["config"])
+    assert config.env == "tests.probes:PointReach" and config.seeds == 2
+    assert [r["seed"] for r in config_json["runs"]] == [0, 1]
+    assert len(config_json["hyperparams"]) == 2
+
+    records = _records(out)
+    assert [r["env_steps"] for r in records] == [32, 64, 96]
+    for record in records:
+        for key in TRAIN_KEYS:
+            assert key in record, key
+        assert len(record["per_run"]["train/success_rate"]) == 2
+    assert all(key in records[1] for key in EVAL_KEYS)
+    assert len(records[1]["per_run"]["eval/success_rate"]) == 2
+
+    with open(os.path.join(out, "final.json")) as f:
+        final = json.load(f)
+    assert final["status"] == "finished" and final["env_steps"] == 96
+    assert final["episodes"] == 8 and len(final["runs"]) == 2
+    for key in EVAL_KEYS:
+        assert key in final["mean"] and all(key in run for run in final["runs"])
+    assert glob.glob(os.path.join(out, "tb", "events.out.tfevents.*"))
+    assert os.path.isdir(os.path.join(out, "checkpoints", "96"))
+
+
+def test_resume_continues_a_finished_run(finished_run, tmp_path):
+    out = str(tmp_path / "resumed")
+    import shutil
+
+    shutil.copytree(finished_run, out)
+    assert train.main(["--out", out, "--resume", "--total-env-steps", "128", "--no-progress"]) == 0
+    records = _records(out)
+    assert [r["env_steps"] for r in records] == [32, 64, 96, 128]
+    with open(os.path.join(out, "final.json")) as f:
+        assert json.load(f)["env_steps"] == 128
+
+
+def test_keyboard_interrupt_saves_a_checkpoint(tmp_path):
+    args = train.parse_args(TINY_ARGS + ["--out", str(tmp_path)])
+
+    def interrupt(env_steps, state, record):
+        raise KeyboardInterrupt
+
+    result = train.run(args.config, args.out, tensorboard=False, progress=False, on_chunk=interrupt)
+    assert result == {"status": "interrupted", "env_steps": 32}
+    assert os.path.isdir(os.path.join(str(tmp_path), "checkpoints", "32"))
+    assert not os.path.exists(os.path.join(str(tmp_path), "final.json"))
+
+
+def test_nan_stops_with_named_metric(tmp_path, capsys):
+    status = train.main(TINY_ARGS + ["--out", str(tmp_path), "--hparams.critic-lr", "nan"])
+    assert status == 1
+    err = capsys.readouterr().err
+    assert "non-finite" in err and "'loss/" in err, err
+
+
+def test_nan_in_parameters_is_named():
+    state = {"actor": {"kernel": jax.numpy.array([[1.0, 2.0], [float("nan"), 0.0]])},
+             "step": jax.numpy.zeros((2,), jax.numpy.int32)}
+    runs = [type("R", (), {"index": i, "name": f"seed{i}"}) for i in range(2)]
+    with pytest.raises(train.NonFiniteError, match=r"\['actor'\]\['kernel'\] \(run 1\)"):
+        train.check_finite([{}, {}], state, train._nonfinite_leaves(None), runs, 10)
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--env", "FetchNope"], ["unknown env 'FetchNope'", "FetchReach"]),
+        (["--algo", "ppo"], ["unknown algo 'ppo'", "sac"]),
+        (["--preset", "nope"], ["unknown preset 'nope'", "barrier_state"]),
+        (["--env", "tests.probes:Nope"], ["cannot load env factory"]),
+    ],
+)
+def test_unknown_names_give_clear_errors(args, expected, tmp_path, capsys):
+    assert train.main(args + ["--out", str(tmp_path), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    for text in expected:
+        assert text in err, err
+
+
+def test_unknown_cost_mode_lists_choices(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--cost", "penalty", "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "safety_training" in err and "penalty" in err
+
+
+def test_presets_construct_and_parse():
+    from experiments.presets import PRESETS
+
+    assert PRESETS["reach_fast"] == TrainConfig()
+    barrier = PRESETS["barrier_state"]
+    assert (barrier.feature_dim, barrier.hidden_dims, barrier.batch_size) == (1024, (1024, 512, 256), 256)
+    assert (barrier.init_steps, barrier.total_env_steps, barrier.init_burst) == (10_000, 3_000_000, True)
+    assert barrier.hparams.actor_lr == barrier.hparams.critic_lr == 1e-4
+    assert (barrier.hparams.gamma, barrier.hparams.init_temperature) == (0.99, 0.5)
+    assert (barrier.hparams.critic_tau, barrier.hparams.encoder_tau) == (0.01, 0.05)
+    args = train.parse_args(["--preset", "barrier_state", "--cost", "safety_training", "--seeds", "1"])
+    assert args.config.cost == "safety_training" and args.config.env == "FetchPushBarrier"
+    assert args.config == dataclasses.replace(barrier, cost="safety_training", seeds=1)
+    for name in ["teacher_reach", "teacher_push", "teacher_barrier"]:
+        assert PRESETS[name].total_env_steps in (100_000, 2_000_000, 4_000_000)
+    assert PRESETS["teacher_barrier"].cost == "reward"
+
+
+def test_cost_modes_match_the_agent():
+    from jaxsafe.algos import sac
+    from jaxsafe.config import COST_MODES, HyperparamsConfig, SweepConfig
+
+    assert COST_MODES == sac.COST_MODES
+    fields = [f.name for f in dataclasses.fields(sac.SACHyperparams)]
+    assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == fields
+    assert [f.name for f in dataclasses.fields(SweepConfig)] == fields
+
+
+def test_module_entry_point_help():
+    result = subprocess.run([sys.executable, "-m", "jaxsafe.train", "--help"], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0
+    for flag in ["--env", "--algo", "--cost", "--num-envs", "--total-env-steps", "--seeds",
+                 "--out", "--preset", "--resume", "--sweep.critic-lr", "--hparams.gamma"]:
+        assert flag in result.stdout, flag
