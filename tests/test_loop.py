@@ -177,6 +177,6 @@ def test_sac_learns_fetch_reach(tmp_path):
     """SAC on FetchReach state (the reach_fast default): >= 0.9 eval success, a few minutes on CPU."""
     from jaxsafe.train import run
 
-    config = TrainConfig(final_eval_episodes=200)
+    config = TrainConfig(eval_interval=0, final_eval_episodes=200)
     final = run(config, str(tmp_path), tensorboard=False, progress=False)
     assert final["mean"]["eval/success_rate"] >= 0.9, final["mean"]

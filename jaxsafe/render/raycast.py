@@ -8,14 +8,19 @@ Blinn-Phong specular; lights are the model's plus the headlight; no shadows, no 
 no reflections), and missed rays get the skybox's mean colour.
 
 Everything is ``jnp`` on fixed-shape arrays: the returned function renders one
-``mjx.Data`` and composes with ``jax.jit`` and ``jax.vmap``. Only world poses
+``mjx.Data`` and composes with ``jax.jit`` and ``jax.vmap``. It is written as two
+elementwise passes over the rays (distances, then shading) with one unrolled step per
+primitive, and the three colour bytes of a pixel are packed into one uint32: that shape
+of program is what XLA fuses into a couple of loops. Stacking per-primitive results and
+reducing over them, or stacking three float channels, measured 5-10x slower on CPU
+(XLA recomputed the shared work per channel). Only world poses
 (``geom_xpos``/``geom_xmat``, ``site_xpos``/``site_xmat``) are read from the data, so it
 must be after ``mjx.kinematics`` (every jaxsafe env state is).
 
 Why not ``mjx.ray``: it returns distances but no surface normals (shading would need a
 second pass), fails on models without materials, and on this scene a vmap of it over the
-7,056 rays of a frame measured slower than the closed-form casts here
-(``benchmarks/render_throughput.py``).
+7,056 rays of a frame (distances only) measured ~2,500 frames/s per CPU core against
+~3,000 for this complete renderer (one thread, 16 envs, 2026-12 numbers).
 
 Shape letters: ``P`` rays (pixels x samples), ``G`` primitives of one kind, ``H``/``W``
 output rows/columns.
@@ -153,6 +158,7 @@ def make_raycaster(
     width: int = 84,
     height: int = 84,
     samples: int = 1,
+    output: str = "rgb",
 ) -> Callable:
     """Builds ``render(data) -> uint8[H, W, 3]`` for one ``mjx.Data`` of ``mj_model``.
 
@@ -164,6 +170,8 @@ def make_raycaster(
         height: output rows ``H``.
         samples: sub-pixel samples per axis, averaged (1 = one ray per pixel centre;
             2 approximates MuJoCo's 4x multisampling at 4x the cost).
+        output: ``"rgb"`` (uint8[H, W, 3]) or ``"segmentation"`` (int32[H, W]: the geom
+            id seen at each pixel centre, ``ngeom + site id`` for a site, -1 for sky).
 
     Returns:
         A pure function of one ``mjx.Data`` (jit- and vmap-compatible).
@@ -173,15 +181,15 @@ def make_raycaster(
     """
     if width < 1 or height < 1 or samples < 1:
         raise ValueError(f"width, height and samples must be >= 1, got {width, height, samples}")
+    if output not in ("rgb", "segmentation"):
+        raise ValueError(f"output={output!r}; use 'rgb' or 'segmentation'")
     m = mj_model
     prims = _prim_table(m)
     origin_np, forward, _, _ = camera_lib.basis(cam)
     dirs_np = camera_lib.pixel_rays(cam, width, height, samples).reshape(-1, 3)
     lights = _lights(m, forward)
-    sky = jnp.asarray(sky_color(m), jnp.float32)
 
-    # Rays as separate components: every operation below is elementwise on [P] arrays
-    # (one fused loop under XLA), with one unrolled step per primitive.
+    # Rays as separate components: every operation below is elementwise on [P] arrays.
     ox, oy, oz = (float(v) for v in origin_np)
     dx, dy, dz = (jnp.asarray(dirs_np[:, k], jnp.float32) for k in range(3))
     order = [(k, s, i) for k in ("plane", "sphere", "box") for s, i in prims[k]]
@@ -201,9 +209,7 @@ def make_raycaster(
 
     # Pass 1 (distances): one closed-form ray test per primitive, kept as a running
     # minimum of (t, primitive index). Pass 2 (shading): the surface normal of the winning
-    # primitive at the hit point, then the lights. Only elementwise ops on [P] arrays:
-    # XLA fuses each pass into one loop (stacking per-primitive results and reducing
-    # over them measured ~10x slower on CPU).
+    # primitive at the hit point, then the lights.
 
     def t_plane(pos, rot, size):
         nx, ny, nz = rot[0, 2], rot[1, 2], rot[2, 2]  # plane normal = local z
@@ -250,22 +256,25 @@ def make_raycaster(
     def n_box(pos, rot, size, p):
         # The face the point lies on: the local axis with the largest |x_a| / half_a.
         rel = [p[k] - pos[k] for k in range(3)]
-        local = [(rel[0] * rot[0, a] + rel[1] * rot[1, a] + rel[2] * rot[2, a]) / float(size[a])
-                 for a in range(3)]
+        local = [
+            (rel[0] * rot[0, a] + rel[1] * rot[1, a] + rel[2] * rot[2, a]) / float(size[a])
+            for a in range(3)
+        ]
         mags = [jnp.abs(v) for v in local]
         pick_x = (mags[0] >= mags[1]) & (mags[0] >= mags[2])
         pick_y = (~pick_x) & (mags[1] >= mags[2])
         pick_z = (~pick_x) & (~pick_y)
-        w = [jnp.where(pick, jnp.sign(v), 0.0) for pick, v in zip((pick_x, pick_y, pick_z), local,
-                                                                   strict=True)]
+        w = [
+            jnp.where(pick, jnp.sign(v), 0.0)
+            for pick, v in zip((pick_x, pick_y, pick_z), local, strict=True)
+        ]
         return tuple(w[0] * rot[k, 0] + w[1] * rot[k, 1] + w[2] * rot[k, 2] for k in range(3))
 
     t_fns = {"plane": t_plane, "sphere": t_sphere, "box": t_box}
     n_fns = {"plane": n_plane, "sphere": n_sphere, "box": n_box}
     sky = sky_color(m)
 
-    def render(data) -> jax.Array:
-        posed = [pose(data, source, i) for _, source, i in order]
+    def nearest(posed):
         best_t = jnp.full(dx.shape, _INF, jnp.float32)
         best_id = jnp.full(dx.shape, -1, jnp.int32)
         for g, ((kind, _, _), (pos, rot), size) in enumerate(zip(order, posed, sizes, strict=True)):
@@ -273,7 +282,22 @@ def make_raycaster(
             closer = t < best_t
             best_t = jnp.where(closer, t, best_t)
             best_id = jnp.where(closer, g, best_id)
-        best_t, best_id = jax.lax.optimization_barrier((best_t, best_id))
+        return best_t, best_id
+
+    if output == "segmentation":
+        # Primitive index -> geom id, or ngeom + site id; -1 for the sky.
+        ids_table = jnp.asarray([i if s == "geom" else m.ngeom + i for _, s, i in order], jnp.int32)
+
+        def segment(data) -> jax.Array:
+            _, best_id = nearest([pose(data, source, i) for _, source, i in order])
+            seg = jnp.where(best_id >= 0, ids_table[jnp.maximum(best_id, 0)], -1)
+            return seg.reshape(height * samples, width * samples)[::samples, ::samples]
+
+        return segment
+
+    def render(data) -> jax.Array:
+        posed = [pose(data, source, i) for _, source, i in order]
+        best_t, best_id = nearest(posed)
         hit = best_id >= 0
         t = jnp.where(hit, best_t, 0.0)
         p = (ox + t * dx, oy + t * dy, oz + t * dz)
@@ -282,10 +306,12 @@ def make_raycaster(
         for g, ((kind, _, _), (pos, rot), size) in enumerate(zip(order, posed, sizes, strict=True)):
             is_g = best_id == g
             n = n_fns[kind](pos, rot, size, p)
-            nx, ny, nz = (jnp.where(is_g, n_k, old) for n_k, old in zip(n, (nx, ny, nz),
-                                                                      strict=True))
-            app = [jnp.where(is_g, float(v), old) for v, old in zip(appearance[g], app,
-                                                                   strict=True)]
+            nx, ny, nz = (
+                jnp.where(is_g, n_k, old) for n_k, old in zip(n, (nx, ny, nz), strict=True)
+            )
+            app = [
+                jnp.where(is_g, float(v), old) for v, old in zip(appearance[g], app, strict=True)
+            ]
         inv_norm = jax.lax.rsqrt(jnp.maximum(nx * nx + ny * ny + nz * nz, 1e-18))
         nx, ny, nz = nx * inv_norm, ny * inv_norm, nz * inv_norm
         r, g_, b, emission, spec, shin = app
@@ -308,11 +334,17 @@ def make_raycaster(
                 shine = shine + float(lt["specular"][k]) * phong
             c = jnp.clip(base * light + spec * shine, 0.0, 1.0)
             channels.append(jnp.where(hit, c, float(sky[k])))
-        img = jnp.stack(channels, axis=-1)
         if samples > 1:
-            img = img.reshape(height, samples, width, samples, 3).mean(axis=(1, 3))
-        else:
-            img = img.reshape(height, width, 3)
-        return jnp.round(img * 255.0).astype(jnp.uint8)
+            channels = [
+                c.reshape(height, samples, width, samples).mean(axis=(1, 3)).reshape(-1)
+                for c in channels
+            ]
+        # Pack the three bytes of a pixel into one uint32 and reinterpret it as 4 bytes:
+        # a per-pixel expression XLA fuses into one loop. Stacking three float channels
+        # instead made XLA recompute the whole shading per channel (7x slower on CPU).
+        q = [jnp.round(c * 255.0).astype(jnp.uint32) for c in channels]
+        packed = q[0] | (q[1] << 8) | (q[2] << 16)
+        rgba = jax.lax.bitcast_convert_type(packed, jnp.uint8)  # [P, 4], little-endian
+        return rgba[:, :3].reshape(height, width, 3)
 
     return render

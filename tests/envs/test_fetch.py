@@ -225,7 +225,10 @@ def _original_barrier_y(rng, obj_y, g_y):
 def test_barrier_y_sampler_matches_the_original_rejection_loop():
     rng = np.random.RandomState(0)  # gym 0.19's generator; its uniform allows low > high
     g_y = 0.7491
-    obj_y = g_y + rng.uniform(-0.15, 0.15, 3000)
+    # object offsets as the env samples them: uniform in the square, >= 0.1 from the gripper
+    offsets = rng.uniform(-0.15, 0.15, (12000, 2))
+    offsets = offsets[np.linalg.norm(offsets, axis=-1) >= 0.1][:3000]
+    obj_y = g_y + offsets[:, 1]
     ref = np.array([_original_barrier_y(rng, y, g_y) for y in obj_y])
     by, front = jax.jit(jax.vmap(sample_barrier_y, in_axes=(0, 0, None)))(
         keys(3000, seed=2), jnp.asarray(obj_y, jnp.float32), g_y
