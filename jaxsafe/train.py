@@ -98,8 +98,8 @@ def make_env(config: TrainConfig):
     return envs.make(config.env, **options)
 
 
-def _nonfinite_leaves(tree) -> Callable:
-    """jitted: per float leaf, a bool[S] 'has a non-finite value' per run."""
+def make_nonfinite_check() -> Callable:
+    """jitted ``tree -> tree of bool[S]``: per float leaf, 'has a NaN/inf' per run."""
 
     def check(tree):
         def leaf_check(x):
@@ -187,7 +187,7 @@ def run(
         return jax.jit(jax.vmap(evaluate))
 
     periodic_eval = evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
-    nonfinite = _nonfinite_leaves(None)
+    nonfinite = make_nonfinite_check()
 
     os.makedirs(out, exist_ok=True)
     checkpointer = Checkpointer(
@@ -203,6 +203,13 @@ def run(
             empty = jax.jit(jax.vmap(lambda _: replay.init()))(jnp.arange(num_runs))
             state = state.replace(replay=empty)
         host.update(meta.get("host", {}))
+        # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).
+        saved_hparams = jax.device_get(state.hparams)
+        if any(not np.array_equal(a, b) for a, b in
+               zip(jax.tree.leaves(saved_hparams), jax.tree.leaves(jax.device_get(hparams)), strict=True)):
+            print("note: hyper-parameters differ from the checkpoint's; using the current ones",
+                  file=sys.stderr)
+        state = state.replace(hparams=hparams)
         print(f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr)
     else:
         if resume:

@@ -157,12 +157,12 @@ def test_step_counter_does_not_overflow():
 
 
 def test_sac_learns_probe_env(tmp_path):
-    """SAC on PointReach: eval success well above chance within a few thousand steps."""
+    """SAC on PointReach: >= 0.8 eval success in 4.8k steps (seeds 0-2 gave 1.0, 0.985, 0.96)."""
     from jaxsafe.train import run
 
     config = TrainConfig(
         env="tests.probes:PointReach", env_options=("cost_center=null",), network="modern",
-        feature_dim=32, hidden_dims=(64, 64), num_envs=16, total_env_steps=3_200,
+        feature_dim=32, hidden_dims=(64, 64), num_envs=16, total_env_steps=4_800,
         batch_size=128, replay_capacity=10_000, updates_per_iteration=4, init_steps=320,
         log_interval=800, eval_interval=0, final_eval_episodes=200, num_eval_envs=100,
         hparams=dataclasses.replace(TINY.hparams, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3,

@@ -109,7 +109,7 @@ def test_nan_in_parameters_is_named():
              "step": jax.numpy.zeros((2,), jax.numpy.int32)}
     runs = [type("R", (), {"index": i, "name": f"seed{i}"}) for i in range(2)]
     with pytest.raises(train.NonFiniteError, match=r"\['actor'\]\['kernel'\] \(run 1\)"):
-        train.check_finite([{}, {}], state, train._nonfinite_leaves(None), runs, 10)
+        train.check_finite([{}, {}], state, train.make_nonfinite_check(), runs, 10)
 
 
 @pytest.mark.parametrize(
