@@ -237,6 +237,8 @@ def ffmpeg_available() -> bool:
 def write_video(path: str, frames: np.ndarray, fps: float = 25.0) -> str:
     """Writes uint8[T, H, W, 3] frames as mp4 (or gif if ``path`` ends in .gif or
     ``imageio-ffmpeg`` is missing). Returns the path actually written."""
+    import warnings
+
     import imageio.v2 as imageio
 
     frames = np.asarray(frames, np.uint8)
@@ -247,10 +249,14 @@ def write_video(path: str, frames: np.ndarray, fps: float = 25.0) -> str:
     if ext.lower() == ".gif":
         imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
     else:
-        # macro_block_size=1 keeps odd sizes; yuv420p plays everywhere.
-        imageio.mimwrite(
-            path, list(frames), fps=fps, macro_block_size=1, pixelformat="yuv420p"
-        )
+        # macro_block_size=1 keeps odd sizes; yuv420p plays everywhere. imageio-ffmpeg
+        # starts ffmpeg as a subprocess, which makes Python warn about fork under JAX's
+        # threads; the child execs ffmpeg at once, so the warning does not apply.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*os.fork.*", category=RuntimeWarning)
+            imageio.mimwrite(
+                path, list(frames), fps=fps, macro_block_size=1, pixelformat="yuv420p"
+            )
     return path
 
 

@@ -1,0 +1,195 @@
+"""Env steps per second of the jaxsafe Fetch tasks under jit + vmap.
+
+One env step is one 0.04 s control step (``n_substeps`` physics substeps). Each
+measurement compiles a ``lax.scan`` of ``--steps`` batched steps with in-graph random
+actions, runs it once to warm up, then times ``--repeats`` runs. Auto-reset is on, so
+resets are part of the cost. Compile time and peak memory are recorded, and the results
+go to JSON that names the device.
+
+If the reference venv exists (``bash tests/reference/setup_refvenv.sh``), the same
+invocation also times gymnasium-robotics' single env and 2-env vector env on this
+machine and prints the ratio.
+
+    python benchmarks/env_throughput.py --json runs/env_throughput_cpu.json
+    python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --steps 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+
+import jaxsafe.envs as E
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
+
+
+def device_info() -> dict:
+    dev = jax.devices()[0]
+    return {
+        "platform": dev.platform,
+        "device_kind": dev.device_kind,
+        "num_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+
+
+def peak_memory_bytes() -> int | None:
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        return int(stats["peak_bytes_in_use"])
+    # CPU: the process' peak resident set size (ru_maxrss is in KiB on Linux)
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def bench(name: str, num_envs: int, steps: int, repeats: int, n_substeps: int) -> dict:
+    env = E.make(name, n_substeps=n_substeps)
+
+    def rollout(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            return jax.vmap(env.step)(s, a), ()
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    reset = jax.jit(jax.vmap(env.reset))
+    state = reset(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    jax.block_until_ready(state)
+    t0 = time.perf_counter()
+    compiled = jax.jit(rollout, donate_argnums=0).lower(state, jax.random.PRNGKey(1)).compile()
+    compile_s = time.perf_counter() - t0
+    state = compiled(state, jax.random.PRNGKey(1))  # warm-up
+    jax.block_until_ready(state)
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state = compiled(state, jax.random.PRNGKey(2 + r))
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    median = sorted(times)[len(times) // 2]
+    assert bool(jnp.all(jnp.isfinite(state.obs["observation"]))), "NaN in observations"
+    return {
+        "env": name,
+        "num_envs": num_envs,
+        "n_substeps": n_substeps,
+        "steps_per_run": steps,
+        "compile_s": compile_s,
+        "median_run_s": median,
+        "env_steps_per_s": num_envs * steps / median,
+        "env_steps_per_s_best": num_envs * steps / best,
+        "peak_memory_bytes": peak_memory_bytes(),
+    }
+
+
+def run_reference(seconds: float) -> dict | None:
+    if not os.path.exists(REFERENCE_PYTHON):
+        print("(no .refvenv: skipping the gymnasium-robotics reference; "
+              "bash tests/reference/setup_refvenv.sh creates it)")
+        return None
+    script = os.path.join(ROOT, "benchmarks", "gymnasium_reference_throughput.py")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "ref.json")
+        subprocess.run(
+            [REFERENCE_PYTHON, script, "--seconds", str(seconds), "--json", out], check=True
+        )
+        with open(out) as f:
+            return json.load(f)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", nargs="+", default=list(E.ENVS), choices=list(E.ENVS))
+    ap.add_argument("--num-envs", nargs="+", type=int, default=[1, 64, 256, 1024, 4096, 16384])
+    ap.add_argument("--steps", type=int, default=50, help="batched steps per timed run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--n-substeps", nargs="+", type=int, default=[20])
+    ap.add_argument("--max-seconds", type=float, default=60.0,
+                    help="stop growing num_envs once one run takes longer than this")
+    ap.add_argument("--reference-seconds", type=float, default=3.0)
+    ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    info = device_info()
+    print(f"device: {info['device_kind']} ({info['platform']}), jax {info['jax']}", flush=True)
+    results = []
+    for name in args.envs:
+        for n_substeps in args.n_substeps:
+            for num_envs in sorted(args.num_envs):
+                try:
+                    r = bench(name, num_envs, args.steps, args.repeats, n_substeps)
+                except Exception as e:  # out of memory: record it and stop growing
+                    msg = str(e).splitlines()[0][:200]
+                    print(f"{name} num_envs={num_envs}: failed ({msg})", flush=True)
+                    results.append({"env": name, "num_envs": num_envs,
+                                    "n_substeps": n_substeps, "error": msg})
+                    break
+                results.append(r)
+                print(f"{name:<17} substeps {n_substeps:>2} envs {num_envs:>6}: "
+                      f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
+                      f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB", flush=True)
+                if r["median_run_s"] > args.max_seconds:
+                    break
+
+    reference = None if args.no_reference else run_reference(args.reference_seconds)
+    ratios = []
+    if reference:
+        for ref in reference["results"]:
+            ours = [r for r in results if r.get("env") == ref["env"] and "error" not in r
+                    and r["n_substeps"] == 20]
+            if not ours:
+                continue
+            single = next((r for r in ours if r["num_envs"] == 1), None)
+            best = max(ours, key=lambda r: r["env_steps_per_s"])
+            ratios.append({
+                "env": ref["env"], "reference_mode": ref["mode"],
+                "reference_env_steps_per_s": ref["env_steps_per_s"],
+                "jaxsafe_single_env_ratio": single["env_steps_per_s"] / ref["env_steps_per_s"]
+                if single else None,
+                "jaxsafe_best": best["env_steps_per_s"], "jaxsafe_best_num_envs": best["num_envs"],
+                "jaxsafe_best_ratio": best["env_steps_per_s"] / ref["env_steps_per_s"],
+            })
+
+    print()
+    print(f"{'env':<17} {'substeps':>8} {'num_envs':>8} {'env steps/s':>13} {'compile s':>9} "
+          f"{'peak MiB':>9}")
+    for r in results:
+        if "error" in r:
+            print(f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8}  failed: {r['error'][:40]}")
+        else:
+            print(f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8} "
+                  f"{r['env_steps_per_s']:>13,.0f} {r['compile_s']:>9.1f} "
+                  f"{r['peak_memory_bytes'] / 2**20:>9.0f}")
+    for q in ratios:
+        single = q["jaxsafe_single_env_ratio"]
+        print(f"{q['env']}: gymnasium-robotics {q['reference_mode']} "
+              f"{q['reference_env_steps_per_s']:,.0f}/s; jaxsafe 1 env "
+              f"{'n/a' if single is None else f'{single:.2f}x'}, best "
+              f"{q['jaxsafe_best_ratio']:.1f}x ({q['jaxsafe_best_num_envs']} envs)")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({"benchmark": "env_throughput", "device": info, "results": results,
+                       "reference": reference, "ratios": ratios,
+                       "command": " ".join(sys.argv)}, f, indent=2)
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
