@@ -122,6 +122,20 @@ def test_vmapped_seed_equals_single_run(single):
     )
 
 
+def test_fractional_update_ratio():
+    """update_every=2, 1 update per round = 0.5 updates per iteration; no burst."""
+    config = dataclasses.replace(TINY, update_every=2, updates_per_iteration=1, chunk_length=8,
+                                 init_burst=False, seeds=1)
+    init, train_chunk = loop.make_train(config, PointReach())
+    runs = sweep.make_runs(config)
+    hparams = jax.tree.map(lambda x: x[0], _hparams(config, runs))
+    state, metrics = jax.jit(train_chunk)(jax.jit(init)(jax.random.PRNGKey(0), hparams))
+    # Rounds end after 2, 4, 6, 8 iterations; learning starts at 12 env steps = 3 iterations.
+    assert int(state.iteration) == 8 and float(metrics["train/updates"]) == 3
+    with pytest.raises(ValueError, match="multiple of update_every"):
+        dataclasses.replace(config, chunk_length=7)
+
+
 def test_hyperparameter_grid_is_seed_major():
     config = dataclasses.replace(
         TINY, seeds=2, sweep=dataclasses.replace(TINY.sweep, critic_lr=(1e-4, 3e-4), gamma=(0.9,))

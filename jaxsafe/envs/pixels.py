@@ -30,12 +30,12 @@ Replay buffers should not store stacks: consecutive stacks share k - 1 frames, a
 ============================================  ===================  ==================
 layout                                        bytes / transition   transitions in 80 GB
 ============================================  ===================  ==================
-(a) naive: obs + next_obs stacks              127,152              629 k
-(b) newest frame once (+ final frame per ep)  21,393               3.74 M
+(a) naive: obs + next_obs stacks              127,114              629 k
+(b) newest frame once (+ final frame per ep)  21,415               3.74 M
 ============================================  ===================  ==================
 
-(both include the robot vectors, action, reward, cost and flags; (b) adds one final frame
-per episode, 21,168 / 150 bytes a step).
+(both include 106 bytes of robot vectors, action, reward, cost and flags; (b) adds one
+final frame per episode, 21,168 / 150 bytes a step; a frame is 21,168 bytes).
 """
 
 from __future__ import annotations
@@ -134,8 +134,15 @@ class PixelObsWrapper:
         frame_stack: k.
     """
 
-    def __init__(self, env, renderer=None, *, frame_stack: int = 3, backend: str = "jax",
-                 num_worlds: int | None = None):
+    def __init__(
+        self,
+        env,
+        renderer=None,
+        *,
+        frame_stack: int = 3,
+        backend: str = "jax",
+        num_worlds: int | None = None,
+    ):
         """Wraps ``env``.
 
         Args:
@@ -163,9 +170,7 @@ class PixelObsWrapper:
         # Step without the env's own auto-reset: the finished episode's last state must be
         # rendered before it is replaced.
         self._inner = (
-            type(env)(dataclasses.replace(env.config, auto_reset=False))
-            if self.auto_reset
-            else env
+            type(env)(dataclasses.replace(env.config, auto_reset=False)) if self.auto_reset else env
         )
 
     def __getattr__(self, name):
@@ -223,8 +228,14 @@ class PixelObsWrapper:
         )
 
 
-def make_pixel_env(name: str, *, backend: str = "jax", frame_stack: int = 3,
-                   num_worlds: int | None = None, **options) -> PixelObsWrapper:
+def make_pixel_env(
+    name: str,
+    *,
+    backend: str = "jax",
+    frame_stack: int = 3,
+    num_worlds: int | None = None,
+    **options,
+) -> PixelObsWrapper:
     """``jaxsafe.envs.make(name, **options)`` wrapped with pixel observations."""
     from jaxsafe.envs import make
 

@@ -254,9 +254,7 @@ def write_video(path: str, frames: np.ndarray, fps: float = 25.0) -> str:
         # threads; the child execs ffmpeg at once, so the warning does not apply.
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*os.fork.*", category=RuntimeWarning)
-            imageio.mimwrite(
-                path, list(frames), fps=fps, macro_block_size=1, pixelformat="yuv420p"
-            )
+            imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1, pixelformat="yuv420p")
     return path
 
 

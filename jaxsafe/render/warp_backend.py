@@ -116,9 +116,7 @@ def build_render_model(spec: mujoco.MjSpec, cam: camera_lib.Camera, width: int, 
         )
     m_render = spec.compile()
     mapping, next_geom = [], 0
-    site_ids = {
-        (m_env.site(i).name or str(i)): i for i in range(m_env.nsite)
-    }
+    site_ids = {(m_env.site(i).name or str(i)): i for i in range(m_env.nsite)}
     for j in range(m_render.ngeom):
         name = m_render.geom(j).name
         if name.startswith(_SITE_GEOM_PREFIX):
