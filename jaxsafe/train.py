@@ -17,8 +17,8 @@ Output directory (``--out``):
 - ``metrics.jsonl``: one JSON object per log interval: ``env_steps``, ``iteration``,
   ``train/episode_return``, ``train/episode_cost``, ``train/success_rate`` (last 100
   episodes), the agent's ``loss/*`` and ``train/*`` update metrics, ``train/updates``,
-  ``env_steps_per_s`` (per agent) and ``total_env_steps_per_s`` (all runs),
-  ``time/elapsed_s``; at eval intervals also ``eval/success_rate``,
+  ``env_steps_per_s`` (per agent, training only) and ``total_env_steps_per_s`` (all runs),
+  ``time/elapsed_s``, ``time/compile_s``, ``time/eval_s``; at eval intervals also ``eval/success_rate``,
   ``eval/episode_return``, ``eval/episode_cost``. Values are means over runs; with
   several runs ``per_run`` holds ``{key: [value per run]}``;
 - ``tb/``: TensorBoard events of the same scalars;
@@ -250,7 +250,7 @@ def run(
     next_log = next_multiple(env_steps, config.log_interval)
     next_eval = next_multiple(env_steps, config.eval_interval)
     next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
-    log_time, log_steps = time.perf_counter(), env_steps
+    log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
     record: dict[str, Any] = {}
     try:
         while env_steps < config.total_env_steps:
@@ -260,20 +260,24 @@ def run(
             check_finite(per_run, state.agent, nonfinite, runs, env_steps)
             done = env_steps >= config.total_env_steps
             if env_steps >= next_eval and periodic_eval is not None:
+                eval_start = time.perf_counter()
                 eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, host["evals"] + 1)
                 eval_metrics = sweep.per_run_metrics(periodic_eval(state.agent, state.hparams, eval_keys))
                 host["evals"] += 1
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                 next_eval = next_multiple(env_steps, config.eval_interval)
+                eval_s += time.perf_counter() - eval_start
             if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
                 now = time.perf_counter()
-                rate = (env_steps - log_steps) / max(now - log_time, 1e-9)
+                # Training throughput: evaluation time is left out.
+                rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
                 record = {"env_steps": env_steps, "iteration": int(state.iteration)}
                 record |= summarize(per_run)
                 record |= {"env_steps_per_s": rate, "total_env_steps_per_s": rate * num_runs,
-                           "time/elapsed_s": now - start_time, "time/compile_s": compile_s}
+                           "time/elapsed_s": now - start_time, "time/compile_s": compile_s,
+                           "time/eval_s": eval_s}
                 writer.write(record)
-                log_time, log_steps = now, env_steps
+                log_time, log_steps, eval_s = now, env_steps, 0.0
                 next_log = next_multiple(env_steps, config.log_interval)
             if env_steps >= next_ckpt:
                 save(env_steps, state)

@@ -19,13 +19,14 @@ jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_tes
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+CACHE_ARGS = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
 TINY_ARGS = [
     "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
     "--hidden-dims", "16", "--num-envs", "4", "--total-env-steps", "96", "--batch-size", "8",
     "--replay-capacity", "256", "--updates-per-iteration", "1", "--init-steps", "16",
     "--log-interval", "32", "--eval-interval", "64", "--eval-episodes", "8",
     "--final-eval-episodes", "8", "--num-eval-envs", "4", "--seeds", "2", "--no-progress",
-    "--compilation-cache", "/tmp/jaxsafe_test_jax_cache",
+    *CACHE_ARGS,
 ]
 
 TRAIN_KEYS = ["env_steps", "train/episode_return", "train/episode_cost", "train/success_rate",
@@ -78,7 +79,7 @@ def test_resume_continues_a_finished_run(finished_run, tmp_path):
     import shutil
 
     shutil.copytree(finished_run, out)
-    assert train.main(["--out", out, "--resume", "--total-env-steps", "128", "--no-progress"]) == 0
+    assert train.main(["--out", out, "--resume", "--total-env-steps", "128", "--no-progress", *CACHE_ARGS]) == 0
     records = _records(out)
     assert [r["env_steps"] for r in records] == [32, 64, 96, 128]
     with open(os.path.join(out, "final.json")) as f:
@@ -122,7 +123,7 @@ def test_nan_in_parameters_is_named():
     ],
 )
 def test_unknown_names_give_clear_errors(args, expected, tmp_path, capsys):
-    assert train.main(args + ["--out", str(tmp_path), "--no-progress"]) == 1
+    assert train.main(args + ["--out", str(tmp_path), "--no-progress", *CACHE_ARGS]) == 1
     err = capsys.readouterr().err
     for text in expected:
         assert text in err, err
@@ -130,7 +131,7 @@ def test_unknown_names_give_clear_errors(args, expected, tmp_path, capsys):
 
 def test_unknown_cost_mode_lists_choices(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        train.main(["--cost", "penalty", "--out", str(tmp_path)])
+        train.main(["--cost", "penalty", "--out", str(tmp_path), *CACHE_ARGS])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "safety_training" in err and "penalty" in err

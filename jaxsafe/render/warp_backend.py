@@ -52,18 +52,16 @@ INSTALL_HINT = (
 
 
 def warp_available() -> bool:
-    """Whether ``warp-lang`` can be imported (without importing it)."""
-    import importlib.util
-
-    return importlib.util.find_spec("warp") is not None
+    """Whether MJX found ``warp-lang`` (``mujoco.mjx`` tries to import it on its import)."""
+    try:
+        import mujoco.mjx.warp as mjxw
+    except ImportError:
+        return False
+    return bool(mjxw.WARP_INSTALLED)
 
 
 def _require_warp():
     if not warp_available():
-        raise ImportError(INSTALL_HINT)
-    import mujoco.mjx.warp as mjxw  # noqa: F401  (imports warp)
-
-    if not mjxw.WARP_INSTALLED:
         raise ImportError(INSTALL_HINT)
 
 

@@ -45,19 +45,25 @@ def barrier_tools(barrier_env):
         "render_one": jax.jit(renderer.render_one),
         "render": jax.jit(renderer.render),
         "segment": jax.jit(raycast.make_raycaster(env.mj_model, cam, output="segmentation")),
-        "place": jax.jit(env.state_with_object),
         "kinematics": jax.jit(lambda d: mjx.kinematics(env.mjx_model, d)),
+        # One batch of reset states shared by all tests (one reset compile).
+        "states": jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(7), 3)),
+        "object_qpos": int(env.mj_model.joint("object0:joint").qposadr[0]),
     }
 
 
-def _placed(tools, object_xy, goal, barrier=None, key=0):
-    """A barrier-task state with the object, goal (and barrier) where the test says."""
-    state = tools["place"](jax.random.PRNGKey(key), jnp.asarray(object_xy), jnp.asarray(goal))
-    if barrier is not None:
-        data = state.data
-        data = data.replace(mocap_pos=data.mocap_pos.at[2].set(jnp.asarray(barrier)))
-        state = state.replace(data=tools["kinematics"](data))
-    return state
+def _one(tree, i=0):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _placed(tools, object_xy, goal, barrier=(1.40, 0.85, 0.42489)):
+    """``mjx.Data`` of a reset state with the object, goal and barrier where the test says."""
+    data = _one(tools["states"]).data
+    adr = tools["object_qpos"]
+    qpos = data.qpos.at[adr : adr + 2].set(jnp.asarray(object_xy, jnp.float32))
+    mocap = data.mocap_pos.at[1].set(jnp.asarray(goal, jnp.float32))
+    mocap = mocap.at[2].set(jnp.asarray(barrier, jnp.float32))
+    return tools["kinematics"](data.replace(qpos=qpos, mocap_pos=mocap))
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +81,7 @@ def cpu_crop_renderer(barrier_env, barrier_tools):
 
 
 def _cpu_state(renderer: video.CpuRenderer, state):
-    d = state.data
+    d = getattr(state, "data", state) if hasattr(state, "obs") else state
     return renderer.set_state(np.asarray(d.qpos), np.asarray(d.mocap_pos), np.asarray(d.mocap_quat))
 
 
@@ -111,9 +117,7 @@ def test_crop_window_is_the_168_crop():
 
 def test_model_camera_equals_free_camera_crop(barrier_env, barrier_tools, cpu_crop_renderer):
     """The fixed camera with an off-centre principal point renders exactly the crop."""
-    state = barrier_tools["place"](
-        jax.random.PRNGKey(0), jnp.asarray([1.30, 0.60]), jnp.asarray([1.25, 0.90, 0.425])
-    )
+    state = _placed(barrier_tools, (1.30, 0.60), (1.25, 0.90, 0.425))
     with video.CpuRenderer(barrier_env.mj_model, 168, 168) as full:
         d = _cpu_state(full, state)
         full_img = full.render(d, C.mjv_camera(barrier_tools["cam"]))
@@ -127,13 +131,12 @@ def test_model_camera_equals_free_camera_crop(barrier_env, barrier_tools, cpu_cr
 # ----------------------------------------------------------------------------- jax backend
 
 
-def test_shape_dtype_jit_vmap(barrier_env, barrier_tools):
-    keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    states = jax.jit(jax.vmap(barrier_env.reset))(keys)
+def test_shape_dtype_jit_vmap(barrier_tools):
+    states = barrier_tools["states"]
     frames = barrier_tools["render"](states)
     assert frames.shape == (3, 84, 84, 3) and frames.dtype == jnp.uint8
     for i in range(3):
-        one = barrier_tools["render_one"](jax.tree.map(lambda x, i=i: x[i], states))
+        one = barrier_tools["render_one"](_one(states, i))
         np.testing.assert_array_equal(np.asarray(frames[i]), np.asarray(one))
     # An mjx.Data works as well as an EnvState.
     np.testing.assert_array_equal(np.asarray(barrier_tools["render"](states.data)), frames)
@@ -149,14 +152,11 @@ def _pixel(cam, point):
 def test_geometric_projection(barrier_env, barrier_tools):
     """Renderer-independent: each body's projected centre shows that body's colour."""
     env = barrier_env
-    state = _placed(
-        barrier_tools, (1.30, 0.62), (1.10, 0.90, 0.42489), barrier=(1.40, 0.85, 0.42489)
-    )
-    img = np.asarray(barrier_tools["render_one"](state)).astype(int)
-    seg = np.asarray(barrier_tools["segment"](state.data))
+    d = _placed(barrier_tools, (1.30, 0.62), (1.10, 0.90, 0.42489), (1.40, 0.85, 0.42489))
+    img = np.asarray(barrier_tools["render_one"](d)).astype(int)
+    seg = np.asarray(barrier_tools["segment"](d))
     cam = barrier_tools["cam"]
     m = env.mj_model
-    d = state.data
     checks = {
         # point to project (a visible face centre), geom id, colour predicate
         "object": (
@@ -203,8 +203,8 @@ def test_object_move_moves_its_pixels(barrier_env, barrier_tools):
     goal = (1.45, 0.95, 0.42489)
 
     def centroid(xy):
-        state = _placed(barrier_tools, xy, goal, barrier=(1.20, 0.90, 0.42489))
-        mask = np.asarray(barrier_tools["segment"](state.data)) == oid
+        data = _placed(barrier_tools, xy, goal, barrier=(1.20, 0.90, 0.42489))
+        mask = np.asarray(barrier_tools["segment"](data)) == oid
         rows, cols = np.nonzero(mask)
         assert len(rows) > 5
         return np.array([rows.mean(), cols.mean()])
@@ -226,12 +226,11 @@ def test_matches_mujoco_renderer(barrier_env, barrier_tools, cpu_crop_renderer):
     m = barrier_env.mj_model
     geom_t = int(mujoco.mjtObj.mjOBJ_GEOM)
     site_t = int(mujoco.mjtObj.mjOBJ_SITE)
-    keys = jax.random.split(jax.random.PRNGKey(7), 2)
-    states = jax.jit(jax.vmap(barrier_env.reset))(keys)
+    states = barrier_tools["states"]
     frames = np.asarray(barrier_tools["render"](states))
     segs = np.asarray(jax.vmap(barrier_tools["segment"])(states.data))
-    for i in range(2):
-        d = _cpu_state(cpu_crop_renderer, jax.tree.map(lambda x, i=i: x[i], states))
+    for i in range(3):
+        d = _cpu_state(cpu_crop_renderer, _one(states, i))
         ref = cpu_crop_renderer.render(d, CROP_CAMERA)
         ref_seg = cpu_crop_renderer.segmentation(d, CROP_CAMERA)
         diff = np.abs(frames[i].astype(int) - ref)
@@ -254,7 +253,7 @@ def test_matches_mujoco_renderer(barrier_env, barrier_tools, cpu_crop_renderer):
 
 
 def test_supersampling_is_closer_to_mujoco(barrier_env, barrier_tools, cpu_crop_renderer):
-    state = jax.jit(barrier_env.reset)(jax.random.PRNGKey(3))
+    state = _one(barrier_tools["states"], 1)
     ref = cpu_crop_renderer.render(_cpu_state(cpu_crop_renderer, state), CROP_CAMERA)
     one = np.asarray(barrier_tools["render_one"](state)).astype(int)
     two = np.asarray(jax.jit(make_renderer(barrier_env, samples=2).render_one)(state)).astype(int)
@@ -289,11 +288,10 @@ def test_warp_missing_gives_install_hint(barrier_env, monkeypatch):
 
 @pytest.mark.skipif(not warp_backend.warp_available(), reason="warp-lang is not installed")
 def test_warp_backend_matches_jax(barrier_env, barrier_tools):
-    keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    states = jax.jit(jax.vmap(barrier_env.reset))(keys)
-    renderer = make_renderer(barrier_env, "warp", num_worlds=2)
+    states = barrier_tools["states"]
+    renderer = make_renderer(barrier_env, "warp", num_worlds=3)
     frames = np.asarray(jax.jit(renderer.render)(states))
-    assert frames.shape == (2, 84, 84, 3) and frames.dtype == np.uint8
+    assert frames.shape == (3, 84, 84, 3) and frames.dtype == np.uint8
     ours = np.asarray(barrier_tools["render"](states)).astype(int)
     diff = np.abs(frames.astype(int) - ours)
     assert diff.mean() < 2.0, diff.mean()  # measured 0.5
@@ -306,10 +304,9 @@ def test_warp_backend_matches_jax(barrier_env, barrier_tools):
 # ----------------------------------------------------------------------------- video
 
 
-def test_video_files(tmp_path, barrier_env):
+def test_video_files(tmp_path, barrier_env, barrier_tools):
     env = barrier_env
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    states = jax.jit(jax.vmap(env.reset))(keys)  # 3 "steps" (distinct states)
+    states = barrier_tools["states"]  # stands in for 3 steps of an episode
     try:
         frames = video.episode_frames(env, states, width=64, height=48)
     except RuntimeError as e:
@@ -322,7 +319,7 @@ def test_video_files(tmp_path, barrier_env):
     assert gif.endswith(".gif") and len(imageio.mimread(gif)) == 3
     path = video.write_episode_video(
         env,
-        [jax.tree.map(lambda x, i=i: x[i], states) for i in range(3)],
+        [_one(states, i) for i in range(3)],
         str(tmp_path / "ep.mp4"),
         width=64,
         height=64,
