@@ -99,8 +99,10 @@ def bench(name: str, num_envs: int, steps: int, repeats: int, n_substeps: int) -
 
 def run_reference(seconds: float) -> dict | None:
     if not os.path.exists(REFERENCE_PYTHON):
-        print("(no .refvenv: skipping the gymnasium-robotics reference; "
-              "bash tests/reference/setup_refvenv.sh creates it)")
+        print(
+            "(no .refvenv: skipping the gymnasium-robotics reference; "
+            "bash tests/reference/setup_refvenv.sh creates it)"
+        )
         return None
     script = os.path.join(ROOT, "benchmarks", "gymnasium_reference_throughput.py")
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,8 +121,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50, help="batched steps per timed run")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--n-substeps", nargs="+", type=int, default=[20])
-    ap.add_argument("--max-seconds", type=float, default=60.0,
-                    help="stop growing num_envs once one run takes longer than this")
+    ap.add_argument(
+        "--max-seconds",
+        type=float,
+        default=60.0,
+        help="stop growing num_envs once one run takes longer than this",
+    )
     ap.add_argument("--reference-seconds", type=float, default=3.0)
     ap.add_argument("--no-reference", action="store_true")
     ap.add_argument("--json", default=None)
@@ -137,13 +143,17 @@ def main() -> None:
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
                     print(f"{name} num_envs={num_envs}: failed ({msg})", flush=True)
-                    results.append({"env": name, "num_envs": num_envs,
-                                    "n_substeps": n_substeps, "error": msg})
+                    results.append(
+                        {"env": name, "num_envs": num_envs, "n_substeps": n_substeps, "error": msg}
+                    )
                     break
                 results.append(r)
-                print(f"{name:<17} substeps {n_substeps:>2} envs {num_envs:>6}: "
-                      f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
-                      f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB", flush=True)
+                print(
+                    f"{name:<17} substeps {n_substeps:>2} envs {num_envs:>6}: "
+                    f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
+                    f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB",
+                    flush=True,
+                )
                 if r["median_run_s"] > args.max_seconds:
                     break
 
@@ -151,43 +161,68 @@ def main() -> None:
     ratios = []
     if reference:
         for ref in reference["results"]:
-            ours = [r for r in results if r.get("env") == ref["env"] and "error" not in r
-                    and r["n_substeps"] == 20]
+            ours = [
+                r
+                for r in results
+                if r.get("env") == ref["env"] and "error" not in r and r["n_substeps"] == 20
+            ]
             if not ours:
                 continue
             single = next((r for r in ours if r["num_envs"] == 1), None)
             best = max(ours, key=lambda r: r["env_steps_per_s"])
-            ratios.append({
-                "env": ref["env"], "reference_mode": ref["mode"],
-                "reference_env_steps_per_s": ref["env_steps_per_s"],
-                "jaxsafe_single_env_ratio": single["env_steps_per_s"] / ref["env_steps_per_s"]
-                if single else None,
-                "jaxsafe_best": best["env_steps_per_s"], "jaxsafe_best_num_envs": best["num_envs"],
-                "jaxsafe_best_ratio": best["env_steps_per_s"] / ref["env_steps_per_s"],
-            })
+            ratios.append(
+                {
+                    "env": ref["env"],
+                    "reference_mode": ref["mode"],
+                    "reference_env_steps_per_s": ref["env_steps_per_s"],
+                    "jaxsafe_single_env_ratio": single["env_steps_per_s"] / ref["env_steps_per_s"]
+                    if single
+                    else None,
+                    "jaxsafe_best": best["env_steps_per_s"],
+                    "jaxsafe_best_num_envs": best["num_envs"],
+                    "jaxsafe_best_ratio": best["env_steps_per_s"] / ref["env_steps_per_s"],
+                }
+            )
 
     print()
-    print(f"{'env':<17} {'substeps':>8} {'num_envs':>8} {'env steps/s':>13} {'compile s':>9} "
-          f"{'peak MiB':>9}")
+    print(
+        f"{'env':<17} {'substeps':>8} {'num_envs':>8} {'env steps/s':>13} {'compile s':>9} "
+        f"{'peak MiB':>9}"
+    )
     for r in results:
         if "error" in r:
-            print(f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8}  failed: {r['error'][:40]}")
+            print(
+                f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8}  failed: {r['error'][:40]}"
+            )
         else:
-            print(f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8} "
-                  f"{r['env_steps_per_s']:>13,.0f} {r['compile_s']:>9.1f} "
-                  f"{r['peak_memory_bytes'] / 2**20:>9.0f}")
+            print(
+                f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8} "
+                f"{r['env_steps_per_s']:>13,.0f} {r['compile_s']:>9.1f} "
+                f"{r['peak_memory_bytes'] / 2**20:>9.0f}"
+            )
     for q in ratios:
         single = q["jaxsafe_single_env_ratio"]
-        print(f"{q['env']}: gymnasium-robotics {q['reference_mode']} "
-              f"{q['reference_env_steps_per_s']:,.0f}/s; jaxsafe 1 env "
-              f"{'n/a' if single is None else f'{single:.2f}x'}, best "
-              f"{q['jaxsafe_best_ratio']:.1f}x ({q['jaxsafe_best_num_envs']} envs)")
+        print(
+            f"{q['env']}: gymnasium-robotics {q['reference_mode']} "
+            f"{q['reference_env_steps_per_s']:,.0f}/s; jaxsafe 1 env "
+            f"{'n/a' if single is None else f'{single:.2f}x'}, best "
+            f"{q['jaxsafe_best_ratio']:.1f}x ({q['jaxsafe_best_num_envs']} envs)"
+        )
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump({"benchmark": "env_throughput", "device": info, "results": results,
-                       "reference": reference, "ratios": ratios,
-                       "command": " ".join(sys.argv)}, f, indent=2)
+            json.dump(
+                {
+                    "benchmark": "env_throughput",
+                    "device": info,
+                    "results": results,
+                    "reference": reference,
+                    "ratios": ratios,
+                    "command": " ".join(sys.argv),
+                },
+                f,
+                indent=2,
+            )
         print(f"wrote {args.json}")
 
 

@@ -49,7 +49,9 @@ def make(name: str, **options) -> FetchEnv:
     allowed = {f.name for f in dataclasses.fields(config)}
     unknown = sorted(set(options) - allowed)
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for env {name!r}; allowed: {sorted(allowed)}")
+        raise ValueError(
+            f"unknown option(s) {unknown} for env {name!r}; allowed: {sorted(allowed)}"
+        )
     if name != "FetchPushBarrier" and "cost_geometry" in options:
         raise ValueError(f"cost_geometry only applies to FetchPushBarrier, not {name!r}")
     return cls(dataclasses.replace(config, **options))

@@ -116,9 +116,7 @@ def flatten_obs(obs: Obs) -> jax.Array:
     Shapes: ``[..., O] , [..., 3], [..., 3] -> [..., O + 6]`` (Reach 16, Push 31,
     Barrier 37; SPEC A.1 "State-agent input"). Works with or without batch axes.
     """
-    return jnp.concatenate(
-        [obs["observation"], obs["achieved_goal"], obs["desired_goal"]], axis=-1
-    )
+    return jnp.concatenate([obs["observation"], obs["achieved_goal"], obs["desired_goal"]], axis=-1)
 
 
 def observation_shapes(env: Env) -> dict[str, tuple[int, ...]]:

@@ -82,9 +82,7 @@ def build_mjcf(has_object: bool, barrier_size: float | None) -> str:
     pairs = (_OBJECT_PAIRS if has_object else "") + (
         _BARRIER_PAIRS if barrier_size is not None else ""
     )
-    return (
-        template.replace("{OBJECT}", obj).replace("{BARRIER}", barrier).replace("{PAIRS}", pairs)
-    )
+    return template.replace("{OBJECT}", obj).replace("{BARRIER}", barrier).replace("{PAIRS}", pairs)
 
 
 def mat2euler(mat: jax.Array) -> jax.Array:
@@ -264,9 +262,7 @@ class FetchEnv:
             )
         action = jnp.clip(action.astype(jnp.float32), -1.0, 1.0)
         # A step after a finished episode (auto_reset=False) starts new statistics too.
-        episode = jax.tree.map(
-            lambda x: jnp.where(state.done, jnp.zeros_like(x), x), state.episode
-        )
+        episode = jax.tree.map(lambda x: jnp.where(state.done, jnp.zeros_like(x), x), state.episode)
         data = state.data
         link_pos = data.xpos[self._gripper_body]
         mocap_pos = data.mocap_pos.at[0].set(link_pos + action[:3] * ACTION_SCALE)
@@ -438,4 +434,3 @@ def sample_object_xy(key: jax.Array, grip_xy: jax.Array) -> jax.Array:
     fallback_dir = (cand[-1] - grip_xy) / jnp.maximum(dist[-1], 1e-6)
     fallback = grip_xy + fallback_dir * MIN_OBJECT_GRIPPER_DIST
     return jnp.where(jnp.any(ok), cand[first], fallback)
-

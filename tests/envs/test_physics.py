@@ -59,7 +59,9 @@ def test_barrier_stops_object_and_gripper_without_ejection(n_substeps):
     obj_xy = g[:2] + np.array([0.0, 0.1])
     barrier = jnp.array([obj_xy[0], obj_xy[1] + 0.07, 0.4249])
     state = env.state_with_object(jax.random.PRNGKey(0), obj_xy)
-    state = state.replace(data=state.data.replace(mocap_pos=state.data.mocap_pos.at[2].set(barrier)))
+    state = state.replace(
+        data=state.data.replace(mocap_pos=state.data.mocap_pos.at[2].set(barrier))
+    )
 
     def body(s, a):
         s = env.step(s, a)
