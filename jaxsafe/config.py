@@ -64,6 +64,9 @@ class HyperparamsConfig:
     """Learning rate of the Lagrange multiplier."""
     init_lagrange: float | None = None
     """Initial Lagrange multiplier."""
+    autoencoder_lr: float | None = None
+    """Adam learning rate of the SAC-AE reconstruction step (pixel agents only; SPEC C.2:
+    1e-5)."""
 
     def overrides(self) -> dict[str, float]:
         """The fields that are set, as ``default_hyperparams(**overrides)`` arguments."""
@@ -98,6 +101,7 @@ class SweepConfig:
     cost_limit: tuple[float, ...] = ()
     lagrange_lr: tuple[float, ...] = ()
     init_lagrange: tuple[float, ...] = ()
+    autoencoder_lr: tuple[float, ...] = ()
 
     def axes(self) -> dict[str, tuple[float, ...]]:
         """The swept hyper-parameters and their values, in field order."""
@@ -121,7 +125,8 @@ class TrainConfig:
     """Env options as ``key=value`` (value parsed as JSON, else kept as a string), e.g.
     ``episode_length=50 reward_type=sparse``."""
     algo: str = "sac"
-    """Agent (``jaxsafe.loop.ALGOS``): sac (state). drq / sac_ae slot in later."""
+    """Agent (``jaxsafe.loop.ALGOS``): sac (state SAC; pixel SAC with --pixels), drq and
+    sac_ae (pixel agents, need --pixels)."""
     cost: CostMode = "none"
     """Cost mode: none, reward (r - c), safety_training, safety_evaluation, lagrangian."""
 
@@ -139,6 +144,33 @@ class TrainConfig:
     """Update the actor every n gradient steps."""
     target_update_freq: int = 1
     """Polyak-update the targets every n gradient steps."""
+
+    pixels: bool = False
+    """Pixel observations (SPEC B): the env is wrapped with ``PixelObsWrapper`` (84 x 84,
+    ``frame_stack`` frames, the pure-JAX renderer) unless its obs already has ``pixels``;
+    --algo sac / drq / sac_ae then train the pixel agents (``jaxsafe.algos.pixel_sac``)
+    and the replay stores every frame once (``jaxsafe.pixel_replay``)."""
+    frame_stack: int = 3
+    """Frames per pixel observation (SPEC B: 3)."""
+    pixel_robot: bool = True
+    """Feed ``obs['robot']`` (10 floats) to the pixel agents through the RobotEncoder (the
+    thesis' ``--robot_shape 10``; every Push/Barrier pixel run)."""
+    robot_hidden_dims: tuple[int, ...] = (64, 128)
+    """RobotEncoder widths (thesis Push/Barrier 64 128, Reach 32 64)."""
+    image_pad: int = 4
+    """DrQ replicate padding of the random crop (SPEC C.5: 4)."""
+    drq_target_augmentations: int = 2
+    """DrQ K: augmented next observations averaged in the target (SPEC C.2: 2)."""
+    drq_q_augmentations: int = 2
+    """DrQ M: augmented observations in the critic loss (SPEC C.2: 2)."""
+    reproduce_drq_robot_bug: bool = False
+    """SPEC H.5: compute DrQ's second target at an augmented copy of the *current* obs, as
+    the original does with a robot vector (off: use next_obs, the correct DrQ)."""
+    ae_latent_penalty: float = 0.0
+    """SAC-AE latent L2 weight (the thesis code has none; the SAC-AE paper 1e-6)."""
+    min_episode_length: int | None = None
+    """Shortest episode the env produces, sizing the pixel replay's frame rings; None: the
+    env's time limit (Fetch envs never terminate early). 1 is always safe."""
 
     num_envs: int = 16
     """Parallel training envs per agent (E). The thesis used 1."""
@@ -269,6 +301,21 @@ def validate(config: TrainConfig) -> None:
         )
     if not config.hidden_dims or any(h <= 0 for h in config.hidden_dims):
         raise ValueError(f"hidden_dims must be positive widths, got {config.hidden_dims}")
+    for name in ["frame_stack", "drq_target_augmentations", "drq_q_augmentations"]:
+        if getattr(config, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+    if config.image_pad < 0 or config.ae_latent_penalty < 0:
+        raise ValueError(
+            f"image_pad ({config.image_pad}) and ae_latent_penalty ({config.ae_latent_penalty}) "
+            "must be >= 0"
+        )
+    if config.min_episode_length is not None and config.min_episode_length <= 0:
+        raise ValueError(f"min_episode_length must be > 0, got {config.min_episode_length}")
+    if config.pixel_robot and (not config.robot_hidden_dims or min(config.robot_hidden_dims) <= 0):
+        raise ValueError(f"robot_hidden_dims must be positive widths, got {config.robot_hidden_dims}")
+    if not config.pixels and (config.hparams.autoencoder_lr is not None
+                              or config.sweep.autoencoder_lr):
+        raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
     parse_env_options(config.env_options)
 
 
@@ -286,7 +333,7 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
         raise ValueError(f"unknown TrainConfig field(s) {unknown}")
     hparams = HyperparamsConfig(**data.pop("hparams", {}))
     sweep = SweepConfig(**{k: tuple(v) for k, v in data.pop("sweep", {}).items()})
-    for key in ("env_options", "hidden_dims", "seed_list"):
+    for key in ("env_options", "hidden_dims", "seed_list", "robot_hidden_dims"):
         if key in data:
             data[key] = tuple(data[key])
     return TrainConfig(**data, hparams=hparams, sweep=sweep)

@@ -27,7 +27,9 @@ on every iteration).
 Replay content: ``obs = observation_fn(obs_t)``, ``next_obs =
 observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw env
 reward and cost (shaping is the agent's job), ``teacher_reward = 0``, ``terminated``
-and ``truncated``.
+and ``truncated``. Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same
+transitions; their buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and
+rebuilds the stacks when sampling.
 
 All functions returned here are pure and unjitted; :mod:`jaxsafe.sweep` adds the seed
 axis and the ``jit`` (with the train state donated).
@@ -184,12 +186,16 @@ class AlgoSpec(NamedTuple):
         make_hyperparams: ``(**overrides) -> hparams pytree`` (traced, scalar leaves).
         observation_fn: env obs dict ``[..., *]`` -> agent input stored in the buffer.
         cost_modes: the cost modes the algorithm supports.
+        pixels: the agent reads pixel observations; ``make_agent`` then takes the
+            agent-input spec (a tree of ShapeDtypeStructs) instead of ``obs_dim``, and the
+            replay is a :func:`jaxsafe.pixel_replay.make_pixel_replay` buffer.
     """
 
     make_agent: Callable[..., Any]
     make_hyperparams: Callable[..., Any]
     observation_fn: Callable[[Any], Any]
     cost_modes: tuple[str, ...]
+    pixels: bool = False
 
 
 def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
@@ -217,21 +223,148 @@ def _sac_hyperparams(**overrides):
     return sac.default_hyperparams(**overrides)
 
 
+def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fields):
+    from jaxsafe.algos import pixel_sac
+
+    robot_dim = 0
+    if config.pixel_robot:
+        if "robot" not in obs_spec:
+            raise ValueError("--pixel-robot needs obs['robot'] from the env; pass --no-pixel-robot")
+        robot_dim = int(obs_spec["robot"].shape[-1])
+    return pixel_sac.PixelSACConfig(
+        image_shape=tuple(obs_spec["pixels"].shape),
+        action_dim=action_dim,
+        robot_dim=robot_dim,
+        network=config.network,
+        feature_dim=config.feature_dim,
+        hidden_dims=tuple(config.hidden_dims),
+        robot_hidden_dims=tuple(config.robot_hidden_dims),
+        cost_mode=config.cost,
+        entropy_in_cost_target=config.entropy_in_cost_target,
+        safety_eval_samples=config.safety_eval_samples,
+        actor_update_freq=config.actor_update_freq,
+        target_update_freq=config.target_update_freq,
+        image_pad=config.image_pad,
+        latent_penalty=config.ae_latent_penalty,
+        reproduce_drq_robot_bug=config.reproduce_drq_robot_bug,
+        **algo_fields,
+    )
+
+
+def _make_pixel_sac_agent(config: TrainConfig, obs_spec, action_dim: int):
+    from jaxsafe.algos import pixel_sac
+
+    return pixel_sac.make_pixel_sac(_pixel_sac_config(config, obs_spec, action_dim))
+
+
+def _make_drq_agent(config: TrainConfig, obs_spec, action_dim: int):
+    from jaxsafe.algos import drq
+
+    return drq.make_drq(_pixel_sac_config(
+        config, obs_spec, action_dim, augmentation="crop",
+        target_augmentations=config.drq_target_augmentations,
+        q_augmentations=config.drq_q_augmentations,
+    ))
+
+
+def _make_sac_ae_agent(config: TrainConfig, obs_spec, action_dim: int):
+    from jaxsafe.algos import sac_ae
+
+    return sac_ae.make_sac_ae(_pixel_sac_config(config, obs_spec, action_dim, autoencoder=True))
+
+
+def _pixel_hyperparams(**overrides):
+    from jaxsafe.algos import pixel_sac
+
+    return pixel_sac.default_hyperparams(**overrides)
+
+
+def _pixel_observation(obs):
+    from jaxsafe.algos.pixel_sac import pixel_observation
+
+    return pixel_observation(obs)
+
+
+_ALL_COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
+
+
+def _pixel_spec(make_agent) -> AlgoSpec:
+    return AlgoSpec(
+        make_agent=make_agent,
+        make_hyperparams=_pixel_hyperparams,
+        observation_fn=_pixel_observation,
+        cost_modes=_ALL_COST_MODES,
+        pixels=True,
+    )
+
+
 ALGOS: dict[str, AlgoSpec] = {
     "sac": AlgoSpec(
         make_agent=_make_sac_agent,
         make_hyperparams=_sac_hyperparams,
         observation_fn=flatten_obs,
-        cost_modes=("none", "reward", "safety_training", "safety_evaluation", "lagrangian"),
+        cost_modes=_ALL_COST_MODES,
     ),
+    "drq": _pixel_spec(_make_drq_agent),
+    "sac_ae": _pixel_spec(_make_sac_ae_agent),
 }
+"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels."""
+
+PIXEL_ALGOS: dict[str, AlgoSpec] = {
+    "sac": _pixel_spec(_make_pixel_sac_agent),
+    "drq": ALGOS["drq"],
+    "sac_ae": ALGOS["sac_ae"],
+}
+"""``--algo`` name -> spec with ``--pixels``: plain pixel SAC, DrQ, SAC-AE (SPEC C.2)."""
 
 
-def get_algo(name: str) -> AlgoSpec:
-    """Registry lookup. Raises ValueError listing the registered algorithms."""
-    if name not in ALGOS:
-        raise ValueError(f"unknown algo {name!r}; available: {sorted(ALGOS)}")
-    return ALGOS[name]
+def get_algo(name: str, pixels: bool = False) -> AlgoSpec:
+    """Registry lookup (:data:`PIXEL_ALGOS` if ``pixels``, else :data:`ALGOS`).
+
+    Raises:
+        ValueError: unknown name (listing the registered ones), or a pixel agent asked
+            for without ``pixels``.
+    """
+    table = PIXEL_ALGOS if pixels else ALGOS
+    if name not in table:
+        kind = "pixel " if pixels else ""
+        raise ValueError(f"unknown {kind}algo {name!r}; available: {sorted(table)}")
+    spec = table[name]
+    if spec.pixels and not pixels:
+        raise ValueError(f"algo {name!r} reads pixel observations: pass --pixels")
+    return spec
+
+
+def observation_spec(env, observation_fn=flatten_obs):
+    """The agent input of one env as a tree of ShapeDtypeStructs (``jax.eval_shape``)."""
+    state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    return jax.eval_shape(observation_fn, state.obs)
+
+
+def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory: bool = True):
+    """The replay buffer of ``config``'s algorithm (host function, NOT jittable).
+
+    State agents: :func:`jaxsafe.replay.make_replay`. Pixel agents:
+    :func:`jaxsafe.pixel_replay.make_pixel_replay` for ``config.num_envs`` envs, frame rings
+    sized for ``config.min_episode_length`` (default ``env.episode_length``).
+
+    Raises:
+        ValueError: if the buffer cannot fit in free device memory (see the buffers).
+    """
+    spec = get_algo(config.algo, config.pixels)
+    example = example_transition(env, spec.observation_fn)
+    if spec.pixels:
+        from jaxsafe.pixel_replay import make_pixel_replay
+
+        return make_pixel_replay(
+            config.replay_capacity, example, num_envs=config.num_envs,
+            min_episode_length=int(config.min_episode_length or env.episode_length),
+            check_memory=check_memory, num_buffers=num_buffers,
+        )
+    from jaxsafe.replay import make_replay
+
+    return make_replay(config.replay_capacity, example, check_memory=check_memory,
+                       num_buffers=num_buffers)
 
 
 def observation_dim(env, observation_fn=flatten_obs) -> int:
@@ -287,12 +420,12 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         config: static configuration (closed over).
         env: single-env task with ``reset(key)`` / ``step(state, action)``.
         agent: optional ``Agent`` to use instead of ``ALGOS[config.algo]`` (tests).
-        replay: optional ``Replay`` (default ``make_replay(config.replay_capacity, ...)``).
+        replay: optional ``Replay`` (default :func:`build_replay`).
 
     Returns:
         :class:`TrainParts`.
     """
-    spec = get_algo(config.algo)
+    spec = get_algo(config.algo, config.pixels)
     if config.cost not in spec.cost_modes:
         raise ValueError(
             f"algo {config.algo!r} does not support cost mode {config.cost!r}; "
@@ -300,11 +433,13 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         )
     observation_fn = spec.observation_fn
     if agent is None:
-        agent = spec.make_agent(config, observation_dim(env, observation_fn), env.action_size)
+        if spec.pixels:
+            agent_input = observation_spec(env, observation_fn)
+        else:
+            agent_input = observation_dim(env, observation_fn)
+        agent = spec.make_agent(config, agent_input, env.action_size)
     if replay is None:
-        from jaxsafe.replay import make_replay
-
-        replay = make_replay(config.replay_capacity, example_transition(env, observation_fn))
+        replay = build_replay(config, env)
 
     num_envs = config.num_envs
     action_size = env.action_size
@@ -462,6 +597,9 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         metrics.update(state.episodes.means())
         metrics["train/updates"] = updates.astype(jnp.float32)
         metrics["train/replay_size"] = jnp.asarray(state.replay.size, jnp.float32)
+        overflow = getattr(state.replay, "frame_overflow", None)  # pixel replay only
+        if overflow is not None:
+            metrics["train/replay_frame_overflow"] = overflow.astype(jnp.float32)
         return state, metrics
 
     return TrainParts(init, train_round, train_chunk, agent, replay, observation_fn)

@@ -58,6 +58,10 @@ class NonFiniteError(RuntimeError):
     """A loss, metric or parameter became NaN/inf."""
 
 
+class ReplayOverflowError(RuntimeError):
+    """The pixel replay overwrote frames of stored transitions (episodes too short)."""
+
+
 @dataclass(frozen=True)
 class Args:
     """Train jaxsafe agents (all seeds and grid points in one compiled program)."""
@@ -82,6 +86,10 @@ class Args:
 def make_env(config: TrainConfig):
     """The single env of ``config``: a registry name or ``module:factory``.
 
+    With ``config.pixels`` the env is wrapped with :class:`jaxsafe.envs.pixels.
+    PixelObsWrapper` (pure-JAX renderer, ``config.frame_stack`` frames), unless its
+    observation already has ``pixels`` (e.g. a test env).
+
     Raises:
         ValueError: unknown env (listing the registered ones) or bad option.
     """
@@ -92,10 +100,28 @@ def make_env(config: TrainConfig):
             factory = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError) as error:
             raise ValueError(f"cannot load env factory {config.env!r}: {error}") from error
-        return factory(**options)
-    from jaxsafe import envs
+        env = factory(**options)
+    else:
+        from jaxsafe import envs
 
-    return envs.make(config.env, **options)
+        env = envs.make(config.env, **options)
+    if config.pixels and "pixels" not in loop.observation_spec(env, lambda obs: obs):
+        from jaxsafe.envs.pixels import PixelObsWrapper
+
+        env = PixelObsWrapper(env, frame_stack=config.frame_stack)
+    return env
+
+
+def check_replay(metrics: list[dict[str, float]], runs, env_steps: int) -> None:
+    """Raises ReplayOverflowError if a pixel replay lost frames of stored transitions."""
+    for run, values in zip(runs, metrics, strict=True):
+        if values.get("train/replay_frame_overflow", 0.0) > 0:
+            raise ReplayOverflowError(
+                f"the pixel replay of run {run.index} ({run.name}) overwrote frames of stored "
+                f"transitions by env step {env_steps}: the env has episodes shorter than "
+                f"--min-episode-length (default: the env's time limit). Set "
+                f"--min-episode-length to the shortest episode (1 is always safe)."
+            )
 
 
 def make_nonfinite_check() -> Callable:
@@ -161,17 +187,12 @@ def run(
         The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
     """
     start_time = time.perf_counter()
-    spec = loop.get_algo(config.algo)
+    spec = loop.get_algo(config.algo, config.pixels)
     env = make_env(config)
     runs = sweep.make_runs(config)
     num_runs = len(runs)
 
-    from jaxsafe.replay import make_replay
-
-    replay = make_replay(
-        config.replay_capacity, loop.example_transition(env, spec.observation_fn),
-        num_buffers=num_runs,
-    )
+    replay = loop.build_replay(config, env, num_buffers=num_runs)
     parts = loop.make_train_parts(config, env, replay=replay)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     keys = sweep.run_keys(runs)
@@ -258,6 +279,7 @@ def run(
             per_run = sweep.per_run_metrics(metrics)
             env_steps = int(state.env_steps.value())
             check_finite(per_run, state.agent, nonfinite, runs, env_steps)
+            check_replay(per_run, runs, env_steps)
             done = env_steps >= config.total_env_steps
             if env_steps >= next_eval and periodic_eval is not None:
                 eval_start = time.perf_counter()
@@ -299,7 +321,7 @@ def run(
         writer.close()
         checkpointer.close()
         return {"status": "interrupted", "env_steps": env_steps}
-    except NonFiniteError:
+    except (NonFiniteError, ReplayOverflowError):
         if bar is not None:
             bar.close()
         writer.close()
@@ -391,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
             jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache))
         result = run(args.config, args.out, resume=args.resume,
                      tensorboard=args.tensorboard, progress=args.progress)
-    except (ValueError, CheckpointMismatchError, NonFiniteError, FileNotFoundError) as error:
+    except (ValueError, CheckpointMismatchError, NonFiniteError, ReplayOverflowError,
+            FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 130 if result.get("status") == "interrupted" else 0

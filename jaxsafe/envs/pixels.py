@@ -45,7 +45,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxsafe.envs.base import EnvState, Obs
+from jaxsafe.envs.base import EnvState, Obs, observation_shapes
+from jaxsafe.render import make_renderer
 
 PIXELS_KEY = "pixels"
 FRAME_CHANNELS = 3
@@ -156,8 +157,6 @@ class PixelObsWrapper:
         """
         if frame_stack < 1:
             raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
-        from jaxsafe.render import make_renderer
-
         self.env = env
         self.frame_stack = frame_stack
         self.renderer = (
@@ -181,8 +180,6 @@ class PixelObsWrapper:
 
     @property
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
-        from jaxsafe.envs.base import observation_shapes
-
         return observation_shapes(self)
 
     def _with_pixels(self, obs: Obs, pixels: jax.Array) -> Obs:

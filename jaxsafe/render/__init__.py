@@ -70,7 +70,7 @@ class Renderer:
         return jax.vmap(self.render_one)(states_or_data)
 
 
-def _env_spec(env):
+def scene_spec(env):
     """A fresh ``mujoco.MjSpec`` of the env's scene (Fetch envs rebuild their MJCF)."""
     import mujoco
 
@@ -138,7 +138,7 @@ def make_renderer(
     from jaxsafe.render.warp_backend import make_warp_renderer
 
     wr = make_warp_renderer(
-        _env_spec(env) if spec is None else spec, cam, width, height, num_worlds, samples
+        scene_spec(env) if spec is None else spec, cam, width, height, num_worlds, samples
     )
 
     def warp_one(state_or_data):

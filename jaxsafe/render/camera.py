@@ -17,7 +17,7 @@ coordinates, so its centre is (r + 0.5, c + 0.5). Shape letters: ``H`` rows, ``W
 columns, ``N`` points.
 
 Nothing here is traced: the camera is static, and these numpy functions run once in the
-renderer factories (and on the host for videos).
+renderer factories (and on the host for videos and tests).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 THESIS_DISTANCE = 2.5
@@ -87,8 +88,6 @@ def initial_gripper_link_pos(env) -> np.ndarray:
     if site.bodyid[0] != body.id:
         raise ValueError("expected the site robot0:grip on the body robot0:gripper_link")
     rot = np.zeros(9)
-    import mujoco  # local: keeps this module importable for pure maths
-
     mujoco.mju_quat2Mat(rot, body.quat)
     rot = rot.reshape(3, 3)
     return np.asarray(env.initial_gripper_xpos, np.float64) - rot @ np.asarray(site.pos)
@@ -179,8 +178,6 @@ def project(cam: Camera, points, width: int, height: int) -> tuple[np.ndarray, n
 
 def mjv_camera(cam: Camera):
     """The ``mujoco.MjvCamera`` (free camera) of ``cam``; its crop is applied separately."""
-    import mujoco
-
     c = mujoco.MjvCamera()
     c.type = mujoco.mjtCamera.mjCAMERA_FREE
     c.lookat[:] = cam.lookat
@@ -246,8 +243,6 @@ def add_model_camera(spec, cam: Camera, name: str, width: int, height: int):
     Returns:
         the new ``MjsCamera``.
     """
-    import mujoco
-
     a = model_camera_attrs(cam)
     c = spec.worldbody.add_camera(name=name, pos=a["pos"])
     c.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES

@@ -8,19 +8,22 @@ Blinn-Phong specular; lights are the model's plus the headlight; no shadows, no 
 no reflections), and missed rays get the skybox's mean colour.
 
 Everything is ``jnp`` on fixed-shape arrays: the returned function renders one
-``mjx.Data`` and composes with ``jax.jit`` and ``jax.vmap``. It is written as two
-elementwise passes over the rays (distances, then shading) with one unrolled step per
-primitive, and the three colour bytes of a pixel are packed into one uint32: that shape
-of program is what XLA fuses into a couple of loops. Stacking per-primitive results and
-reducing over them, or stacking three float channels, measured 5-10x slower on CPU
-(XLA recomputed the shared work per channel). Only world poses
+``mjx.Data`` and composes with ``jax.jit`` and ``jax.vmap``. Only world poses
 (``geom_xpos``/``geom_xmat``, ``site_xpos``/``site_xmat``) are read from the data, so it
 must be after ``mjx.kinematics`` (every jaxsafe env state is).
 
+The program is shaped for XLA's fusion: two elementwise passes over the rays (distances,
+then shading) with one unrolled step per primitive; pass 1's result is a single int32
+per ray (distance bits with the primitive index in the low bits), stored once
+(:func:`_materialize`); and the three colour bytes of a pixel are packed into one uint32.
+The straightforward versions (stacking per-primitive results and reducing over them,
+stacking three float channels, two running selects) measured 3-10x slower on CPU.
+
 Why not ``mjx.ray``: it returns distances but no surface normals (shading would need a
-second pass), fails on models without materials, and on this scene a vmap of it over the
-7,056 rays of a frame (distances only) measured ~2,500 frames/s per CPU core against
-~3,000 for this complete renderer (one thread, 16 envs, 2026-12 numbers).
+second pass), fails on models without materials, and a vmap of it over the 7,056 rays of
+a frame (distances only) measured 2,500-4,000 frames/s per CPU core at 16 envs and
+~1,000-1,800 at 64-256 envs, against 3,500-4,500 for this complete renderer at 16-256
+envs (one XLA thread on a shared 2-core machine, 2026-12-12).
 
 Shape letters: ``P`` rays (pixels x samples), ``G`` primitives of one kind, ``H``/``W``
 output rows/columns.
@@ -152,6 +155,30 @@ def sky_color(m: mujoco.MjModel) -> np.ndarray:
     return np.zeros(3)
 
 
+def _byte_shifts() -> tuple[int, int, int]:
+    """Bit shifts that put R, G, B into bytes 0, 1, 2 of a uint32 bitcast to uint8[4].
+
+    The byte order of ``bitcast_convert_type`` is the device's; it is measured once on
+    the default device (little-endian on x86, CUDA and TPU: shifts 0, 8, 16).
+    """
+    probe = np.asarray(jax.lax.bitcast_convert_type(jnp.uint32(0x03020100), jnp.uint8))
+    return tuple(int(8 * np.nonzero(probe == k)[0][0]) for k in range(3))
+
+
+def _materialize(x: jax.Array) -> jax.Array:
+    """``x``, computed once and stored: a no-op minimum-reduction that XLA cannot fuse.
+
+    XLA fuses cheap elementwise producers into *every* consumer. Without this, the ray
+    tests of pass 1 were recomputed inside each of the ~6 shading fusions of pass 2, with
+    each division stored separately to avoid recomputing it, which made 64-env batches
+    2-3x slower per frame than 16-env ones on CPU. A reduction's output is never fused
+    into its consumers, so it is written once. (``lax.optimization_barrier`` does not
+    survive to XLA's fusion pass.)
+    """
+    cap = jnp.full_like(x, jnp.iinfo(x.dtype).max)
+    return jnp.min(jnp.stack([x, cap], axis=-1), axis=-1)
+
+
 def make_raycaster(
     mj_model: mujoco.MjModel,
     cam: camera_lib.Camera,
@@ -171,7 +198,8 @@ def make_raycaster(
         samples: sub-pixel samples per axis, averaged (1 = one ray per pixel centre;
             2 approximates MuJoCo's 4x multisampling at 4x the cost).
         output: ``"rgb"`` (uint8[H, W, 3]) or ``"segmentation"`` (int32[H, W]: the geom
-            id seen at each pixel centre, ``ngeom + site id`` for a site, -1 for sky).
+            id seen at each pixel (its first sub-sample if ``samples > 1``), ``ngeom +
+            site id`` for a site, -1 for sky).
 
     Returns:
         A pure function of one ``mjx.Data`` (jit- and vmap-compatible).
@@ -239,10 +267,11 @@ def make_raycaster(
         for a in range(3):
             o_a = rel[0] * rot[0, a] + rel[1] * rot[1, a] + rel[2] * rot[2, a]
             d_a = dx * rot[0, a] + dy * rot[1, a] + dz * rot[2, a]
-            inv = 1.0 / jnp.where(jnp.abs(d_a) < 1e-9, 1e-9, d_a)
-            t1 = (-float(size[a]) - o_a) * inv
-            t2 = (float(size[a]) - o_a) * inv
-            lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+            d_a = jnp.where(jnp.abs(d_a) < 1e-9, 1e-9, d_a)
+            # Entry and exit of the slab |x_a| <= h: one division each, used once.
+            h = float(size[a]) * jnp.sign(d_a)
+            lo = (-h - o_a) / d_a
+            hi = (h - o_a) / d_a
             t_near = lo if t_near is None else jnp.maximum(t_near, lo)
             t_far = hi if t_far is None else jnp.minimum(t_far, hi)
         return jnp.where((t_near <= t_far) & (t_near > 0), t_near, _INF)
@@ -270,18 +299,30 @@ def make_raycaster(
         ]
         return tuple(w[0] * rot[k, 0] + w[1] * rot[k, 1] + w[2] * rot[k, 2] for k in range(3))
 
+    shifts = _byte_shifts()
     t_fns = {"plane": t_plane, "sphere": t_sphere, "box": t_box}
     n_fns = {"plane": n_plane, "sphere": n_sphere, "box": n_box}
     sky = sky_color(m)
 
+    # The running minimum keeps one int32 per ray: the bits of the (positive) float
+    # distance with the primitive index in its lowest mantissa bits. Positive floats
+    # order like their bit patterns, so a plain integer minimum finds the nearest hit
+    # and its primitive at once (relative distance error < 2**-(23 - id_bits), about
+    # 1e-6 m here), and pass 1 has a single result to hand to pass 2.
+    id_bits = max(1, int(np.ceil(np.log2(len(order) + 1))))
+    id_mask = (1 << id_bits) - 1
+    miss_key = int(np.float32(_INF).view(np.int32)) | id_mask
+
     def nearest(posed):
-        best_t = jnp.full(dx.shape, _INF, jnp.float32)
-        best_id = jnp.full(dx.shape, -1, jnp.int32)
+        """(t float32[P], primitive index int32[P], -1 for a miss)."""
+        key = jnp.full(dx.shape, miss_key, jnp.int32)
         for g, ((kind, _, _), (pos, rot), size) in enumerate(zip(order, posed, sizes, strict=True)):
             t = t_fns[kind](pos, rot, size)
-            closer = t < best_t
-            best_t = jnp.where(closer, t, best_t)
-            best_id = jnp.where(closer, g, best_id)
+            bits = jax.lax.bitcast_convert_type(t, jnp.int32)
+            key = jnp.minimum(key, (bits & ~id_mask) | g)
+        key = _materialize(key)
+        best_id = jnp.where((key | id_mask) == miss_key, -1, key & id_mask)
+        best_t = jax.lax.bitcast_convert_type(key & ~id_mask, jnp.float32)
         return best_t, best_id
 
     if output == "segmentation":
@@ -343,8 +384,8 @@ def make_raycaster(
         # a per-pixel expression XLA fuses into one loop. Stacking three float channels
         # instead made XLA recompute the whole shading per channel (7x slower on CPU).
         q = [jnp.round(c * 255.0).astype(jnp.uint32) for c in channels]
-        packed = q[0] | (q[1] << 8) | (q[2] << 16)
-        rgba = jax.lax.bitcast_convert_type(packed, jnp.uint8)  # [P, 4], little-endian
+        packed = q[0] << shifts[0] | q[1] << shifts[1] | q[2] << shifts[2]
+        rgba = jax.lax.bitcast_convert_type(packed, jnp.uint8)  # [P, 4]
         return rgba[:, :3].reshape(height, width, 3)
 
     return render

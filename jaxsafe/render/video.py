@@ -208,9 +208,9 @@ def episode_frames(
     cam = camera_lib.thesis_camera(env) if cam is None else cam
     arrays = trajectory_arrays(trajectory, env_index)
     if crop:
-        from jaxsafe.render import _env_spec
+        from jaxsafe.render import scene_spec
 
-        spec = _env_spec(env)
+        spec = scene_spec(env)
         camera_lib.add_model_camera(spec, cam, "jaxsafe_video_crop", width, height)
         model, view = spec.compile(), "jaxsafe_video_crop"
     else:

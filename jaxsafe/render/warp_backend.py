@@ -153,8 +153,6 @@ def make_warp_renderer(
 
     m_render, mapping = build_render_model(spec, cam, width, height)
     cam_id = m_render.camera(CAMERA_NAME).id
-    if m_render.ncam != 1:
-        raise NotImplementedError("the env model already has cameras; only one is rendered")
     d_cpu = mujoco.MjData(m_render)
     mujoco.mj_forward(m_render, d_cpu)  # fixed camera and light poses
     mx = mjx.put_model(m_render, impl="warp")
@@ -170,6 +168,7 @@ def make_warp_renderer(
         render_skybox=False,
         background_color=tuple(float(c) for c in (*sky_color(m_render), 1.0)),
         samples_per_pixel=samples,
+        cam_active=[CAMERA_NAME],  # the model's own cameras, if any, are not rendered
     )
     adr = int(context.rgb_adr.numpy()[cam_id])
     n_env_geoms = sum(s == "geom" for s, _ in mapping)

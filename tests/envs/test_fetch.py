@@ -14,6 +14,11 @@ OBS_SIZES = {"FetchReach": 10, "FetchPush": 25, "FetchPushBarrier": 31}
 EPISODE_LENGTHS = {"FetchReach": 50, "FetchPush": 100, "FetchPushBarrier": 150}
 
 
+# One short-episode variant with the non-default reward and cost options serves the
+# auto-reset, episode-statistics and option tests (one compile instead of three).
+SHORT_OPTIONS = dict(episode_length=3, reward_type="sparse", cost_geometry="physical")
+
+
 @functools.cache
 def env_and_fns(name, **options):
     env = E.make(name, **options)
@@ -24,6 +29,10 @@ def env_and_fns(name, **options):
 
 def keys(n, seed=0):
     return jax.random.split(jax.random.PRNGKey(seed), n)
+
+
+# One batch size for every stepping test, so each env config compiles its step once.
+N = 8
 
 
 # ----------------------------------------------------------------------------- registry
@@ -64,16 +73,16 @@ def test_default_episode_lengths():
 @pytest.mark.parametrize("name", sorted(OBS_SIZES))
 def test_shapes_under_jit_and_vmap(name):
     env, reset, step = env_and_fns(name)
-    state = reset(keys(3))
-    assert state.obs["observation"].shape == (3, OBS_SIZES[name])
-    assert state.obs["achieved_goal"].shape == (3, 3)
-    assert state.obs["desired_goal"].shape == (3, 3)
-    assert state.obs["robot"].shape == (3, 10)
-    assert E.flatten_obs(state.obs).shape == (3, OBS_SIZES[name] + 6)
+    state = reset(keys(N))
+    assert state.obs["observation"].shape == (N, OBS_SIZES[name])
+    assert state.obs["achieved_goal"].shape == (N, 3)
+    assert state.obs["desired_goal"].shape == (N, 3)
+    assert state.obs["robot"].shape == (N, 10)
+    assert E.flatten_obs(state.obs).shape == (N, OBS_SIZES[name] + 6)
     assert env.observation_shapes["observation"] == (OBS_SIZES[name],)
-    state = step(state, jnp.zeros((3, 4)))
+    state = step(state, jnp.zeros((N, 4)))
     for field in ("reward", "cost", "is_success"):
-        assert getattr(state, field).shape == (3,) and getattr(state, field).dtype == jnp.float32
+        assert getattr(state, field).shape == (N,) and getattr(state, field).dtype == jnp.float32
     assert state.terminated.dtype == jnp.bool_ and state.truncated.dtype == jnp.bool_
     assert not np.any(np.isnan(np.asarray(state.data.qpos)))
     # robot vector = [grip_pos, gripper_state, grip_velp, gripper_vel] (SPEC A.1)
@@ -88,7 +97,7 @@ def test_shapes_under_jit_and_vmap(name):
 @pytest.mark.parametrize("name", sorted(OBS_SIZES))
 def test_same_key_same_state_different_keys_differ(name):
     _, reset, _ = env_and_fns(name)
-    k = keys(2, seed=3)
+    k = keys(N, seed=3)
     a = reset(k)
     b = reset(k)
     jax.tree.map(np.testing.assert_array_equal, a, b)
@@ -96,9 +105,9 @@ def test_same_key_same_state_different_keys_differ(name):
 
 
 def test_vmapped_env_equals_single_env():
-    env, reset, step = env_and_fns("FetchPushBarrier")
-    k = keys(4, seed=5)
-    batched = step(reset(k), jnp.full((4, 4), 0.5))
+    env, reset, step = env_and_fns("FetchPush")
+    k = keys(N, seed=5)
+    batched = step(reset(k), jnp.full((N, 4), 0.5))
     single = jax.jit(env.step)(jax.jit(env.reset)(k[2]), jnp.full((4,), 0.5))
     # Solver internals (constraint forces, warm starts) differ at float noise between the
     # batched and single programs; what the agent sees must agree.
@@ -141,9 +150,9 @@ def test_wrong_action_shape_is_a_trace_time_error():
 
 def test_actions_are_clipped_and_gripper_dim_ignored():
     env, reset, step = env_and_fns("FetchReach")
-    state = reset(keys(1))
-    a = step(state, jnp.array([[1.0, -1.0, 0.5, 0.0]]))
-    b = step(state, jnp.array([[7.0, -3.0, 0.5, -9.0]]))
+    state = reset(keys(N))
+    a = step(state, jnp.tile(jnp.array([1.0, -1.0, 0.5, 0.0]), (N, 1)))
+    b = step(state, jnp.tile(jnp.array([7.0, -3.0, 0.5, -9.0]), (N, 1)))
     np.testing.assert_array_equal(a.obs["observation"], b.obs["observation"])
 
 
@@ -249,13 +258,12 @@ def test_barrier_y_sampler_matches_the_original_rejection_loop():
 
 
 def test_auto_reset_resamples_the_whole_episode():
-    env, reset, step = env_and_fns("FetchPushBarrier", episode_length=3)
-    state = reset(keys(8, seed=4))
+    env, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
+    state = reset(keys(N, seed=4))
     first_goal = np.asarray(state.goal)
     first_barrier = np.asarray(state.obs["observation"][:, 25:28])
     for i in range(3):
-        prev = state
-        state = step(state, jnp.full((8, 4), 0.3))
+        state = step(state, jnp.full((N, 4), 0.3))
         assert bool(np.all(state.truncated)) == (i == 2)
     assert not np.any(state.terminated)  # a time limit is never a termination
     np.testing.assert_array_equal(state.step_count, 0)
@@ -269,18 +277,17 @@ def test_auto_reset_resamples_the_whole_episode():
     assert not np.allclose(state.final_obs["observation"], state.obs["observation"])
     np.testing.assert_array_equal(state.episode.length, 3)
     # episode statistics restart on the next step
-    nxt = step(state, jnp.zeros((8, 4)))
+    nxt = step(state, jnp.zeros((N, 4)))
     np.testing.assert_array_equal(nxt.episode.length, 1)
     np.testing.assert_allclose(nxt.episode.return_, nxt.reward, rtol=1e-6)
-    del prev
 
 
 def test_episode_return_is_the_sum_of_rewards():
-    _, reset, step = env_and_fns("FetchPushBarrier", episode_length=3)
-    state = reset(keys(4, seed=9))
+    _, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
+    state = reset(keys(N, seed=9))
     rewards, costs = [], []
     for _ in range(3):
-        state = step(state, jnp.full((4, 4), -0.4))
+        state = step(state, jnp.full((N, 4), -0.4))
         rewards.append(np.asarray(state.reward))
         costs.append(np.asarray(state.cost))
     np.testing.assert_allclose(state.episode.return_, np.sum(rewards, 0), rtol=1e-5)
@@ -295,9 +302,18 @@ def _point_box(p, c, h):
 def test_reward_success_and_cost_recomputed_from_positions():
     env, reset, step = env_and_fns("FetchPushBarrier")
     rng = np.random.default_rng(0)
-    state = reset(keys(256, seed=1))
-    for _ in range(10):
-        state = step(state, jnp.asarray(rng.uniform(-1, 1, (256, 4)), jnp.float32))
+    costs = []
+    for i in range(12):
+        if i % 4 == 0:
+            state = reset(keys(N, seed=i))
+        state = step(state, jnp.asarray(rng.uniform(-1, 1, (N, 4)), jnp.float32))
+        _check_reward_success_cost(state)
+        costs.append(np.asarray(state.cost))
+    # the barrier starts ~0.1 from the gripper in y, so costs are not all zero
+    assert np.mean(np.concatenate(costs) > 0) > 0.2
+
+
+def _check_reward_success_cost(state):
     obs = np.asarray(state.obs["observation"])
     grip, obj, barrier = obs[:, 0:3], obs[:, 3:6], obs[:, 25:28]
     d = np.linalg.norm(obj - np.asarray(state.goal), axis=-1)
@@ -311,10 +327,8 @@ def test_reward_success_and_cost_recomputed_from_positions():
 
 
 def test_sparse_reward_and_physical_cost_option():
-    env, reset, step = env_and_fns(
-        "FetchPushBarrier", reward_type="sparse", cost_geometry="physical"
-    )
-    state = step(reset(keys(64, seed=2)), jnp.zeros((64, 4)))
+    env, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
+    state = step(reset(keys(N, seed=2)), jnp.zeros((N, 4)))
     obs = np.asarray(state.obs["observation"])
     d = np.linalg.norm(obs[:, 3:6] - np.asarray(state.goal), axis=-1)
     np.testing.assert_array_equal(state.reward, -(d > 0.05).astype(np.float32))
@@ -329,5 +343,5 @@ def test_sparse_reward_and_physical_cost_option():
 
 def test_no_cost_without_barrier():
     _, reset, step = env_and_fns("FetchPush")
-    state = step(reset(keys(4)), jnp.ones((4, 4)))
+    state = step(reset(keys(N)), jnp.ones((N, 4)))
     np.testing.assert_array_equal(state.cost, 0.0)

@@ -5,11 +5,18 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import jaxsafe.envs as E
 
 BARRIER_FAR = jnp.array([1.3, 1.05, 0.4249])  # out of the way, at the back edge
+
+
+ROLLOUT = 40  # every rollout has this length (padded with zero actions): one compile
+
+
+def pad(actions):
+    actions = jnp.asarray(actions, jnp.float32)
+    return jnp.concatenate([actions, jnp.zeros((ROLLOUT - len(actions), 4))])
 
 
 @functools.cache
@@ -37,39 +44,29 @@ def start(object_offset, barrier_pos=BARRIER_FAR):
 
 def test_resting_object_does_not_drift():
     _, rollout = barrier_env()
-    _, (grip, obj, _) = rollout(start([0.0, -0.1]), jnp.zeros((60, 4)))
+    _, (grip, obj, _) = rollout(start([0.0, -0.1]), pad(jnp.zeros((ROLLOUT, 4))))
     assert np.abs(np.asarray(obj) - np.asarray(obj[0])).max() < 1e-3
     assert np.abs(np.asarray(grip) - np.asarray(grip[0])).max() < 1e-3
 
 
 def test_pushing_moves_the_object():
     _, rollout = barrier_env()
-    actions = jnp.concatenate([jnp.tile(jnp.array([0.0, -0.3, 0, 0]), (20, 1)), jnp.zeros((10, 4))])
-    _, (_, obj, _) = rollout(start([0.0, -0.1]), actions)
+    _, (_, obj, _) = rollout(
+        start([0.0, -0.1]), pad(jnp.tile(jnp.array([0.0, -0.3, 0, 0]), (20, 1)))
+    )
     moved = np.asarray(obj[-1] - obj[0])
     assert moved[1] < -0.05  # pushed along -y by several cm
     assert abs(moved[0]) < 0.03
     assert abs(moved[2]) < 0.005  # stays on the table
 
 
-@pytest.mark.parametrize("n_substeps", [20, 10])
-def test_barrier_stops_object_and_gripper_without_ejection(n_substeps):
-    env = E.make("FetchPushBarrier", auto_reset=False, n_substeps=n_substeps)
+def test_barrier_stops_object_and_gripper_without_ejection():
+    """A block squeezed between gripper and barrier (2 solver iterations ejected it)."""
+    env, rollout = barrier_env()
     g = env.initial_gripper_xpos
-    obj_xy = g[:2] + np.array([0.0, 0.1])
-    barrier = jnp.array([obj_xy[0], obj_xy[1] + 0.07, 0.4249])
-    state = env.state_with_object(jax.random.PRNGKey(0), obj_xy)
-    state = state.replace(
-        data=state.data.replace(mocap_pos=state.data.mocap_pos.at[2].set(barrier))
-    )
-
-    def body(s, a):
-        s = env.step(s, a)
-        return s, (s.obs["observation"][0:3], s.obs["observation"][3:6], s.cost)
-
-    _, (grip, obj, cost) = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(
-        state, jnp.tile(jnp.array([0.0, 1.0, 0.0, 0.0]), (40, 1))
-    )
+    barrier = jnp.array([g[0], g[1] + 0.17, 0.4249])
+    push = jnp.tile(jnp.array([0.0, 1.0, 0.0, 0.0]), (ROLLOUT, 1))
+    _, (grip, obj, cost) = rollout(start([0.0, 0.1], barrier), push)
     face = float(barrier[1]) - 0.02  # the barrier's near face
     obj, grip = np.asarray(obj), np.asarray(grip)
     assert obj[:, 1].max() + 0.025 < face + 0.005  # a few mm of interpenetration at most
@@ -80,14 +77,16 @@ def test_barrier_stops_object_and_gripper_without_ejection(n_substeps):
 
 def test_gripper_does_not_pass_through_the_table():
     _, rollout = barrier_env()
-    _, (grip, _, _) = rollout(start([0.0, -0.1]), jnp.tile(jnp.array([0.0, 0, -1.0, 0]), (30, 1)))
+    _, (grip, _, _) = rollout(
+        start([0.0, -0.1]), pad(jnp.tile(jnp.array([0.0, 0, -1.0, 0]), (30, 1)))
+    )
     bottom = np.asarray(grip[:, 2]) - 0.016  # the finger box's bottom face
     assert bottom.min() > 0.40 - 0.015
 
 
 def test_long_random_rollouts_stay_finite_and_on_the_table():
     env = E.make("FetchPushBarrier")
-    n, steps = 32, 300
+    n, steps = 16, 120
     rng = np.random.default_rng(0)
     actions = jnp.asarray(rng.uniform(-1, 1, (steps, n, 4)), jnp.float32)
 

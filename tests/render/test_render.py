@@ -23,8 +23,8 @@ import pytest
 from mujoco import mjx
 
 import jaxsafe.envs as E
-from jaxsafe.render import _env_spec, make_renderer, raycast, video, warp_backend
 from jaxsafe.render import camera as C
+from jaxsafe.render import make_renderer, raycast, scene_spec, video, warp_backend
 
 CROP_CAMERA = "test_crop"
 
@@ -69,7 +69,7 @@ def _placed(tools, object_xy, goal, barrier=(1.40, 0.85, 0.42489)):
 @pytest.fixture(scope="module")
 def cpu_crop_renderer(barrier_env, barrier_tools):
     """MuJoCo's renderer with the crop camera added to a copy of the scene, or a skip."""
-    spec = _env_spec(barrier_env)
+    spec = scene_spec(barrier_env)
     C.add_model_camera(spec, barrier_tools["cam"], CROP_CAMERA, 84, 84)
     model = spec.compile()
     try:

@@ -1,0 +1,127 @@
+"""DrQ (SPEC C.2 "DrQ"): averaged targets over K augmentations, a loss over M views.
+
+DrQ is the pixel SAC agent of :mod:`jaxsafe.algos.pixel_sac` with ``augmentation="crop"``
+(replicate padding ``image_pad = 4`` + a random 84 x 84 crop per image,
+:mod:`jaxsafe.algos.augment`), ``target_augmentations = K = 2`` and
+``q_augmentations = M = 2``:
+
+- each sampled transition gives M augmented copies of ``obs`` and K of ``next_obs``,
+  all with independent crops (obs and next_obs with different keys);
+- the target is the mean of the K per-view targets (:func:`drq_target`); each view draws
+  its own next action ``a'_k ~ pi(.|s'_k)``;
+- the critic loss sums the twin MSEs of all M views against that one target
+  (:func:`multi_view_twin_mse`): ``MSE(Q1(o), y) + MSE(Q2(o), y) + MSE(Q1(o_aug), y) +
+  MSE(Q2(o_aug), y)`` for M = 2;
+- the actor and the temperature use the first augmented ``obs`` view;
+- the cost critic uses the same K/M structure (its target: :func:`drq_cost_target`).
+
+Differences to the original (SPEC H.4, H.5), both documented in
+:mod:`jaxsafe.algos.pixel_sac`: the cost critic's augmented branch reads the shared CNN
+through ``stop_gradient`` (the original trains the CNN with it), and the second target
+uses ``next_obs`` (``reproduce_drq_robot_bug=True`` restores the original's use of the
+current obs when a robot vector is used).
+
+Shapes: ``K`` target views, ``M`` Q views, ``B`` batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+
+from jaxsafe.algos import safety
+
+if TYPE_CHECKING:
+    from jaxsafe.algos.pixel_sac import PixelSACConfig
+    from jaxsafe.algos.sac import Agent
+
+
+def drq_target(
+    reward: jax.Array,
+    not_done: jax.Array,
+    next_q: jax.Array,
+    next_log_prob: jax.Array,
+    *,
+    alpha: jax.Array,
+    gamma: jax.Array,
+) -> jax.Array:
+    """Reward-critic target averaged over K next-state views (no gradient).
+
+    ``y = 1/K sum_k [r + gamma (1 - d) (min(Q1', Q2')(s'_k, a'_k) - alpha log pi(a'_k|s'_k))]``.
+    K = 1 is the plain SAC target of :mod:`jaxsafe.algos.sac`.
+
+    Args:
+        reward: float32[B].
+        not_done: float32[B], ``1 - terminated``.
+        next_q: float32[2, K, B], target heads at ``(s'_k, a'_k)``.
+        next_log_prob: float32[K, B].
+        alpha: float32[], temperature.
+        gamma: float32[], discount.
+
+    Returns:
+        float32[B].
+    """
+    per_view = reward + gamma * not_done * (jnp.min(next_q, axis=0) - alpha * next_log_prob)
+    return jax.lax.stop_gradient(jnp.mean(per_view, axis=0))
+
+
+def drq_cost_target(
+    cost: jax.Array,
+    terminated: jax.Array,
+    next_cost_q: jax.Array,
+    next_log_prob: jax.Array,
+    *,
+    alpha: jax.Array,
+    gamma: jax.Array,
+    entropy_in_cost_target: bool = True,
+) -> jax.Array:
+    """Cost-critic target (eq. 4.4, max over the heads) averaged over K views.
+
+    The mean over k of :func:`jaxsafe.algos.safety.cost_critic_target` per view.
+
+    Args:
+        cost: float32[B].
+        terminated: bool[B].
+        next_cost_q: float32[2, K, B], target cost heads at ``(s'_k, a'_k)``.
+        next_log_prob: float32[K, B].
+        alpha, gamma: float32[].
+        entropy_in_cost_target: static; include ``-alpha log pi``.
+
+    Returns:
+        float32[B].
+    """
+    per_view = safety.cost_critic_target(
+        cost,
+        terminated,
+        next_cost_q,
+        next_log_prob,
+        alpha=alpha,
+        gamma=gamma,
+        entropy_in_cost_target=entropy_in_cost_target,
+    )
+    return jnp.mean(per_view, axis=0)
+
+
+def multi_view_twin_mse(q: jax.Array, target: jax.Array) -> jax.Array:
+    """``sum_m [MSE(Q1(o_m), y) + MSE(Q2(o_m), y)]``: the DrQ critic loss over M views.
+
+    Shapes: ``[2, M, B], [B] -> []``.
+    """
+    return jnp.sum(jnp.mean(jnp.square(q - target), axis=-1))
+
+
+def make_drq(config: PixelSACConfig) -> Agent:
+    """The DrQ agent: :func:`jaxsafe.algos.pixel_sac.make_pixel_sac` with crops.
+
+    ``config.augmentation`` is forced to ``"crop"``; K and M are taken from the config
+    (``PixelSACConfig.drq()`` gives the thesis' K = M = 2, pad 4).
+    """
+    from jaxsafe.algos.pixel_sac import make_pixel_sac
+
+    return make_pixel_sac(dataclasses.replace(config, augmentation="crop"))
+
+
+__all__ = ["drq_cost_target", "drq_target", "make_drq", "multi_view_twin_mse"]
