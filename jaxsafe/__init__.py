@@ -1,0 +1,33 @@
+"""jaxsafe: safe, teacher-guided RL for Fetch manipulation in JAX and MuJoCo MJX.
+
+Public entry points (imported lazily, so ``import jaxsafe`` stays cheap):
+
+- ``jaxsafe.make_env(name, **options)``: the Fetch tasks (:mod:`jaxsafe.envs`);
+- ``jaxsafe.make_train(config, env)``: the compiled training program (:mod:`jaxsafe.loop`);
+- ``jaxsafe.TrainConfig``: the static run configuration (:mod:`jaxsafe.config`);
+- ``jaxsafe.make_sac``: the SAC agent with safety critics (:mod:`jaxsafe.algos.sac`).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "make_env": ("jaxsafe.envs", "make"),
+    "make_train": ("jaxsafe.loop", "make_train"),
+    "TrainState": ("jaxsafe.loop", "TrainState"),
+    "TrainConfig": ("jaxsafe.config", "TrainConfig"),
+    "make_sac": ("jaxsafe.algos.sac", "make_sac"),
+}
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        module, attr = _EXPORTS[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'jaxsafe' has no attribute {name!r}")
+
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
