@@ -5,7 +5,9 @@ Public entry points (imported lazily, so ``import jaxsafe`` stays cheap):
 - ``jaxsafe.make_env(name, **options)``: the Fetch tasks (:mod:`jaxsafe.envs`);
 - ``jaxsafe.make_train(config, env)``: the compiled training program (:mod:`jaxsafe.loop`);
 - ``jaxsafe.TrainConfig``: the static run configuration (:mod:`jaxsafe.config`);
-- ``jaxsafe.make_sac``: the SAC agent with safety critics (:mod:`jaxsafe.algos.sac`).
+- ``jaxsafe.make_sac``: the SAC agent with safety critics (:mod:`jaxsafe.algos.sac`);
+- ``jaxsafe.make_pixel_sac`` / ``make_drq`` / ``make_sac_ae``: the pixel agents
+  (:mod:`jaxsafe.algos.pixel_sac`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ _EXPORTS = {
     "TrainState": ("jaxsafe.loop", "TrainState"),
     "TrainConfig": ("jaxsafe.config", "TrainConfig"),
     "make_sac": ("jaxsafe.algos.sac", "make_sac"),
+    "make_pixel_sac": ("jaxsafe.algos.pixel_sac", "make_pixel_sac"),
+    "make_drq": ("jaxsafe.algos.drq", "make_drq"),
+    "make_sac_ae": ("jaxsafe.algos.sac_ae", "make_sac_ae"),
 }
 
 

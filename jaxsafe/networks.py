@@ -1,4 +1,4 @@
-"""Flax Linen networks of the state SAC agent and the tanh-Gaussian policy head.
+"""Flax Linen networks of the SAC agents (state and pixel) and the tanh-Gaussian policy head.
 
 Nothing outside this module knows that the networks are Linen modules: callers
 get a :class:`Network` pair of pure functions ``init(key) -> params`` and
@@ -21,6 +21,14 @@ The ``"thesis"`` preset reproduces SPEC C.1 (the ``sac_state`` model):
 The ``"modern"`` preset keeps the architecture but uses PyTorch-default-like
 fan-in uniform init and a tanh-bounded ``log_std`` in ``[-5, 2]`` (DrQ style).
 It is not part of the thesis system.
+
+Pixel networks (SPEC C.1; :func:`make_pixel_sac_networks`, used by
+:mod:`jaxsafe.algos.pixel_sac`): :class:`PixelEncoder` (``SharedCNN``: ``x / 255``, a 3x3
+stride-2 conv then 3 stride-1 convs, 32 filters, no padding, 84 x 84 x 9 -> 39200
+features, channels-last), :class:`RobotEncoder` (Linear -> ReLU -> Linear -> LayerNorm
+-> ReLU), the heads :class:`PixelActor` / :class:`PixelTwinCritic` (own projection, robot
+features concatenated after it) and the SAC-AE :class:`PixelDecoder` (PyTorch-default-like
+init). The CNN and robot encoder are separate networks because they are shared.
 
 Parameter trees: every leaf under the top-level module name ``"projection"``
 (see :data:`ENCODER_MODULES`) belongs to the *encoder* group, which the soft

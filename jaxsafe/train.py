@@ -10,6 +10,8 @@ Examples::
     python -m jaxsafe.train --preset barrier_state --cost safety_training --out runs/st
     python -m jaxsafe.train --seeds 4 --sweep.critic-lr 3e-4 1e-3 --out runs/grid
     python -m jaxsafe.train --out runs/st --resume         # continue from the last checkpoint
+    python -m jaxsafe.train --env FetchPushBarrier --algo drq --pixels --cost safety_training \
+        --network thesis --feature-dim 1024 --no-checkpoint-replay --out runs/drq
 
 Output directory (``--out``):
 

@@ -156,11 +156,14 @@ def test_presets_construct_and_parse():
 
 
 def test_cost_modes_match_the_agent():
-    from jaxsafe.algos import sac
+    from jaxsafe.algos import pixel_sac, sac
     from jaxsafe.config import COST_MODES, HyperparamsConfig, SweepConfig
 
     assert COST_MODES == sac.COST_MODES
-    fields = [f.name for f in dataclasses.fields(sac.SACHyperparams)]
+    # The config mirrors the pixel agents' hyper-parameters: SAC's plus autoencoder_lr.
+    sac_fields = [f.name for f in dataclasses.fields(sac.SACHyperparams)]
+    fields = [f.name for f in dataclasses.fields(pixel_sac.PixelSACHyperparams)]
+    assert fields == sac_fields + ["autoencoder_lr"]
     assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == fields
     assert [f.name for f in dataclasses.fields(SweepConfig)] == fields
 

@@ -1,0 +1,167 @@
+"""Pixel agents at thesis size: update and replay throughput, replay memory. NOT a test.
+
+    python benchmarks/pixel_throughput.py --algo drq sac_ae sac --batch-size 256 --seeds 1
+
+Measures, on the default JAX device:
+
+- one compiled gradient update of each ``--algo`` (84 x 84 x 9 pixels + robot vector, the
+  FetchPushBarrier pixel networks of SPEC C.5: feature 1024, hidden 1024 512 256,
+  robot 64 128), vmapped over ``--seeds``: updates per second;
+- the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
+  episodes): bytes per transition (computed, and measured from the device's memory
+  stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.
+
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import time
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+if importlib.util.find_spec("mujoco") is None:
+    # A GPU image without MuJoCo: the agents need only jaxsafe.envs.base, so skip the env
+    # registry (jaxsafe/envs/__init__.py imports the MJX tasks).
+    import jaxsafe
+
+    _envs = types.ModuleType("jaxsafe.envs")
+    _envs.__path__ = [os.path.join(os.path.dirname(jaxsafe.__file__), "envs")]
+    sys.modules["jaxsafe.envs"] = _envs
+
+from jaxsafe.algos.pixel_sac import PixelSACConfig, default_hyperparams, make_pixel_sac
+from jaxsafe.pixel_replay import make_pixel_replay
+from jaxsafe.types import Transition
+
+IMAGE = (84, 84, 9)
+ROBOT, ACTION = 10, 4
+
+
+def example(lead=()):
+    obs = {"pixels": jnp.zeros(lead + IMAGE, jnp.uint8), "robot": jnp.zeros(lead + (ROBOT,))}
+    zeros = jnp.zeros(lead, jnp.float32)
+    flags = jnp.zeros(lead, bool)
+    return Transition(obs, jnp.zeros(lead + (ACTION,)), zeros, zeros, zeros, flags, flags, obs)
+
+
+def config_for(algo: str, cost: str) -> PixelSACConfig:
+    common = dict(robot_dim=ROBOT, feature_dim=1024, hidden_dims=(1024, 512, 256),
+                  robot_hidden_dims=(64, 128), cost_mode=cost)
+    if algo == "drq":
+        return PixelSACConfig.drq(IMAGE, ACTION, **common)
+    if algo == "sac_ae":
+        return PixelSACConfig.sac_ae(IMAGE, ACTION, **common)
+    return PixelSACConfig(IMAGE, ACTION, **common)
+
+
+def bench_update(algo, cost, batch_size, seeds, steps):
+    agent = make_pixel_sac(config_for(algo, cost))
+    hparams = jax.tree.map(lambda x: jnp.stack([x] * seeds), default_hyperparams())
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    state = jax.jit(jax.vmap(agent.init))(keys, hparams)
+    rng = np.random.default_rng(0)
+    batch = example((seeds, batch_size))
+    pixels = jnp.asarray(rng.integers(0, 256, (seeds, batch_size) + IMAGE, dtype=np.uint8))
+    batch = batch._replace(obs={**batch.obs, "pixels": pixels},
+                           next_obs={**batch.next_obs, "pixels": pixels})
+
+    def many(state, key):
+        def body(state, key):
+            state, metrics = jax.vmap(agent.update)(state, batch, hparams,
+                                                    jax.random.split(key, seeds))
+            return state, metrics["loss/critic"]
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    run = jax.jit(many, donate_argnums=0)
+    start = time.perf_counter()
+    compiled = run.lower(state, keys[0]).compile()
+    compile_s = time.perf_counter() - start
+    state, _ = compiled(state, keys[0])
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    state, losses = compiled(state, keys[0])
+    jax.block_until_ready(losses)
+    elapsed = time.perf_counter() - start
+    return {"algo": algo, "cost": cost, "batch_size": batch_size, "seeds": seeds,
+            "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
+            "final_critic_loss": float(losses[-1].mean())}
+
+
+def bench_replay(capacity, num_envs, steps, batch_size):
+    one = jax.tree.map(lambda x: x[0], example((1,)))
+    replay = make_pixel_replay(capacity, one, num_envs=num_envs, min_episode_length=150)
+    device = jax.devices()[0]
+    before = (device.memory_stats() or {}).get("bytes_in_use", 0)
+    state = jax.jit(replay.init)()
+    jax.block_until_ready(state)
+    after = (device.memory_stats() or {}).get("bytes_in_use", 0)
+    transitions = example((num_envs,))
+
+    def adds(state, _):
+        def body(state, i):
+            done = (i % 150) == 149
+            t = transitions._replace(truncated=jnp.full((num_envs,), done))
+            return replay.add(state, t), None
+
+        state, _ = jax.lax.scan(body, state, jnp.arange(steps))
+        return state
+
+    def samples(state, key):
+        def body(total, key):
+            batch = replay.sample(state, key, batch_size)
+            return total + jnp.sum(batch.obs["pixels"][:, 0, 0, 0].astype(jnp.int32)), None
+
+        return jax.lax.scan(body, jnp.zeros((), jnp.int32), jax.random.split(key, steps))[0]
+
+    add_many = jax.jit(adds, donate_argnums=0).lower(state, None).compile()
+    sample_many = jax.jit(samples).lower(state, jax.random.PRNGKey(0)).compile()
+    state = add_many(state, None)
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    state = add_many(state, None)
+    jax.block_until_ready(state)
+    add_s = (time.perf_counter() - start) / steps
+    jax.block_until_ready(sample_many(state, jax.random.PRNGKey(1)))
+    start = time.perf_counter()
+    jax.block_until_ready(sample_many(state, jax.random.PRNGKey(2)))
+    sample_s = (time.perf_counter() - start) / steps
+    return {"capacity": replay.capacity, "num_envs": num_envs, "frame_slots": replay.frame_slots,
+            "nbytes": replay.nbytes, "bytes_per_transition": replay.nbytes / replay.capacity,
+            "measured_bytes": after - before, "capacity_in_80GB": 80e9 * replay.capacity / replay.nbytes,
+            "add_ms": 1e3 * add_s, "sample_ms_batch": 1e3 * sample_s,
+            "overflow": bool(state.frame_overflow)}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--algo", nargs="+", default=["drq"], choices=["sac", "drq", "sac_ae"])
+    parser.add_argument("--cost", default="safety_training")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--capacity", type=int, default=300_000)
+    parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument("--skip-replay", action="store_true")
+    args = parser.parse_args()
+    result = {"device": jax.devices()[0].device_kind}
+    if not args.skip_replay:
+        result["replay"] = bench_replay(args.capacity, args.num_envs, 300, args.batch_size)
+        print(json.dumps(result["replay"]), flush=True)
+    for algo in args.algo:
+        result[f"update_{algo}"] = bench_update(algo, args.cost, args.batch_size, args.seeds,
+                                                args.steps)
+        print(json.dumps(result[f"update_{algo}"]), flush=True)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
