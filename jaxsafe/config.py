@@ -23,7 +23,13 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 CostMode = Literal["none", "reward", "safety_training", "safety_evaluation", "lagrangian"]
-COST_MODES: tuple[str, ...] = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
+COST_MODES: tuple[str, ...] = (
+    "none",
+    "reward",
+    "safety_training",
+    "safety_evaluation",
+    "lagrangian",
+)
 """Cost handling of the agent (the contract of ``jaxsafe.algos.sac.COST_MODES``):
 ``none`` ignores cost; ``reward`` trains on r - c (SPEC C.3 CostWrapper); ``safety_training``
 adds the cost critic to the actor loss; ``safety_evaluation`` trains the cost critic and
@@ -279,10 +285,23 @@ def validate(config: TrainConfig) -> None:
     """Eager checks with precise messages (STYLE 4.2). Raises ValueError."""
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
-    positive = ["num_envs", "total_env_steps", "batch_size", "replay_capacity", "update_every",
-                "seeds", "num_eval_envs", "final_eval_episodes", "eval_episodes", "log_interval",
-                "keep_checkpoints", "actor_update_freq", "target_update_freq",
-                "safety_eval_samples", "feature_dim"]
+    positive = [
+        "num_envs",
+        "total_env_steps",
+        "batch_size",
+        "replay_capacity",
+        "update_every",
+        "seeds",
+        "num_eval_envs",
+        "final_eval_episodes",
+        "eval_episodes",
+        "log_interval",
+        "keep_checkpoints",
+        "actor_update_freq",
+        "target_update_freq",
+        "safety_eval_samples",
+        "feature_dim",
+    ]
     for name in positive:
         if getattr(config, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
@@ -312,9 +331,12 @@ def validate(config: TrainConfig) -> None:
     if config.min_episode_length is not None and config.min_episode_length <= 0:
         raise ValueError(f"min_episode_length must be > 0, got {config.min_episode_length}")
     if config.pixel_robot and (not config.robot_hidden_dims or min(config.robot_hidden_dims) <= 0):
-        raise ValueError(f"robot_hidden_dims must be positive widths, got {config.robot_hidden_dims}")
-    if not config.pixels and (config.hparams.autoencoder_lr is not None
-                              or config.sweep.autoencoder_lr):
+        raise ValueError(
+            f"robot_hidden_dims must be positive widths, got {config.robot_hidden_dims}"
+        )
+    if not config.pixels and (
+        config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
+    ):
         raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
     parse_env_options(config.env_options)
 

@@ -58,7 +58,11 @@ class MetricsWriter:
         self.path = os.path.join(out_dir, "metrics.jsonl")
         if resume_step is not None and os.path.exists(self.path):
             with open(self.path) as f:
-                kept = [line for line in f if line.strip() and json.loads(line).get("env_steps", 0) <= resume_step]
+                kept = [
+                    line
+                    for line in f
+                    if line.strip() and json.loads(line).get("env_steps", 0) <= resume_step
+                ]
             with open(self.path, "w") as f:
                 f.writelines(kept)
         elif resume_step is None and os.path.exists(self.path):

@@ -260,11 +260,16 @@ def _make_pixel_sac_agent(config: TrainConfig, obs_spec, action_dim: int):
 def _make_drq_agent(config: TrainConfig, obs_spec, action_dim: int):
     from jaxsafe.algos import drq
 
-    return drq.make_drq(_pixel_sac_config(
-        config, obs_spec, action_dim, augmentation="crop",
-        target_augmentations=config.drq_target_augmentations,
-        q_augmentations=config.drq_q_augmentations,
-    ))
+    return drq.make_drq(
+        _pixel_sac_config(
+            config,
+            obs_spec,
+            action_dim,
+            augmentation="crop",
+            target_augmentations=config.drq_target_augmentations,
+            q_augmentations=config.drq_q_augmentations,
+        )
+    )
 
 
 def _make_sac_ae_agent(config: TrainConfig, obs_spec, action_dim: int):
@@ -357,14 +362,18 @@ def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory
         from jaxsafe.pixel_replay import make_pixel_replay
 
         return make_pixel_replay(
-            config.replay_capacity, example, num_envs=config.num_envs,
+            config.replay_capacity,
+            example,
+            num_envs=config.num_envs,
             min_episode_length=int(config.min_episode_length or env.episode_length),
-            check_memory=check_memory, num_buffers=num_buffers,
+            check_memory=check_memory,
+            num_buffers=num_buffers,
         )
     from jaxsafe.replay import make_replay
 
-    return make_replay(config.replay_capacity, example, check_memory=check_memory,
-                       num_buffers=num_buffers)
+    return make_replay(
+        config.replay_capacity, example, check_memory=check_memory, num_buffers=num_buffers
+    )
 
 
 def observation_dim(env, observation_fn=flatten_obs) -> int:
@@ -501,7 +510,9 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
             next_obs=observation_fn(env_state.final_obs),
         )
         episodes = state.episodes.record(
-            env_state.done, env_state.is_success, env_state.episode.return_,
+            env_state.done,
+            env_state.is_success,
+            env_state.episode.return_,
             env_state.episode.cost_return,
         )
         return state.replace(
@@ -531,7 +542,9 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
     def run_updates(num_updates, agent_state, replay_state, hparams, key):
         key_updates = key
         (new_agent_state, *_), metrics = jax.lax.scan(
-            update_step, (agent_state, replay_state, hparams, key_updates), None,
+            update_step,
+            (agent_state, replay_state, hparams, key_updates),
+            None,
             length=num_updates,
         )
         # Per agent: hold updates while the buffer is short (resume without buffer).

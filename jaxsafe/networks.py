@@ -163,6 +163,23 @@ class _QTrunk(nn.Module):
         return Trunk(self.hidden_dims, 1, self.preset, name="trunk")(x)[..., 0]
 
 
+def _twin_q_heads(hidden_dims, preset):
+    """The two Q trunks as one ``nn.vmap`` module (params with a leading axis of 2).
+
+    Call it inside a parent's ``@nn.compact`` method; its parameters are named
+    ``q_heads``.
+    """
+    twin = nn.vmap(
+        _QTrunk,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=None,
+        out_axes=0,
+        axis_size=2,
+    )
+    return twin(hidden_dims, preset, name="q_heads")
+
+
 class TwinCritic(nn.Module):
     """Projection head shared by two Q trunks (SPEC C.1 "Critic").
 
@@ -181,15 +198,7 @@ class TwinCritic(nn.Module):
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         features = Projection(self.feature_dim, self.preset, name="projection")(obs)
         x = jnp.concatenate([features, action], axis=-1)
-        twin = nn.vmap(
-            _QTrunk,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=2,
-        )
-        return twin(self.hidden_dims, self.preset, name="q_heads")(x)
+        return _twin_q_heads(self.hidden_dims, self.preset)(x)
 
 
 class Network(NamedTuple):
@@ -469,15 +478,7 @@ class PixelTwinCritic(nn.Module):
     ) -> jax.Array:
         x = Projection(self.feature_dim, self.preset, name="projection")(features)
         x = jnp.concatenate([_with_robot(x, robot_features), action], axis=-1)
-        twin = nn.vmap(
-            _QTrunk,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=2,
-        )
-        return twin(self.hidden_dims, self.preset, name="q_heads")(x)
+        return _twin_q_heads(self.hidden_dims, self.preset)(x)
 
 
 class PixelDecoder(nn.Module):
@@ -603,8 +604,12 @@ def make_pixel_sac_networks(
         raise ValueError(f"image_shape must be (H, W, C), got {image_shape}")
     hidden_dims = tuple(int(h) for h in hidden_dims)
     robot_hidden_dims = tuple(int(h) for h in robot_hidden_dims)
-    for name, value in (("action_dim", action_dim), ("feature_dim", feature_dim),
-                        ("cnn_layers", cnn_layers), ("cnn_filters", cnn_filters)):
+    for name, value in (
+        ("action_dim", action_dim),
+        ("feature_dim", feature_dim),
+        ("cnn_layers", cnn_layers),
+        ("cnn_filters", cnn_filters),
+    ):
         if int(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
     if robot_dim < 0 or (robot_dim and not robot_hidden_dims):
@@ -622,9 +627,7 @@ def make_pixel_sac_networks(
     dummy_pixels = jnp.zeros((1,) + image_shape, jnp.uint8)
     dummy_robot = jnp.zeros((1, max(robot_dim, 1)), jnp.float32)
     dummy_features = jnp.zeros((1, cnn_features), jnp.float32)
-    dummy_robot_features = (
-        jnp.zeros((1, robot_hidden_dims[-1]), jnp.float32) if robot_dim else None
-    )
+    dummy_robot_features = jnp.zeros((1, robot_hidden_dims[-1]), jnp.float32) if robot_dim else None
     dummy_action = jnp.zeros((1, action_dim), jnp.float32)
     dummy_latent = jnp.zeros((1, feature_dim), jnp.float32)
 

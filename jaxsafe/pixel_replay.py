@@ -181,8 +181,9 @@ def pixel_replay_bytes(
     k = spec.shape[-1] // FRAME_CHANNELS
     frame = int(np.prod(spec.shape[:2])) * FRAME_CHANNELS
     slots = frame_slots(rows, k, min_episode_length)
-    other = sum(int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize
-                for s in jax.tree.leaves(rest))
+    other = sum(
+        int(np.prod(s.shape, dtype=np.int64)) * s.dtype.itemsize for s in jax.tree.leaves(rest)
+    )
     other += 4 + 1  # frame_index int32, history uint8
     frames = num_envs * slots * frame
     total = frames + rows * num_envs * other + num_envs * 8 + 16
@@ -197,8 +198,9 @@ def pixel_replay_bytes(
     }
 
 
-def check_pixel_replay_memory(nbytes: int, per_transition: float, capacity: int, *,
-                              num_buffers: int = 1) -> int:
+def check_pixel_replay_memory(
+    nbytes: int, per_transition: float, capacity: int, *, num_buffers: int = 1
+) -> int:
     """Raises ValueError if ``num_buffers`` buffers of ``nbytes`` do not fit (NOT jittable)."""
     needed = num_buffers * nbytes
     free, where = free_device_memory()
@@ -242,8 +244,11 @@ def make_pixel_replay(
     Raises:
         ValueError: for bad arguments or a buffer that cannot fit.
     """
-    for name, value in (("num_envs", num_envs), ("min_episode_length", min_episode_length),
-                        ("num_buffers", num_buffers)):
+    for name, value in (
+        ("num_envs", num_envs),
+        ("min_episode_length", min_episode_length),
+        ("num_buffers", num_buffers),
+    ):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
     if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer):
@@ -258,12 +263,14 @@ def make_pixel_replay(
     slots = frame_slots(rows, k, int(min_episode_length))
     if rows * num_envs > np.iinfo(np.int32).max or slots * num_envs > np.iinfo(np.int32).max:
         raise ValueError(f"replay capacity {capacity} is too large for int32 indices")
-    sizes = pixel_replay_bytes(capacity, example, num_envs=num_envs,
-                               min_episode_length=int(min_episode_length))
+    sizes = pixel_replay_bytes(
+        capacity, example, num_envs=num_envs, min_episode_length=int(min_episode_length)
+    )
     nbytes = int(sizes["total"])
     if check_memory:
-        check_pixel_replay_memory(nbytes, sizes["per_transition"], rows * num_envs,
-                                  num_buffers=num_buffers)
+        check_pixel_replay_memory(
+            nbytes, sizes["per_transition"], rows * num_envs, num_buffers=num_buffers
+        )
     rest_leaves, rest_treedef = jax.tree.flatten(rest_specs)
     env_ids = jnp.arange(num_envs, dtype=jnp.int32)
     offsets = jnp.arange(k - 1, -1, -1, dtype=jnp.int32)  # oldest first
@@ -300,7 +307,9 @@ def make_pixel_replay(
         )
         leaves, treedef = jax.tree.flatten(rest)
         if treedef != rest_treedef:
-            raise ValueError(f"transition structure {treedef} differs from the buffer's {rest_treedef}")
+            raise ValueError(
+                f"transition structure {treedef} differs from the buffer's {rest_treedef}"
+            )
         for i, (leaf, spec) in enumerate(zip(leaves, rest_leaves, strict=True)):
             if tuple(leaf.shape) != (num_envs,) + spec.shape or np.dtype(leaf.dtype) != spec.dtype:
                 raise ValueError(
@@ -382,7 +391,11 @@ def make_pixel_replay(
 
     def sample(state: PixelReplayState, key: PRNGKey, batch_size: int) -> Transition:
         """Uniform sample with replacement of ``batch_size`` (static) stored transitions."""
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 1:
+        if (
+            isinstance(batch_size, bool)
+            or not isinstance(batch_size, int | np.integer)
+            or batch_size < 1
+        ):
             raise ValueError(f"batch_size must be a static int >= 1, got {batch_size!r}")
         high = jnp.maximum(state.size, 1)
         indices = jax.random.randint(key, (int(batch_size),), 0, high, dtype=jnp.int32)
@@ -393,8 +406,15 @@ def make_pixel_replay(
         return state.size >= batch_size
 
     return PixelReplay(
-        init=init, add=add, sample=sample, can_sample=can_sample, gather=gather,
-        capacity=rows * num_envs, nbytes=nbytes, frame_slots=slots, num_envs=num_envs,
+        init=init,
+        add=add,
+        sample=sample,
+        can_sample=can_sample,
+        gather=gather,
+        capacity=rows * num_envs,
+        nbytes=nbytes,
+        frame_slots=slots,
+        num_envs=num_envs,
         frame_stack=k,
     )
 

@@ -80,8 +80,14 @@ def run_keys(runs: list[Run]) -> jax.Array:
 def state_axes(batched: Any = 0) -> TrainState:
     """The vmap axis spec of a :class:`TrainState`: S on all leaves except the counters."""
     return TrainState(
-        agent=batched, env=batched, replay=batched, hparams=batched, key=batched,
-        iteration=None, env_steps=None, episodes=batched,
+        agent=batched,
+        env=batched,
+        replay=batched,
+        hparams=batched,
+        key=batched,
+        iteration=None,
+        env_steps=None,
+        episodes=batched,
     )
 
 

@@ -160,9 +160,7 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
 
 
 def _state_deleted(state) -> bool:
-    return any(
-        getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state)
-    )
+    return any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state))
 
 
 def run(
@@ -204,17 +202,25 @@ def run(
 
     def evaluator(episodes: int, policy: str, prefix: str):
         evaluate = make_evaluate(
-            env, parts.agent, num_episodes=episodes, num_envs=config.num_eval_envs,
-            policy=policy, observation_fn=parts.observation_fn, prefix=prefix,
+            env,
+            parts.agent,
+            num_episodes=episodes,
+            num_envs=config.num_eval_envs,
+            policy=policy,
+            observation_fn=parts.observation_fn,
+            prefix=prefix,
         )
         return jax.jit(jax.vmap(evaluate))
 
-    periodic_eval = evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
+    periodic_eval = (
+        evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
+    )
     nonfinite = make_nonfinite_check()
 
     os.makedirs(out, exist_ok=True)
     checkpointer = Checkpointer(
-        os.path.join(out, "checkpoints"), max_to_keep=config.keep_checkpoints,
+        os.path.join(out, "checkpoints"),
+        max_to_keep=config.keep_checkpoints,
         include_replay=config.checkpoint_replay,
     )
     config_dict = to_dict(config)
@@ -228,12 +234,22 @@ def run(
         host.update(meta.get("host", {}))
         # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).
         saved_hparams = jax.device_get(state.hparams)
-        if any(not np.array_equal(a, b) for a, b in
-               zip(jax.tree.leaves(saved_hparams), jax.tree.leaves(jax.device_get(hparams)), strict=True)):
-            print("note: hyper-parameters differ from the checkpoint's; using the current ones",
-                  file=sys.stderr)
+        if any(
+            not np.array_equal(a, b)
+            for a, b in zip(
+                jax.tree.leaves(saved_hparams),
+                jax.tree.leaves(jax.device_get(hparams)),
+                strict=True,
+            )
+        ):
+            print(
+                "note: hyper-parameters differ from the checkpoint's; using the current ones",
+                file=sys.stderr,
+            )
         state = state.replace(hparams=hparams)
-        print(f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr)
+        print(
+            f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr
+        )
     else:
         if resume:
             print(f"no checkpoint in {checkpointer.directory}; starting fresh", file=sys.stderr)
@@ -242,23 +258,29 @@ def run(
     env_steps = int(state.env_steps.value())
 
     resolved = sweep.per_run_metrics(
-        {jax.tree_util.keystr(p).lstrip("."): v
-         for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]}
+        {
+            jax.tree_util.keystr(p).lstrip("."): v
+            for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]
+        }
     )
-    write_json(os.path.join(out, "config.json"), {
-        "config": config_dict,
-        "runs": [dataclasses.asdict(r) | {"name": r.name} for r in runs],
-        "hyperparams": resolved,
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "iterations_per_chunk": config.iterations_per_chunk,
-        "env_steps_per_chunk": config.env_steps_per_chunk,
-    })
+    write_json(
+        os.path.join(out, "config.json"),
+        {
+            "config": config_dict,
+            "runs": [dataclasses.asdict(r) | {"name": r.name} for r in runs],
+            "hyperparams": resolved,
+            "device": jax.devices()[0].device_kind,
+            "jax_version": jax.__version__,
+            "iterations_per_chunk": config.iterations_per_chunk,
+            "env_steps_per_chunk": config.env_steps_per_chunk,
+        },
+    )
     writer = MetricsWriter(out, tensorboard=tensorboard, resume_step=env_steps if resume else None)
 
     def save(env_steps: int, state) -> None:
-        checkpointer.save(env_steps, state, {"config": config_dict, "host": host,
-                                             "runs": [r.name for r in runs]})
+        checkpointer.save(
+            env_steps, state, {"config": config_dict, "host": host, "runs": [r.name for r in runs]}
+        )
 
     def next_multiple(value: int, interval: int) -> int | float:
         return (value // interval + 1) * interval if interval > 0 else float("inf")
@@ -266,8 +288,11 @@ def run(
     compile_start = time.perf_counter()
     train_chunk = program.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - compile_start
-    print(f"compiled train_chunk for {num_runs} run(s) x {config.num_envs} envs in "
-          f"{compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)", file=sys.stderr)
+    print(
+        f"compiled train_chunk for {num_runs} run(s) x {config.num_envs} envs in "
+        f"{compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)",
+        file=sys.stderr,
+    )
 
     bar = Progress(config.total_env_steps, start=env_steps) if progress else None
     next_log = next_multiple(env_steps, config.log_interval)
@@ -286,7 +311,9 @@ def run(
             if env_steps >= next_eval and periodic_eval is not None:
                 eval_start = time.perf_counter()
                 eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, host["evals"] + 1)
-                eval_metrics = sweep.per_run_metrics(periodic_eval(state.agent, state.hparams, eval_keys))
+                eval_metrics = sweep.per_run_metrics(
+                    periodic_eval(state.agent, state.hparams, eval_keys)
+                )
                 host["evals"] += 1
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                 next_eval = next_multiple(env_steps, config.eval_interval)
@@ -297,9 +324,13 @@ def run(
                 rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
                 record = {"env_steps": env_steps, "iteration": int(state.iteration)}
                 record |= summarize(per_run)
-                record |= {"env_steps_per_s": rate, "total_env_steps_per_s": rate * num_runs,
-                           "time/elapsed_s": now - start_time, "time/compile_s": compile_s,
-                           "time/eval_s": eval_s}
+                record |= {
+                    "env_steps_per_s": rate,
+                    "total_env_steps_per_s": rate * num_runs,
+                    "time/elapsed_s": now - start_time,
+                    "time/compile_s": compile_s,
+                    "time/eval_s": eval_s,
+                }
                 writer.write(record)
                 log_time, log_steps, eval_s = now, env_steps, 0.0
                 next_log = next_multiple(env_steps, config.log_interval)
@@ -318,8 +349,11 @@ def run(
             print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
         else:
             save(env_steps, state)
-            print(f"\ninterrupted: checkpoint saved at env step {env_steps} in "
-                  f"{checkpointer.directory}; continue with --resume", file=sys.stderr)
+            print(
+                f"\ninterrupted: checkpoint saved at env step {env_steps} in "
+                f"{checkpointer.directory}; continue with --resume",
+                file=sys.stderr,
+            )
         writer.close()
         checkpointer.close()
         return {"status": "interrupted", "env_steps": env_steps}
@@ -336,8 +370,12 @@ def run(
     writer.close()
 
     final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
-    final |= {"env_steps": env_steps, "wall_time_s": time.perf_counter() - start_time,
-              "compile_s": compile_s, "device": jax.devices()[0].device_kind}
+    final |= {
+        "env_steps": env_steps,
+        "wall_time_s": time.perf_counter() - start_time,
+        "compile_s": compile_s,
+        "device": jax.devices()[0].device_kind,
+    }
     write_json(os.path.join(out, "final.json"), final)
     checkpointer.close()
     print(_final_summary(final), file=sys.stderr)
@@ -367,16 +405,20 @@ def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict
         "policy": policy,
         "eval_seed": config.eval_seed,
         "mean": {k: float(np.mean([m[k] for m in per_run])) for k in keys_},
-        "runs": [{"index": r.index, "seed": r.seed, "grid": r.grid, **m}
-                 for r, m in zip(runs, per_run, strict=True)],
+        "runs": [
+            {"index": r.index, "seed": r.seed, "grid": r.grid, **m}
+            for r, m in zip(runs, per_run, strict=True)
+        ],
     }
 
 
 def _final_summary(final: dict[str, Any]) -> str:
     mean = final["mean"]
-    return (f"final eval ({final['episodes']} episodes, {final['policy']} policy): "
-            f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
-            f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total")
+    return (
+        f"final eval ({final['episodes']} episodes, {final['policy']} policy): "
+        f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
+        f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total"
+    )
 
 
 def _presets():
@@ -404,7 +446,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
         config = _presets().get_preset(known.preset)
     else:
         config = TrainConfig()
-    return tyro.cli(Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset))
+    return tyro.cli(
+        Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset)
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -412,11 +456,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)
         if args.compilation_cache:
-            jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache))
-        result = run(args.config, args.out, resume=args.resume,
-                     tensorboard=args.tensorboard, progress=args.progress)
-    except (ValueError, CheckpointMismatchError, NonFiniteError, ReplayOverflowError,
-            FileNotFoundError) as error:
+            jax.config.update(
+                "jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache)
+            )
+        result = run(
+            args.config,
+            args.out,
+            resume=args.resume,
+            tensorboard=args.tensorboard,
+            progress=args.progress,
+        )
+    except (
+        ValueError,
+        CheckpointMismatchError,
+        NonFiniteError,
+        ReplayOverflowError,
+        FileNotFoundError,
+    ) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 130 if result.get("status") == "interrupted" else 0

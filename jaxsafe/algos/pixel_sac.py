@@ -77,6 +77,8 @@ from jaxsafe.algos.sac import (
     Agent,
     Learner,
     SACHyperparams,
+    _select,
+    apply_actor_step,
     apply_gradients,
     init_learner,
     make_adam,
@@ -152,7 +154,9 @@ class PixelSACConfig:
         for name in ("image_shape", "hidden_dims", "robot_hidden_dims"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if len(self.image_shape) != 3 or min(self.image_shape) < 1:
-            raise ValueError(f"PixelSACConfig.image_shape must be (H, W, C), got {self.image_shape}")
+            raise ValueError(
+                f"PixelSACConfig.image_shape must be (H, W, C), got {self.image_shape}"
+            )
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
         if self.network not in nets.PRESETS:
@@ -161,9 +165,18 @@ class PixelSACConfig:
             raise ValueError(
                 f"unknown augmentation {self.augmentation!r}; expected one of {AUGMENTATIONS}"
             )
-        for name in ("action_dim", "feature_dim", "cnn_layers", "cnn_filters",
-                     "safety_eval_samples", "actor_update_freq", "target_update_freq",
-                     "target_augmentations", "q_augmentations", "autoencoder_update_freq"):
+        for name in (
+            "action_dim",
+            "feature_dim",
+            "cnn_layers",
+            "cnn_filters",
+            "safety_eval_samples",
+            "actor_update_freq",
+            "target_update_freq",
+            "target_augmentations",
+            "q_augmentations",
+            "autoencoder_update_freq",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"PixelSACConfig.{name} must be an int >= 1, got {value!r}")
@@ -177,7 +190,10 @@ class PixelSACConfig:
             raise ValueError(
                 f"PixelSACConfig.robot_hidden_dims must be positive, got {self.robot_hidden_dims}"
             )
-        if self.augmentation == "none" and (self.target_augmentations, self.q_augmentations) != (1, 1):
+        if self.augmentation == "none" and (self.target_augmentations, self.q_augmentations) != (
+            1,
+            1,
+        ):
             raise ValueError(
                 "target_augmentations and q_augmentations > 1 need augmentation='crop' "
                 f"(got K={self.target_augmentations}, M={self.q_augmentations} without it)"
@@ -189,8 +205,12 @@ class PixelSACConfig:
     @classmethod
     def drq(cls, image_shape, action_dim, **fields) -> PixelSACConfig:
         """DrQ defaults (SPEC C.2): crops with pad 4, K = M = 2."""
-        defaults = {"augmentation": "crop", "image_pad": 4, "target_augmentations": 2,
-                    "q_augmentations": 2}
+        defaults = {
+            "augmentation": "crop",
+            "image_pad": 4,
+            "target_augmentations": 2,
+            "q_augmentations": 2,
+        }
         return cls(image_shape=image_shape, action_dim=action_dim, **{**defaults, **fields})
 
     @classmethod
@@ -345,10 +365,6 @@ def pixel_observation(obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
     return {k: obs[k] for k in (PIXELS_KEY, ROBOT_KEY) if k in obs}
 
 
-def _select(pred: jax.Array, new: Any, old: Any) -> Any:
-    return jax.tree.map(lambda n, o: jnp.where(pred, n, o), new, old)
-
-
 def _soft(tau: jax.Array, online: Params, target: Params) -> Params:
     return jax.tree.map(lambda n, o: (tau * n + (1.0 - tau) * o).astype(o.dtype), online, target)
 
@@ -363,7 +379,9 @@ def _obs_robot(config: PixelSACConfig, obs: Mapping[str, jax.Array]) -> jax.Arra
         )
     robot = obs[ROBOT_KEY].astype(jnp.float32)
     if robot.shape[-1] != config.robot_dim:
-        raise ValueError(f"obs[{ROBOT_KEY!r}] has {robot.shape[-1]} dims, config {config.robot_dim}")
+        raise ValueError(
+            f"obs[{ROBOT_KEY!r}] has {robot.shape[-1]} dims, config {config.robot_dim}"
+        )
     return robot
 
 
@@ -477,24 +495,45 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
 
     # Loss functions (pure; exposed as Agent.losses).
 
-    def critic_loss(critic_params, critic_target_params, actor_params, alpha, obs_views,
-                    next_views, action, reward, not_done, gamma, key):
+    def critic_loss(
+        critic_params,
+        critic_target_params,
+        actor_params,
+        alpha,
+        obs_views,
+        next_views,
+        action,
+        reward,
+        not_done,
+        gamma,
+        key,
+    ):
         """DrQ / SAC critic loss: ``sum_m twin_MSE(Q(o_m, a), mean_k y_k)`` (SPEC C.2)."""
         next_action, next_log_prob = next_actions(
             critic_params["encoder"], actor_params, next_views, key
         )
         target_features = encode_views(critic_target_params["encoder"], next_views)
         next_q = critic_apply(critic_target_params["head"], *target_features, next_action)
-        target = drq.drq_target(
-            reward, not_done, next_q, next_log_prob, alpha=alpha, gamma=gamma
-        )
+        target = drq.drq_target(reward, not_done, next_q, next_log_prob, alpha=alpha, gamma=gamma)
         features = encode_views(critic_params["encoder"], obs_views)
         q = critic_apply(critic_params["head"], *features, views_action(action, obs_views))
         return drq.multi_view_twin_mse(q, target), {"q": q, "target": target}
 
-    def cost_critic_loss(cost_params, cost_target_params, critic_params, critic_target_params,
-                         actor_params, alpha, obs_views, next_views, action, cost, terminated,
-                         gamma, key):
+    def cost_critic_loss(
+        cost_params,
+        cost_target_params,
+        critic_params,
+        critic_target_params,
+        actor_params,
+        alpha,
+        obs_views,
+        next_views,
+        action,
+        cost,
+        terminated,
+        gamma,
+        key,
+    ):
         """Cost-critic loss, target eq. 4.4 averaged over K views (SPEC C.3)."""
         next_action, next_log_prob = next_actions(
             critic_params["encoder"], actor_params, next_views, key
@@ -502,7 +541,12 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         target_features = encode_views(critic_target_params["encoder"], next_views)
         next_cost_q = critic_apply(cost_target_params, *target_features, next_action)
         target = drq.drq_cost_target(
-            cost, terminated, next_cost_q, next_log_prob, alpha=alpha, gamma=gamma,
+            cost,
+            terminated,
+            next_cost_q,
+            next_log_prob,
+            alpha=alpha,
+            gamma=gamma,
             entropy_in_cost_target=config.entropy_in_cost_target,
         )
         # The shared encoder is the reward critic's: read, never trained here (SPEC H.4).
@@ -510,8 +554,9 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         cost_q = critic_apply(cost_params, *features, views_action(action, obs_views))
         return drq.multi_view_twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
-    def actor_loss(actor_params, critic_params, cost_critic_params, alpha, multiplier, pixels,
-                   robot, key):
+    def actor_loss(
+        actor_params, critic_params, cost_critic_params, alpha, multiplier, pixels, robot, key
+    ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` on detached features."""
         features, robot_features = jax.lax.stop_gradient(
             encode(critic_params["encoder"], pixels, robot)
@@ -542,7 +587,9 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
 
     def autoencoder_loss(ae_params, pixels, key):
         """SAC-AE: ``MSE(decoder(projection(cnn(obs))), reconstruction_target(obs))``."""
-        latent = networks.critic_latent(ae_params["projection"], networks.cnn(ae_params["cnn"], pixels))
+        latent = networks.critic_latent(
+            ae_params["projection"], networks.cnn(ae_params["cnn"], pixels)
+        )
         decoded = networks.decoder.apply(ae_params["decoder"], latent)
         target = sac_ae.reconstruction_target(pixels, key)
         reconstruction = sac_ae.reconstruction_loss(decoded, target)
@@ -552,7 +599,10 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         return loss, {"reconstruction": reconstruction}
 
     losses = PixelLosses(
-        critic=critic_loss, cost_critic=cost_critic_loss, actor=actor_loss, alpha=alpha_loss,
+        critic=critic_loss,
+        cost_critic=cost_critic_loss,
+        actor=actor_loss,
+        alpha=alpha_loss,
         autoencoder=autoencoder_loss,
     )
 
@@ -636,9 +686,18 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         cost_critic = state.cost_critic
         if use_cost_critic:
             (loss, aux), grads = jax.value_and_grad(cost_critic_loss, has_aux=True)(
-                cost_critic.params, state.cost_critic_target, state.critic.params,
-                state.critic_target, state.actor.params, alpha, obs_views, next_views, action,
-                batch.cost.astype(jnp.float32), batch.terminated, hparams.gamma,
+                cost_critic.params,
+                state.cost_critic_target,
+                state.critic.params,
+                state.critic_target,
+                state.actor.params,
+                alpha,
+                obs_views,
+                next_views,
+                action,
+                batch.cost.astype(jnp.float32),
+                batch.terminated,
+                hparams.gamma,
                 key_cost_critic,
             )
             cost_critic = apply_gradients(cost_critic_tx, cost_critic, grads, hparams.critic_lr)
@@ -658,8 +717,17 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             use_teacher_reward=config.use_teacher_reward,
         )
         (loss, aux), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic.params, state.critic_target, state.actor.params, alpha, obs_views,
-            next_views, action, reward, not_done, hparams.gamma, key_critic,
+            state.critic.params,
+            state.critic_target,
+            state.actor.params,
+            alpha,
+            obs_views,
+            next_views,
+            action,
+            reward,
+            not_done,
+            hparams.gamma,
+            key_critic,
         )
         critic = apply_gradients(critic_tx, state.critic, grads, hparams.critic_lr)
         metrics["loss/critic"] = loss
@@ -681,39 +749,29 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             None if obs_views.robot is None else obs_views.robot[0],
             key_actor,
         )
-        actor = apply_gradients(actor_tx, state.actor, grads, hparams.actor_lr)
-        metrics["loss/actor"] = loss
-        metrics["train/entropy"] = -jnp.mean(actor_aux.log_prob)
-        metrics["train/q_pi_mean"] = jnp.mean(actor_aux.q_pi)
-        metrics["train/alpha"] = alpha
-
-        loss, grad = jax.value_and_grad(alpha_loss)(state.log_alpha.params, actor_aux.log_prob)
-        log_alpha = apply_gradients(alpha_tx, state.log_alpha, grad, hparams.alpha_lr)
-        metrics["loss/alpha"] = loss
-
-        lagrange = state.lagrange
-        if config.cost_mode == "lagrangian":
-            lagrange = safety.lagrange_update(
-                state.lagrange,
-                jnp.mean(actor_aux.cost_q_pi),
-                cost_limit=hparams.cost_limit,
-                learning_rate=hparams.lagrange_lr,
-            )
-        if use_cost_critic:
-            metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)
-        if config.actor_update_freq > 1:
-            do_actor = state.update_step % config.actor_update_freq == 0
-            actor, log_alpha, lagrange = _select(
-                do_actor, (actor, log_alpha, lagrange), (state.actor, state.log_alpha, state.lagrange)
-            )
+        actor, log_alpha, lagrange = apply_actor_step(
+            config,
+            state,
+            actor_tx=actor_tx,
+            alpha_tx=alpha_tx,
+            alpha_loss=alpha_loss,
+            grads=grads,
+            loss=loss,
+            actor_aux=actor_aux,
+            alpha=alpha,
+            hparams=hparams,
+            use_cost_critic=use_cost_critic,
+            metrics=metrics,
+        )
         if lagrange is not None:
             metrics["train/lagrange_multiplier"] = lagrange.multiplier
 
         # 4. Soft target updates: encoder and projections encoder_tau, Q heads critic_tau.
         taus = {"head_tau": hparams.critic_tau, "encoder_tau": hparams.encoder_tau}
         critic_target = {
-            "encoder": _soft(hparams.encoder_tau, critic.params["encoder"],
-                             state.critic_target["encoder"]),
+            "encoder": _soft(
+                hparams.encoder_tau, critic.params["encoder"], state.critic_target["encoder"]
+            ),
             "head": polyak_update(critic.params["head"], state.critic_target["head"], **taus),
         }
         cost_critic_target = state.cost_critic_target
@@ -765,10 +823,16 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         return new_state, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
 
     def features(state: PixelAgentState, obs: Mapping[str, jax.Array]):
-        return encode(state.critic.params["encoder"], _obs_pixels(config, obs), _obs_robot(config, obs))
+        return encode(
+            state.critic.params["encoder"], _obs_pixels(config, obs), _obs_robot(config, obs)
+        )
 
-    def act(state: PixelAgentState, obs: Mapping[str, jax.Array], key: PRNGKey,
-            deterministic: bool = False) -> jax.Array:
+    def act(
+        state: PixelAgentState,
+        obs: Mapping[str, jax.Array],
+        key: PRNGKey,
+        deterministic: bool = False,
+    ) -> jax.Array:
         """Exploration / deterministic action from un-augmented pixels.
 
         Args:
@@ -801,8 +865,12 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         )
         return safety.select_low_cost_action(actions, q, cost_q, threshold)
 
-    def eval_act(state: PixelAgentState, obs: Mapping[str, jax.Array], key: PRNGKey,
-                 hparams: PixelSACHyperparams) -> jax.Array:
+    def eval_act(
+        state: PixelAgentState,
+        obs: Mapping[str, jax.Array],
+        key: PRNGKey,
+        hparams: PixelSACHyperparams,
+    ) -> jax.Array:
         """Evaluation action: ``tanh(mu)``, or the safety-evaluation selector (SPEC C.3).
 
         The encoder runs once per observation; its features are shared by the N
@@ -814,7 +882,8 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         lead = image_features.shape[:-1]
         flat_image = image_features.reshape((-1, image_features.shape[-1]))
         flat_robot = (
-            None if robot_features is None
+            None
+            if robot_features is None
             else robot_features.reshape((-1, robot_features.shape[-1]))
         )
         keys = jax.random.split(key, flat_image.shape[0])

@@ -396,6 +396,61 @@ def _select(pred: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(lambda n, o: jnp.where(pred, n, o), new, old)
 
 
+def apply_actor_step(
+    config,
+    state,
+    *,
+    actor_tx,
+    alpha_tx,
+    alpha_loss: Callable,
+    grads: Params,
+    loss: jax.Array,
+    actor_aux: ActorAux,
+    alpha: jax.Array,
+    hparams,
+    use_cost_critic: bool,
+    metrics: Metrics,
+):
+    """Step 3 of the update (SPEC C.2), shared by state and pixel SAC.
+
+    Applies the actor gradients, the temperature update and, for ``lagrangian``, the
+    multiplier update; skips all three on steps that ``actor_update_freq`` leaves out.
+    Writes its metrics into ``metrics``.
+
+    Returns:
+        (actor, log_alpha, lagrange).
+    """
+    actor = apply_gradients(actor_tx, state.actor, grads, hparams.actor_lr)
+    metrics["loss/actor"] = loss
+    metrics["train/entropy"] = -jnp.mean(actor_aux.log_prob)
+    metrics["train/q_pi_mean"] = jnp.mean(actor_aux.q_pi)
+    metrics["train/alpha"] = alpha
+
+    loss, grad = jax.value_and_grad(alpha_loss)(state.log_alpha.params, actor_aux.log_prob)
+    log_alpha = apply_gradients(alpha_tx, state.log_alpha, grad, hparams.alpha_lr)
+    metrics["loss/alpha"] = loss
+
+    lagrange = state.lagrange
+    if config.cost_mode == "lagrangian":
+        lagrange = safety.lagrange_update(
+            state.lagrange,
+            jnp.mean(actor_aux.cost_q_pi),
+            cost_limit=hparams.cost_limit,
+            learning_rate=hparams.lagrange_lr,
+        )
+    if use_cost_critic:
+        metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)
+
+    if config.actor_update_freq > 1:
+        do_actor = state.update_step % config.actor_update_freq == 0
+        actor, log_alpha, lagrange = _select(
+            do_actor,
+            (actor, log_alpha, lagrange),
+            (state.actor, state.log_alpha, state.lagrange),
+        )
+    return actor, log_alpha, lagrange
+
+
 def make_sac(config: SACConfig) -> Agent:
     """Builds the pure SAC agent functions for a static config.
 
@@ -614,34 +669,20 @@ def make_sac(config: SACConfig) -> Agent:
             batch.obs,
             key_actor,
         )
-        actor = apply_gradients(actor_tx, state.actor, grads, hparams.actor_lr)
-        metrics["loss/actor"] = loss
-        metrics["train/entropy"] = -jnp.mean(actor_aux.log_prob)
-        metrics["train/q_pi_mean"] = jnp.mean(actor_aux.q_pi)
-        metrics["train/alpha"] = alpha
-
-        loss, grad = jax.value_and_grad(alpha_loss)(state.log_alpha.params, actor_aux.log_prob)
-        log_alpha = apply_gradients(alpha_tx, state.log_alpha, grad, hparams.alpha_lr)
-        metrics["loss/alpha"] = loss
-
-        lagrange = state.lagrange
-        if config.cost_mode == "lagrangian":
-            lagrange = safety.lagrange_update(
-                state.lagrange,
-                jnp.mean(actor_aux.cost_q_pi),
-                cost_limit=hparams.cost_limit,
-                learning_rate=hparams.lagrange_lr,
-            )
-        if use_cost_critic:
-            metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)
-
-        if config.actor_update_freq > 1:
-            do_actor = state.update_step % config.actor_update_freq == 0
-            actor, log_alpha, lagrange = _select(
-                do_actor,
-                (actor, log_alpha, lagrange),
-                (state.actor, state.log_alpha, state.lagrange),
-            )
+        actor, log_alpha, lagrange = apply_actor_step(
+            config,
+            state,
+            actor_tx=actor_tx,
+            alpha_tx=alpha_tx,
+            alpha_loss=alpha_loss,
+            grads=grads,
+            loss=loss,
+            actor_aux=actor_aux,
+            alpha=alpha,
+            hparams=hparams,
+            use_cost_critic=use_cost_critic,
+            metrics=metrics,
+        )
         if lagrange is not None:
             metrics["train/lagrange_multiplier"] = lagrange.multiplier
 

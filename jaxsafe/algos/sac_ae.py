@@ -71,7 +71,10 @@ def make_sac_ae(config: PixelSACConfig) -> Agent:
 
     return make_pixel_sac(
         dataclasses.replace(
-            config, autoencoder=True, augmentation="none", target_augmentations=1,
+            config,
+            autoencoder=True,
+            augmentation="none",
+            target_augmentations=1,
             q_augmentations=1,
         )
     )
