@@ -211,6 +211,13 @@ class TrainConfig:
     """Episodes of the final evaluation (SPEC F: 1000)."""
     num_eval_envs: int = 100
     """Parallel eval envs; an evaluation runs ceil(episodes / num_eval_envs) batches."""
+    target_success: float | None = None
+    """Stop training at the first periodic evaluation whose success rate (mean over the
+    runs) is >= this, then run the final evaluation; final.json records the env steps and
+    seconds it took. None: train for ``total_env_steps``. Needs ``eval_interval > 0``."""
+    max_train_seconds: float | None = None
+    """Stop training once this much wall-clock has passed (checked between chunks; compile
+    included), then run the final evaluation. None: no limit."""
     checkpoint_interval: int = 0
     """Env steps between checkpoints; 0: only at the end and on Ctrl-C."""
     checkpoint_replay: bool = True
@@ -308,6 +315,16 @@ def validate(config: TrainConfig) -> None:
     for name in ["updates_per_iteration", "init_steps", "eval_interval", "checkpoint_interval"]:
         if getattr(config, name) < 0:
             raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
+    if config.target_success is not None:
+        if not 0.0 <= config.target_success <= 1.0:
+            raise ValueError(f"target_success must be in [0, 1], got {config.target_success}")
+        if config.eval_interval <= 0:
+            raise ValueError(
+                f"target_success={config.target_success} needs periodic evaluations; "
+                f"eval_interval is {config.eval_interval} (set it > 0)"
+            )
+    if config.max_train_seconds is not None and config.max_train_seconds <= 0:
+        raise ValueError(f"max_train_seconds must be > 0, got {config.max_train_seconds}")
     if config.chunk_length is not None:
         if config.chunk_length <= 0 or config.chunk_length % config.update_every:
             raise ValueError(

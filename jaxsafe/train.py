@@ -300,6 +300,8 @@ def run(
     next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
     log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
     record: dict[str, Any] = {}
+    stop_reason = "total_env_steps"
+    reached: dict[str, Any] | None = None
     try:
         while env_steps < config.total_env_steps:
             state, metrics = train_chunk(state)
@@ -316,6 +318,15 @@ def run(
                 )
                 host["evals"] += 1
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
+                success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
+                if config.target_success is not None and success >= config.target_success:
+                    reached = {
+                        "target_success": config.target_success,
+                        "eval_success_rate": success,
+                        "env_steps": env_steps,
+                        "seconds": time.perf_counter() - start_time,
+                    }
+                    done = True
                 next_eval = next_multiple(env_steps, config.eval_interval)
                 eval_s += time.perf_counter() - eval_start
             if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
@@ -342,6 +353,13 @@ def run(
                 bar.update(env_steps, f"train success {success:.2f}")
             if on_chunk is not None:
                 on_chunk(env_steps, state, record)
+            if reached is not None:
+                stop_reason = "target_success"
+                break
+            elapsed = time.perf_counter() - start_time
+            if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
+                stop_reason = "max_train_seconds"
+                break
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
@@ -371,6 +389,8 @@ def run(
 
     final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
     final |= {
+        "stop_reason": stop_reason,
+        "target_reached": reached,
         "env_steps": env_steps,
         "wall_time_s": time.perf_counter() - start_time,
         "compile_s": compile_s,
@@ -417,7 +437,8 @@ def _final_summary(final: dict[str, Any]) -> str:
     return (
         f"final eval ({final['episodes']} episodes, {final['policy']} policy): "
         f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
-        f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total"
+        f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total, "
+        f"stopped by {final['stop_reason']} at env step {final['env_steps']}"
     )
 
 

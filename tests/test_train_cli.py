@@ -86,6 +86,32 @@ def test_resume_continues_a_finished_run(finished_run, tmp_path):
         assert json.load(f)["env_steps"] == 128
 
 
+def test_target_success_and_time_limit_stop_early(tmp_path):
+    # target 0 is met by the first evaluation (env step 64 of 96); a tiny time limit stops
+    # after the first chunk (32). Both still checkpoint and run the final evaluation.
+    for extra, steps, reason in [
+        (["--target-success", "0"], 64, "target_success"),
+        (["--max-train-seconds", "1e-6"], 32, "max_train_seconds"),
+    ]:
+        out = str(tmp_path / reason)
+        assert train.main(TINY_ARGS + extra + ["--out", out]) == 0
+        with open(os.path.join(out, "final.json")) as f:
+            final = json.load(f)
+        assert final["stop_reason"] == reason and final["env_steps"] == steps
+        assert final["episodes"] == 8 and len(final["runs"]) == 2
+        assert os.path.isdir(os.path.join(out, "checkpoints", str(steps)))
+        if reason == "target_success":
+            assert final["target_reached"]["env_steps"] == 64
+            assert final["target_reached"]["seconds"] > 0
+        else:
+            assert final["target_reached"] is None
+
+
+def test_target_success_needs_evaluations():
+    with pytest.raises(ValueError, match="eval_interval"):
+        TrainConfig(target_success=0.9, eval_interval=0)
+
+
 def test_keyboard_interrupt_saves_a_checkpoint(tmp_path):
     args = train.parse_args(TINY_ARGS + ["--out", str(tmp_path)])
 
