@@ -72,7 +72,8 @@ from jaxsafe import networks as nets
 from jaxsafe.algos import augment, drq, sac_ae, safety
 from jaxsafe.algos.sac import (
     COST_CRITIC_MODES,
-    COST_MODES,
+    PER_RUN,
+    RUN_COST_MODES,
     ActorAux,
     Agent,
     Learner,
@@ -107,7 +108,8 @@ class PixelSACConfig:
         robot_hidden_dims: RobotEncoder widths (Push/Barrier (64, 128), Reach (32, 64)).
         cnn_layers: conv layers of the SharedCNN (4).
         cnn_filters: filters per conv layer (32).
-        cost_mode: one of ``COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`).
+        cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
+            ``per_run`` is state-agent only).
         entropy_in_cost_target: the cost target includes ``-alpha log pi`` (SPEC C.3).
         safety_eval_samples: candidates of the safety-evaluation selector.
         actor_update_freq: actor/alpha step every this many updates.
@@ -157,8 +159,16 @@ class PixelSACConfig:
             raise ValueError(
                 f"PixelSACConfig.image_shape must be (H, W, C), got {self.image_shape}"
             )
-        if self.cost_mode not in COST_MODES:
-            raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
+        if self.cost_mode == PER_RUN:
+            raise ValueError(
+                "the pixel agents do not support cost_mode 'per_run' (several cost modes in "
+                f"one program, --sweep.cost); use one cost mode per program, one of "
+                f"{RUN_COST_MODES}, or the state agent (jaxsafe.algos.sac)"
+            )
+        if self.cost_mode not in RUN_COST_MODES:
+            raise ValueError(
+                f"unknown cost_mode {self.cost_mode!r}; expected one of {RUN_COST_MODES}"
+            )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
         if self.augmentation not in AUGMENTATIONS:

@@ -35,6 +35,19 @@ Cost modes (``COST_MODES``):
   follows :func:`jaxsafe.algos.safety.lagrange_update`, so ``cost_limit`` is in
   discounted cost-value units. Since the original cost target contains the
   entropy term, consider ``entropy_in_cost_target=False`` with this mode.
+* ``per_run`` (``PER_RUN``): one program that trains runs of *different* cost modes
+  side by side (``jaxsafe.train --sweep.cost``). The cost critic and the Lagrange
+  multiplier always exist, and traced hyperparameters decide what each run does:
+  training reward ``(1 - s) r + s (reward_weight r - cost_weight c)`` with
+  ``s = cost_shaping``; actor loss ``alpha log pi - min Q + lambda max QC`` (never
+  normalised) with ``lambda`` the multiplier (fixed when ``lagrange_lr = 0``); the
+  evaluation action is the safety-evaluation selector where ``safety_selector = 1``,
+  else ``tanh(mu)``. :data:`COST_MODE_HYPERPARAMS` gives the values that make a run
+  behave like each of the other modes (``safety_training``: ``lambda`` fixed at 1;
+  ``none``/``reward``/``safety_evaluation``: fixed at 0; ``lagrangian``: its own
+  ``init_lagrange``/``lagrange_lr``); such a run matches the dedicated program of
+  that mode up to float rounding, because every mode splits the init and update
+  keys the same way (``tests/algos/test_sac_per_run.py``).
 
 Shapes use ``B`` batch, ``O`` observation dims, ``A`` action dims, ``N``
 safety-evaluation candidates and ``...`` any leading axes.
@@ -56,8 +69,50 @@ from jaxsafe.algos import safety
 from jaxsafe.envs.base import flatten_obs
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
 
-COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
-COST_CRITIC_MODES = ("safety_training", "safety_evaluation", "lagrangian")
+RUN_COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
+"""The cost modes a single run can have (``TrainConfig.cost``, ``--sweep.cost``)."""
+PER_RUN = "per_run"
+"""The static cost mode whose runs each take their cost mode from traced hyperparameters."""
+COST_MODES = RUN_COST_MODES + (PER_RUN,)
+COST_CRITIC_MODES = ("safety_training", "safety_evaluation", "lagrangian", PER_RUN)
+LAGRANGE_MODES = ("lagrangian", PER_RUN)
+"""Cost modes whose agent state carries a Lagrange multiplier."""
+
+# What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
+# weight s, the Lagrange multiplier (fixed when lagrange_lr = 0) and the eval selector.
+# Values not listed (``lagrangian``'s ``init_lagrange``, ``lagrange_lr``) are the run's own.
+COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
+    mode: {"cost_shaping": shaping, **multiplier, "safety_selector": selector}
+    for mode, shaping, multiplier, selector in (
+        ("none", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
+        ("reward", 1.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
+        ("safety_training", 0.0, {"init_lagrange": 1.0, "lagrange_lr": 0.0}, 0.0),
+        ("safety_evaluation", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 1.0),
+        ("lagrangian", 0.0, {}, 0.0),
+    )
+}
+"""Run cost mode -> the traced hyperparameters it fixes in a ``per_run`` program."""
+
+
+def cost_mode_hyperparams(cost_mode: str) -> dict[str, float]:
+    """The hyperparameter overrides that make a ``per_run`` run act as ``cost_mode``.
+
+    Args:
+        cost_mode: one of :data:`RUN_COST_MODES`.
+
+    Returns:
+        ``{name: value}`` for :func:`default_hyperparams` (a copy of
+        :data:`COST_MODE_HYPERPARAMS` ``[cost_mode]``).
+
+    Raises:
+        ValueError: for an unknown cost mode.
+    """
+    if cost_mode not in COST_MODE_HYPERPARAMS:
+        raise ValueError(
+            f"unknown cost mode {cost_mode!r} for a per_run program; "
+            f"expected one of {RUN_COST_MODES}"
+        )
+    return dict(COST_MODE_HYPERPARAMS[cost_mode])
 
 
 @dataclass(frozen=True)
@@ -71,7 +126,7 @@ class SACConfig:
         feature_dim: projection width ``F`` (``encoder_feature_dim``; thesis state
             runs: 1024).
         hidden_dims: trunk widths (thesis state runs: (1024, 512, 256)).
-        cost_mode: one of ``COST_MODES``.
+        cost_mode: one of ``COST_MODES`` (``per_run``: see the module docstring).
         entropy_in_cost_target: the cost target includes ``-alpha log pi`` (the
             original does, SPEC C.3).
         safety_eval_samples: ``n`` candidates of the safety-evaluation selector
@@ -80,7 +135,9 @@ class SACConfig:
         target_update_freq: soft target update every this many updates.
         use_teacher_reward: add the transition's ``teacher_reward`` to the training
             reward (see :func:`jaxsafe.algos.safety.compose_reward`).
-        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``.
+        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``
+            (not with ``per_run``, whose ``safety_training`` runs need the
+            unnormalised weight-1 loss of SPEC C.3).
     """
 
     obs_dim: int
@@ -100,6 +157,12 @@ class SACConfig:
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
+        if self.cost_mode == PER_RUN and self.lagrange_normalize:
+            raise ValueError(
+                "lagrange_normalize is not supported with cost_mode 'per_run': it would divide "
+                "the safety_training runs' loss by 1 + lambda = 2 (SPEC C.3 uses weight 1); "
+                "train normalised lagrangian agents in a cost_mode='lagrangian' program"
+            )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
         for name in (
@@ -122,6 +185,11 @@ class SACConfig:
     def use_cost_critic(self) -> bool:
         """Whether this cost mode trains a cost critic."""
         return self.cost_mode in COST_CRITIC_MODES
+
+    @property
+    def use_lagrange(self) -> bool:
+        """Whether the agent state carries a Lagrange multiplier."""
+        return self.cost_mode in LAGRANGE_MODES
 
     @property
     def target_entropy(self) -> float:
@@ -149,6 +217,13 @@ class SACHyperparams:
         cost_limit: Lagrangian constraint threshold, in discounted cost-value units.
         lagrange_lr: Lagrange multiplier ascent step size.
         init_lagrange: initial Lagrange multiplier (>= 0).
+        cost_shaping: ``per_run`` only: weight ``s`` of the eq. 4.1 shaping in the
+            training reward ``(1 - s) r + s (reward_weight r - cost_weight c)``
+            (1 for ``reward`` runs, 0 otherwise). Set from the run's cost mode
+            (:func:`cost_mode_hyperparams`), not a user hyperparameter.
+        safety_selector: ``per_run`` only: 1 evaluates with the safety-evaluation
+            selector, 0 with ``tanh(mu)`` (1 for ``safety_evaluation`` runs). Set from
+            the run's cost mode, not a user hyperparameter.
     """
 
     actor_lr: jax.Array
@@ -164,6 +239,8 @@ class SACHyperparams:
     cost_limit: jax.Array
     lagrange_lr: jax.Array
     init_lagrange: jax.Array
+    cost_shaping: jax.Array
+    safety_selector: jax.Array
 
     @classmethod
     def default(cls, **overrides: Any) -> SACHyperparams:
@@ -188,7 +265,13 @@ _DEFAULT_HYPERPARAMS = {
     "cost_limit": 1.0,
     "lagrange_lr": 1e-3,
     "init_lagrange": 0.0,
+    # Read only by cost_mode "per_run"; its runs set them from their cost mode.
+    "cost_shaping": 0.0,
+    "safety_selector": 0.0,
 }
+PER_RUN_HYPERPARAMS = ("cost_shaping", "safety_selector")
+"""Traced fields that only the ``per_run`` cost mode reads; derived from each run's cost
+mode, so they are not in ``jaxsafe.config.HyperparamsConfig``."""
 
 
 def default_hyperparams(**overrides: Any) -> SACHyperparams:
@@ -239,7 +322,8 @@ class AgentState:
         cost_critic: twin cost critic + Adam state (None without a cost critic).
         cost_critic_target: its target parameters (None without a cost critic).
         log_alpha: ``log alpha`` (float32[]) + Adam state.
-        lagrange: the Lagrange multiplier (None unless ``cost_mode == "lagrangian"``).
+        lagrange: the Lagrange multiplier (None unless the cost mode is ``lagrangian``
+            or ``per_run``).
         update_step: int32[], number of updates done.
     """
 
@@ -413,8 +497,8 @@ def apply_actor_step(
 ):
     """Step 3 of the update (SPEC C.2), shared by state and pixel SAC.
 
-    Applies the actor gradients, the temperature update and, for ``lagrangian``, the
-    multiplier update; skips all three on steps that ``actor_update_freq`` leaves out.
+    Applies the actor gradients, the temperature update and, for ``lagrangian`` and
+    ``per_run``, the multiplier update; skips all three on steps that ``actor_update_freq`` leaves out.
     Writes its metrics into ``metrics``.
 
     Returns:
@@ -431,7 +515,7 @@ def apply_actor_step(
     metrics["loss/alpha"] = loss
 
     lagrange = state.lagrange
-    if config.cost_mode == "lagrangian":
+    if config.cost_mode in LAGRANGE_MODES:
         lagrange = safety.lagrange_update(
             state.lagrange,
             jnp.mean(actor_aux.cost_q_pi),
@@ -514,7 +598,11 @@ def make_sac(config: SACConfig) -> Agent:
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key):
-        """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3)."""
+        """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3).
+
+        ``+ max QC`` for ``safety_training``, ``+ lambda max QC`` for ``lagrangian``
+        (optionally over ``1 + lambda``) and ``per_run`` (never normalised).
+        """
         action, log_prob = sample_action(actor_params, obs, key)
         q_pi = jnp.min(critic_apply(critic_params, obs, action), axis=0)
         per_sample = alpha * log_prob - q_pi
@@ -524,7 +612,7 @@ def make_sac(config: SACConfig) -> Agent:
             cost_q_pi = jnp.zeros_like(q_pi)
         if config.cost_mode == "safety_training":
             per_sample = per_sample + cost_q_pi
-        elif config.cost_mode == "lagrangian":
+        elif config.cost_mode in LAGRANGE_MODES:
             per_sample = per_sample + multiplier * cost_q_pi
             if config.lagrange_normalize:
                 per_sample = per_sample / (1.0 + multiplier)
@@ -565,11 +653,7 @@ def make_sac(config: SACConfig) -> Agent:
         else:
             cost_critic, cost_critic_target = None, None
         log_alpha = jnp.log(jnp.asarray(hparams.init_temperature, jnp.float32))
-        lagrange = (
-            safety.init_lagrange(hparams.init_lagrange)
-            if config.cost_mode == "lagrangian"
-            else None
-        )
+        lagrange = safety.init_lagrange(hparams.init_lagrange) if config.use_lagrange else None
         return AgentState(
             actor=init_learner(actor_tx, actor_params, hparams.actor_lr),
             critic=init_learner(critic_tx, critic_params, hparams.critic_lr),
@@ -639,6 +723,7 @@ def make_sac(config: SACConfig) -> Agent:
             cost_weight=hparams.cost_weight,
             cost_mode=config.cost_mode,
             use_teacher_reward=config.use_teacher_reward,
+            cost_shaping=hparams.cost_shaping,
         )
         (loss, aux), grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic.params,
@@ -751,7 +836,8 @@ def make_sac(config: SACConfig) -> Agent:
         ``tanh(mu)``, except for ``cost_mode == "safety_evaluation"``: per
         observation, draw ``N = safety_eval_samples`` stochastic candidates and
         apply :func:`jaxsafe.algos.safety.select_low_cost_action` with
-        ``delta = hparams.safety_threshold``.
+        ``delta = hparams.safety_threshold``. ``per_run`` computes both and takes
+        the selector's action where ``hparams.safety_selector > 0`` (per run).
 
         Args:
             state: the agent state.
@@ -763,7 +849,7 @@ def make_sac(config: SACConfig) -> Agent:
             float32[..., A].
         """
         obs = as_flat_obs(obs)
-        if config.cost_mode != "safety_evaluation":
+        if config.cost_mode not in ("safety_evaluation", PER_RUN):
             return act(state, obs, key, True)
         lead = obs.shape[:-1]
         flat_obs = obs.reshape((-1, obs.shape[-1]))
@@ -771,7 +857,10 @@ def make_sac(config: SACConfig) -> Agent:
         actions = jax.vmap(_select_one, in_axes=(None, 0, 0, None))(
             state, flat_obs, keys, hparams.safety_threshold
         )
-        return actions.reshape(lead + (config.action_dim,))
+        selected = actions.reshape(lead + (config.action_dim,))
+        if config.cost_mode == "safety_evaluation":
+            return selected
+        return jnp.where(hparams.safety_selector > 0, selected, act(state, obs, key, True))
 
     return Agent(
         init=init,
@@ -791,6 +880,10 @@ def stack_hyperparams(hparams: list[SACHyperparams]) -> SACHyperparams:
 
 __all__ = [
     "COST_MODES",
+    "COST_MODE_HYPERPARAMS",
+    "PER_RUN",
+    "PER_RUN_HYPERPARAMS",
+    "RUN_COST_MODES",
     "Agent",
     "AgentState",
     "Learner",
@@ -798,6 +891,7 @@ __all__ = [
     "SACHyperparams",
     "SACLosses",
     "apply_gradients",
+    "cost_mode_hyperparams",
     "default_hyperparams",
     "init_learner",
     "make_adam",

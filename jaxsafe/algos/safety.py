@@ -30,12 +30,15 @@ def compose_reward(
     cost_weight: jax.Array,
     cost_mode: str,
     use_teacher_reward: bool = False,
+    cost_shaping: jax.Array | float = 0.0,
 ) -> jax.Array:
     """The reward used in the critic target, computed inside the update.
 
     ``r_env = reward_weight * reward - cost_weight * cost`` (thesis eq. 4.1) when
     ``cost_mode == "reward"``; ``r_env = reward`` for every other mode (the
-    original never weights the plain reward). With ``use_teacher_reward`` the
+    original never weights the plain reward), except ``per_run``, which blends the
+    two per run: ``r_env = (1 - s) reward + s (reward_weight reward - cost_weight
+    cost)`` with ``s = cost_shaping`` (exactly one of them for ``s`` 0 or 1). With ``use_teacher_reward`` the
     transition's ``teacher_reward`` is *added as is*: the producer of that field
     owns the preference-reward mixing (SPEC D: ``r_pr = (1 - a) r_env - a
     r_teacher`` can be stored as ``teacher_reward = -a (r_env + r_teacher)``).
@@ -48,12 +51,16 @@ def compose_reward(
         cost_weight: float32[], lambda_c.
         cost_mode: static cost mode (see ``jaxsafe.algos.sac.COST_MODES``).
         use_teacher_reward: static; add ``teacher_reward``.
+        cost_shaping: float32[], ``s`` (read only when ``cost_mode == "per_run"``).
 
     Returns:
         float32[B], the training reward.
     """
     if cost_mode == "reward":
         r = reward_weight * reward - cost_weight * cost
+    elif cost_mode == "per_run":
+        shaped = reward_weight * reward - cost_weight * cost
+        r = (1.0 - cost_shaping) * reward + cost_shaping * shaped
     else:
         r = reward
     if use_teacher_reward:
