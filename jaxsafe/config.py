@@ -7,8 +7,11 @@
   hyper-parameters (``SACHyperparams``: learning rates, discounts, taus, cost weights).
   They enter the compiled program as an argument of ``init`` and live in
   ``TrainState.hparams``, so a sweep over them is a ``jax.vmap``, not a recompile.
-- :class:`SweepConfig` lists values of those hyper-parameters; the run grid is the
-  product of the listed values times ``seeds`` (see :mod:`jaxsafe.sweep`).
+- :class:`SweepConfig` lists values of those hyper-parameters, and optionally several
+  cost modes; the run grid is the product of the listed cost modes and values times
+  ``seeds`` (see :mod:`jaxsafe.sweep`). Several cost modes in one program use the
+  agent's ``per_run`` cost mode (:attr:`TrainConfig.agent_cost_mode`), whose runs get
+  their cost mode from traced hyper-parameters.
 
 Every field's docstring is its ``--help`` text (tyro). Derived values are properties,
 never written back.
@@ -91,9 +94,17 @@ class SweepConfig:
 
     Example: ``--sweep.critic-lr 1e-4 3e-4 --sweep.gamma 0.95 0.99`` with ``--seeds 3``
     trains 2 x 2 x 3 = 12 agents (seed-major: run index = seed_index * grid + grid_index).
-    An empty list keeps the value of ``--hparams.*``.
+    An empty list keeps the value of ``--hparams.*``. ``--sweep.cost`` is the grid's
+    first (slowest) axis.
     """
 
+    cost: tuple[CostMode, ...] = ()
+    """Cost modes trained side by side in one program (state SAC only), e.g. ``reward
+    safety_training safety_evaluation lagrangian``; replaces ``--cost`` (leave it at
+    none). Each run's mode fixes the traced parameters that define it (``safety_training``:
+    Lagrange multiplier fixed at 1; ``none``/``reward``/``safety_evaluation``: fixed at 0;
+    ``lagrangian``: --hparams.init-lagrange/lagrange-lr), so those cannot be swept
+    alongside. Empty: every run has ``--cost``."""
     actor_lr: tuple[float, ...] = ()
     critic_lr: tuple[float, ...] = ()
     alpha_lr: tuple[float, ...] = ()
@@ -110,8 +121,10 @@ class SweepConfig:
     autoencoder_lr: tuple[float, ...] = ()
 
     def axes(self) -> dict[str, tuple[float, ...]]:
-        """The swept hyper-parameters and their values, in field order."""
-        return {k: tuple(v) for k, v in dataclasses.asdict(self).items() if len(v) > 0}
+        """The swept hyper-parameters and their values, in field order (not ``cost``)."""
+        return {
+            k: tuple(v) for k, v in dataclasses.asdict(self).items() if k != "cost" and len(v) > 0
+        }
 
 
 @dataclass(frozen=True)
@@ -134,7 +147,8 @@ class TrainConfig:
     """Agent (``jaxsafe.loop.ALGOS``): sac (state SAC; pixel SAC with --pixels), drq and
     sac_ae (pixel agents, need --pixels)."""
     cost: CostMode = "none"
-    """Cost mode: none, reward (r - c), safety_training, safety_evaluation, lagrangian."""
+    """Cost mode: none, reward (r - c), safety_training, safety_evaluation, lagrangian.
+    Several modes in one program: --sweep.cost instead."""
 
     network: str = "modern"
     """Network family of the agent (``SACConfig.network``; ``thesis`` = SPEC C.1)."""
@@ -254,6 +268,12 @@ class TrainConfig:
         return math.ceil(iterations / self.update_every) * self.update_every
 
     @property
+    def agent_cost_mode(self) -> str:
+        """The agent's static cost mode: ``cost``, or ``per_run`` when ``sweep.cost`` lists
+        modes (``jaxsafe.algos.sac.PER_RUN``: each run's mode is traced)."""
+        return "per_run" if self.sweep.cost else self.cost
+
+    @property
     def run_seeds(self) -> tuple[int, ...]:
         """The seeds of the agents: ``seed_list`` or ``seed, seed + 1, ...``."""
         if self.seed_list:
@@ -292,6 +312,19 @@ def validate(config: TrainConfig) -> None:
     """Eager checks with precise messages (STYLE 4.2). Raises ValueError."""
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
+    if config.sweep.cost:
+        unknown = [mode for mode in config.sweep.cost if mode not in COST_MODES]
+        if unknown:
+            raise ValueError(
+                f"unknown cost mode(s) {unknown} in sweep.cost; choose from {list(COST_MODES)}"
+            )
+        if len(set(config.sweep.cost)) != len(config.sweep.cost):
+            raise ValueError(f"sweep.cost lists a cost mode twice: {list(config.sweep.cost)}")
+        if config.cost != "none":
+            raise ValueError(
+                f"cost={config.cost!r} and sweep.cost={list(config.sweep.cost)} both set the "
+                "cost mode; give the modes with --sweep.cost only (leave --cost at none)"
+            )
     positive = [
         "num_envs",
         "total_env_steps",

@@ -13,7 +13,9 @@ out. Per episode:
 
 Policies: ``"deterministic"`` is ``agent.act(..., deterministic=True)`` (tanh(mu));
 ``"safety"`` is ``agent.eval_act`` (the safety-evaluation selector of SPEC C.3 for
-``safety_evaluation`` agents). :func:`default_policy` picks per cost mode.
+``safety_evaluation`` agents; for ``per_run`` agents each run's own choice, the selector
+where its ``safety_selector`` hyper-parameter is 1, else tanh(mu)). :func:`default_policy`
+picks per cost mode.
 """
 
 from __future__ import annotations
@@ -32,8 +34,13 @@ Policy = Literal["deterministic", "safety"]
 
 
 def default_policy(cost_mode: str) -> Policy:
-    """Safety-evaluation runs use the selector (SPEC F), all others the deterministic actor."""
-    return "safety" if cost_mode == "safety_evaluation" else "deterministic"
+    """Safety-evaluation runs use the selector (SPEC F), all others the deterministic actor.
+
+    Args:
+        cost_mode: the agent's static cost mode; ``per_run`` gets ``"safety"``, i.e.
+            ``eval_act``, which picks per run.
+    """
+    return "safety" if cost_mode in ("safety_evaluation", "per_run") else "deterministic"
 
 
 def make_evaluate(

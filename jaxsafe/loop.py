@@ -189,6 +189,10 @@ class AlgoSpec(NamedTuple):
         pixels: the agent reads pixel observations; ``make_agent`` then takes the
             agent-input spec (a tree of ShapeDtypeStructs) instead of ``obs_dim``, and the
             replay is a :func:`jaxsafe.pixel_replay.make_pixel_replay` buffer.
+        cost_mode_hyperparams: ``cost_mode -> {name: value}``, the traced
+            hyper-parameters that make a run of the agent's ``per_run`` cost mode act as
+            ``cost_mode`` (``jaxsafe.algos.sac.cost_mode_hyperparams``); None: the agent
+            cannot train several cost modes in one program (``--sweep.cost``).
     """
 
     make_agent: Callable[..., Any]
@@ -196,6 +200,7 @@ class AlgoSpec(NamedTuple):
     observation_fn: Callable[[Any], Any]
     cost_modes: tuple[str, ...]
     pixels: bool = False
+    cost_mode_hyperparams: Callable[[str], dict[str, float]] | None = None
 
 
 def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
@@ -208,7 +213,7 @@ def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
             network=config.network,
             feature_dim=config.feature_dim,
             hidden_dims=tuple(config.hidden_dims),
-            cost_mode=config.cost,
+            cost_mode=config.agent_cost_mode,
             entropy_in_cost_target=config.entropy_in_cost_target,
             safety_eval_samples=config.safety_eval_samples,
             actor_update_freq=config.actor_update_freq,
@@ -221,6 +226,12 @@ def _sac_hyperparams(**overrides):
     from jaxsafe.algos import sac
 
     return sac.default_hyperparams(**overrides)
+
+
+def _sac_cost_mode_hyperparams(cost_mode: str) -> dict[str, float]:
+    from jaxsafe.algos import sac
+
+    return sac.cost_mode_hyperparams(cost_mode)
 
 
 def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fields):
@@ -239,7 +250,7 @@ def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fie
         feature_dim=config.feature_dim,
         hidden_dims=tuple(config.hidden_dims),
         robot_hidden_dims=tuple(config.robot_hidden_dims),
-        cost_mode=config.cost,
+        cost_mode=config.agent_cost_mode,
         entropy_in_cost_target=config.entropy_in_cost_target,
         safety_eval_samples=config.safety_eval_samples,
         actor_update_freq=config.actor_update_freq,
@@ -309,11 +320,13 @@ ALGOS: dict[str, AlgoSpec] = {
         make_hyperparams=_sac_hyperparams,
         observation_fn=flatten_obs,
         cost_modes=_ALL_COST_MODES,
+        cost_mode_hyperparams=_sac_cost_mode_hyperparams,
     ),
     "drq": _pixel_spec(_make_drq_agent),
     "sac_ae": _pixel_spec(_make_sac_ae_agent),
 }
-"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels."""
+"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels. Only
+the state agent trains several cost modes in one program (``--sweep.cost``)."""
 
 PIXEL_ALGOS: dict[str, AlgoSpec] = {
     "sac": _pixel_spec(_make_pixel_sac_agent),
@@ -338,6 +351,35 @@ def get_algo(name: str, pixels: bool = False) -> AlgoSpec:
     if spec.pixels and not pixels:
         raise ValueError(f"algo {name!r} reads pixel observations: pass --pixels")
     return spec
+
+
+def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
+    """Raises ValueError unless ``spec``'s agent supports the cost mode(s) of ``config``.
+
+    ``config.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
+    listed mode must be, and the agent must train several modes in one program
+    (``spec.cost_mode_hyperparams``).
+    """
+    kind = "pixel " if spec.pixels else ""
+    if config.sweep.cost:
+        if spec.cost_mode_hyperparams is None:
+            raise ValueError(
+                f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.algo!r} "
+                "cannot train several cost modes in one program; give one --cost per "
+                f"program (one of {list(spec.cost_modes)}), or use the state agent "
+                "(--algo sac without --pixels)"
+            )
+        unsupported = [mode for mode in config.sweep.cost if mode not in spec.cost_modes]
+        if unsupported:
+            raise ValueError(
+                f"{kind}algo {config.algo!r} does not support cost mode(s) {unsupported}; "
+                f"supported: {list(spec.cost_modes)}"
+            )
+    if config.cost not in spec.cost_modes:
+        raise ValueError(
+            f"{kind}algo {config.algo!r} does not support cost mode {config.cost!r}; "
+            f"supported: {list(spec.cost_modes)}"
+        )
 
 
 def observation_spec(env, observation_fn=flatten_obs):
@@ -435,11 +477,7 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         :class:`TrainParts`.
     """
     spec = get_algo(config.algo, config.pixels)
-    if config.cost not in spec.cost_modes:
-        raise ValueError(
-            f"algo {config.algo!r} does not support cost mode {config.cost!r}; "
-            f"supported: {list(spec.cost_modes)}"
-        )
+    check_cost_modes(config, spec)
     observation_fn = spec.observation_fn
     if agent is None:
         if spec.pixels:

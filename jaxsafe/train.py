@@ -9,6 +9,8 @@ Examples::
     python -m jaxsafe.train                                # fast FetchReach default
     python -m jaxsafe.train --preset barrier_state --cost safety_training --out runs/st
     python -m jaxsafe.train --seeds 4 --sweep.critic-lr 3e-4 1e-3 --out runs/grid
+    python -m jaxsafe.train --preset barrier_state \
+        --sweep.cost reward safety_training safety_evaluation lagrangian --out runs/table54
     python -m jaxsafe.train --out runs/st --resume         # continue from the last checkpoint
     python -m jaxsafe.train --env FetchPushBarrier --algo drq --pixels --cost safety_training \
         --network thesis --feature-dim 1024 --no-checkpoint-replay --out runs/drq
@@ -25,7 +27,9 @@ Output directory (``--out``):
   several runs ``per_run`` holds ``{key: [value per run]}``;
 - ``tb/``: TensorBoard events of the same scalars;
 - ``checkpoints/<env_steps>/``: orbax checkpoints (:mod:`jaxsafe.checkpoint`);
-- ``final.json``: the final evaluation (``final_eval_episodes`` episodes), per run and mean.
+- ``final.json``: the final evaluation (``final_eval_episodes`` episodes), per run and mean;
+  with ``--sweep.cost`` also ``by_cost_mode`` (the mean over each mode's runs), with a
+  hyper-parameter grid ``by_setting`` (the mean over each setting's seeds).
 
 Ctrl-C saves a checkpoint and exits with status 130 (resume with ``--resume``). A
 non-finite loss, metric or parameter stops the run with status 1 and a message naming it.
@@ -188,6 +192,7 @@ def run(
     """
     start_time = time.perf_counter()
     spec = loop.get_algo(config.algo, config.pixels)
+    loop.check_cost_modes(config, spec)
     env = make_env(config)
     runs = sweep.make_runs(config)
     num_runs = len(runs)
@@ -196,9 +201,11 @@ def run(
     parts = loop.make_train_parts(config, env, replay=replay)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     keys = sweep.run_keys(runs)
-    hparams = sweep.make_run_hyperparams(config, runs, spec.make_hyperparams)
+    hparams = sweep.make_run_hyperparams(
+        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
+    )
 
-    policy = default_policy(config.cost)
+    policy = default_policy(config.agent_cost_mode)  # per_run: each run's own (eval_act)
 
     def evaluator(episodes: int, policy: str, prefix: str):
         evaluate = make_evaluate(
@@ -402,44 +409,110 @@ def run(
     return final
 
 
+def _mean_over(per_run: list[dict[str, float]]) -> dict[str, float]:
+    """Means of the metrics that every one of ``per_run`` has."""
+    keys = [k for k in per_run[0] if all(k in m for m in per_run)]
+    return {k: float(np.mean([m[k] for m in per_run])) for k in keys}
+
+
+def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
+    """``{key(run): {"runs", "seeds", "mean"}}``, in run order."""
+    members: dict[str, list[int]] = {}
+    for run in runs:
+        members.setdefault(key(run), []).append(run.index)
+    return {
+        name: {
+            "runs": indices,
+            "seeds": [runs[i].seed for i in indices],
+            "mean": _mean_over([per_run[i] for i in indices]),
+        }
+        for name, indices in members.items()
+    }
+
+
 def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict[str, Any]:
-    """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs."""
+    """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs.
+
+    Every run is evaluated with its own policy (``policy``; for a ``per_run`` program
+    ``eval_act`` chooses per run); ``safety_evaluation`` runs are evaluated again with
+    tanh(mu) under ``eval_deterministic/*`` (Table 5.4 "Safety Evaluation deactivated"),
+    and ``reward`` runs get ``eval/episode_return_minus_cost`` (SPEC H.13). With swept
+    cost modes ``by_cost_mode`` gives each mode's mean over its runs; with a
+    hyper-parameter grid ``by_setting`` gives each setting's mean over its seeds.
+    """
     key = jax.random.PRNGKey(config.eval_seed)
     keys = jnp.stack([key] * len(runs))
     per_run = sweep.per_run_metrics(
         evaluator(config.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
     )
-    if policy == "safety":  # Table 5.4 "Safety Evaluation deactivated": the same agents, tanh(mu)
+    selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
+    if policy == "safety" and selector_runs:
+        agent_state, hparams = state.agent, state.hparams
+        if len(selector_runs) < len(runs):
+            index = np.asarray(selector_runs)
+            agent_state, hparams = jax.tree.map(lambda x: x[index], (agent_state, hparams))
         deterministic = evaluator(config.final_eval_episodes, "deterministic", "eval_deterministic")
-        extra = sweep.per_run_metrics(deterministic(state.agent, state.hparams, keys))
-        per_run = [a | b for a, b in zip(per_run, extra, strict=True)]
-    if config.cost == "reward":  # SPEC H.13: the thesis' reward column includes -cost
-        for metrics in per_run:
+        extra = sweep.per_run_metrics(
+            deterministic(agent_state, hparams, keys[: len(selector_runs)])
+        )
+        for i, metrics in zip(selector_runs, extra, strict=True):
+            per_run[i] = per_run[i] | metrics
+    for run, metrics in zip(runs, per_run, strict=True):
+        if run.cost == "reward":  # SPEC H.13: the thesis' reward column includes -cost
             metrics["eval/episode_return_minus_cost"] = (
                 metrics["eval/episode_return"] - metrics["eval/episode_cost"]
             )
-    keys_ = list(per_run[0])
-    return {
+
+    def run_policy(run) -> str:
+        selector = policy == "safety" and run.cost == "safety_evaluation"
+        return "safety" if selector else "deterministic"
+
+    final = {
         "status": "finished",
         "episodes": config.final_eval_episodes,
-        "policy": policy,
+        "policy": config.agent_cost_mode if config.sweep.cost else policy,
         "eval_seed": config.eval_seed,
-        "mean": {k: float(np.mean([m[k] for m in per_run])) for k in keys_},
+        "mean": _mean_over(per_run),
         "runs": [
-            {"index": r.index, "seed": r.seed, "grid": r.grid, **m}
+            {
+                "index": r.index,
+                "name": r.name,
+                "seed": r.seed,
+                "cost_mode": r.cost,
+                "policy": run_policy(r),
+                "grid": r.grid,
+                **m,
+            }
             for r, m in zip(runs, per_run, strict=True)
         ],
     }
+    if config.sweep.cost:
+        final["by_cost_mode"] = _groups(runs, per_run, lambda r: r.cost)
+    if config.sweep.axes():
+        final["by_setting"] = _groups(runs, per_run, lambda r: r.setting)
+    return final
 
 
 def _final_summary(final: dict[str, Any]) -> str:
+    def scores(mean: dict[str, float]) -> str:
+        return (
+            f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
+            f"cost {mean['eval/episode_cost']:.3f}"
+        )
+
     mean = final["mean"]
-    return (
+    lines = [
         f"final eval ({final['episodes']} episodes, {final['policy']} policy): "
-        f"success {mean['eval/success_rate']:.3f}, return {mean['eval/episode_return']:.3f}, "
-        f"cost {mean['eval/episode_cost']:.3f}; {final['wall_time_s']:.0f} s total, "
+        f"{scores(mean)}; {final['wall_time_s']:.0f} s total, "
         f"stopped by {final['stop_reason']} at env step {final['env_steps']}"
-    )
+    ]
+    for mode, group in final.get("by_cost_mode", {}).items():
+        line = f"  {mode} ({len(group['runs'])} runs): {scores(group['mean'])}"
+        deterministic = group["mean"].get("eval_deterministic/success_rate")
+        if deterministic is not None:
+            line += f"; with tanh(mu): success {deterministic:.3f}"
+        lines.append(line)
+    return "\n".join(lines)
 
 
 def _presets():
@@ -467,9 +540,21 @@ def parse_args(argv: list[str] | None = None) -> Args:
         config = _presets().get_preset(known.preset)
     else:
         config = TrainConfig()
+    if _flag_given(argv, "--sweep.cost"):
+        if _flag_given(argv, "--cost"):
+            raise ValueError(
+                "--cost and --sweep.cost both set the cost mode; give the modes with "
+                "--sweep.cost only (it trains every listed mode in one program)"
+            )
+        # The listed modes replace the preset's (or checkpoint's) single --cost.
+        config = dataclasses.replace(config, cost="none")
     return tyro.cli(
         Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset)
     )
+
+
+def _flag_given(argv: list[str], flag: str) -> bool:
+    return any(arg == flag or arg.startswith(flag + "=") for arg in argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -185,13 +185,15 @@ def test_cost_modes_match_the_agent():
     from jaxsafe.algos import pixel_sac, sac
     from jaxsafe.config import COST_MODES, HyperparamsConfig, SweepConfig
 
-    assert COST_MODES == sac.COST_MODES
-    # The config mirrors the pixel agents' hyper-parameters: SAC's plus autoencoder_lr.
+    assert COST_MODES == sac.RUN_COST_MODES and sac.COST_MODES == COST_MODES + (sac.PER_RUN,)
+    # The config mirrors the pixel agents' hyper-parameters: SAC's plus autoencoder_lr,
+    # except those that per_run programs derive from each run's cost mode.
     sac_fields = [f.name for f in dataclasses.fields(sac.SACHyperparams)]
     fields = [f.name for f in dataclasses.fields(pixel_sac.PixelSACHyperparams)]
     assert fields == sac_fields + ["autoencoder_lr"]
-    assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == fields
-    assert [f.name for f in dataclasses.fields(SweepConfig)] == fields
+    configured = [name for name in fields if name not in sac.PER_RUN_HYPERPARAMS]
+    assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == configured
+    assert [f.name for f in dataclasses.fields(SweepConfig)] == ["cost"] + configured
 
 
 def test_module_entry_point_help():
