@@ -84,6 +84,70 @@ def _teacher(env: str, steps: int, seeds: tuple[int, ...], cost: str = "none") -
     )
 
 
+# jaxsafe's own GPU settings (not thesis settings): many envs, large batches, few minutes.
+PUSH_FAST = TrainConfig(
+    env="FetchPush",
+    network="modern",
+    feature_dim=512,
+    hidden_dims=(512, 512),
+    num_envs=512,
+    batch_size=2048,
+    updates_per_iteration=16,
+    replay_capacity=2_000_000,
+    init_steps=10_240,
+    total_env_steps=10_000_000,
+    log_interval=50_000,
+    eval_interval=250_000,
+    eval_episodes=100,
+    final_eval_episodes=1_000,
+    num_eval_envs=100,
+    eval_seed=121320,
+    hparams=HyperparamsConfig(
+        actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.98, init_temperature=0.1
+    ),
+)
+
+# FetchPushBarrier state for the Table 5.4 comparison on one GPU: PUSH_FAST with smaller
+# networks and batch so that 4 cost modes x 3 seeds (--sweep.cost) fit in minutes; the
+# thesis seeds and final-evaluation seed.
+BARRIER_FAST = dataclasses.replace(
+    PUSH_FAST,
+    env="FetchPushBarrier",
+    feature_dim=256,
+    hidden_dims=(256, 256),
+    batch_size=1024,
+    seed_list=(211755, 368011, 771143),
+    eval_seed=837355,
+)
+
+# DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
+# robot encoder 32 64, gamma 0.85, batch 256), with 16 envs and 0.5 updates per env step.
+REACH_PIXELS_DRQ = TrainConfig(
+    env="FetchReach",
+    algo="drq",
+    pixels=True,
+    pixel_robot=True,
+    robot_hidden_dims=(32, 64),
+    network="thesis",
+    feature_dim=128,
+    hidden_dims=(256, 256),
+    num_envs=16,
+    batch_size=256,
+    updates_per_iteration=8,
+    replay_capacity=100_000,
+    init_steps=1_000,
+    total_env_steps=100_000,
+    log_interval=2_000,
+    eval_interval=4_000,
+    eval_episodes=100,
+    final_eval_episodes=1_000,
+    num_eval_envs=100,
+    checkpoint_replay=False,
+    hparams=HyperparamsConfig(
+        actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.85, init_temperature=0.1
+    ),
+)
+
 PRESETS: dict[str, TrainConfig] = {
     # jaxsafe's fast FetchReach default (a few minutes on a laptop CPU).
     "reach_fast": TrainConfig(),
@@ -94,6 +158,13 @@ PRESETS: dict[str, TrainConfig] = {
     "barrier_state_reward": BARRIER_STATE,
     "barrier_state_safety_training": dataclasses.replace(BARRIER_STATE, cost="safety_training"),
     "barrier_state_safety_evaluation": dataclasses.replace(BARRIER_STATE, cost="safety_evaluation"),
+    # GPU-minutes settings of jaxsafe (README "Results"): FetchPush state to 0.9 and DrQ +
+    # robot on FetchReach pixels to 0.99, each with --target-success.
+    "push_fast": PUSH_FAST,
+    "reach_pixels_drq": REACH_PIXELS_DRQ,
+    # Table 5.4 in one program: --preset barrier_fast --sweep.cost reward safety_training
+    # safety_evaluation lagrangian
+    "barrier_fast": BARRIER_FAST,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
