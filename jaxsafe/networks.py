@@ -69,9 +69,52 @@ MODERN_LOG_STD_MAX = 2.0
 _LAYER_NORM_EPS = 1e-5
 
 
+@jax.custom_batching.custom_vmap
+def _qr(matrix: jax.Array) -> tuple[jax.Array, jax.Array]:
+    q, r = jnp.linalg.qr(matrix)
+    return q, r
+
+
+@_qr.def_vmap
+def _qr_vmap(axis_size, in_batched, matrix):
+    # Batched QR runs as a loop of single QRs. jax 0.10's CPU runtime deadlocks on a
+    # 2-core machine when two batched LAPACK calls are in flight at once (a vmapped init
+    # of several thesis networks does exactly that); single QRs do not.
+    del axis_size
+    if not in_batched[0]:
+        return _qr(matrix), (False, False)
+    return jax.lax.map(_qr, matrix), (True, True)
+
+
+def orthogonal(scale: float = 1.0) -> Callable[..., jax.Array]:
+    """``flax.linen.initializers.orthogonal(scale)`` (last axis = columns), same values.
+
+    The difference is only how a *batch* of these inits (``jax.vmap`` over seeds, the
+    ``nn.vmap`` twin Q heads) runs: one QR after the other instead of one batched LAPACK
+    call, which avoids a CPU-runtime deadlock of jax 0.10 on small machines (see
+    :func:`_qr_vmap`).
+    """
+
+    def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+        shape = tuple(shape)
+        if len(shape) < 2:
+            raise ValueError(f"orthogonal init needs at least 2 dims, got shape {shape}")
+        n_cols = shape[-1]
+        n_rows = math.prod(shape) // n_cols
+        matrix_shape = (n_cols, n_rows) if n_rows < n_cols else (n_rows, n_cols)
+        a = jax.random.normal(key, matrix_shape, dtype)
+        q, r = _qr(a)
+        q = q * jnp.sign(jnp.diag(r))
+        if n_rows < n_cols:
+            q = q.T
+        return (scale * q.reshape(shape)).astype(dtype)
+
+    return init
+
+
 def _kernel_init(preset: str) -> Callable[..., jax.Array]:
     if preset == "thesis":
-        return nn.initializers.orthogonal(scale=math.sqrt(2.0))
+        return orthogonal(scale=math.sqrt(2.0))
     # PyTorch nn.Linear default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
     return nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 

@@ -1,0 +1,58 @@
+"""Network initialisers: jaxsafe's orthogonal init equals flax's and survives a batched init."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import flax.linen as nn
+import jax
+import numpy as np
+import pytest
+
+from jaxsafe import networks
+
+
+@pytest.mark.parametrize("shape", [(31, 64), (64, 31), (3, 3, 9, 32), (2, 5, 7)])
+def test_orthogonal_equals_flax(shape):
+    key = jax.random.PRNGKey(3)
+    ours = networks.orthogonal(scale=2.0)(key, shape)
+    flax_init = nn.initializers.orthogonal(scale=2.0)(key, shape)
+    np.testing.assert_allclose(ours, flax_init, rtol=1e-6, atol=1e-6)
+    # Columns (or rows, for wide matrices) are orthogonal with norm = scale.
+    flat = np.asarray(ours).reshape(-1, shape[-1])
+    gram = flat.T @ flat if flat.shape[0] >= flat.shape[1] else flat @ flat.T
+    np.testing.assert_allclose(gram, 4.0 * np.eye(gram.shape[0]), atol=1e-4)
+
+
+def test_vmapped_orthogonal_equals_per_key():
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    init = networks.orthogonal(scale=1.0)
+    batched = jax.jit(jax.vmap(lambda k: init(k, (40, 24))))(keys)
+    for i, key in enumerate(keys):
+        np.testing.assert_allclose(batched[i], init(key, (40, 24)), rtol=1e-5, atol=1e-6)
+
+
+def test_batched_thesis_init_does_not_deadlock():
+    # jax 0.10's CPU runtime deadlocks (2 cores) when two batched LAPACK QRs run at once,
+    # which a vmapped init of thesis-size SAC networks used to do. Run in a subprocess so
+    # that a regression fails here instead of hanging the suite.
+    code = textwrap.dedent(
+        """
+        import jax, jax.numpy as jnp
+        from jaxsafe.algos import sac
+        cfg = sac.SACConfig(obs_dim=31, action_dim=4, network="thesis",
+                            cost_mode="safety_training")
+        agent = sac.make_sac(cfg)
+        hp = jax.tree.map(lambda x: jnp.stack([x, x]), sac.default_hyperparams())
+        keys = jax.random.split(jax.random.PRNGKey(0), 2)
+        jax.block_until_ready(jax.jit(jax.vmap(agent.init))(keys, hp))
+        print("ok")
+        """
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=240
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().endswith("ok")
