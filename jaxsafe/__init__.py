@@ -13,8 +13,21 @@ Public entry points (imported lazily, so ``import jaxsafe`` stays cheap):
 from __future__ import annotations
 
 import importlib
+import os
 
 __version__ = "0.1.0"
+
+# jax 0.10's CPU runtime can deadlock (all threads asleep) on small machines when several
+# batched LAPACK calls are in flight at once; a batch of >= 1,024 FetchPush envs (MJX's
+# solver) did so on 2 cores. Turning off XLA's concurrency-optimised CPU scheduler avoids
+# it at no measured cost (FetchPush, 256 envs, 2 cores: 952 vs 907 env steps/s). XLA reads
+# the flag when the CPU backend starts, so it only applies if jaxsafe is imported before
+# the first JAX computation; set JAXSAFE_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone.
+CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+if not os.environ.get("JAXSAFE_KEEP_XLA_FLAGS") and "concurrency_optimized_scheduler" not in (
+    os.environ.get("XLA_FLAGS", "")
+):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_SCHEDULER_FLAG}".strip()
 
 _EXPORTS = {
     "make_env": ("jaxsafe.envs", "make"),

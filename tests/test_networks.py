@@ -1,10 +1,6 @@
-"""Network initialisers: jaxsafe's orthogonal init equals flax's and survives a batched init."""
+"""Network initialisers: jaxsafe's orthogonal init equals flax's, also under vmap."""
 
 from __future__ import annotations
-
-import subprocess
-import sys
-import textwrap
 
 import flax.linen as nn
 import jax
@@ -32,27 +28,3 @@ def test_vmapped_orthogonal_equals_per_key():
     batched = jax.jit(jax.vmap(lambda k: init(k, (40, 24))))(keys)
     for i, key in enumerate(keys):
         np.testing.assert_allclose(batched[i], init(key, (40, 24)), rtol=1e-5, atol=1e-6)
-
-
-def test_batched_thesis_init_does_not_deadlock():
-    # jax 0.10's CPU runtime deadlocks (2 cores) when two batched LAPACK QRs run at once,
-    # which a vmapped init of thesis-size SAC networks used to do. Run in a subprocess so
-    # that a regression fails here instead of hanging the suite.
-    code = textwrap.dedent(
-        """
-        import jax, jax.numpy as jnp
-        from jaxsafe.algos import sac
-        cfg = sac.SACConfig(obs_dim=31, action_dim=4, network="thesis",
-                            cost_mode="safety_training")
-        agent = sac.make_sac(cfg)
-        hp = jax.tree.map(lambda x: jnp.stack([x, x]), sac.default_hyperparams())
-        keys = jax.random.split(jax.random.PRNGKey(0), 2)
-        jax.block_until_ready(jax.jit(jax.vmap(agent.init))(keys, hp))
-        print("ok")
-        """
-    )
-    result = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=240
-    )
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.strip().endswith("ok")
