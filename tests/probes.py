@@ -126,7 +126,11 @@ class PointReach:
         fresh = self.reset(state.key)
         done = jnp.logical_or(terminated, truncated)
         restarted = stepped.replace(
-            data=fresh.data, obs=fresh.obs, goal=fresh.goal, step_count=fresh.step_count, key=fresh.key
+            data=fresh.data,
+            obs=fresh.obs,
+            goal=fresh.goal,
+            step_count=fresh.step_count,
+            key=fresh.key,
         )
         return jax.tree.map(lambda a, b: jnp.where(done, a, b), restarted, stepped)
 
@@ -160,3 +164,25 @@ def make_point_reach(**options) -> PointReach:
     if "cost_center" in options and options["cost_center"] is not None:
         options["cost_center"] = tuple(options["cost_center"])
     return PointReach(**options)
+
+
+def tiny_train_config(**overrides):
+    """A few-second ``TrainConfig`` on :class:`PointReach` shared by the loop tests."""
+    from jaxsafe.config import TrainConfig
+
+    base = dict(
+        env="tests.probes:PointReach",
+        network="modern",
+        feature_dim=8,
+        hidden_dims=(16,),
+        num_envs=4,
+        total_env_steps=64,
+        batch_size=8,
+        replay_capacity=256,
+        updates_per_iteration=2,
+        init_steps=12,
+        init_burst=True,
+        chunk_length=4,
+        eval_interval=0,
+    )
+    return TrainConfig(**(base | overrides))

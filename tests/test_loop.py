@@ -17,26 +17,11 @@ import pytest
 from jaxsafe import loop, sweep
 from jaxsafe.config import TrainConfig
 from jaxsafe.loop import EpisodeWindow, StepCounter
-from tests.probes import CountingEnv, PointReach
+from tests.probes import CountingEnv, PointReach, tiny_train_config
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
 
-TINY = TrainConfig(
-    env="tests.probes:PointReach",
-    network="modern",
-    feature_dim=8,
-    hidden_dims=(16,),
-    num_envs=4,
-    total_env_steps=64,
-    batch_size=8,
-    replay_capacity=256,
-    updates_per_iteration=2,
-    init_steps=12,
-    init_burst=True,
-    chunk_length=4,
-    eval_interval=0,
-    seeds=2,
-)
+TINY = tiny_train_config(seeds=2)
 
 
 def _hparams(config, runs):
@@ -47,7 +32,9 @@ def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
     leaves_a, tree_a = jax.tree.flatten(a)
     leaves_b, tree_b = jax.tree.flatten(b)
     assert tree_a == tree_b
-    for path_leaf, x, y in zip(jax.tree_util.tree_flatten_with_path(a)[0], leaves_a, leaves_b, strict=True):
+    for path_leaf, x, y in zip(
+        jax.tree_util.tree_flatten_with_path(a)[0], leaves_a, leaves_b, strict=True
+    ):
         x, y = np.asarray(x), np.asarray(y)
         name = jax.tree_util.keystr(path_leaf[0])
         assert x.shape == y.shape and x.dtype == y.dtype, name
@@ -72,8 +59,15 @@ def single():
     state1, metrics1 = chunk(state0)
     state2, metrics2 = chunk(state1)
     counts = (env.reset_count - counts_after_build[0], env.step_count - counts_after_build[1])
-    return dict(parts=parts, state0=state0, state1=state1, state2=state2,
-                metrics=(metrics1, metrics2), counts=counts, hparams=one)
+    return dict(
+        parts=parts,
+        state0=state0,
+        state1=state1,
+        state2=state2,
+        metrics=(metrics1, metrics2),
+        counts=counts,
+        hparams=one,
+    )
 
 
 def test_reset_and_step_traced_once_across_two_chunks(single):
@@ -90,8 +84,13 @@ def test_chunk_counters_and_schedule(single):
     assert float(m1["train/updates"]) == 12 + 2
     assert float(m2["train/updates"]) == 4 * 2
     assert int(state.agent.update_step) == 22
-    for key in ["loss/critic", "loss/actor", "train/success_rate", "train/episode_return",
-                "train/episode_cost"]:
+    for key in [
+        "loss/critic",
+        "loss/actor",
+        "train/success_rate",
+        "train/episode_return",
+        "train/episode_cost",
+    ]:
         assert key in m2 and np.isfinite(float(m2[key]))
 
 
@@ -124,8 +123,9 @@ def test_vmapped_seed_equals_single_run(single):
 
 def test_fractional_update_ratio():
     """update_every=2, 1 update per round = 0.5 updates per iteration; no burst."""
-    config = dataclasses.replace(TINY, update_every=2, updates_per_iteration=1, chunk_length=8,
-                                 init_burst=False, seeds=1)
+    config = dataclasses.replace(
+        TINY, update_every=2, updates_per_iteration=1, chunk_length=8, init_burst=False, seeds=1
+    )
     init, train_chunk = loop.make_train(config, PointReach())
     runs = sweep.make_runs(config)
     hparams = jax.tree.map(lambda x: x[0], _hparams(config, runs))
@@ -142,7 +142,10 @@ def test_hyperparameter_grid_is_seed_major():
     )
     runs = sweep.make_runs(config)
     assert [(r.seed, r.grid["critic_lr"]) for r in runs] == [
-        (0, 1e-4), (0, 3e-4), (1, 1e-4), (1, 3e-4)
+        (0, 1e-4),
+        (0, 3e-4),
+        (1, 1e-4),
+        (1, 3e-4),
     ]
     hparams = _hparams(config, runs)
     np.testing.assert_allclose(np.asarray(hparams.critic_lr), [1e-4, 3e-4, 1e-4, 3e-4], rtol=1e-6)
@@ -156,10 +159,16 @@ def test_episode_window_keeps_last_100():
     values = jnp.arange(150, dtype=jnp.float32)
     window = window.record(done, values > 74, values, 2 * values)
     assert int(window.count) == 100
-    np.testing.assert_allclose(float(window.means()["train/episode_return"]), np.mean(np.arange(50, 150)))
+    np.testing.assert_allclose(
+        float(window.means()["train/episode_return"]), np.mean(np.arange(50, 150))
+    )
     np.testing.assert_allclose(float(window.means()["train/success_rate"]), 75 / 100)
-    partial = EpisodeWindow.empty().record(jnp.array([True, False, True]), jnp.array([1.0, 0.0, 0.0]),
-                                           jnp.array([-1.0, 5.0, -3.0]), jnp.zeros(3))
+    partial = EpisodeWindow.empty().record(
+        jnp.array([True, False, True]),
+        jnp.array([1.0, 0.0, 0.0]),
+        jnp.array([-1.0, 5.0, -3.0]),
+        jnp.zeros(3),
+    )
     assert int(partial.count) == 2
     np.testing.assert_allclose(float(partial.means()["train/episode_return"]), -2.0)
 
@@ -175,12 +184,29 @@ def test_sac_learns_probe_env(tmp_path):
     from jaxsafe.train import run
 
     config = TrainConfig(
-        env="tests.probes:PointReach", env_options=("cost_center=null",), network="modern",
-        feature_dim=32, hidden_dims=(64, 64), num_envs=16, total_env_steps=4_800,
-        batch_size=128, replay_capacity=10_000, updates_per_iteration=4, init_steps=320,
-        log_interval=800, eval_interval=0, final_eval_episodes=200, num_eval_envs=100,
-        hparams=dataclasses.replace(TINY.hparams, actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3,
-                                    gamma=0.9, init_temperature=0.1),
+        env="tests.probes:PointReach",
+        env_options=("cost_center=null",),
+        network="modern",
+        feature_dim=32,
+        hidden_dims=(64, 64),
+        num_envs=16,
+        total_env_steps=4_800,
+        batch_size=128,
+        replay_capacity=10_000,
+        updates_per_iteration=4,
+        init_steps=320,
+        log_interval=800,
+        eval_interval=0,
+        final_eval_episodes=200,
+        num_eval_envs=100,
+        hparams=dataclasses.replace(
+            TINY.hparams,
+            actor_lr=1e-3,
+            critic_lr=1e-3,
+            alpha_lr=1e-3,
+            gamma=0.9,
+            init_temperature=0.1,
+        ),
     )
     final = run(config, str(tmp_path), tensorboard=False, progress=False)
     assert final["mean"]["eval/success_rate"] >= 0.8, final["mean"]

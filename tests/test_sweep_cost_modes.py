@@ -17,27 +17,14 @@ import numpy as np
 import pytest
 
 from jaxsafe import loop, sweep, train
-from jaxsafe.config import HyperparamsConfig, SweepConfig, TrainConfig
+from jaxsafe.config import HyperparamsConfig, SweepConfig
 from jaxsafe.evaluation import default_policy, make_evaluate
-from tests.probes import PointReach
+from tests.probes import PointReach, tiny_train_config
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
 
 MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
-TINY = TrainConfig(
-    env="tests.probes:PointReach",
-    network="modern",
-    feature_dim=8,
-    hidden_dims=(16,),
-    num_envs=4,
-    total_env_steps=64,
-    batch_size=8,
-    replay_capacity=256,
-    updates_per_iteration=2,
-    init_steps=12,
-    init_burst=True,
-    chunk_length=4,
-    eval_interval=0,
+TINY = tiny_train_config(
     seeds=1,
     seed=3,
     # lagrangian runs use their own start and step; reward_weight != 1 must reach only
