@@ -1,12 +1,14 @@
 """Pixel agents at thesis size: update and replay throughput, replay memory. NOT a test.
 
     python benchmarks/pixel_throughput.py --algo drq sac_ae sac --batch-size 256 --seeds 1
+    python benchmarks/pixel_throughput.py --algo drq --size reach --cnn-dtype float32 bfloat16
 
 Measures, on the default JAX device:
 
-- one compiled gradient update of each ``--algo`` (84 x 84 x 9 pixels + robot vector, the
-  FetchPushBarrier pixel networks of SPEC C.5: feature 1024, hidden 1024 512 256,
-  robot 64 128), vmapped over ``--seeds``: updates per second;
+- one compiled gradient update of each ``--algo`` and ``--cnn-dtype`` (84 x 84 x 9 pixels
+  + robot vector; ``--size barrier``: the FetchPushBarrier pixel networks of SPEC C.5,
+  feature 1024, hidden 1024 512 256, robot 64 128; ``--size reach``: the FetchReach ones,
+  feature 128, hidden 256 256, robot 32 64), vmapped over ``--seeds``: updates per second;
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
   episodes): bytes per transition (computed, and measured from the device's memory
   stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.
@@ -52,9 +54,15 @@ def example(lead=()):
     return Transition(obs, jnp.zeros(lead + (ACTION,)), zeros, zeros, zeros, flags, flags, obs)
 
 
-def config_for(algo: str, cost: str) -> PixelSACConfig:
-    common = dict(robot_dim=ROBOT, feature_dim=1024, hidden_dims=(1024, 512, 256),
-                  robot_hidden_dims=(64, 128), cost_mode=cost)
+SIZES = {
+    "barrier": dict(feature_dim=1024, hidden_dims=(1024, 512, 256), robot_hidden_dims=(64, 128)),
+    "reach": dict(feature_dim=128, hidden_dims=(256, 256), robot_hidden_dims=(32, 64)),
+}
+
+
+def config_for(algo: str, cost: str, size: str = "barrier",
+               cnn_dtype: str = "float32") -> PixelSACConfig:
+    common = dict(robot_dim=ROBOT, cost_mode=cost, cnn_dtype=cnn_dtype, **SIZES[size])
     if algo == "drq":
         return PixelSACConfig.drq(IMAGE, ACTION, **common)
     if algo == "sac_ae":
@@ -62,8 +70,8 @@ def config_for(algo: str, cost: str) -> PixelSACConfig:
     return PixelSACConfig(IMAGE, ACTION, **common)
 
 
-def bench_update(algo, cost, batch_size, seeds, steps):
-    agent = make_pixel_sac(config_for(algo, cost))
+def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype="float32"):
+    agent = make_pixel_sac(config_for(algo, cost, size, cnn_dtype))
     hparams = jax.tree.map(lambda x: jnp.stack([x] * seeds), default_hyperparams())
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     state = jax.jit(jax.vmap(agent.init))(keys, hparams)
@@ -91,8 +99,8 @@ def bench_update(algo, cost, batch_size, seeds, steps):
     state, losses = compiled(state, keys[0])
     jax.block_until_ready(losses)
     elapsed = time.perf_counter() - start
-    return {"algo": algo, "cost": cost, "batch_size": batch_size, "seeds": seeds,
-            "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
+    return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype,
+            "batch_size": batch_size, "seeds": seeds, "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
             "final_critic_loss": float(losses[-1].mean())}
 
 
@@ -145,22 +153,31 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--algo", nargs="+", default=["drq"], choices=["sac", "drq", "sac_ae"])
     parser.add_argument("--cost", default="safety_training")
+    parser.add_argument("--size", default="barrier", choices=sorted(SIZES))
+    parser.add_argument("--cnn-dtype", nargs="+", default=["float32"],
+                        choices=["float32", "bfloat16"])
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--capacity", type=int, default=300_000)
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--skip-replay", action="store_true")
+    parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     result = {"device": jax.devices()[0].device_kind}
     if not args.skip_replay:
         result["replay"] = bench_replay(args.capacity, args.num_envs, 300, args.batch_size)
         print(json.dumps(result["replay"]), flush=True)
     for algo in args.algo:
-        result[f"update_{algo}"] = bench_update(algo, args.cost, args.batch_size, args.seeds,
-                                                args.steps)
-        print(json.dumps(result[f"update_{algo}"]), flush=True)
+        for dtype in args.cnn_dtype:
+            name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
+            result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
+                                        args.steps, args.size, dtype)
+            print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

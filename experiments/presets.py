@@ -68,6 +68,7 @@ BARRIER_STATE = dataclasses.replace(
     total_env_steps=3_000_000,
     seed_list=(211755, 368011, 771143),
     eval_seed=837355,
+    checkpoint_replay=False,  # 12 runs x 2M transitions would make the checkpoint GBs
 )
 
 
@@ -100,7 +101,7 @@ PUSH_FAST = TrainConfig(
     eval_interval=250_000,
     eval_episodes=100,
     final_eval_episodes=1_000,
-    num_eval_envs=100,
+    num_eval_envs=1_000,  # the final 1000 episodes in one batch (periodic: 100 envs)
     eval_seed=121320,
     hparams=HyperparamsConfig(
         actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.98, init_temperature=0.1
@@ -118,6 +119,7 @@ BARRIER_FAST = dataclasses.replace(
     batch_size=1024,
     seed_list=(211755, 368011, 771143),
     eval_seed=837355,
+    checkpoint_replay=False,  # 12 runs x 2M transitions would make the checkpoint GBs
 )
 
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,

@@ -177,6 +177,9 @@ class TrainConfig:
     thesis' ``--robot_shape 10``; every Push/Barrier pixel run)."""
     robot_hidden_dims: tuple[int, ...] = (64, 128)
     """RobotEncoder widths (thesis Push/Barrier 64 128, Reach 32 64)."""
+    cnn_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Compute dtype of the pixel agents' CNN: float32 (the original) or bfloat16 (mixed
+    precision, float32 parameters; faster on GPUs, see benchmarks/pixel_throughput.py)."""
     image_pad: int = 4
     """DrQ replicate padding of the random crop (SPEC C.5: 4)."""
     drq_target_augmentations: int = 2
@@ -377,6 +380,10 @@ def validate(config: TrainConfig) -> None:
         raise ValueError(
             f"image_pad ({config.image_pad}) and ae_latent_penalty ({config.ae_latent_penalty}) "
             "must be >= 0"
+        )
+    if config.cnn_dtype not in ("float32", "bfloat16"):
+        raise ValueError(
+            f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
         )
     if config.min_episode_length is not None and config.min_episode_length <= 0:
         raise ValueError(f"min_episode_length must be > 0, got {config.min_episode_length}")

@@ -415,6 +415,9 @@ def conv_output_hw(image_hw: tuple[int, int], num_layers: int = 4) -> tuple[int,
     return out[0], out[1]
 
 
+CNN_DTYPES = ("float32", "bfloat16")
+
+
 class PixelEncoder(nn.Module):
     """``SharedCNN`` (SPEC C.1): ``x / 255`` then ``num_layers`` 3x3 convs, flattened.
 
@@ -423,17 +426,23 @@ class PixelEncoder(nn.Module):
     the features are flattened in (H, W, C) order (PyTorch flattens (C, H, W); only the
     parameter layout of the next Linear differs). Parameter names ``conv_{i}``.
 
+    ``dtype`` is the convolutions' compute dtype: ``float32`` (the original) or
+    ``bfloat16`` (mixed precision: float32 parameters, bfloat16 activations and
+    convolutions, float32 features out; about half the memory traffic on a GPU).
+
     Shapes: ``uint8 (or float)[..., H, W, C] -> float32[..., D]``.
     """
 
     num_layers: int = 4
     num_filters: int = 32
     preset: str = "thesis"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         lead = pixels.shape[:-3]
         x = pixels.reshape((-1,) + pixels.shape[-3:]).astype(jnp.float32) / 255.0
+        x = x.astype(self.dtype)
         for i in range(self.num_layers):
             x = nn.Conv(
                 self.num_filters,
@@ -442,10 +451,12 @@ class PixelEncoder(nn.Module):
                 padding="VALID",
                 kernel_init=_kernel_init(self.preset),
                 bias_init=nn.initializers.zeros,
+                dtype=self.dtype,
+                param_dtype=jnp.float32,
                 name=f"conv_{i}",
             )(x)
             x = nn.relu(x)
-        return x.reshape(lead + (-1,))
+        return x.astype(jnp.float32).reshape(lead + (-1,))
 
 
 class RobotEncoder(nn.Module):
@@ -620,6 +631,7 @@ def make_pixel_sac_networks(
     robot_hidden_dims: Sequence[int] = (64, 128),
     cnn_layers: int = 4,
     cnn_filters: int = 32,
+    cnn_dtype: str = "float32",
 ) -> PixelSACNetworks:
     """Builds the pixel SAC networks (SPEC C.1).
 
@@ -633,6 +645,8 @@ def make_pixel_sac_networks(
         robot_hidden_dims: robot encoder widths (thesis Push/Barrier (64, 128)).
         cnn_layers: conv layers of the CNN (4).
         cnn_filters: filters per conv layer (32).
+        cnn_dtype: compute dtype of the CNN, one of ``CNN_DTYPES`` (``"float32"``, the
+            original; ``"bfloat16"``, mixed precision).
 
     Returns:
         :class:`PixelSACNetworks`.
@@ -657,10 +671,12 @@ def make_pixel_sac_networks(
             raise ValueError(f"{name} must be >= 1, got {value}")
     if robot_dim < 0 or (robot_dim and not robot_hidden_dims):
         raise ValueError(f"bad robot encoder: robot_dim={robot_dim}, dims={robot_hidden_dims}")
+    if cnn_dtype not in CNN_DTYPES:
+        raise ValueError(f"unknown cnn_dtype {cnn_dtype!r}; expected one of {CNN_DTYPES}")
     h, w = conv_output_hw(image_shape[:2], cnn_layers)
     cnn_features = h * w * cnn_filters
 
-    cnn = PixelEncoder(cnn_layers, cnn_filters, preset)
+    cnn = PixelEncoder(cnn_layers, cnn_filters, preset, jnp.dtype(cnn_dtype))
     robot_encoder = RobotEncoder(robot_hidden_dims, preset) if robot_dim else None
     actor = PixelActor(action_dim, feature_dim, hidden_dims, preset)
     critic = PixelTwinCritic(feature_dim, hidden_dims, preset)

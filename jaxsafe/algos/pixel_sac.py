@@ -108,6 +108,7 @@ class PixelSACConfig:
         robot_hidden_dims: RobotEncoder widths (Push/Barrier (64, 128), Reach (32, 64)).
         cnn_layers: conv layers of the SharedCNN (4).
         cnn_filters: filters per conv layer (32).
+        cnn_dtype: the CNN's compute dtype, ``"float32"`` (original) or ``"bfloat16"``.
         cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
             ``per_run`` is state-agent only).
         entropy_in_cost_target: the cost target includes ``-alpha log pi`` (SPEC C.3).
@@ -136,6 +137,7 @@ class PixelSACConfig:
     robot_hidden_dims: tuple[int, ...] = (64, 128)
     cnn_layers: int = 4
     cnn_filters: int = 32
+    cnn_dtype: str = "float32"
     cost_mode: str = "none"
     entropy_in_cost_target: bool = True
     safety_eval_samples: int = 10
@@ -171,6 +173,10 @@ class PixelSACConfig:
             )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
+        if self.cnn_dtype not in nets.CNN_DTYPES:
+            raise ValueError(
+                f"unknown cnn_dtype {self.cnn_dtype!r}; expected one of {nets.CNN_DTYPES}"
+            )
         if self.augmentation not in AUGMENTATIONS:
             raise ValueError(
                 f"unknown augmentation {self.augmentation!r}; expected one of {AUGMENTATIONS}"
@@ -478,6 +484,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         robot_hidden_dims=config.robot_hidden_dims,
         cnn_layers=config.cnn_layers,
         cnn_filters=config.cnn_filters,
+        cnn_dtype=config.cnn_dtype,
     )
     encode = networks.encoder.apply
     actor_apply = networks.actor.apply
