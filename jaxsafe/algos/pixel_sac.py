@@ -71,8 +71,10 @@ from flax import struct
 from jaxsafe import networks as nets
 from jaxsafe.algos import augment, drq, sac_ae, safety
 from jaxsafe.algos.sac import (
+    COST_CRITIC_METRICS,
     COST_CRITIC_MODES,
     PER_RUN,
+    REWARD_CRITIC_METRICS,
     RUN_COST_MODES,
     ActorAux,
     Agent,
@@ -80,10 +82,14 @@ from jaxsafe.algos.sac import (
     SACHyperparams,
     _select,
     apply_actor_step,
+    apply_critic_step,
     apply_gradients,
+    apply_target_step,
     init_learner,
     make_adam,
     polyak_update,
+    target_taus,
+    training_reward,
 )
 from jaxsafe.algos.sac import default_hyperparams as sac_default_hyperparams
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
@@ -702,54 +708,52 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         # 1. Cost critic (reads the pre-update encoder, like the reward critic).
         cost_critic = state.cost_critic
         if use_cost_critic:
-            (loss, aux), grads = jax.value_and_grad(cost_critic_loss, has_aux=True)(
-                cost_critic.params,
-                state.cost_critic_target,
-                state.critic.params,
+            cost_critic = apply_critic_step(
+                cost_critic_tx,
+                cost_critic,
+                cost_critic_loss,
+                (
+                    state.cost_critic_target,
+                    state.critic.params,
+                    state.critic_target,
+                    state.actor.params,
+                    alpha,
+                    obs_views,
+                    next_views,
+                    action,
+                    batch.cost.astype(jnp.float32),
+                    batch.terminated,
+                    hparams.gamma,
+                    key_cost_critic,
+                ),
+                hparams.critic_lr,
+                metric_names=COST_CRITIC_METRICS,
+                metrics=metrics,
+            )
+            metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
+
+        # 2. Reward critic (trains the shared encoder).
+        reward = training_reward(config, batch, hparams)
+        critic = apply_critic_step(
+            critic_tx,
+            state.critic,
+            critic_loss,
+            (
                 state.critic_target,
                 state.actor.params,
                 alpha,
                 obs_views,
                 next_views,
                 action,
-                batch.cost.astype(jnp.float32),
-                batch.terminated,
+                reward,
+                not_done,
                 hparams.gamma,
-                key_cost_critic,
-            )
-            cost_critic = apply_gradients(cost_critic_tx, cost_critic, grads, hparams.critic_lr)
-            metrics["loss/cost_critic"] = loss
-            metrics["train/cost_q_mean"] = jnp.mean(aux["q"])
-            metrics["train/cost_target_mean"] = jnp.mean(aux["target"])
-            metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
-
-        # 2. Reward critic (trains the shared encoder).
-        reward = safety.compose_reward(
-            batch.reward.astype(jnp.float32),
-            batch.cost.astype(jnp.float32),
-            batch.teacher_reward.astype(jnp.float32),
-            reward_weight=hparams.reward_weight,
-            cost_weight=hparams.cost_weight,
-            cost_mode=config.cost_mode,
-            use_teacher_reward=config.use_teacher_reward,
+                key_critic,
+            ),
+            hparams.critic_lr,
+            metric_names=REWARD_CRITIC_METRICS,
+            metrics=metrics,
         )
-        (loss, aux), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic.params,
-            state.critic_target,
-            state.actor.params,
-            alpha,
-            obs_views,
-            next_views,
-            action,
-            reward,
-            not_done,
-            hparams.gamma,
-            key_critic,
-        )
-        critic = apply_gradients(critic_tx, state.critic, grads, hparams.critic_lr)
-        metrics["loss/critic"] = loss
-        metrics["train/q_mean"] = jnp.mean(aux["q"])
-        metrics["train/target_q_mean"] = jnp.mean(aux["target"])
         metrics["train/reward_mean"] = jnp.mean(reward)
 
         # 3. Actor, temperature (and Lagrange multiplier) on the first obs view.
@@ -780,27 +784,18 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             use_cost_critic=use_cost_critic,
             metrics=metrics,
         )
-        if lagrange is not None:
-            metrics["train/lagrange_multiplier"] = lagrange.multiplier
-
         # 4. Soft target updates: encoder and projections encoder_tau, Q heads critic_tau.
-        taus = {"head_tau": hparams.critic_tau, "encoder_tau": hparams.encoder_tau}
         critic_target = {
             "encoder": _soft(
                 hparams.encoder_tau, critic.params["encoder"], state.critic_target["encoder"]
             ),
-            "head": polyak_update(critic.params["head"], state.critic_target["head"], **taus),
+            "head": polyak_update(
+                critic.params["head"], state.critic_target["head"], **target_taus(hparams)
+            ),
         }
-        cost_critic_target = state.cost_critic_target
-        if use_cost_critic:
-            cost_critic_target = polyak_update(cost_critic.params, state.cost_critic_target, **taus)
-        if config.target_update_freq > 1:
-            do_target = state.update_step % config.target_update_freq == 0
-            critic_target, cost_critic_target = _select(
-                do_target,
-                (critic_target, cost_critic_target),
-                (state.critic_target, state.cost_critic_target),
-            )
+        critic_target, cost_critic_target = apply_target_step(
+            config, state, critic_target, cost_critic, hparams, use_cost_critic
+        )
 
         # 5. SAC-AE: the critic encoder + decoder, own Adam, un-augmented obs.
         autoencoder = state.autoencoder

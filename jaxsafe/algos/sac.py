@@ -498,8 +498,8 @@ def apply_actor_step(
     """Step 3 of the update (SPEC C.2), shared by state and pixel SAC.
 
     Applies the actor gradients, the temperature update and, for ``lagrangian`` and
-    ``per_run``, the multiplier update; skips all three on steps that ``actor_update_freq`` leaves out.
-    Writes its metrics into ``metrics``.
+    ``per_run``, the multiplier update; skips all three on steps that
+    ``actor_update_freq`` leaves out. Writes its metrics into ``metrics``.
 
     Returns:
         (actor, log_alpha, lagrange).
@@ -532,7 +532,85 @@ def apply_actor_step(
             (actor, log_alpha, lagrange),
             (state.actor, state.log_alpha, state.lagrange),
         )
+    if lagrange is not None:
+        metrics["train/lagrange_multiplier"] = lagrange.multiplier
     return actor, log_alpha, lagrange
+
+
+REWARD_CRITIC_METRICS = ("loss/critic", "train/q_mean", "train/target_q_mean")
+COST_CRITIC_METRICS = ("loss/cost_critic", "train/cost_q_mean", "train/cost_target_mean")
+
+
+def apply_critic_step(
+    tx: optax.GradientTransformation,
+    learner: Learner,
+    loss_fn: Callable,
+    loss_args: tuple,
+    learning_rate: jax.Array,
+    *,
+    metric_names: tuple[str, str, str],
+    metrics: Metrics,
+) -> Learner:
+    """Steps 1 and 2 of the update (SPEC C.2), shared by state and pixel SAC.
+
+    One gradient step of a (reward or cost) critic whose loss is
+    ``loss_fn(learner.params, *loss_args) -> (loss, {"q": ..., "target": ...})``. Writes
+    the loss and the mean Q and target into ``metrics`` under ``metric_names`` (loss,
+    Q, target; :data:`REWARD_CRITIC_METRICS` or :data:`COST_CRITIC_METRICS`).
+
+    Returns:
+        The updated :class:`Learner`.
+    """
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(learner.params, *loss_args)
+    loss_name, q_name, target_name = metric_names
+    metrics[loss_name] = loss
+    metrics[q_name] = jnp.mean(aux["q"])
+    metrics[target_name] = jnp.mean(aux["target"])
+    return apply_gradients(tx, learner, grads, learning_rate)
+
+
+def training_reward(config, batch: Transition, hparams) -> jax.Array:
+    """The reward of the critic target for ``config.cost_mode`` (:func:`safety.compose_reward`)."""
+    return safety.compose_reward(
+        batch.reward.astype(jnp.float32),
+        batch.cost.astype(jnp.float32),
+        batch.teacher_reward.astype(jnp.float32),
+        reward_weight=hparams.reward_weight,
+        cost_weight=hparams.cost_weight,
+        cost_mode=config.cost_mode,
+        use_teacher_reward=config.use_teacher_reward,
+        cost_shaping=hparams.cost_shaping,
+    )
+
+
+def target_taus(hparams) -> dict[str, jax.Array]:
+    """The :func:`polyak_update` rates: heads ``critic_tau``, encoders ``encoder_tau``."""
+    return {"head_tau": hparams.critic_tau, "encoder_tau": hparams.encoder_tau}
+
+
+def apply_target_step(config, state, critic_target: Params, cost_critic, hparams, use_cost_critic):
+    """Step 4 of the update (SPEC C.2), shared by state and pixel SAC.
+
+    Takes the reward critic's new soft target (computed by the agent, whose parameter
+    layout it knows), adds the cost critic's and keeps both old targets on the steps that
+    ``target_update_freq`` leaves out.
+
+    Returns:
+        (critic_target, cost_critic_target).
+    """
+    cost_critic_target = state.cost_critic_target
+    if use_cost_critic:
+        cost_critic_target = polyak_update(
+            cost_critic.params, state.cost_critic_target, **target_taus(hparams)
+        )
+    if config.target_update_freq > 1:
+        do_target = state.update_step % config.target_update_freq == 0
+        critic_target, cost_critic_target = _select(
+            do_target,
+            (critic_target, cost_critic_target),
+            (state.critic_target, state.cost_critic_target),
+        )
+    return critic_target, cost_critic_target
 
 
 def make_sac(config: SACConfig) -> Agent:
@@ -699,46 +777,43 @@ def make_sac(config: SACConfig) -> Agent:
         # 1. Cost critic.
         cost_critic = state.cost_critic
         if use_cost_critic:
-            (loss, aux), grads = jax.value_and_grad(cost_critic_loss, has_aux=True)(
-                cost_critic.params,
-                state.cost_critic_target,
-                state.actor.params,
-                alpha,
-                batch,
-                hparams.gamma,
-                key_cost_critic,
+            cost_critic = apply_critic_step(
+                cost_critic_tx,
+                cost_critic,
+                cost_critic_loss,
+                (
+                    state.cost_critic_target,
+                    state.actor.params,
+                    alpha,
+                    batch,
+                    hparams.gamma,
+                    key_cost_critic,
+                ),
+                hparams.critic_lr,
+                metric_names=COST_CRITIC_METRICS,
+                metrics=metrics,
             )
-            cost_critic = apply_gradients(cost_critic_tx, cost_critic, grads, hparams.critic_lr)
-            metrics["loss/cost_critic"] = loss
-            metrics["train/cost_q_mean"] = jnp.mean(aux["q"])
-            metrics["train/cost_target_mean"] = jnp.mean(aux["target"])
             metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
 
         # 2. Reward critic.
-        reward = safety.compose_reward(
-            batch.reward.astype(jnp.float32),
-            batch.cost.astype(jnp.float32),
-            batch.teacher_reward.astype(jnp.float32),
-            reward_weight=hparams.reward_weight,
-            cost_weight=hparams.cost_weight,
-            cost_mode=config.cost_mode,
-            use_teacher_reward=config.use_teacher_reward,
-            cost_shaping=hparams.cost_shaping,
+        reward = training_reward(config, batch, hparams)
+        critic = apply_critic_step(
+            critic_tx,
+            state.critic,
+            critic_loss,
+            (
+                state.critic_target,
+                state.actor.params,
+                alpha,
+                batch,
+                reward,
+                hparams.gamma,
+                key_critic,
+            ),
+            hparams.critic_lr,
+            metric_names=REWARD_CRITIC_METRICS,
+            metrics=metrics,
         )
-        (loss, aux), grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic.params,
-            state.critic_target,
-            state.actor.params,
-            alpha,
-            batch,
-            reward,
-            hparams.gamma,
-            key_critic,
-        )
-        critic = apply_gradients(critic_tx, state.critic, grads, hparams.critic_lr)
-        metrics["loss/critic"] = loss
-        metrics["train/q_mean"] = jnp.mean(aux["q"])
-        metrics["train/target_q_mean"] = jnp.mean(aux["target"])
         metrics["train/reward_mean"] = jnp.mean(reward)
 
         # 3. Actor, temperature (and Lagrange multiplier).
@@ -768,22 +843,16 @@ def make_sac(config: SACConfig) -> Agent:
             use_cost_critic=use_cost_critic,
             metrics=metrics,
         )
-        if lagrange is not None:
-            metrics["train/lagrange_multiplier"] = lagrange.multiplier
 
         # 4. Soft target updates.
-        taus = {"head_tau": hparams.critic_tau, "encoder_tau": hparams.encoder_tau}
-        critic_target = polyak_update(critic.params, state.critic_target, **taus)
-        cost_critic_target = state.cost_critic_target
-        if use_cost_critic:
-            cost_critic_target = polyak_update(cost_critic.params, state.cost_critic_target, **taus)
-        if config.target_update_freq > 1:
-            do_target = state.update_step % config.target_update_freq == 0
-            critic_target, cost_critic_target = _select(
-                do_target,
-                (critic_target, cost_critic_target),
-                (state.critic_target, state.cost_critic_target),
-            )
+        critic_target, cost_critic_target = apply_target_step(
+            config,
+            state,
+            polyak_update(critic.params, state.critic_target, **target_taus(hparams)),
+            cost_critic,
+            hparams,
+            use_cost_critic,
+        )
 
         new_state = AgentState(
             actor=actor,
