@@ -118,6 +118,18 @@ def make_env(config: TrainConfig):
     return env
 
 
+SUCCESS_TOLERANCE = 1e-6
+
+
+def reaches_target(success: float, target: float) -> bool:
+    """``success >= target`` up to float32 rounding of the success rate.
+
+    The evaluation's success rate is a float32 mean: 99 of 100 episodes give
+    0.98999995, which must count as reaching a target of 0.99.
+    """
+    return success >= target - SUCCESS_TOLERANCE
+
+
 def check_replay(metrics: list[dict[str, float]], runs, env_steps: int) -> None:
     """Raises ReplayOverflowError if a pixel replay lost frames of stored transitions."""
     for run, values in zip(runs, metrics, strict=True):
@@ -326,7 +338,9 @@ def run(
                 host["evals"] += 1
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                 success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
-                if config.target_success is not None and success >= config.target_success:
+                if config.target_success is not None and reaches_target(
+                    success, config.target_success
+                ):
                     reached = {
                         "target_success": config.target_success,
                         "eval_success_rate": success,

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
 import pytest
 
 from jaxsafe import train
@@ -105,6 +106,16 @@ def test_target_success_and_time_limit_stop_early(tmp_path):
             assert final["target_reached"]["seconds"] > 0
         else:
             assert final["target_reached"] is None
+
+
+def test_target_success_counts_float32_rounded_rates():
+    # 99 of 100 successes as an H100 evaluation reported them (a float32 mean one ulp
+    # below 0.99: 0.98999995); this stopped a run one evaluation late.
+    rate = float(np.nextafter(np.float32(0.99), np.float32(0.0)))
+    assert rate < 0.99
+    assert train.reaches_target(rate, 0.99)
+    assert not train.reaches_target(float(np.float32(98 / 100)), 0.99)
+    assert train.reaches_target(1.0, 1.0) and not train.reaches_target(0.0, 0.01)
 
 
 def test_target_success_needs_evaluations():
