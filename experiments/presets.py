@@ -123,13 +123,16 @@ BARRIER_FAST = dataclasses.replace(
 )
 
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
-# robot encoder 32 64, gamma 0.85, batch 256), with 16 envs and 0.5 updates per env step.
+# robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
+# the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
+# original arithmetic).
 REACH_PIXELS_DRQ = TrainConfig(
     env="FetchReach",
     algo="drq",
     pixels=True,
     pixel_robot=True,
     robot_hidden_dims=(32, 64),
+    cnn_dtype="bfloat16",
     network="thesis",
     feature_dim=128,
     hidden_dims=(256, 256),
@@ -140,10 +143,10 @@ REACH_PIXELS_DRQ = TrainConfig(
     init_steps=1_000,
     total_env_steps=100_000,
     log_interval=2_000,
-    eval_interval=4_000,
+    eval_interval=10_000,
     eval_episodes=100,
     final_eval_episodes=1_000,
-    num_eval_envs=100,
+    num_eval_envs=1_000,
     checkpoint_replay=False,
     hparams=HyperparamsConfig(
         actor_lr=3e-4, critic_lr=3e-4, alpha_lr=3e-4, gamma=0.85, init_temperature=0.1
