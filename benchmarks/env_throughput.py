@@ -19,41 +19,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import subprocess
-import sys
 import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
+from bench_utils import device_info, peak_memory_bytes, write_json
 
 import jaxsafe.envs as E
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
-
-
-def device_info() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "platform": dev.platform,
-        "device_kind": dev.device_kind,
-        "num_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-    }
-
-
-def peak_memory_bytes() -> int | None:
-    dev = jax.devices()[0]
-    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
-    if stats and "peak_bytes_in_use" in stats:
-        return int(stats["peak_bytes_in_use"])
-    # CPU: the process' peak resident set size (ru_maxrss is in KiB on Linux)
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
 
 def bench(name: str, num_envs: int, steps: int, repeats: int, n_substeps: int) -> dict:
@@ -209,21 +186,16 @@ def main() -> None:
             f"{q['jaxsafe_best_ratio']:.1f}x ({q['jaxsafe_best_num_envs']} envs)"
         )
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(
-                {
-                    "benchmark": "env_throughput",
-                    "device": info,
-                    "results": results,
-                    "reference": reference,
-                    "ratios": ratios,
-                    "command": " ".join(sys.argv),
-                },
-                f,
-                indent=2,
-            )
-        print(f"wrote {args.json}")
+        write_json(
+            args.json,
+            {
+                "benchmark": "env_throughput",
+                "device": info,
+                "results": results,
+                "reference": reference,
+                "ratios": ratios,
+            },
+        )
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ import types
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench_utils import device_info, write_json
 
 if importlib.util.find_spec("mujoco") is None:
     # A GPU image without MuJoCo: the agents need only jaxsafe.envs.base, so skip the env
@@ -164,7 +165,7 @@ def main():
     parser.add_argument("--skip-replay", action="store_true")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
-    result = {"device": jax.devices()[0].device_kind}
+    result = {"device": jax.devices()[0].device_kind, "device_info": device_info()}
     if not args.skip_replay:
         result["replay"] = bench_replay(args.capacity, args.num_envs, 300, args.batch_size)
         print(json.dumps(result["replay"]), flush=True)
@@ -176,8 +177,7 @@ def main():
             print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(args.out, result)
 
 
 if __name__ == "__main__":

@@ -20,14 +20,12 @@ what pixels add to a step. Results go to JSON naming the device.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from bench_utils import device_info, write_json
 
 import jaxsafe.envs as E
 from jaxsafe.render import camera as camera_lib
@@ -35,19 +33,6 @@ from jaxsafe.render import make_renderer
 from jaxsafe.render.warp_backend import warp_available
 
 ENV = "FetchPushBarrier"
-
-
-def device_info() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "platform": dev.platform,
-        "device_kind": dev.device_kind,
-        "num_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
 
 
 def _time(fn, arg, repeats: int) -> tuple[float, float]:
@@ -198,20 +183,16 @@ def main() -> None:
             f"{r['frames_per_s_median']:12.0f}{r['compile_s']:11.2f}"
         )
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(
-                {
-                    "benchmark": "render_throughput",
-                    "env": ENV,
-                    "device": info,
-                    "results": results,
-                    "env_steps": env_steps,
-                },
-                f,
-                indent=2,
-            )
-        print(f"wrote {args.json}")
+        write_json(
+            args.json,
+            {
+                "benchmark": "render_throughput",
+                "env": ENV,
+                "device": info,
+                "results": results,
+                "env_steps": env_steps,
+            },
+        )
 
 
 if __name__ == "__main__":

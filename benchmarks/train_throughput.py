@@ -26,13 +26,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from dataclasses import dataclass
 
 import jax
 import numpy as np
 import tyro
+from bench_utils import device_info, write_json
 
 from jaxsafe import loop, sweep
 from jaxsafe.config import TrainConfig
@@ -129,11 +129,10 @@ def main(args: Args) -> list[dict]:
             print(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
+        "device_info": device_info(),
         "args": json.loads(json.dumps(dataclasses.asdict(args))), "rows": rows,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
+    write_json(args.out, result)
     header = f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'compile s':>9} {'env steps/s':>12} {'updates/s':>10}"
     print(f"\n{args.env} on {device.device_kind} ({len(rows)} settings, seeds={args.seeds})")
     print(header)

@@ -1,0 +1,48 @@
+"""Shared helpers of the benchmark scripts: what ran where, and the JSON output.
+
+The scripts run as ``python benchmarks/<name>.py``, so this module is imported from the
+script's own directory (``from bench_utils import ...``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import sys
+from typing import Any
+
+import jax
+
+
+def device_info() -> dict[str, Any]:
+    """The default JAX device and the software around it (for every results JSON)."""
+    dev = jax.devices()[0]
+    return {
+        "platform": dev.platform,
+        "device_kind": dev.device_kind,
+        "num_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def peak_memory_bytes() -> int | None:
+    """Peak bytes in use on the default device; on CPU the process' peak resident set."""
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if stats and "peak_bytes_in_use" in stats:
+        return int(stats["peak_bytes_in_use"])
+    # CPU: ru_maxrss is in KiB on Linux.
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def write_json(path: str, payload: dict[str, Any]) -> None:
+    """Writes ``payload`` plus the command line to ``path`` (creating its directory)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump({**payload, "command": " ".join(sys.argv)}, f, indent=2)
+    print(f"wrote {path}")
