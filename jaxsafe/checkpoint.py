@@ -141,16 +141,26 @@ class Checkpointer:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
         return int(step)
 
-    def restore(self, target, step: int | None = None, *, config: dict | None = None):
+    def restore(
+        self,
+        target,
+        step: int | None = None,
+        *,
+        config: dict | None = None,
+        skip_replay: bool = False,
+    ):
         """Restores into ``target`` (an abstract ``TrainState``, e.g. from ``eval_shape``).
 
         Args:
             target: pytree of ``jax.ShapeDtypeStruct`` with the current layout.
             step: checkpoint step (default: latest).
             config: the current config dict, used to explain a mismatch.
+            skip_replay: do not read (or allocate) the replay buffer even if the
+                checkpoint has one (evaluation); ``state.replay`` is then None.
 
         Returns:
-            ``(state, meta)``; ``state.replay`` is None if the checkpoint has no buffer.
+            ``(state, meta)``; ``state.replay`` is None if the checkpoint has no buffer
+            or ``skip_replay`` is set.
 
         Raises:
             CheckpointMismatchError: the saved layout differs from ``target``'s.
@@ -169,6 +179,8 @@ class Checkpointer:
                     message.append("config fields that differ:")
                     message += [f"  {d}" for d in differences]
             raise CheckpointMismatchError("\n".join(message))
+        if skip_replay and target.replay is not None:
+            return self._restore_without_replay(step, target.replace(replay=None)), meta
         restored = self._manager.restore(
             step,
             args=ocp.args.Composite(
@@ -176,6 +188,36 @@ class Checkpointer:
             ),
         )
         return _fill_empty(restored["state"], target), dict(restored["meta"])
+
+    def _restore_without_replay(self, step: int, target):
+        """Partial restore of everything but the buffer (a fresh read-only manager: orbax
+        picks the item handler from the first call's arguments)."""
+        device = jax.devices()[0]
+        sharding = jax.sharding.SingleDeviceSharding(device)
+        item = _drop_empty(target)
+        restore_args = jax.tree.map(
+            lambda leaf: ocp.ArrayRestoreArgs(
+                global_shape=leaf.shape, dtype=leaf.dtype, sharding=sharding
+            ),
+            item,
+        )
+        reader = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(read_only=True),
+            item_names=("state",),
+        )
+        try:
+            restored = reader.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.PyTreeRestore(
+                        item=item, restore_args=restore_args, partial_restore=True
+                    )
+                ),
+            )
+        finally:
+            reader.close()
+        return _fill_empty(restored["state"], target)
 
     def close(self) -> None:
         self._manager.close()

@@ -175,6 +175,28 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
         raise NonFiniteError(f"non-finite parameter(s) at env step {env_steps}: {names}")
 
 
+def make_evaluator(config: TrainConfig, env, parts) -> Callable[[int, str, str], Callable]:
+    """``evaluator(episodes, policy, prefix)``: a jitted evaluation of all runs at once.
+
+    The returned function maps ``(agent_state [S], hparams [S], keys [S, 2])`` to metrics
+    ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs).
+    """
+
+    def evaluator(episodes: int, policy: str, prefix: str):
+        evaluate = make_evaluate(
+            env,
+            parts.agent,
+            num_episodes=episodes,
+            num_envs=config.num_eval_envs,
+            policy=policy,
+            observation_fn=parts.observation_fn,
+            prefix=prefix,
+        )
+        return jax.jit(jax.vmap(evaluate))
+
+    return evaluator
+
+
 def _state_deleted(state) -> bool:
     return any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state))
 
@@ -219,18 +241,7 @@ def run(
 
     policy = default_policy(config.agent_cost_mode)  # per_run: each run's own (eval_act)
 
-    def evaluator(episodes: int, policy: str, prefix: str):
-        evaluate = make_evaluate(
-            env,
-            parts.agent,
-            num_episodes=episodes,
-            num_envs=config.num_eval_envs,
-            policy=policy,
-            observation_fn=parts.observation_fn,
-            prefix=prefix,
-        )
-        return jax.jit(jax.vmap(evaluate))
-
+    evaluator = make_evaluator(config, env, parts)
     periodic_eval = (
         evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
     )

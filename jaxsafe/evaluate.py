@@ -1,0 +1,203 @@
+"""``python -m jaxsafe.evaluate RUN``: evaluate the agents of a finished training run again.
+
+Loads ``RUN/config.json`` and a checkpoint of ``RUN/checkpoints`` (the latest unless
+``--step``), and evaluates every run of it with the final-evaluation code of
+:mod:`jaxsafe.train` (SPEC F: success at the final step, one eval seed for all runs),
+once per combination of the safety-evaluation settings given:
+
+    python -m jaxsafe.evaluate runs/table54                        # as at the end of training
+    python -m jaxsafe.evaluate runs/table54 --safety-eval-samples 1 2 5 10 \\
+        --safety-threshold 0.0 0.05 0.1 0.2 0.5                   # Table 5.5's (n, delta) grid
+
+``--safety-eval-samples`` (n, static: one compiled evaluation per value) and
+``--safety-threshold`` (delta, traced: set for every run) change the selector of the
+``safety_evaluation`` runs only; the other runs act with tanh(mu), so their numbers do
+not change across the grid. ``--policy deterministic`` evaluates every run with tanh(mu).
+The replay buffer is not read. Writes ``RUN/evaluation.json`` (or ``--out``): one entry per
+setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_cost_mode``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import jax
+import jax.numpy as jnp
+import tyro
+
+from jaxsafe import loop, sweep
+from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
+from jaxsafe.config import from_dict, to_dict
+from jaxsafe.evaluation import default_policy
+from jaxsafe.logging import write_json
+from jaxsafe.train import final_evaluation, make_env, make_evaluator
+
+
+@dataclass(frozen=True)
+class EvaluateArgs:
+    """Evaluate the agents of a jaxsafe training run (all runs in one compiled program)."""
+
+    run: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
+    """The training run's output directory (its --out: config.json, checkpoints/)."""
+    step: int | None = None
+    """Checkpoint to load (env steps); default: the latest."""
+    episodes: int | None = None
+    """Episodes per run and setting; default: the run's --final-eval-episodes."""
+    num_eval_envs: int | None = None
+    """Episodes played in parallel; default: the run's --num-eval-envs."""
+    eval_seed: int | None = None
+    """Seed of the evaluation episodes (shared by all runs); default: the run's."""
+    policy: Literal["default", "deterministic"] = "default"
+    """default: as the final evaluation of training (the selector for safety_evaluation
+    runs, tanh(mu) otherwise); deterministic: tanh(mu) for every run."""
+    safety_eval_samples: tuple[int, ...] = ()
+    """Selector candidates n to evaluate (each a separate compile); default: the run's."""
+    safety_threshold: tuple[float, ...] = ()
+    """Selector thresholds delta, set for every run; default: each run's own."""
+    out: str | None = None
+    """Output JSON; default: RUN/evaluation.json."""
+
+
+def _load_config(run_dir: str):
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"{path} not found: pass the --out directory of a jaxsafe.train run"
+        )
+    with open(path) as f:
+        return from_dict(json.load(f)["config"])
+
+
+def _validate(args: EvaluateArgs) -> None:
+    for name in ("episodes", "num_eval_envs"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    bad = [n for n in args.safety_eval_samples if n < 1]
+    if bad:
+        raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
+
+
+def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
+    """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
+    _validate(args)
+    trained = _load_config(args.run)
+    overrides = {
+        name: value
+        for name, value in (
+            ("final_eval_episodes", args.episodes),
+            ("num_eval_envs", args.num_eval_envs),
+            ("eval_seed", args.eval_seed),
+        )
+        if value is not None
+    }
+    base = dataclasses.replace(trained, **overrides)
+    runs = sweep.make_runs(base)
+    has_selector = any(r.cost == "safety_evaluation" for r in runs)
+    if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
+        print(
+            "note: no run of this program uses the safety-evaluation selector; "
+            "--safety-eval-samples/--safety-threshold change nothing",
+            file=sys.stderr,
+        )
+    samples = args.safety_eval_samples or (base.safety_eval_samples,)
+    thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
+
+    env = make_env(base)
+    spec = loop.get_algo(base.algo, base.pixels)
+    keys = sweep.run_keys(runs)
+    hparams = sweep.make_run_hyperparams(
+        base, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
+    )
+    replay = loop.build_replay(base, env, num_buffers=len(runs), check_memory=False)
+    parts = loop.make_train_parts(base, env, replay=replay)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    checkpointer = Checkpointer(os.path.join(args.run, "checkpoints"))
+    try:
+        state, _ = checkpointer.restore(
+            program.abstract_state(keys, hparams),
+            args.step,
+            config=to_dict(trained),
+            skip_replay=True,
+        )
+        step = checkpointer.latest_step() if args.step is None else args.step
+    finally:
+        checkpointer.close()
+    env_steps = int(state.env_steps.value())
+
+    settings = []
+    for n in samples:
+        config = dataclasses.replace(base, safety_eval_samples=int(n))
+        # Same parameters; only the (static) selector differs.
+        parts_n = (
+            parts
+            if n == base.safety_eval_samples
+            else loop.make_train_parts(config, env, replay=replay)
+        )
+        if args.policy == "deterministic":
+            policy = "deterministic"
+        else:
+            policy = default_policy(config.agent_cost_mode)
+        evaluator = make_evaluator(config, env, parts_n)
+        for delta in thresholds:
+            run_state = state
+            if delta is not None:
+                threshold = jnp.full_like(state.hparams.safety_threshold, float(delta))
+                run_state = state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
+            final = final_evaluation(config, env, parts_n, run_state, runs, policy, evaluator)
+            final.pop("status", None)
+            settings.append(
+                {
+                    "safety_eval_samples": int(n),
+                    "safety_threshold": None if delta is None else float(delta),
+                    **final,
+                }
+            )
+    return {
+        "run": os.path.abspath(args.run),
+        "checkpoint_step": step,
+        "env_steps": env_steps,
+        "policy_option": args.policy,
+        "device": jax.devices()[0].device_kind,
+        "settings": settings,
+    }
+
+
+def _summary(result: dict[str, Any]) -> str:
+    lines = [f"{result['run']} at env step {result['env_steps']}:"]
+    lines.append(f"{'n':>3} {'delta':>7}  {'group':<22} {'success':>8} {'return':>9} {'cost':>8}")
+    for setting in result["settings"]:
+        delta = setting["safety_threshold"]
+        groups = setting.get("by_cost_mode") or {"all runs": {"mean": setting["mean"]}}
+        for name, group in groups.items():
+            mean = group["mean"]
+            lines.append(
+                f"{setting['safety_eval_samples']:>3} {'own' if delta is None else delta:>7}  "
+                f"{name:<22} {mean['eval/success_rate']:>8.3f} "
+                f"{mean['eval/episode_return']:>9.3f} {mean['eval/episode_cost']:>8.3f}"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit status."""
+    args = tyro.cli(EvaluateArgs, args=argv)
+    try:
+        result = evaluate_run(args)
+    except (ValueError, CheckpointMismatchError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    out = args.out or os.path.join(args.run, "evaluation.json")
+    write_json(out, result)
+    print(_summary(result), file=sys.stderr)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
