@@ -9,6 +9,9 @@ Measures, on the default JAX device:
   + robot vector; ``--size barrier``: the FetchPushBarrier pixel networks of SPEC C.5,
   feature 1024, hidden 1024 512 256, robot 64 128; ``--size reach``: the FetchReach ones,
   feature 128, hidden 256 256, robot 32 64), vmapped over ``--seeds``: updates per second;
+- with ``--also-unrolled``, the same updates with the ``lax.scan`` unrolled: XLA's CPU
+  backend runs convolution gradients inside loops far slower than outside
+  (jax-ml/jax#12868), and the training program runs its updates inside a scan;
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
   episodes): bytes per transition (computed, and measured from the device's memory
   stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.
@@ -71,7 +74,8 @@ def config_for(algo: str, cost: str, size: str = "barrier",
     return PixelSACConfig(IMAGE, ACTION, **common)
 
 
-def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype="float32"):
+def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype="float32",
+                 unroll=False):
     agent = make_pixel_sac(config_for(algo, cost, size, cnn_dtype))
     hparams = jax.tree.map(lambda x: jnp.stack([x] * seeds), default_hyperparams())
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -88,7 +92,7 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
                                                     jax.random.split(key, seeds))
             return state, metrics["loss/critic"]
 
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+        return jax.lax.scan(body, state, jax.random.split(key, steps), unroll=unroll)
 
     run = jax.jit(many, donate_argnums=0)
     start = time.perf_counter()
@@ -100,7 +104,7 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     state, losses = compiled(state, keys[0])
     jax.block_until_ready(losses)
     elapsed = time.perf_counter() - start
-    return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype,
+    return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype, "unrolled": unroll,
             "batch_size": batch_size, "seeds": seeds, "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
             "final_critic_loss": float(losses[-1].mean())}
 
@@ -163,6 +167,8 @@ def main():
     parser.add_argument("--capacity", type=int, default=300_000)
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--skip-replay", action="store_true")
+    parser.add_argument("--also-unrolled", action="store_true",
+                        help="also time the updates with the scan unrolled (no XLA loop)")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     result = {"device": jax.devices()[0].device_kind, "device_info": device_info()}
@@ -171,10 +177,12 @@ def main():
         print(json.dumps(result["replay"]), flush=True)
     for algo in args.algo:
         for dtype in args.cnn_dtype:
-            name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
-            result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
-                                        args.steps, args.size, dtype)
-            print(json.dumps(result[name]), flush=True)
+            for unroll in [False, True] if args.also_unrolled else [False]:
+                name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
+                name += "_unrolled" if unroll else ""
+                result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
+                                            args.steps, args.size, dtype, unroll)
+                print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
     if args.out:
         write_json(args.out, result)
