@@ -203,7 +203,9 @@ class Checkpointer:
         )
         reader = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(read_only=True),
+            options=ocp.CheckpointManagerOptions(
+                read_only=True, create=False, save_interval_steps=0
+            ),
             item_names=("state",),
         )
         try:

@@ -119,6 +119,14 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     checkpointer = Checkpointer(os.path.join(args.run, "checkpoints"))
     try:
+        available = checkpointer.all_steps()
+        if not available:
+            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
+        if args.step is not None and args.step not in available:
+            raise FileNotFoundError(
+                f"no checkpoint at step {args.step} in {checkpointer.directory}; "
+                f"available steps: {sorted(available)}"
+            )
         state, _ = checkpointer.restore(
             program.abstract_state(keys, hparams),
             args.step,

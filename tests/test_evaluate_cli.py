@@ -92,4 +92,5 @@ def test_bad_input_is_named(tmp_path, capsys, trained):
     assert evaluate.main([out, "--episodes", "0"]) == 1
     assert "--episodes must be > 0" in capsys.readouterr().err
     assert evaluate.main([out, "--step", "12345"]) == 1
-    assert "12345" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no checkpoint at step 12345" in err and "available steps: [96]" in err
