@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -17,18 +18,24 @@ EPISODES = 32
 
 @functools.cache
 def rollout(name: str):
+    """``run(key, random)``: EPISODES episodes of the scripted policy, or of uniform random
+    actions when ``random`` is true (a traced flag: one compile serves both)."""
     env = E.make(name, auto_reset=False)
     policy = scripted_policy(env)
 
     @jax.jit
-    def run(key):
-        state = jax.vmap(env.reset)(jax.random.split(key, EPISODES))
+    def run(key, random):
+        key_reset, key_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(key_reset, EPISODES))
 
-        def body(state, _):
-            state = jax.vmap(env.step)(state, jax.vmap(policy)(state.obs))
+        def body(state, k):
+            noise = jax.random.uniform(k, (EPISODES, 4), minval=-1.0, maxval=1.0)
+            action = jnp.where(random, noise, jax.vmap(policy)(state.obs))
+            state = jax.vmap(env.step)(state, action)
             return state, state.is_success
 
-        state, successes = jax.lax.scan(body, state, None, length=env.episode_length)
+        keys = jax.random.split(key_act, env.episode_length)
+        state, successes = jax.lax.scan(body, state, keys)
         return state, successes
 
     return run
@@ -41,7 +48,7 @@ def rollout(name: str):
     [("FetchReach", 1.0), ("FetchPush", 0.9), ("FetchPushBarrier", 0.7)],
 )
 def test_scripted_policy_solves_the_task(name, floor):
-    state, successes = rollout(name)(jax.random.PRNGKey(0))
+    state, successes = rollout(name)(jax.random.PRNGKey(0), False)
     final = np.asarray(state.is_success)
     assert final.mean() >= floor, (name, final.mean())
     # Success is the final step's (SPEC F) and not a fluke of one step.
@@ -50,21 +57,8 @@ def test_scripted_policy_solves_the_task(name, floor):
 
 def test_a_random_policy_does_not_solve_push():
     """The floor above means something: random actions rarely push the object there."""
-    env = E.make("FetchPush", auto_reset=False)
-
-    @jax.jit
-    def run(key):
-        key_reset, key_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(key_reset, EPISODES))
-
-        def body(state, k):
-            action = jax.random.uniform(k, (EPISODES, 4), minval=-1.0, maxval=1.0)
-            return jax.vmap(env.step)(state, action), None
-
-        state, _ = jax.lax.scan(body, state, jax.random.split(key_act, env.episode_length))
-        return state.is_success
-
-    assert float(np.mean(run(jax.random.PRNGKey(0)))) < 0.5
+    state, _ = rollout("FetchPush")(jax.random.PRNGKey(0), True)
+    assert float(np.mean(np.asarray(state.is_success))) < 0.5
 
 
 def test_unknown_env_has_no_scripted_policy():
