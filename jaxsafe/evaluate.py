@@ -20,7 +20,6 @@ setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 from dataclasses import dataclass
@@ -32,10 +31,10 @@ import tyro
 
 from jaxsafe import loop, sweep
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
-from jaxsafe.config import from_dict, to_dict
+from jaxsafe.config import to_dict
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
-from jaxsafe.train import final_evaluation, make_env, make_evaluator
+from jaxsafe.train import final_evaluation, load_run_config, make_env, make_evaluator
 
 
 @dataclass(frozen=True)
@@ -63,16 +62,6 @@ class EvaluateArgs:
     """Output JSON; default: RUN/evaluation.json."""
 
 
-def _load_config(run_dir: str):
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(
-            f"{path} not found: pass the --out directory of a jaxsafe.train run"
-        )
-    with open(path) as f:
-        return from_dict(json.load(f)["config"])
-
-
 def _validate(args: EvaluateArgs) -> None:
     for name in ("episodes", "num_eval_envs"):
         value = getattr(args, name)
@@ -86,7 +75,7 @@ def _validate(args: EvaluateArgs) -> None:
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
-    trained = _load_config(args.run)
+    trained = load_run_config(args.run)
     overrides = {
         name: value
         for name, value in (

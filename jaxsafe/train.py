@@ -549,6 +549,17 @@ def _presets():
         return importlib.import_module("experiments.presets")
 
 
+def load_run_config(out: str) -> TrainConfig:
+    """The ``TrainConfig`` a run wrote to ``out/config.json``. Raises FileNotFoundError."""
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"{path} not found: pass the --out directory of a jaxsafe.train run"
+        )
+    with open(path) as f:
+        return from_dict(json.load(f)["config"])
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     """Two-stage parse: ``--preset`` / ``--resume`` pick the defaults, tyro the rest."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -557,10 +568,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     pre.add_argument("--out", default=Args.out)
     pre.add_argument("--resume", action="store_true")
     known, _ = pre.parse_known_args(argv)
-    saved = os.path.join(known.out, "config.json")
-    if known.resume and os.path.exists(saved):
-        with open(saved) as f:
-            config = from_dict(json.load(f)["config"])
+    if known.resume and os.path.exists(os.path.join(known.out, "config.json")):
+        config = load_run_config(known.out)
     elif known.preset is not None:
         config = _presets().get_preset(known.preset)
     else:
