@@ -2,9 +2,9 @@
 
     python experiments/scripted_baselines.py --episodes 1000 --out benchmarks/results/scripted_baselines_cpu.json
 
-Plays ``--episodes`` episodes of each task in parallel (one batch, auto-reset off) with the
-scripted policy and reports what the final evaluation of a trained agent reports (SPEC F):
-success at the final step, the sum of the env rewards, the sum of the costs. A reference
+Runs the final evaluation of a trained agent (``jaxsafe.evaluation.make_evaluate``, SPEC F)
+with the scripted policy acting: ``--episodes`` episodes of each task, ``--num-envs`` at a
+time; success at the final step, the sum of the env rewards, the sum of the costs. A reference
 point for the learned agents' numbers: what a hand-written solution that ignores the cost
 gets.
 """
@@ -16,43 +16,50 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 import jaxsafe.envs as E
 from jaxsafe.envs.scripted import SCRIPTED_POLICIES, scripted_policy
+from jaxsafe.evaluation import make_evaluate
 
 
-def evaluate(name: str, episodes: int, seed: int) -> dict:
-    env = E.make(name, auto_reset=False)
-    policy = scripted_policy(env)
+class ScriptedAgent(NamedTuple):
+    """The ``act``/``eval_act`` interface of :func:`jaxsafe.evaluation.make_evaluate`
+    around a scripted policy (no state, no randomness)."""
 
-    @jax.jit
-    def run(key):
-        state = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    policy: Callable
 
-        def body(carry, _):
-            state, return_, cost = carry
-            state = jax.vmap(env.step)(state, jax.vmap(policy)(state.obs))
-            return (state, return_ + state.reward, cost + state.cost), None
+    def act(self, agent_state, obs, key, deterministic):
+        return self.policy(obs)
 
-        zeros = jnp.zeros((episodes,), jnp.float32)
-        (state, return_, cost), _ = jax.lax.scan(
-            body, (state, zeros, zeros), None, length=env.episode_length
+    def eval_act(self, agent_state, obs, key, hparams):
+        return self.policy(obs)
+
+
+def evaluate(name: str, episodes: int, num_envs: int, seed: int) -> dict:
+    """The final evaluation of a trained agent (SPEC F), with the scripted policy acting."""
+    env = E.make(name)
+    run = jax.jit(
+        make_evaluate(
+            env,
+            ScriptedAgent(scripted_policy(env)),
+            num_episodes=episodes,
+            num_envs=num_envs,
+            observation_fn=lambda obs: obs,
         )
-        return state.is_success, return_, cost
-
+    )
     start = time.perf_counter()
-    success, return_, cost = jax.device_get(run(jax.random.PRNGKey(seed)))
+    metrics = jax.device_get(run(None, None, jax.random.PRNGKey(seed)))
     return {
         "env": name,
         "episodes": episodes,
         "seed": seed,
-        "success_rate": float(np.mean(success)),
-        "episode_return": float(np.mean(return_)),
-        "episode_cost": float(np.mean(cost)),
+        "success_rate": float(metrics["eval/success_rate"]),
+        "episode_return": float(metrics["eval/episode_return"]),
+        "episode_cost": float(metrics["eval/episode_cost"]),
         "seconds_incl_compile": time.perf_counter() - start,
     }
 
@@ -61,12 +68,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", nargs="+", default=list(SCRIPTED_POLICIES))
     parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--num-envs", type=int, default=1000, help="episodes in parallel")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     rows = []
     for name in args.envs:
-        row = evaluate(name, args.episodes, args.seed)
+        row = evaluate(name, args.episodes, args.num_envs, args.seed)
         rows.append(row)
         print(
             f"{name:<17} success {row['success_rate']:.3f}  return {row['episode_return']:8.3f}"

@@ -495,7 +495,7 @@ def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict
     final = {
         "status": "finished",
         "episodes": config.final_eval_episodes,
-        "policy": config.agent_cost_mode if config.sweep.cost else policy,
+        "policy": config.agent_cost_mode if config.sweep.cost and policy == "safety" else policy,
         "eval_seed": config.eval_seed,
         "mean": _mean_over(per_run),
         "runs": [

@@ -79,6 +79,7 @@ def test_deterministic_policy_for_every_run(trained, tmp_path):
     assert evaluate.main([out, "--policy", "deterministic", "--out", path]) == 0
     with open(path) as f:
         (setting,) = json.load(f)["settings"]
+    assert setting["policy"] == "deterministic"
     for run, first in zip(setting["runs"], final["runs"], strict=True):
         if first["cost_mode"] == "safety_evaluation":  # = final's "deactivated" numbers
             assert run["eval/success_rate"] == first["eval_deterministic/success_rate"]
