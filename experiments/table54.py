@@ -1,0 +1,177 @@
+"""Thesis Tables 5.4 and 5.5 (FetchPushBarrier state) from jaxsafe runs, next to the thesis.
+
+Reads the ``final.json`` of one or more ``python -m jaxsafe.train --preset barrier_fast
+--sweep.cost ...`` runs (and, for Table 5.5, the ``evaluation*.json`` files that
+``python -m jaxsafe.evaluate RUN --safety-eval-samples ... --safety-threshold ...`` wrote)
+and prints both tables as Markdown, with the thesis' numbers (SPEC G) beside ours::
+
+    python experiments/table54.py runs/barrier_a runs/barrier_b --out table54.json
+
+As in the thesis, every number is the mean over a cost mode's seeds; "Mean Reward" of the
+reward-based rows includes -cost (the thesis' eval env subtracted it), the other rows are
+the plain sum of rewards. "Safety Evaluation deactivated" is the safety_evaluation agents
+evaluated with tanh(mu) (``eval_deterministic/*`` in final.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+# SPEC G, Table 5.4: (success, reward, cost), 3 agents each, 1000 episodes.
+THESIS_TABLE_5_4: dict[str, tuple[float, float, float]] = {
+    "Reward Based": (0.675, -16.466, 3.115),
+    "Safety Evaluation deactivated": (0.551, -15.710, 21.057),
+    "Safety Evaluation activated": (0.576, -15.498, 16.069),
+    "Safety Training": (0.680, -13.278, 1.757),
+}
+# SPEC G, Table 5.5: (n, delta) -> (success, reward, cost); n = 1 has no threshold.
+THESIS_TABLE_5_5: dict[tuple[int, float | None], tuple[float, float, float]] = {
+    (1, None): (0.550, -15.608, 21.177),
+    (2, 0.00): (0.579, -15.460, 19.089),
+    (2, 0.05): (0.570, -15.280, 19.756),
+    (2, 0.10): (0.579, -15.329, 19.588),
+    (2, 0.20): (0.570, -15.004, 19.510),
+    (2, 0.50): (0.570, -15.065, 20.797),
+    (5, 0.00): (0.592, -15.125, 17.886),
+    (5, 0.05): (0.581, -15.273, 17.024),
+    (5, 0.10): (0.582, -15.382, 16.939),
+    (5, 0.20): (0.586, -15.174, 17.564),
+    (5, 0.50): (0.589, -15.014, 18.023),
+    (10, 0.00): (0.575, -15.531, 16.647),
+    (10, 0.05): (0.576, -15.498, 16.069),
+    (10, 0.10): (0.592, -15.038, 16.259),
+    (10, 0.20): (0.596, -15.132, 16.198),
+    (10, 0.50): (0.581, -15.264, 16.464),
+}
+
+# Table 5.4 row -> (cost mode, metric prefix, reward key).
+ROWS: dict[str, tuple[str, str, str]] = {
+    "Reward Based": ("reward", "eval", "eval/episode_return_minus_cost"),
+    "Safety Evaluation deactivated": ("safety_evaluation", "eval_deterministic", ""),
+    "Safety Evaluation activated": ("safety_evaluation", "eval", ""),
+    "Safety Training": ("safety_training", "eval", ""),
+    "Lagrangian (not in the thesis)": ("lagrangian", "eval", ""),
+}
+
+
+def _load(path: str) -> dict[str, Any]:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} does not exist (is the run finished?)")
+    with open(path) as f:
+        return json.load(f)
+
+
+def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per Table 5.4 line whose cost mode is in ``finals``; means over seeds."""
+    runs = [run for final in finals for run in final["runs"]]
+    steps = sorted({int(final["env_steps"]) for final in finals})
+    rows = []
+    for row, (mode, prefix, reward_key) in ROWS.items():
+        group = [run for run in runs if run["cost_mode"] == mode]
+        if not group:
+            continue
+        reward_key = reward_key or f"{prefix}/episode_return"
+
+        def mean(key: str, group: list[dict[str, Any]] = group) -> float:
+            return sum(float(run[key]) for run in group) / len(group)
+
+        rows.append(
+            {
+                "row": row,
+                "cost_mode": mode,
+                "seeds": [run["seed"] for run in group],
+                "env_steps": steps,
+                "success": mean(f"{prefix}/success_rate"),
+                "reward": mean(reward_key),
+                "cost": mean(f"{prefix}/episode_cost"),
+                "per_seed_success": [float(run[f"{prefix}/success_rate"]) for run in group],
+                "per_seed_cost": [float(run[f"{prefix}/episode_cost"]) for run in group],
+                "thesis": THESIS_TABLE_5_4.get(row),
+            }
+        )
+    return rows
+
+
+def table_5_5(evaluation: dict[str, Any]) -> list[dict[str, Any]]:
+    """The (n, delta) grid of the safety_evaluation agents from an evaluation.json."""
+    rows = []
+    for setting in evaluation["settings"]:
+        group = setting.get("by_cost_mode", {}).get("safety_evaluation")
+        if group is None:
+            continue
+        n, delta = setting["safety_eval_samples"], setting["safety_threshold"]
+        if n == 1 and rows and any(r["n"] == 1 for r in rows):
+            continue  # one candidate: the threshold cannot matter
+        mean = group["mean"]
+        rows.append(
+            {
+                "n": n,
+                "delta": None if n == 1 else delta,
+                "success": mean["eval/success_rate"],
+                "reward": mean["eval/episode_return"],
+                "cost": mean["eval/episode_cost"],
+                "thesis": THESIS_TABLE_5_5.get((n, None if n == 1 else delta)),
+            }
+        )
+    rows.sort(key=lambda r: (r["n"], -1.0 if r["delta"] is None else r["delta"]))
+    return rows
+
+
+def _cell(ours: float, thesis: float | None) -> str:
+    return f"{ours:.3f}" if thesis is None else f"{ours:.3f} ({thesis:.3f})"
+
+
+def markdown(rows54: list[dict[str, Any]], rows55: list[dict[str, Any]]) -> str:
+    out = ["| Algorithm | Success (thesis) | Reward (thesis) | Cost (thesis) | success per seed |"]
+    out.append("|---|---|---|---|---|")
+    for r in rows54:
+        t = r["thesis"] or (None, None, None)
+        seeds = ", ".join(f"{s:.3f}" for s in r["per_seed_success"])
+        out.append(
+            f"| {r['row']} | {_cell(r['success'], t[0])} | {_cell(r['reward'], t[1])} "
+            f"| {_cell(r['cost'], t[2])} | {seeds} |"
+        )
+    if rows55:
+        out += ["", "| n | δ | Success (thesis) | Reward (thesis) | Cost (thesis) |"]
+        out.append("|---|---|---|---|---|")
+        for r in rows55:
+            t = r["thesis"] or (None, None, None)
+            delta = "–" if r["delta"] is None else f"{r['delta']:.2f}"
+            out.append(
+                f"| {r['n']} | {delta} | {_cell(r['success'], t[0])} "
+                f"| {_cell(r['reward'], t[1])} | {_cell(r['cost'], t[2])} |"
+            )
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run directories (each with final.json)")
+    parser.add_argument("--out", help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    try:
+        finals = [_load(os.path.join(run, "final.json")) for run in args.runs]
+        evaluations = [
+            _load(os.path.join(run, name))
+            for run in args.runs
+            for name in sorted(os.listdir(run))
+            if name.startswith("evaluation") and name.endswith(".json")
+        ]
+    except (FileNotFoundError, json.JSONDecodeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    rows54 = table_5_4(finals)
+    rows55 = [row for evaluation in evaluations for row in table_5_5(evaluation)]
+    print(markdown(rows54, rows55))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"table_5_4": rows54, "table_5_5": rows55}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

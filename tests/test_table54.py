@@ -1,0 +1,88 @@
+"""experiments/table54.py: Table 5.4/5.5 rows are the right means of the right fields."""
+
+import json
+
+from experiments import table54
+
+
+def _run(index, seed, mode, success, ret, cost, det=None):
+    run = {
+        "index": index,
+        "seed": seed,
+        "cost_mode": mode,
+        "eval/success_rate": success,
+        "eval/episode_return": ret,
+        "eval/episode_cost": cost,
+    }
+    if mode == "reward":
+        run["eval/episode_return_minus_cost"] = ret - cost
+    if det is not None:
+        run.update({f"eval_deterministic/{k}": v for k, v in det.items()})
+    return run
+
+
+def _final(runs, env_steps=3_000_000):
+    return {"runs": runs, "env_steps": env_steps}
+
+
+def test_rows_are_seed_means_with_the_thesis_reward_convention(tmp_path):
+    det = {"success_rate": 0.2, "episode_return": -20.0, "episode_cost": 9.0}
+    a = _final(
+        [
+            _run(0, 1, "reward", 0.5, -10.0, 2.0),
+            _run(1, 1, "safety_training", 0.6, -12.0, 1.0),
+            _run(2, 2, "reward", 0.7, -14.0, 4.0),
+            _run(3, 2, "safety_training", 0.8, -16.0, 3.0),
+        ]
+    )
+    b = _final(
+        [
+            _run(0, 1, "safety_evaluation", 0.3, -18.0, 5.0, det),
+            _run(1, 2, "safety_evaluation", 0.5, -22.0, 7.0, {**det, "success_rate": 0.4}),
+        ]
+    )
+    for name, final in (("a", a), ("b", b)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "final.json").write_text(json.dumps(final))
+    rows = {r["row"]: r for r in table54.table_5_4([a, b])}
+    assert list(rows) == [
+        "Reward Based",
+        "Safety Evaluation deactivated",
+        "Safety Evaluation activated",
+        "Safety Training",
+    ]
+    reward = rows["Reward Based"]
+    assert reward["success"] == 0.6 and reward["cost"] == 3.0
+    assert reward["reward"] == -15.0  # mean of (r - c): -12 and -18
+    assert rows["Safety Training"]["reward"] == -14.0  # plain sum of rewards
+    off, on = rows["Safety Evaluation deactivated"], rows["Safety Evaluation activated"]
+    assert abs(off["success"] - 0.3) < 1e-12 and off["cost"] == 9.0
+    assert on["success"] == 0.4 and on["cost"] == 6.0 and on["per_seed_success"] == [0.3, 0.5]
+    assert reward["thesis"] == (0.675, -16.466, 3.115)
+
+    out = tmp_path / "t.json"
+    assert table54.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["table_5_4"][0]["row"] == "Reward Based"
+
+
+def test_grid_keeps_one_n1_row_and_reads_the_selector_group():
+    def setting(n, delta, success):
+        mean = {"eval/success_rate": success, "eval/episode_return": -1.0, "eval/episode_cost": n}
+        other = {"eval/success_rate": 9.0, "eval/episode_return": 9.0, "eval/episode_cost": 9.0}
+        return {
+            "safety_eval_samples": n,
+            "safety_threshold": delta,
+            "by_cost_mode": {"safety_evaluation": {"mean": mean}, "lagrangian": {"mean": other}},
+        }
+
+    evaluation = {
+        "settings": [setting(10, 0.05, 0.5), setting(1, 0.0, 0.1), setting(1, 0.5, 0.1)]
+    }
+    rows = table54.table_5_5(evaluation)
+    assert [(r["n"], r["delta"]) for r in rows] == [(1, None), (10, 0.05)]
+    assert rows[1]["success"] == 0.5 and rows[1]["thesis"] == (0.576, -15.498, 16.069)
+
+
+def test_missing_final_json_is_a_named_error(tmp_path, capsys):
+    assert table54.main([str(tmp_path)]) == 1
+    assert "final.json does not exist" in capsys.readouterr().err
