@@ -67,6 +67,8 @@ class Args:
     """Timed chunks per setting."""
     cost: str = "none"
     """Cost mode (safety modes add the cost critic)."""
+    devices: int = 1
+    """Local devices to split the --seeds agents over (0: all; must divide --seeds)."""
     out: str = "benchmarks/results/train_throughput.json"
     """Output JSON path."""
 
@@ -92,9 +94,12 @@ def measure(args: Args, num_envs: int, ratio: float) -> dict:
         eval_interval=0, seeds=args.seeds,
     )
     env = make_env(config)
-    parts = loop.make_train_parts(config, env)
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
     runs = sweep.make_runs(config)
+    devices = sweep.local_devices(args.devices)
+    sweep.check_run_split(len(runs), len(devices))
+    replay = loop.build_replay(config, env, num_buffers=len(runs) // len(devices))
+    parts = loop.make_train_parts(config, env, replay=replay)
+    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
     hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo(config.algo).make_hyperparams)
     state = jax.block_until_ready(program.init(sweep.run_keys(runs), hparams))
 
@@ -113,7 +118,8 @@ def measure(args: Args, num_envs: int, ratio: float) -> dict:
     env_steps = args.chunks * chunk_length * num_envs * len(runs)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
-        "update_every": every, "seeds": len(runs), "chunk_length": chunk_length,
+        "update_every": every, "seeds": len(runs), "devices": len(devices),
+        "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
         "updates_per_s": total_updates / elapsed,
     }

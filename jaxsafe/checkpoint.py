@@ -192,12 +192,13 @@ class Checkpointer:
     def _restore_without_replay(self, step: int, target):
         """Partial restore of everything but the buffer (a fresh read-only manager: orbax
         picks the item handler from the first call's arguments)."""
-        device = jax.devices()[0]
-        sharding = jax.sharding.SingleDeviceSharding(device)
+        default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         item = _drop_empty(target)
         restore_args = jax.tree.map(
             lambda leaf: ocp.ArrayRestoreArgs(
-                global_shape=leaf.shape, dtype=leaf.dtype, sharding=sharding
+                global_shape=leaf.shape,
+                dtype=leaf.dtype,
+                sharding=getattr(leaf, "sharding", None) or default,
             ),
             item,
         )

@@ -60,6 +60,8 @@ class EvaluateArgs:
     """Selector thresholds delta, set for every run; default: each run's own."""
     out: str | None = None
     """Output JSON; default: RUN/evaluation.json."""
+    devices: int = 1
+    """Local devices (GPUs) to split the runs over (0: all); need not be the training's."""
 
 
 def _validate(args: EvaluateArgs) -> None:
@@ -103,9 +105,11 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     hparams = sweep.make_run_hyperparams(
         base, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
     )
+    device_list = sweep.local_devices(args.devices)
+    sweep.check_run_split(len(runs), len(device_list))
     replay = loop.build_replay(base, env, num_buffers=len(runs), check_memory=False)
     parts = loop.make_train_parts(base, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
     checkpointer = Checkpointer(os.path.join(args.run, "checkpoints"))
     try:
         available = checkpointer.all_steps()
@@ -140,12 +144,14 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
             policy = "deterministic"
         else:
             policy = default_policy(config.agent_cost_mode)
-        evaluator = make_evaluator(config, env, parts_n)
+        evaluator = make_evaluator(config, env, parts_n, program.map_runs)
         for delta in thresholds:
             run_state = state
             if delta is not None:
                 threshold = jnp.full_like(state.hparams.safety_threshold, float(delta))
-                run_state = state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
+                run_state = program.place(
+                    state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
+                )
             final = final_evaluation(config, env, parts_n, run_state, runs, policy, evaluator)
             final.pop("status", None)
             settings.append(
@@ -161,6 +167,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "env_steps": env_steps,
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,
+        "num_devices": len(device_list),
         "settings": settings,
     }
 

@@ -12,6 +12,12 @@ hyper-parameters. With ``--sweep.cost`` the grid is ``cost modes x hyper-paramet
 Shared leaves: ``TrainState.iteration`` and ``TrainState.env_steps`` are identical for
 all runs and stay *unbatched* (``in_axes``/``out_axes`` None), which keeps the
 iteration-dependent schedule a real ``lax.cond``/``switch`` under the vmap.
+
+Several devices (``make_sweep(..., devices=...)``, ``--devices`` of the CLIs): the runs
+are independent, so the ``S`` axis is split evenly over a one-axis mesh (``"runs"``) with
+``jax.shard_map``: every device runs the same vmapped program on its ``S / D`` runs, with
+no communication; the shared counters are replicated. Run ``r`` computes exactly what it
+computes on one device (``tests/test_multi_device.py``).
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from jaxsafe.config import TrainConfig
 from jaxsafe.loop import TrainState
@@ -146,6 +154,53 @@ def state_axes(batched: Any = 0) -> TrainState:
     )
 
 
+RUN_AXIS = "runs"
+"""Name of the mesh axis that the runs are split over."""
+
+
+def local_devices(count: int = 1) -> list[jax.Device]:
+    """The first ``count`` local devices of the default backend (0: all of them).
+
+    Raises:
+        ValueError: ``count`` is negative or more than the machine has.
+    """
+    available = jax.local_devices()
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        raise ValueError(f"devices must be an int >= 0 (0: all), got {count!r}")
+    if count > len(available):
+        raise ValueError(
+            f"devices={count}, but this machine has {len(available)} "
+            f"{available[0].platform} device(s); choose 1..{len(available)} (0: all)"
+        )
+    return available if count == 0 else available[:count]
+
+
+def check_run_split(num_runs: int, num_devices: int) -> None:
+    """Raises if ``num_runs`` runs cannot be split evenly over ``num_devices`` devices."""
+    if num_runs % num_devices:
+        divisors = [d for d in range(1, num_runs + 1) if num_runs % d == 0]
+        raise ValueError(
+            f"{num_runs} run(s) cannot be split evenly over {num_devices} devices; use a "
+            f"number of devices that divides {num_runs} ({divisors}) or change "
+            "--seeds/--sweep.* so that the run count is a multiple of the devices"
+        )
+
+
+def state_specs() -> TrainState:
+    """The mesh partition of a swept :class:`TrainState`: runs split, counters replicated."""
+    runs, shared = P(RUN_AXIS), P()
+    return TrainState(
+        agent=runs,
+        env=runs,
+        replay=runs,
+        hparams=runs,
+        key=runs,
+        iteration=shared,
+        env_steps=shared,
+        episodes=runs,
+    )
+
+
 class Sweep(NamedTuple):
     """Compiled functions over all runs.
 
@@ -153,24 +208,123 @@ class Sweep(NamedTuple):
         init: ``(keys uint32[S, 2], hparams [S]) -> TrainState[S]`` (jitted).
         train_chunk: ``TrainState[S] -> (TrainState[S], metrics {k: [S]})`` (jitted, the
             state is donated: do not reuse the argument).
-        abstract_state: ``(keys, hparams) -> TrainState`` of ShapeDtypeStructs, the
-            restore target of a checkpoint.
+        abstract_state: ``(keys, hparams) -> TrainState`` of ShapeDtypeStructs (with their
+            shardings on several devices), the restore target of a checkpoint.
+        place: ``TrainState[S] -> TrainState[S]`` on the program's devices (e.g. after a
+            restore or after replacing a field with a host-made value).
+        map_runs: ``f -> jitted vmap(f)`` over the leading (run) axis of every argument
+            and output, split over the devices like the state when that axis divides
+            evenly (e.g. the evaluation of all runs), else left to XLA's partitioner.
+        num_devices: devices the runs are split over.
     """
 
     init: Callable
     train_chunk: Callable
     abstract_state: Callable
+    place: Callable
+    map_runs: Callable
+    num_devices: int = 1
 
 
-def make_sweep(init: Callable, train_chunk: Callable) -> Sweep:
-    """vmaps and jits the single-agent ``init``/``train_chunk`` over the ``S`` axis."""
+def make_sweep(
+    init: Callable, train_chunk: Callable, *, devices: list[jax.Device] | None = None
+) -> Sweep:
+    """vmaps and jits the single-agent ``init``/``train_chunk`` over the ``S`` axis.
+
+    Args:
+        init: single-agent ``(key, hparams) -> TrainState``.
+        train_chunk: single-agent ``TrainState -> (TrainState, metrics)``.
+        devices: split the runs over these devices (:func:`local_devices`); None or one
+            device: everything on the default device.
+    """
     axes = state_axes()
     init_many = jax.vmap(init, in_axes=(0, 0), out_axes=axes)
     chunk_many = jax.vmap(train_chunk, in_axes=(axes,), out_axes=(axes, 0))
+
+    def abstract(keys, hparams):
+        return jax.eval_shape(init_many, keys, hparams)
+
+    if devices is None or len(devices) <= 1:
+        return Sweep(
+            init=jax.jit(init_many),
+            train_chunk=jax.jit(chunk_many, donate_argnums=0),
+            abstract_state=abstract,
+            place=lambda state: state,
+            map_runs=lambda fn: jax.jit(jax.vmap(fn)),
+        )
+
+    mesh = Mesh(np.asarray(devices), (RUN_AXIS,))
+    specs = state_specs()
+    # check_vma=False: the loop's lax.cond branches mix constants with per-run values,
+    # which the varying-axes check rejects; no value crosses devices (there are no
+    # collectives), and the replicated counters depend on no run's data.
+    runs = P(RUN_AXIS)
+
+    def per_leaf(make: Callable, tree: Any) -> Any:
+        """``make(spec, leaf)`` for every leaf of ``tree`` (a TrainState or its shapes)."""
+        return jax.tree.map(
+            lambda spec, sub: jax.tree.map(lambda leaf: make(spec, leaf), sub),
+            specs,
+            tree,
+            is_leaf=lambda x: isinstance(x, P),
+        )
+
+    def split_check(keys) -> None:
+        check_run_split(int(keys.shape[0]), len(devices))
+
+    sharded_init = jax.jit(
+        jax.shard_map(
+            init_many, mesh=mesh, in_specs=(runs, runs), out_specs=specs, check_vma=False
+        )
+    )
+
+    def init_split(keys, hparams):
+        split_check(keys)
+        return sharded_init(keys, hparams)
+
+    def abstract_split(keys, hparams):
+        split_check(keys)
+        return per_leaf(
+            lambda spec, leaf: jax.ShapeDtypeStruct(
+                leaf.shape, leaf.dtype, sharding=NamedSharding(mesh, spec)
+            ),
+            abstract(keys, hparams),
+        )
+
+    def place(state):
+        shardings = per_leaf(lambda spec, _: NamedSharding(mesh, spec), state)
+        return jax.device_put(state, shardings)
+
+    def map_runs(fn: Callable) -> Callable:
+        split = jax.jit(
+            jax.shard_map(
+                jax.vmap(fn), mesh=mesh, in_specs=runs, out_specs=runs, check_vma=False
+            )
+        )
+        whole = jax.jit(jax.vmap(fn))  # a subset of the runs that does not split evenly
+
+        def mapped(*args):
+            size = int(jax.tree.leaves(args)[0].shape[0])
+            return (split if size % len(devices) == 0 else whole)(*args)
+
+        return mapped
+
     return Sweep(
-        init=jax.jit(init_many),
-        train_chunk=jax.jit(chunk_many, donate_argnums=0),
-        abstract_state=lambda keys, hparams: jax.eval_shape(init_many, keys, hparams),
+        init=init_split,
+        train_chunk=jax.jit(
+            jax.shard_map(
+                chunk_many,
+                mesh=mesh,
+                in_specs=(specs,),
+                out_specs=(specs, runs),
+                check_vma=False,
+            ),
+            donate_argnums=0,
+        ),
+        abstract_state=abstract_split,
+        place=place,
+        map_runs=map_runs,
+        num_devices=len(devices),
     )
 
 

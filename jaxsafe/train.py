@@ -84,6 +84,9 @@ class Args:
     """Write TensorBoard event files."""
     progress: bool = True
     """Show a progress line on stderr."""
+    devices: int = 1
+    """Local devices (GPUs) to split the runs (seeds x sweep grid) over; 0: all. The run
+    count must be a multiple of it; the results do not depend on it."""
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
@@ -175,12 +178,17 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
         raise NonFiniteError(f"non-finite parameter(s) at env step {env_steps}: {names}")
 
 
-def make_evaluator(config: TrainConfig, env, parts) -> Callable[[int, str, str], Callable]:
+def make_evaluator(
+    config: TrainConfig, env, parts, map_runs: Callable | None = None
+) -> Callable[[int, str, str], Callable]:
     """``evaluator(episodes, policy, prefix)``: a jitted evaluation of all runs at once.
 
     The returned function maps ``(agent_state [S], hparams [S], keys [S, 2])`` to metrics
-    ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs).
+    ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs, by
+    ``map_runs``: the program's :attr:`jaxsafe.sweep.Sweep.map_runs`, default
+    ``jit(vmap(f))`` on one device).
     """
+    map_runs = map_runs or (lambda fn: jax.jit(jax.vmap(fn)))
 
     def evaluator(episodes: int, policy: str, prefix: str):
         evaluate = make_evaluate(
@@ -192,7 +200,7 @@ def make_evaluator(config: TrainConfig, env, parts) -> Callable[[int, str, str],
             observation_fn=parts.observation_fn,
             prefix=prefix,
         )
-        return jax.jit(jax.vmap(evaluate))
+        return map_runs(evaluate)
 
     return evaluator
 
@@ -208,6 +216,7 @@ def run(
     resume: bool = False,
     tensorboard: bool = True,
     progress: bool = True,
+    devices: int = 1,
     on_chunk: Callable[[int, Any, dict], None] | None = None,
 ) -> dict[str, Any]:
     """Trains all runs of ``config`` and writes the output directory (host function).
@@ -218,6 +227,8 @@ def run(
         resume: restore the last checkpoint in ``out/checkpoints``.
         tensorboard: write TensorBoard events.
         progress: progress line on stderr.
+        devices: local devices to split the runs over (0: all); the run count must be a
+            multiple. Results do not depend on it.
         on_chunk: test hook called after every chunk as ``on_chunk(env_steps, state,
             record)``; raising KeyboardInterrupt there acts like Ctrl-C.
 
@@ -230,10 +241,13 @@ def run(
     env = make_env(config)
     runs = sweep.make_runs(config)
     num_runs = len(runs)
+    device_list = sweep.local_devices(devices)
+    sweep.check_run_split(num_runs, len(device_list))
 
-    replay = loop.build_replay(config, env, num_buffers=num_runs)
+    # Each device holds the buffers of its own runs.
+    replay = loop.build_replay(config, env, num_buffers=num_runs // len(device_list))
     parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
     keys = sweep.run_keys(runs)
     hparams = sweep.make_run_hyperparams(
         config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
@@ -241,7 +255,7 @@ def run(
 
     policy = default_policy(config.agent_cost_mode)  # per_run: each run's own (eval_act)
 
-    evaluator = make_evaluator(config, env, parts)
+    evaluator = make_evaluator(config, env, parts, program.map_runs)
     periodic_eval = (
         evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
     )
@@ -276,7 +290,7 @@ def run(
                 "note: hyper-parameters differ from the checkpoint's; using the current ones",
                 file=sys.stderr,
             )
-        state = state.replace(hparams=hparams)
+        state = program.place(state.replace(hparams=hparams))
         print(
             f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr
         )
@@ -300,6 +314,7 @@ def run(
             "runs": [dataclasses.asdict(r) | {"name": r.name} for r in runs],
             "hyperparams": resolved,
             "device": jax.devices()[0].device_kind,
+            "num_devices": len(device_list),
             "jax_version": jax.__version__,
             "iterations_per_chunk": config.iterations_per_chunk,
             "env_steps_per_chunk": config.env_steps_per_chunk,
@@ -427,6 +442,7 @@ def run(
         "wall_time_s": time.perf_counter() - start_time,
         "compile_s": compile_s,
         "device": jax.devices()[0].device_kind,
+        "num_devices": len(device_list),
     }
     write_json(os.path.join(out, "final.json"), final)
     checkpointer.close()
@@ -605,6 +621,7 @@ def main(argv: list[str] | None = None) -> int:
             resume=args.resume,
             tensorboard=args.tensorboard,
             progress=args.progress,
+            devices=args.devices,
         )
     except (
         ValueError,

@@ -1,0 +1,149 @@
+"""Runs the multi-device checks in a process with 2 host CPU devices (``tests/test_multi_device.py``).
+
+``python -m tests.multi_device_check OUT_DIR`` must start before JAX does: the device count
+(``--xla_force_host_platform_device_count``) is read once, when the backend starts. It
+writes ``OUT_DIR/result.json``; the test makes the assertions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import sys
+
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+).strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxsafe import evaluate, loop, sweep, train  # noqa: E402
+from jaxsafe.config import SweepConfig  # noqa: E402
+from tests.probes import PointReach, tiny_train_config  # noqa: E402
+
+CACHE = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
+# 2 seeds x 2 cost modes = 4 runs; the selector runs also get the tanh(mu) evaluation.
+ARGS = [
+    "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
+    "--hidden-dims", "16", "--num-envs", "4", "--batch-size", "8", "--replay-capacity", "256",
+    "--updates-per-iteration", "1", "--init-steps", "16", "--log-interval", "32",
+    "--eval-interval", "64", "--eval-episodes", "8", "--final-eval-episodes", "8",
+    "--num-eval-envs", "4", "--seeds", "2", "--sweep.cost", "reward", "safety_evaluation",
+    "--no-progress", "--no-tensorboard", *CACHE,
+]
+
+
+def max_difference(a, b) -> dict:
+    """Largest |a - b| over float leaves; whether all other leaves are equal."""
+    worst, exact = 0.0, True
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.shape != y.shape:
+            return {"float": float("inf"), "exact": False}
+        if np.issubdtype(x.dtype, np.floating):
+            worst = max(worst, float(np.max(np.abs(x - y), initial=0.0)))
+        else:
+            exact = exact and bool(np.array_equal(x, y))
+    return {"float": worst, "exact": exact}
+
+
+def program_check() -> dict:
+    config = tiny_train_config(seeds=2, sweep=SweepConfig(cost=("reward", "safety_evaluation")))
+    env = PointReach()
+    runs = sweep.make_runs(config)
+    spec = loop.get_algo(config.algo, config.pixels)
+    hparams = sweep.make_run_hyperparams(
+        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
+    )
+    keys = sweep.run_keys(runs)
+    results, layout = {}, {}
+    for count in (1, 2):
+        replay = loop.build_replay(config, env, num_buffers=len(runs) // count)
+        parts = loop.make_train_parts(config, env, replay=replay)
+        program = sweep.make_sweep(parts.init, parts.train_chunk, devices=sweep.local_devices(count))
+        state = program.init(keys, hparams)
+        for _ in range(3):
+            state, metrics = program.train_chunk(state)
+        if count == 2:
+            leaf = jax.tree.leaves(state.agent)[0]
+            layout = {
+                "agent_devices": len(leaf.sharding.device_set),
+                "agent_shard_rows": [int(s.data.shape[0]) for s in leaf.addressable_shards],
+                "replay_shard_rows": [
+                    int(s.data.shape[0])
+                    for s in jax.tree.leaves(state.replay)[0].addressable_shards
+                ],
+                "iteration_replicated": bool(state.iteration.sharding.is_fully_replicated),
+                "iteration": int(state.iteration),
+            }
+        results[count] = (jax.device_get(state), jax.device_get(metrics))
+    return {"difference": max_difference(results[1], results[2]), "layout": layout}
+
+
+def cli_check(root: str) -> dict:
+    one, two = os.path.join(root, "one"), os.path.join(root, "two")
+    codes = [
+        train.main([*ARGS, "--total-env-steps", "96", "--devices", "1", "--out", one]),
+        train.main([*ARGS, "--total-env-steps", "64", "--devices", "2", "--out", two]),
+        train.main(
+            [*ARGS, "--total-env-steps", "96", "--devices", "2", "--resume", "--out", two]
+        ),
+        evaluate.main([two, "--devices", "2"]),
+    ]
+    finals = {}
+    for name, out in (("one", one), ("two", two)):
+        with open(os.path.join(out, "final.json")) as f:
+            finals[name] = json.load(f)
+    with open(os.path.join(two, "evaluation.json")) as f:
+        evaluation = json.load(f)
+    with open(os.path.join(two, "metrics.jsonl")) as f:
+        last_two = json.loads(f.readlines()[-1])
+    with open(os.path.join(one, "metrics.jsonl")) as f:
+        last_one = json.loads(f.readlines()[-1])
+    keys = ["eval/success_rate", "eval/episode_return", "eval/episode_cost"]
+
+    def table(runs, extra=()):
+        return [[run.get(k) for k in (*keys, *extra)] for run in runs]
+
+    return {
+        "codes": codes,
+        "num_devices": [finals["one"]["num_devices"], finals["two"]["num_devices"]],
+        "env_steps": [finals["one"]["env_steps"], finals["two"]["env_steps"]],
+        "final_one": table(finals["one"]["runs"], ["eval_deterministic/episode_cost"]),
+        "final_two": table(finals["two"]["runs"], ["eval_deterministic/episode_cost"]),
+        "evaluation_two": table(evaluation["settings"][0]["runs"]),
+        "evaluation_devices": evaluation["num_devices"],
+        "loss_one": last_one["per_run"]["loss/critic"],
+        "loss_two": last_two["per_run"]["loss/critic"],
+    }
+
+
+def error_check(root: str) -> dict:
+    messages = {}
+    for name, extra in {
+        "too_many_devices": ["--devices", "3"],
+        "uneven_split": ["--seeds", "3", "--sweep.cost", "reward", "--devices", "2"],
+    }.items():
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr):
+            code = train.main([*ARGS, "--out", os.path.join(root, name), *extra])
+        messages[name] = {"code": code, "stderr": stderr.getvalue()}
+    return messages
+
+
+def main(root: str) -> None:
+    result = {
+        "devices": len(jax.local_devices()),
+        "program": program_check(),
+        "cli": cli_check(root),
+        "errors": error_check(root),
+    }
+    with open(os.path.join(root, "result.json"), "w") as f:
+        json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
