@@ -20,9 +20,9 @@ os.environ["XLA_FLAGS"] = (
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+jax.config.update("jax_compilation_cache_dir", "/tmp/jaxsafe_test_jax_cache")
+
 from jaxsafe import evaluate, loop, sweep, train  # noqa: E402
-from jaxsafe.config import SweepConfig  # noqa: E402
-from tests.probes import PointReach, tiny_train_config  # noqa: E402
 
 CACHE = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
 # 2 seeds x 2 cost modes = 4 runs; the selector runs also get the tanh(mu) evaluation.
@@ -51,8 +51,9 @@ def max_difference(a, b) -> dict:
 
 
 def program_check() -> dict:
-    config = tiny_train_config(seeds=2, sweep=SweepConfig(cost=("reward", "safety_evaluation")))
-    env = PointReach()
+    # The CLI runs' own config: their programs then come from the compilation cache.
+    config = train.parse_args([*ARGS, "--total-env-steps", "96"]).config
+    env = train.make_env(config)
     runs = sweep.make_runs(config)
     spec = loop.get_algo(config.algo, config.pixels)
     hparams = sweep.make_run_hyperparams(
@@ -78,7 +79,16 @@ def program_check() -> dict:
                 ],
                 "iteration_replicated": bool(state.iteration.sharding.is_fully_replicated),
                 "iteration": int(state.iteration),
+                "iterations_per_chunk": int(config.iterations_per_chunk),
             }
+            # map_runs on all runs (split) and on 3 of them (not splittable over 2).
+            # Per-run values (runs of one seed share the key, hence the index).
+            words = (state.key[:, 0] % 1024).astype(np.float32) + 2048.0 * np.arange(len(runs))
+            doubled = program.map_runs(lambda w: 2.0 * w)
+            layout["map_all"] = np.asarray(doubled(words)).tolist()
+            layout["map_all_devices"] = len(doubled(words).sharding.device_set)
+            layout["map_subset"] = np.asarray(doubled(words[np.array([0, 1, 3])])).tolist()
+            layout["words"] = np.asarray(words).tolist()
         results[count] = (jax.device_get(state), jax.device_get(metrics))
     return {"difference": max_difference(results[1], results[2]), "layout": layout}
 

@@ -41,7 +41,13 @@ def test_split_program_equals_one_device_program(result):
     layout = program["layout"]
     assert layout["agent_devices"] == 2
     assert layout["agent_shard_rows"] == [2, 2] and layout["replay_shard_rows"] == [2, 2]
-    assert layout["iteration_replicated"] and layout["iteration"] == 3 * 4
+    assert layout["iteration_replicated"]
+    assert layout["iteration"] == 3 * layout["iterations_per_chunk"] > 0
+    words = np.asarray(layout["words"])
+    assert len(set(words.tolist())) == 4  # the runs' keys differ, so the order is checked
+    np.testing.assert_allclose(layout["map_all"], 2 * words)
+    assert layout["map_all_devices"] == 2
+    np.testing.assert_allclose(layout["map_subset"], 2 * words[[0, 1, 3]])
 
 
 def test_cli_on_two_devices_with_resume_matches_one_device(result):
