@@ -110,7 +110,9 @@ PUSH_FAST = TrainConfig(
 
 # FetchPushBarrier state for the Table 5.4 comparison on one GPU: PUSH_FAST with smaller
 # networks and batch so that 4 cost modes x 3 seeds (--sweep.cost) fit in minutes; the
-# thesis seeds and final-evaluation seed.
+# thesis seeds and final-evaluation seed. Measured on one H100 (README): no agent solved
+# the task after 2.16 M env steps (460 s); these agents sample 11x fewer transitions for
+# their updates than the thesis' did by 3 M steps.
 BARRIER_FAST = dataclasses.replace(
     PUSH_FAST,
     env="FetchPushBarrier",
