@@ -122,6 +122,8 @@ def curves(paths: list[str], metric: str) -> dict[str, dict[str, np.ndarray]]:
 
 def plot(args: PlotArgs) -> str:
     """Draws the figure and writes ``args.out``; returns its path."""
+    if not args.runs:
+        raise FileNotFoundError("no run directory given: jaxsafe.plot RUN [RUN ...]")
     try:
         import matplotlib
 

@@ -85,8 +85,8 @@ class Args:
     progress: bool = True
     """Show a progress line on stderr."""
     devices: int = 1
-    """Local devices (GPUs) to split the runs (seeds x sweep grid) over; 0: all. The run
-    count must be a multiple of it; the results do not depend on it."""
+    """Local devices (GPUs) to split the runs (seeds x sweep grid) over; 0: all.
+    The run count must be a multiple of it; the results do not depend on it."""
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""

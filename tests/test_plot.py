@@ -66,6 +66,8 @@ def test_unknown_metric_and_missing_files_are_named_errors(tmp_path, capsys):
         plot.curves([str(tmp_path / "a")], "loss/critic")
     assert plot.main([str(tmp_path / "missing"), "--out", str(tmp_path / "x.png")]) == 1
     assert "config.json does not exist" in capsys.readouterr().err
+    assert plot.main(["--out", str(tmp_path / "x.png")]) == 1
+    assert "no run directory given" in capsys.readouterr().err
 
 
 def test_main_writes_an_image(tmp_path):
