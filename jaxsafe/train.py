@@ -273,7 +273,8 @@ def run(
         target = program.abstract_state(keys, hparams)
         state, meta = checkpointer.restore(target, config=config_dict)
         if state.replay is None:  # checkpoint without buffer: start from an empty one
-            empty = jax.jit(jax.vmap(lambda _: replay.init()))(jnp.arange(num_runs))
+            # Made on the devices of its runs (not all on the first one).
+            empty = program.map_runs(lambda _: replay.init())(jnp.arange(num_runs))
             state = state.replace(replay=empty)
         host.update(meta.get("host", {}))
         # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).

@@ -103,6 +103,15 @@ def cli_check(root: str) -> dict:
         ),
         evaluate.main([two, "--devices", "2"]),
     ]
+    # A checkpoint without buffers resumes with empty ones, made on the runs' devices.
+    light = os.path.join(root, "light")
+    light_args = [*ARGS, "--devices", "2", "--no-checkpoint-replay", "--out", light]
+    codes += [
+        train.main([*light_args, "--total-env-steps", "64"]),
+        train.main([*light_args, "--total-env-steps", "96", "--resume"]),
+    ]
+    with open(os.path.join(light, "metrics.jsonl")) as f:
+        light_records = [json.loads(line) for line in f]
     finals = {}
     for name, out in (("one", one), ("two", two)):
         with open(os.path.join(out, "final.json")) as f:
@@ -128,6 +137,8 @@ def cli_check(root: str) -> dict:
         "evaluation_devices": evaluation["num_devices"],
         "loss_one": last_one["per_run"]["loss/critic"],
         "loss_two": last_two["per_run"]["loss/critic"],
+        "light_replay_sizes": [r["train/replay_size"] for r in light_records],
+        "light_steps": [r["env_steps"] for r in light_records],
     }
 
 

@@ -52,7 +52,7 @@ def test_split_program_equals_one_device_program(result):
 
 def test_cli_on_two_devices_with_resume_matches_one_device(result):
     cli = result["cli"]
-    assert cli["codes"] == [0, 0, 0, 0]
+    assert cli["codes"] == [0, 0, 0, 0, 0, 0]
     assert cli["num_devices"] == [1, 2] and cli["env_steps"] == [96, 96]
     # Trained 64 steps, checkpointed, resumed to 96 on 2 devices == 96 straight on 1.
     np.testing.assert_allclose(cli["loss_two"], cli["loss_one"], rtol=1e-4, atol=1e-6)
@@ -61,6 +61,10 @@ def test_cli_on_two_devices_with_resume_matches_one_device(result):
     np.testing.assert_allclose(two, one, rtol=1e-4, atol=1e-5, equal_nan=True)
     # Runs 1 and 3 are the safety_evaluation ones: they also have the tanh(mu) numbers.
     assert np.isnan(one[[0, 2], 3]).all() and not np.isnan(one[[1, 3], 3]).any()
+    # Resumed without buffers: the buffers restart empty (32 transitions per run after
+    # the first chunk), the counters go on.
+    assert cli["light_steps"] == [32, 64, 96]
+    assert cli["light_replay_sizes"] == [32.0, 64.0, 32.0]
     # jaxsafe.evaluate on 2 devices reproduces the final evaluation.
     assert cli["evaluation_devices"] == 2
     np.testing.assert_allclose(
