@@ -12,6 +12,8 @@ Measures, on the default JAX device:
 - with ``--also-unrolled``, the same updates with the ``lax.scan`` unrolled: XLA's CPU
   backend runs convolution gradients inside loops far slower than outside
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
+- with ``--cnn-conv xla slices``, both ways of convolving (``auto``, the default, is
+  ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.networks.sliced_conv``);
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
   episodes): bytes per transition (computed, and measured from the device's memory
   stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.
@@ -44,6 +46,7 @@ if importlib.util.find_spec("mujoco") is None:
     sys.modules["jaxsafe.envs"] = _envs
 
 from jaxsafe.algos.pixel_sac import PixelSACConfig, default_hyperparams, make_pixel_sac
+from jaxsafe.networks import CNN_CONVS, resolve_cnn_conv
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.types import Transition
 
@@ -65,8 +68,9 @@ SIZES = {
 
 
 def config_for(algo: str, cost: str, size: str = "barrier",
-               cnn_dtype: str = "float32") -> PixelSACConfig:
-    common = dict(robot_dim=ROBOT, cost_mode=cost, cnn_dtype=cnn_dtype, **SIZES[size])
+               cnn_dtype: str = "float32", cnn_conv: str = "auto") -> PixelSACConfig:
+    common = dict(robot_dim=ROBOT, cost_mode=cost, cnn_dtype=cnn_dtype, cnn_conv=cnn_conv,
+                  **SIZES[size])
     if algo == "drq":
         return PixelSACConfig.drq(IMAGE, ACTION, **common)
     if algo == "sac_ae":
@@ -75,8 +79,8 @@ def config_for(algo: str, cost: str, size: str = "barrier",
 
 
 def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype="float32",
-                 unroll=False):
-    agent = make_pixel_sac(config_for(algo, cost, size, cnn_dtype))
+                 unroll=False, cnn_conv="auto"):
+    agent = make_pixel_sac(config_for(algo, cost, size, cnn_dtype, cnn_conv))
     hparams = jax.tree.map(lambda x: jnp.stack([x] * seeds), default_hyperparams())
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     state = jax.jit(jax.vmap(agent.init))(keys, hparams)
@@ -104,7 +108,8 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     state, losses = compiled(state, keys[0])
     jax.block_until_ready(losses)
     elapsed = time.perf_counter() - start
-    return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype, "unrolled": unroll,
+    return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype,
+            "cnn_conv": resolve_cnn_conv(cnn_conv), "unrolled": unroll,
             "batch_size": batch_size, "seeds": seeds, "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
             "final_critic_loss": float(losses[-1].mean())}
 
@@ -161,6 +166,8 @@ def main():
     parser.add_argument("--size", default="barrier", choices=sorted(SIZES))
     parser.add_argument("--cnn-dtype", nargs="+", default=["float32"],
                         choices=["float32", "bfloat16"])
+    parser.add_argument("--cnn-conv", nargs="+", default=["auto"], choices=list(CNN_CONVS),
+                        help="how the CNN convolves (auto: slices on the CPU, xla elsewhere)")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--steps", type=int, default=50)
@@ -177,12 +184,14 @@ def main():
         print(json.dumps(result["replay"]), flush=True)
     for algo in args.algo:
         for dtype in args.cnn_dtype:
-            for unroll in [False, True] if args.also_unrolled else [False]:
-                name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
-                name += "_unrolled" if unroll else ""
-                result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
-                                            args.steps, args.size, dtype, unroll)
-                print(json.dumps(result[name]), flush=True)
+            for conv in args.cnn_conv:
+                for unroll in [False, True] if args.also_unrolled else [False]:
+                    name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
+                    name += "" if conv == "auto" else f"_{conv}"
+                    name += "_unrolled" if unroll else ""
+                    result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
+                                                args.steps, args.size, dtype, unroll, conv)
+                    print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
     if args.out:
         write_json(args.out, result)

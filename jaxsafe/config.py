@@ -180,6 +180,11 @@ class TrainConfig:
     cnn_dtype: Literal["float32", "bfloat16"] = "float32"
     """Compute dtype of the pixel agents' CNN: float32 (the original) or bfloat16 (mixed
     precision, float32 parameters; faster on GPUs, see benchmarks/pixel_throughput.py)."""
+    cnn_conv: Literal["auto", "xla", "slices"] = "auto"
+    """How the pixel agents' CNN convolves: xla (lax.conv_general_dilated), slices
+    (shifted slices and a matmul; XLA's CPU backend runs convolution gradients inside
+    the training loop many times slower, jax-ml/jax#12868) or auto (slices on the CPU,
+    xla elsewhere). The parameters are the same, and so are the checkpoints."""
     image_pad: int = 4
     """DrQ replicate padding of the random crop (SPEC C.5: 4)."""
     drq_target_augmentations: int = 2
@@ -380,6 +385,10 @@ def validate(config: TrainConfig) -> None:
         raise ValueError(
             f"image_pad ({config.image_pad}) and ae_latent_penalty ({config.ae_latent_penalty}) "
             "must be >= 0"
+        )
+    if config.cnn_conv not in ("auto", "xla", "slices"):
+        raise ValueError(
+            f"unknown cnn_conv {config.cnn_conv!r}; expected 'auto', 'xla' or 'slices'"
         )
     if config.cnn_dtype not in ("float32", "bfloat16"):
         raise ValueError(

@@ -251,6 +251,7 @@ def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fie
         hidden_dims=tuple(config.hidden_dims),
         robot_hidden_dims=tuple(config.robot_hidden_dims),
         cnn_dtype=config.cnn_dtype,
+        cnn_conv=config.cnn_conv,
         cost_mode=config.agent_cost_mode,
         entropy_in_cost_target=config.entropy_in_cost_target,
         safety_eval_samples=config.safety_eval_samples,

@@ -416,6 +416,78 @@ def conv_output_hw(image_hw: tuple[int, int], num_layers: int = 4) -> tuple[int,
 
 
 CNN_DTYPES = ("float32", "bfloat16")
+CNN_CONVS = ("auto", "xla", "slices")
+"""How the CNN convolves: ``xla`` (``lax.conv_general_dilated``), ``slices``
+(:func:`sliced_conv`: shifted strided slices and one matmul) or ``auto`` (``slices`` on
+the CPU backend, ``xla`` elsewhere)."""
+
+
+def resolve_cnn_conv(conv: str) -> str:
+    """``auto`` -> ``slices`` on the CPU backend, else ``xla``; checks the name."""
+    if conv not in CNN_CONVS:
+        raise ValueError(f"unknown cnn_conv {conv!r}; expected one of {CNN_CONVS}")
+    if conv == "auto":
+        return "slices" if jax.default_backend() == "cpu" else "xla"
+    return conv
+
+
+def sliced_conv(
+    lhs: jax.Array,
+    rhs: jax.Array,
+    window_strides: Sequence[int],
+    padding: Any,
+    lhs_dilation: Sequence[int] | None = None,
+    rhs_dilation: Sequence[int] | None = None,
+    dimension_numbers: Any = None,
+    feature_group_count: int = 1,
+    precision: Any = None,
+    **unused: Any,
+) -> jax.Array:
+    """A VALID 2-D convolution as ``kh * kw`` shifted strided slices and one matmul.
+
+    Drop-in for ``lax.conv_general_dilated`` in ``flax.linen.Conv`` (the same parameters),
+    for NHWC inputs and HWIO kernels without padding, dilation or groups. It computes the
+    same sums in another order. Why: XLA's CPU backend runs convolution *gradients*
+    inside a loop (the training program's ``lax.scan``) many times slower than outside
+    one (jax-ml/jax#12868); slices and a matmul have no such slow path. On a GPU the
+    native convolution is faster (``cnn_conv="auto"`` picks it there).
+
+    Raises:
+        ValueError: padding, dilation, groups or layouts that this form does not cover.
+    """
+    if isinstance(padding, str):
+        valid = padding.upper() == "VALID"
+    else:
+        valid = all(tuple(p) == (0, 0) for p in padding)
+    dilated = any(d != 1 for d in (lhs_dilation or ()) + tuple(rhs_dilation or ()))
+    layouts = dimension_numbers
+    if layouts is not None and not isinstance(layouts, tuple):
+        layouts = (layouts.lhs_spec, layouts.rhs_spec, layouts.out_spec)
+    nhwc = layouts is None or tuple(layouts) in (
+        ("NHWC", "HWIO", "NHWC"),
+        ((0, 3, 1, 2), (3, 2, 0, 1), (0, 3, 1, 2)),
+    )
+    if not valid or dilated or feature_group_count != 1 or not nhwc or lhs.ndim != 4:
+        raise ValueError(
+            "sliced_conv covers 2-D NHWC/HWIO convolutions with VALID padding, no "
+            f"dilation and one group; got padding={padding!r}, lhs_dilation={lhs_dilation}, "
+            f"rhs_dilation={rhs_dilation}, groups={feature_group_count}, "
+            f"dimension_numbers={dimension_numbers}, input rank {lhs.ndim}"
+        )
+    kh, kw, cin, cout = rhs.shape
+    sh, sw = window_strides
+    n, h, w, c = lhs.shape
+    oh, ow = (h - kh) // sh + 1, (w - kw) // sw + 1
+    columns = [
+        jax.lax.slice(
+            lhs, (0, i, j, 0), (n, i + (oh - 1) * sh + 1, j + (ow - 1) * sw + 1, c), (1, sh, sw, 1)
+        )
+        for i in range(kh)
+        for j in range(kw)
+    ]
+    patches = jnp.concatenate(columns, axis=-1)  # [N, OH, OW, kh * kw * C], (i, j, c) order
+    kernel = rhs.reshape(kh * kw * cin, cout)  # HWIO flattens in the same (i, j, c) order
+    return jnp.einsum("nhwk,ko->nhwo", patches, kernel, precision=precision)
 
 
 class PixelEncoder(nn.Module):
@@ -429,6 +501,8 @@ class PixelEncoder(nn.Module):
     ``dtype`` is the convolutions' compute dtype: ``float32`` (the original) or
     ``bfloat16`` (mixed precision: float32 parameters, bfloat16 activations and
     convolutions, float32 features out; about half the memory traffic on a GPU).
+    ``conv`` is ``"xla"`` (``lax.conv_general_dilated``) or ``"slices"``
+    (:func:`sliced_conv`, for the CPU); both have the same parameters.
 
     Shapes: ``uint8 (or float)[..., H, W, C] -> float32[..., D]``.
     """
@@ -437,9 +511,13 @@ class PixelEncoder(nn.Module):
     num_filters: int = 32
     preset: str = "thesis"
     dtype: Any = jnp.float32
+    conv: str = "xla"
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
+        if self.conv not in ("xla", "slices"):
+            raise ValueError(f"PixelEncoder.conv must be 'xla' or 'slices', got {self.conv!r}")
+        convolve = sliced_conv if self.conv == "slices" else jax.lax.conv_general_dilated
         lead = pixels.shape[:-3]
         x = pixels.reshape((-1,) + pixels.shape[-3:]).astype(jnp.float32) / 255.0
         x = x.astype(self.dtype)
@@ -453,6 +531,7 @@ class PixelEncoder(nn.Module):
                 bias_init=nn.initializers.zeros,
                 dtype=self.dtype,
                 param_dtype=jnp.float32,
+                conv_general_dilated=convolve,
                 name=f"conv_{i}",
             )(x)
             x = nn.relu(x)
@@ -632,6 +711,7 @@ def make_pixel_sac_networks(
     cnn_layers: int = 4,
     cnn_filters: int = 32,
     cnn_dtype: str = "float32",
+    cnn_conv: str = "auto",
 ) -> PixelSACNetworks:
     """Builds the pixel SAC networks (SPEC C.1).
 
@@ -647,6 +727,8 @@ def make_pixel_sac_networks(
         cnn_filters: filters per conv layer (32).
         cnn_dtype: compute dtype of the CNN, one of ``CNN_DTYPES`` (``"float32"``, the
             original; ``"bfloat16"``, mixed precision).
+        cnn_conv: one of ``CNN_CONVS``: how the CNN convolves (``"auto"``: slices on
+            the CPU, XLA's convolution elsewhere); the parameters are the same.
 
     Returns:
         :class:`PixelSACNetworks`.
@@ -676,7 +758,9 @@ def make_pixel_sac_networks(
     h, w = conv_output_hw(image_shape[:2], cnn_layers)
     cnn_features = h * w * cnn_filters
 
-    cnn = PixelEncoder(cnn_layers, cnn_filters, preset, jnp.dtype(cnn_dtype))
+    cnn = PixelEncoder(
+        cnn_layers, cnn_filters, preset, jnp.dtype(cnn_dtype), resolve_cnn_conv(cnn_conv)
+    )
     robot_encoder = RobotEncoder(robot_hidden_dims, preset) if robot_dim else None
     actor = PixelActor(action_dim, feature_dim, hidden_dims, preset)
     critic = PixelTwinCritic(feature_dim, hidden_dims, preset)

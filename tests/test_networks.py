@@ -54,3 +54,51 @@ def test_bfloat16_cnn_keeps_float32_params_and_matches_float32():
 def test_unknown_cnn_dtype_is_rejected():
     with pytest.raises(ValueError, match="cnn_dtype 'float16'.*float32"):
         networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_dtype="float16")
+
+
+def test_sliced_conv_equals_xla_convolution_with_gradients():
+    """cnn_conv="slices" (the CPU default) computes the thesis CNN of cnn_conv="xla"."""
+    xla = networks.PixelEncoder(conv="xla")
+    sliced = networks.PixelEncoder(conv="slices")
+    pixels = jax.random.randint(jax.random.PRNGKey(1), (3, 84, 84, 9), 0, 256).astype(np.uint8)
+    params = xla.init(jax.random.PRNGKey(0), pixels)
+    same = sliced.init(jax.random.PRNGKey(0), pixels)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(same), strict=True):
+        np.testing.assert_array_equal(a, b)  # the same parameters (and checkpoints)
+    out_xla, out_sliced = xla.apply(params, pixels), sliced.apply(params, pixels)
+    assert out_sliced.shape == out_xla.shape == (3, 35 * 35 * 32)
+    scale = float(np.abs(out_xla).max())
+    np.testing.assert_allclose(out_sliced, out_xla, atol=1e-5 * scale)
+
+    def loss(module):
+        return lambda p: (module.apply(p, pixels) ** 2).mean()
+
+    grads_xla = jax.grad(loss(xla))(params)
+    grads_sliced = jax.grad(loss(sliced))(params)
+    for a, b in zip(jax.tree.leaves(grads_xla), jax.tree.leaves(grads_sliced), strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-5 * float(np.abs(a).max()))
+
+
+def test_sliced_conv_handles_strides_and_refuses_other_convolutions():
+    key_x, key_k = jax.random.split(jax.random.PRNGKey(2))
+    x = jax.random.normal(key_x, (2, 11, 9, 3))
+    kernel = jax.random.normal(key_k, (3, 2, 3, 5))  # non-square kernel
+    for strides in [(1, 1), (2, 3)]:
+        expected = jax.lax.conv_general_dilated(
+            x, kernel, strides, "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+        got = networks.sliced_conv(x, kernel, strides, "VALID")
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="VALID padding"):
+        networks.sliced_conv(x, kernel, (1, 1), "SAME")
+    with pytest.raises(ValueError, match="rhs_dilation=\\(2, 2\\)"):
+        networks.sliced_conv(x, kernel, (1, 1), "VALID", rhs_dilation=(2, 2))
+
+
+def test_cnn_conv_auto_picks_slices_on_cpu_and_names_are_checked():
+    assert networks.resolve_cnn_conv("auto") == (
+        "slices" if jax.default_backend() == "cpu" else "xla"
+    )
+    assert networks.resolve_cnn_conv("xla") == "xla"
+    with pytest.raises(ValueError, match="cnn_conv 'im2col'.*auto"):
+        networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_conv="im2col")

@@ -115,6 +115,8 @@ class PixelSACConfig:
         cnn_layers: conv layers of the SharedCNN (4).
         cnn_filters: filters per conv layer (32).
         cnn_dtype: the CNN's compute dtype, ``"float32"`` (original) or ``"bfloat16"``.
+        cnn_conv: how the CNN convolves, one of ``networks.CNN_CONVS`` (``"auto"``: slices
+            on the CPU, XLA's convolution elsewhere).
         cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
             ``per_run`` is state-agent only).
         entropy_in_cost_target: the cost target includes ``-alpha log pi`` (SPEC C.3).
@@ -144,6 +146,7 @@ class PixelSACConfig:
     cnn_layers: int = 4
     cnn_filters: int = 32
     cnn_dtype: str = "float32"
+    cnn_conv: str = "auto"
     cost_mode: str = "none"
     entropy_in_cost_target: bool = True
     safety_eval_samples: int = 10
@@ -179,6 +182,10 @@ class PixelSACConfig:
             )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
+        if self.cnn_conv not in nets.CNN_CONVS:
+            raise ValueError(
+                f"unknown cnn_conv {self.cnn_conv!r}; expected one of {nets.CNN_CONVS}"
+            )
         if self.cnn_dtype not in nets.CNN_DTYPES:
             raise ValueError(
                 f"unknown cnn_dtype {self.cnn_dtype!r}; expected one of {nets.CNN_DTYPES}"
@@ -491,6 +498,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         cnn_layers=config.cnn_layers,
         cnn_filters=config.cnn_filters,
         cnn_dtype=config.cnn_dtype,
+        cnn_conv=config.cnn_conv,
     )
     encode = networks.encoder.apply
     actor_apply = networks.actor.apply
