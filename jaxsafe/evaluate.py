@@ -105,8 +105,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     hparams = sweep.make_run_hyperparams(
         base, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
     )
-    device_list = sweep.local_devices(args.devices)
-    sweep.check_run_split(len(runs), len(device_list))
+    device_list = sweep.devices_for_runs(args.devices, len(runs))
     replay = loop.build_replay(base, env, num_buffers=len(runs), check_memory=False)
     parts = loop.make_train_parts(base, env, replay=replay)
     program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)

@@ -66,7 +66,21 @@ EPISODE_WINDOW_METRICS = ("train/episode_return", "train/episode_cost", "train/s
 
 
 def curves(paths: list[str], metric: str) -> dict[str, dict[str, np.ndarray]]:
+    """:func:`curves_of` the run directories ``paths`` (reads their files).
+
+    Raises:
+        FileNotFoundError: a directory lacks config.json or metrics.jsonl.
+        KeyError: as :func:`curves_of`.
+    """
+    return curves_of({path: _read_run(path) for path in paths}, metric)
+
+
+def curves_of(
+    loaded: dict[str, tuple[list, list]], metric: str
+) -> dict[str, dict[str, np.ndarray]]:
     """``{label: {"env_steps", "mean", "low", "high", "seeds"}}`` for one metric.
+
+    ``loaded`` maps a run directory to its (config.json runs, metrics.jsonl records).
 
     A label is the setting (``dir: setting`` with several directories; the directory's
     name for a run without one). Only records holding ``metric`` count (evaluation
@@ -74,13 +88,11 @@ def curves(paths: list[str], metric: str) -> dict[str, dict[str, np.ndarray]]:
     where a run had no finished episode yet (``train/episodes_in_window`` 0).
 
     Raises:
-        FileNotFoundError: a directory lacks config.json or metrics.jsonl.
         KeyError: no record of any run holds ``metric`` (the message lists those that exist).
     """
     result: dict[str, dict[str, np.ndarray]] = {}
     available: set[str] = set()
-    for path in paths:
-        runs, records = _read_run(path)
+    for path, (runs, records) in loaded.items():
         name = os.path.basename(os.path.normpath(path))
         rows = []
         for record in records:
@@ -105,7 +117,7 @@ def curves(paths: list[str], metric: str) -> dict[str, dict[str, np.ndarray]]:
         for setting, members in groups.items():
             group = values[:, members]
             keep = ~np.isnan(group).all(axis=1)
-            label = f"{name}: {setting}" if len(paths) > 1 and setting else (setting or name)
+            label = f"{name}: {setting}" if len(loaded) > 1 and setting else (setting or name)
             result[label] = {
                 "env_steps": steps[keep],
                 "mean": np.nanmean(group[keep], axis=1),
@@ -133,7 +145,8 @@ def plot(args: PlotArgs) -> str:
         raise ImportError(
             'jaxsafe.plot needs matplotlib: pip install -e ".[plot]"'
         ) from error
-    data = {metric: curves(list(args.runs), metric) for metric in args.metrics}
+    loaded = {path: _read_run(path) for path in args.runs}  # each file read once
+    data = {metric: curves_of(loaded, metric) for metric in args.metrics}
     fig, axes = plt.subplots(
         1, len(args.metrics), figsize=(5 * len(args.metrics), 3.6), squeeze=False
     )

@@ -175,6 +175,13 @@ def local_devices(count: int = 1) -> list[jax.Device]:
     return available if count == 0 else available[:count]
 
 
+def devices_for_runs(count: int, num_runs: int) -> list[jax.Device]:
+    """:func:`local_devices` of ``count`` after checking that ``num_runs`` split evenly."""
+    devices = local_devices(count)
+    check_run_split(num_runs, len(devices))
+    return devices
+
+
 def check_run_split(num_runs: int, num_devices: int) -> None:
     """Raises if ``num_runs`` runs cannot be split evenly over ``num_devices`` devices."""
     if num_runs % num_devices:
@@ -215,7 +222,6 @@ class Sweep(NamedTuple):
         map_runs: ``f -> jitted vmap(f)`` over the leading (run) axis of every argument
             and output, split over the devices like the state when that axis divides
             evenly (e.g. the evaluation of all runs), else left to XLA's partitioner.
-        num_devices: devices the runs are split over.
     """
 
     init: Callable
@@ -223,7 +229,6 @@ class Sweep(NamedTuple):
     abstract_state: Callable
     place: Callable
     map_runs: Callable
-    num_devices: int = 1
 
 
 def make_sweep(
@@ -324,7 +329,6 @@ def make_sweep(
         abstract_state=abstract_split,
         place=place,
         map_runs=map_runs,
-        num_devices=len(devices),
     )
 
 

@@ -241,8 +241,7 @@ def run(
     env = make_env(config)
     runs = sweep.make_runs(config)
     num_runs = len(runs)
-    device_list = sweep.local_devices(devices)
-    sweep.check_run_split(num_runs, len(device_list))
+    device_list = sweep.devices_for_runs(devices, num_runs)
 
     # Each device holds the buffers of its own runs.
     replay = loop.build_replay(config, env, num_buffers=num_runs // len(device_list))
