@@ -23,17 +23,11 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", "/tmp/jaxsafe_test_jax_cache")
 
 from jaxsafe import evaluate, loop, sweep, train  # noqa: E402
+from tests.probes import TINY_CLI_ARGS  # noqa: E402
 
-CACHE = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
-# 2 seeds x 2 cost modes = 4 runs; the selector runs also get the tanh(mu) evaluation.
-ARGS = [
-    "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
-    "--hidden-dims", "16", "--num-envs", "4", "--batch-size", "8", "--replay-capacity", "256",
-    "--updates-per-iteration", "1", "--init-steps", "16", "--log-interval", "32",
-    "--eval-interval", "64", "--eval-episodes", "8", "--final-eval-episodes", "8",
-    "--num-eval-envs", "4", "--seeds", "2", "--sweep.cost", "reward", "safety_evaluation",
-    "--no-progress", "--no-tensorboard", *CACHE,
-]
+# The CLI tests' tiny run with 2 seeds x 2 cost modes = 4 runs (the selector runs also
+# get the tanh(mu) evaluation); later flags override earlier ones.
+ARGS = [*TINY_CLI_ARGS, "--sweep.cost", "reward", "safety_evaluation", "--no-tensorboard"]
 
 
 def max_difference(a, b) -> dict:

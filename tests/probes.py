@@ -166,6 +166,19 @@ def make_point_reach(**options) -> PointReach:
     return PointReach(**options)
 
 
+CACHE_ARGS = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
+# ``python -m jaxsafe.train`` flags of a seconds-long 2-seed run on PointReach (96 env steps,
+# logs at 32/64/96, one periodic evaluation at 64), shared by the CLI tests.
+TINY_CLI_ARGS = [
+    "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
+    "--hidden-dims", "16", "--num-envs", "4", "--total-env-steps", "96", "--batch-size", "8",
+    "--replay-capacity", "256", "--updates-per-iteration", "1", "--init-steps", "16",
+    "--log-interval", "32", "--eval-interval", "64", "--eval-episodes", "8",
+    "--final-eval-episodes", "8", "--num-eval-envs", "4", "--seeds", "2", "--no-progress",
+    *CACHE_ARGS,
+]  # fmt: skip
+
+
 def tiny_train_config(**overrides):
     """A few-second ``TrainConfig`` on :class:`PointReach` shared by the loop tests."""
     from jaxsafe.config import TrainConfig

@@ -15,20 +15,13 @@ import pytest
 
 from jaxsafe import train
 from jaxsafe.config import TrainConfig, from_dict
+from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-CACHE_ARGS = ["--compilation-cache", "/tmp/jaxsafe_test_jax_cache"]
-TINY_ARGS = [
-    "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
-    "--hidden-dims", "16", "--num-envs", "4", "--total-env-steps", "96", "--batch-size", "8",
-    "--replay-capacity", "256", "--updates-per-iteration", "1", "--init-steps", "16",
-    "--log-interval", "32", "--eval-interval", "64", "--eval-episodes", "8",
-    "--final-eval-episodes", "8", "--num-eval-envs", "4", "--seeds", "2", "--no-progress",
-    *CACHE_ARGS,
-]
+TINY_ARGS = TINY_CLI_ARGS
 
 TRAIN_KEYS = ["env_steps", "train/episode_return", "train/episode_cost", "train/success_rate",
               "loss/critic", "loss/actor", "loss/alpha", "env_steps_per_s"]
