@@ -26,6 +26,8 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from jaxsafe.sweep import setting_of
+
 DEFAULT_METRICS = ("eval/success_rate", "eval/episode_cost", "train/episode_return")
 
 
@@ -54,11 +56,6 @@ def _read_run(path: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     with open(metrics_path) as f:
         records = [json.loads(line) for line in f if line.strip()]
     return runs, records
-
-
-def _setting(run: dict[str, Any]) -> str:
-    """The run's name without its seed (matches ``jaxsafe.sweep.Run.setting``)."""
-    return run["name"].partition(",")[2]
 
 
 # Means over the last 100 training episodes: undefined (logged as 0) before the first one.
@@ -113,7 +110,7 @@ def curves_of(
         values = np.asarray([v for _, v in rows], dtype=np.float64)  # [T, S]
         groups: dict[str, list[int]] = {}
         for run in runs:
-            groups.setdefault(_setting(run), []).append(int(run["index"]))
+            groups.setdefault(setting_of(run["name"]), []).append(int(run["index"]))
         for setting, members in groups.items():
             group = values[:, members]
             keep = ~np.isnan(group).all(axis=1)

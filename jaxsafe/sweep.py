@@ -70,7 +70,12 @@ class Run:
     @property
     def setting(self) -> str:
         """The name without the seed: runs with equal settings differ only in the seed."""
-        return self.name.partition(",")[2]
+        return setting_of(self.name)
+
+
+def setting_of(run_name: str) -> str:
+    """A run name (``Run.name``, as stored in ``config.json``) without its seed."""
+    return run_name.partition(",")[2]
 
 
 def make_runs(config: TrainConfig) -> list[Run]:
