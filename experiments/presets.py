@@ -124,6 +124,19 @@ BARRIER_FAST = dataclasses.replace(
     checkpoint_replay=False,  # 12 runs x 2M transitions would make the checkpoint GBs
 )
 
+# BARRIER_FAST with 4x its updates per env step (256 envs, 32 updates per iteration: 1/8)
+# and the thesis' gamma 0.99, for the thesis' 3 M steps. Measured on one H200 (README): at
+# 1.5 M env steps (about 16 minutes of training for 12 agents) every cost mode's return is
+# rising where BARRIER_FAST's were flat, but no agent solves the task yet.
+BARRIER_TABLE54 = dataclasses.replace(
+    BARRIER_FAST,
+    num_envs=256,
+    updates_per_iteration=32,
+    replay_capacity=1_000_000,
+    total_env_steps=3_000_000,
+    hparams=dataclasses.replace(BARRIER_FAST.hparams, gamma=0.99),
+)
+
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
@@ -172,6 +185,8 @@ PRESETS: dict[str, TrainConfig] = {
     # Table 5.4 in one program: --preset barrier_fast --sweep.cost reward safety_training
     # safety_evaluation lagrangian
     "barrier_fast": BARRIER_FAST,
+    # The same with 4x the updates per env step and gamma 0.99 (learns; see README).
+    "barrier_table54": BARRIER_TABLE54,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
