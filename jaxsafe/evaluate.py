@@ -23,7 +23,7 @@ import dataclasses
 import os
 import sys
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +31,7 @@ import tyro
 
 from jaxsafe import loop, sweep
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
-from jaxsafe.config import to_dict
+from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
 from jaxsafe.train import final_evaluation, load_run_config, make_env, make_evaluator
@@ -74,10 +74,93 @@ def _validate(args: EvaluateArgs) -> None:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
 
 
+class RestoredRun(NamedTuple):
+    """A finished training run rebuilt from its ``config.json`` and a checkpoint.
+
+    Attributes:
+        config: the run's config (with the ``overrides`` applied).
+        env: the single-env task.
+        runs: the program's run table (seeds x settings).
+        parts: the training program's pure functions (``parts.agent``: the agent).
+        program: the vmapped (and device-split) program of all runs.
+        replay: the replay functions (the buffer itself is not read).
+        state: the restored ``TrainState`` with ``replay=None``; leaves carry the run axis.
+        step: the checkpoint step (env steps).
+        num_devices: the devices the runs are split over.
+    """
+
+    config: TrainConfig
+    env: Any
+    runs: list[sweep.Run]
+    parts: loop.TrainParts
+    program: sweep.Sweep
+    replay: Any
+    state: loop.TrainState
+    step: int
+    num_devices: int
+
+
+def restore_run(
+    run_dir: str,
+    *,
+    step: int | None = None,
+    devices: int = 1,
+    overrides: dict[str, Any] | None = None,
+) -> RestoredRun:
+    """Rebuilds the program of ``run_dir`` and restores a checkpoint without the buffer.
+
+    Args:
+        run_dir: the run's ``--out``.
+        step: checkpoint step (default: the latest).
+        devices: local devices to split the runs over (0: all).
+        overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
+            layout must stay the checkpoint's).
+
+    Raises:
+        FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
+            message lists the steps there are).
+        CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
+    """
+    trained = load_run_config(run_dir)
+    config = dataclasses.replace(trained, **(overrides or {}))
+    runs = sweep.make_runs(config)
+    env = make_env(config)
+    spec = loop.get_algo(config.algo, config.pixels)
+    keys = sweep.run_keys(runs)
+    hparams = sweep.make_run_hyperparams(
+        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
+    )
+    device_list = sweep.devices_for_runs(devices, len(runs))
+    replay = loop.build_replay(config, env, num_buffers=len(runs), check_memory=False)
+    parts = loop.make_train_parts(config, env, replay=replay)
+    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
+    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        available = checkpointer.all_steps()
+        if not available:
+            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
+        if step is not None and step not in available:
+            raise FileNotFoundError(
+                f"no checkpoint at step {step} in {checkpointer.directory}; "
+                f"available steps: {sorted(available)}"
+            )
+        state, _ = checkpointer.restore(
+            program.abstract_state(keys, hparams),
+            step,
+            config=to_dict(trained),
+            skip_replay=True,
+        )
+        step = checkpointer.latest_step() if step is None else step
+    finally:
+        checkpointer.close()
+    return RestoredRun(
+        config, env, runs, parts, program, replay, state, int(step), len(device_list)
+    )
+
+
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
-    trained = load_run_config(args.run)
     overrides = {
         name: value
         for name, value in (
@@ -87,8 +170,9 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         )
         if value is not None
     }
-    base = dataclasses.replace(trained, **overrides)
-    runs = sweep.make_runs(base)
+    restored = restore_run(args.run, step=args.step, devices=args.devices, overrides=overrides)
+    base, env, runs, parts = restored.config, restored.env, restored.runs, restored.parts
+    program, replay, state = restored.program, restored.replay, restored.state
     has_selector = any(r.cost == "safety_evaluation" for r in runs)
     if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
         print(
@@ -99,35 +183,6 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     samples = args.safety_eval_samples or (base.safety_eval_samples,)
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
-    env = make_env(base)
-    spec = loop.get_algo(base.algo, base.pixels)
-    keys = sweep.run_keys(runs)
-    hparams = sweep.make_run_hyperparams(
-        base, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
-    )
-    device_list = sweep.devices_for_runs(args.devices, len(runs))
-    replay = loop.build_replay(base, env, num_buffers=len(runs), check_memory=False)
-    parts = loop.make_train_parts(base, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
-    checkpointer = Checkpointer(os.path.join(args.run, "checkpoints"))
-    try:
-        available = checkpointer.all_steps()
-        if not available:
-            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
-        if args.step is not None and args.step not in available:
-            raise FileNotFoundError(
-                f"no checkpoint at step {args.step} in {checkpointer.directory}; "
-                f"available steps: {sorted(available)}"
-            )
-        state, _ = checkpointer.restore(
-            program.abstract_state(keys, hparams),
-            args.step,
-            config=to_dict(trained),
-            skip_replay=True,
-        )
-        step = checkpointer.latest_step() if args.step is None else args.step
-    finally:
-        checkpointer.close()
     env_steps = int(state.env_steps.value())
 
     settings = []
@@ -162,11 +217,11 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
             )
     return {
         "run": os.path.abspath(args.run),
-        "checkpoint_step": step,
+        "checkpoint_step": restored.step,
         "env_steps": env_steps,
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,
-        "num_devices": len(device_list),
+        "num_devices": restored.num_devices,
         "settings": settings,
     }
 

@@ -1,0 +1,191 @@
+"""The ensemble teacher and the Preference Reward (SPEC D, E): known values of the
+confidence, teacher reward and alpha schedules (with the original's order of updates),
+member actions equal to each member's own actor, and a teacher loaded from a trained
+jaxsafe run acting as that run's agents."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe import networks, teacher, train
+from tests.probes import TINY_CLI_ARGS
+
+jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
+
+
+def test_confidence_is_exp_of_minus_the_mean_population_std():
+    agree = jnp.tile(jnp.asarray([[0.3, -0.2, 0.9, 0.1]]), (3, 1))
+    np.testing.assert_allclose(teacher.confidence(agree), 1.0)
+    # Two members at +-1 in every dim: population std 1 (ddof 0; ddof 1 would give 1.41).
+    opposite = jnp.asarray([[1.0, 1.0, 1.0, 1.0], [-1.0, -1.0, -1.0, -1.0]])
+    np.testing.assert_allclose(teacher.confidence(opposite), np.exp(-1.0), rtol=1e-6)
+    # Disagreement in the gripper dim alone still lowers c (SPEC H.2): std (0, 0, 0, 1).
+    gripper = jnp.asarray([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, -1.0]])
+    np.testing.assert_allclose(teacher.confidence(gripper), np.exp(-0.25), rtol=1e-6)
+    three = jnp.asarray([[0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0], [0.6, 0.0, 0.0, 0.0]])
+    std = np.std([0.0, 0.3, 0.6])
+    np.testing.assert_allclose(teacher.confidence(three), np.exp(-std / 4), rtol=1e-6)
+
+
+def test_teacher_reward_uses_three_dims_confidence_and_max_mse():
+    action = jnp.asarray([1.0, 1.0, 1.0, 0.3])
+    opposite = jnp.asarray([-1.0, -1.0, -1.0, -0.9])
+    np.testing.assert_allclose(teacher.teacher_reward(action, opposite, 1.0), 1.0)
+    np.testing.assert_allclose(teacher.teacher_reward(action, opposite, 0.5), 0.5)
+    # Only the gripper dim differs: no teacher reward.
+    np.testing.assert_allclose(teacher.teacher_reward(action, action.at[3].set(-1.0), 1.0), 0.0)
+    # (0.5^2 + 0 + 1^2) / 3 / 4 with c = 0.8, batched.
+    a = jnp.asarray([[0.5, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    b = jnp.zeros((2, 4))
+    np.testing.assert_allclose(
+        teacher.teacher_reward(a, b, jnp.asarray([0.8, 0.8])), [0.8 * 1.25 / 3 / 4, 0.0], rtol=1e-6
+    )
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    x = jax.random.uniform(keys[0], (1000, 4), minval=-1, maxval=1)
+    y = jax.random.uniform(keys[1], (1000, 4), minval=-1, maxval=1)
+    c = jax.random.uniform(keys[2], (1000,))
+    r = teacher.teacher_reward(x, y, c)
+    assert float(r.min()) >= 0.0 and float(r.max()) <= 1.0
+
+
+def test_preference_reward_mixes_env_and_teacher_terms():
+    r_env, r_teacher = jnp.asarray(-0.4), jnp.asarray(0.2)
+    np.testing.assert_allclose(teacher.preference_reward(r_env, r_teacher, 0.0), -0.4)
+    np.testing.assert_allclose(teacher.preference_reward(r_env, r_teacher, 1.0), -0.2)
+    np.testing.assert_allclose(
+        teacher.preference_reward(r_env, r_teacher, 0.25), 0.75 * -0.4 - 0.25 * 0.2, rtol=1e-6
+    )
+
+
+def test_pick_member_draws_every_member_uniformly():
+    actions = jnp.arange(12.0).reshape(3, 4)
+    keys = jax.random.split(jax.random.PRNGKey(1), 3000)
+    chosen = jax.vmap(teacher.pick_member, in_axes=(None, 0))(actions, keys)
+    rows = np.asarray(chosen[:, 0] // 4, int)  # first entries 0, 4, 8 name the member
+    np.testing.assert_array_equal(np.asarray(chosen), np.asarray(actions)[rows])
+    counts = np.bincount(rows, minlength=3)
+    assert np.all(np.abs(counts - 1000) < 100), counts
+
+
+def test_reward_based_alpha_follows_the_original_order():
+    """alpha from the old average, then the average moves: 0, 0, then from episode 1 on."""
+    schedule = jax.jit(teacher.alpha_at_episode_end, static_argnames="schedule")
+    state = teacher.init_alpha(1, "reward_based", reward_min=-20.0)
+    alphas = [float(state.alpha[0])]
+    returns = [-10.0, -30.0, -5.0]
+    averages = []
+    for episode_return in returns:
+        state = schedule(
+            state, jnp.asarray([True]), jnp.asarray([episode_return]), schedule="reward_based",
+            reward_min=-20.0,
+        )
+        alphas.append(float(state.alpha[0]))
+        averages.append(float(state.return_average[0]))
+    m2 = 0.01 * -30.0 + 0.99 * -10.0
+    np.testing.assert_allclose(averages, [-10.0, m2, 0.01 * -5.0 + 0.99 * m2], rtol=1e-6)
+    # Episodes 1 and 2: alpha 0; episode 3: clip(-m1 / 20) = 0.5; episode 4: -m2 / 20.
+    np.testing.assert_allclose(alphas, [0.0, 0.0, 0.5, -m2 / 20.0], rtol=1e-6)
+    np.testing.assert_allclose(teacher.reward_based_alpha(jnp.asarray(-45.0), -20.0), 1.0)
+    np.testing.assert_allclose(teacher.reward_based_alpha(jnp.asarray(3.0), -20.0), 0.0)
+    np.testing.assert_allclose(teacher.reward_based_alpha(jnp.asarray(-5.0), -15.0), 1 / 3)
+
+
+def test_alpha_changes_only_where_an_episode_ended():
+    state = teacher.AlphaState(
+        alpha=jnp.asarray([0.2, 0.7]), return_average=jnp.asarray([-10.0, -4.0])
+    )
+    new = teacher.alpha_at_episode_end(
+        state, jnp.asarray([False, True]), jnp.asarray([-99.0, -8.0]), "reward_based"
+    )
+    np.testing.assert_allclose(new.alpha, [0.2, 0.2], rtol=1e-6)  # env 1: -(-4) / 20
+    np.testing.assert_allclose(new.return_average, [-10.0, 0.01 * -8.0 + 0.99 * -4.0], rtol=1e-6)
+
+
+def test_constant_and_steps_based_alpha():
+    state = teacher.init_alpha(2, "constant", pr_alpha=0.5)
+    np.testing.assert_allclose(state.alpha, [0.5, 0.5])
+    state = teacher.alpha_at_episode_end(
+        state, jnp.asarray([True, False]), jnp.zeros(2), "constant", pr_alpha=0.5
+    )
+    np.testing.assert_allclose(state.alpha, [0.5, 0.5])
+    state = teacher.init_alpha(2, "steps_based", total_env_steps=1000)
+    np.testing.assert_allclose(state.alpha, [1.0, 1.0])
+    state = teacher.alpha_at_episode_end(
+        state, jnp.asarray([True, False]), jnp.zeros(2), "steps_based",
+        env_steps=250, total_env_steps=1000,
+    )
+    np.testing.assert_allclose(state.alpha, [0.75, 1.0])
+
+
+def test_unknown_alpha_schedule_is_refused():
+    with pytest.raises(ValueError, match="unknown alpha schedule 'auto'.*reward_based"):
+        teacher.init_alpha(2, "auto")
+
+
+def _tiny_model(num_members: int, seed: int = 0):
+    nets = networks.make_sac_networks(12, 4, preset="modern", feature_dim=8, hidden_dims=(16,))
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_members)
+    params = [nets.actor.init(k) for k in keys]
+    stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *params)
+    model = teacher.TeacherModel(nets.actor.apply, num_members, 12, 4, "PointReach", "test")
+    return model, teacher.EnsembleTeacher(actor_params=stacked), nets, params
+
+
+def test_member_actions_equal_each_members_own_actor():
+    model, ensemble, nets, params = _tiny_model(3)
+    obs = jax.random.normal(jax.random.PRNGKey(5), (12,))
+    actions = teacher.member_actions(model, ensemble, obs)
+    assert actions.shape == (3, 4)
+    for i, p in enumerate(params):
+        mu, _ = nets.actor.apply(p, obs)
+        np.testing.assert_allclose(actions[i], jnp.tanh(mu), rtol=1e-6, atol=1e-7)
+    r, c, chosen = jax.jit(lambda o, a, k: teacher.teacher_step(model, ensemble, o, a, k))(
+        obs, jnp.zeros(4), jax.random.PRNGKey(2)
+    )
+    assert any(np.allclose(chosen, row) for row in np.asarray(actions))
+    np.testing.assert_allclose(c, teacher.confidence(actions), rtol=1e-6)
+    np.testing.assert_allclose(r, teacher.teacher_reward(jnp.zeros(4), chosen, c), rtol=1e-6)
+    with pytest.raises(ValueError, match="observations of size 12.*got shape \\(31,\\)"):
+        teacher.member_actions(model, ensemble, jnp.zeros(31))
+
+
+@pytest.fixture(scope="module")
+def teacher_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("teacher"))
+    # Three seeds: the three members (the later --seeds wins).
+    assert train.main(TINY_CLI_ARGS + ["--seeds", "3", "--out", out]) == 0
+    return out
+
+
+def test_loaded_teacher_acts_as_the_runs_agents(teacher_run):
+    from jaxsafe.evaluate import restore_run
+
+    model, ensemble = teacher.load_teacher(teacher_run, env="tests.probes:PointReach")
+    assert (model.num_members, model.obs_dim, model.action_dim) == (3, 12, 4)
+    restored = restore_run(teacher_run)
+    obs = jax.random.normal(jax.random.PRNGKey(3), (12,))
+    actions = teacher.member_actions(model, ensemble, obs)
+    key = jax.random.PRNGKey(0)
+    for i in range(3):
+        agent_i = jax.tree.map(lambda leaf, i=i: leaf[i], restored.state.agent)
+        expected = restored.parts.agent.act(agent_i, obs, key, True)
+        np.testing.assert_allclose(actions[i], expected, rtol=1e-6, atol=1e-7)
+    _, pair = teacher.load_teacher(teacher_run, members=[2, 0])
+    np.testing.assert_allclose(teacher.member_actions(model._replace(num_members=2), pair, obs),
+                               actions[jnp.asarray([2, 0])], rtol=1e-6, atol=1e-7)
+
+
+def test_load_teacher_refuses_bad_members_and_another_env(teacher_run):
+    with pytest.raises(ValueError, match="distinct run indices.*runs 0..2"):
+        teacher.load_teacher(teacher_run, members=[0, 3])
+    with pytest.raises(ValueError, match="distinct run indices"):
+        teacher.load_teacher(teacher_run, members=[1, 1])
+    with pytest.raises(ValueError, match="trained on tests.probes:PointReach, not on .*FetchPush"):
+        teacher.load_teacher(teacher_run, env="FetchPush")
+    with pytest.raises(FileNotFoundError):
+        teacher.load_teacher(os.path.join(teacher_run, "missing"))
