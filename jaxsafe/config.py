@@ -165,6 +165,20 @@ class TrainConfig:
     target_update_freq: int = 1
     """Polyak-update the targets every n gradient steps."""
 
+    teacher: str | None = None
+    """Preference Reward (SPEC D): the directory of a finished state-SAC training run of
+    the same env whose runs form the ensemble teacher (e.g. ``--preset teacher_push``)."""
+    teacher_members: tuple[int, ...] = ()
+    """Run indices of --teacher used as members (default: all its runs)."""
+    pr_alpha_schedule: Literal["constant", "steps_based", "reward_based"] = "constant"
+    """Preference-reward alpha, set per env at each episode start: constant (--pr-alpha),
+    steps_based (1 - env steps / total_env_steps) or reward_based (the thesis' adaptive
+    alpha: clip(-m / -R_min) of the EMA m of episode returns; 0 for the first two)."""
+    pr_alpha: float = 1.0
+    """alpha of the constant schedule: r_pr = (1 - alpha) r_env - alpha r_teacher."""
+    pr_reward_min: float = -20.0
+    """R_min of the reward_based schedule (thesis -20; the original code's default -15)."""
+
     pixels: bool = False
     """Pixel observations (SPEC B): the env is wrapped with ``PixelObsWrapper`` (84 x 84,
     ``frame_stack`` frames, the pure-JAX renderer) unless its obs already has ``pixels``;
@@ -394,6 +408,14 @@ def validate(config: TrainConfig) -> None:
         raise ValueError(
             f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
         )
+    if not 0.0 <= config.pr_alpha <= 1.0:
+        raise ValueError(f"pr_alpha must be in [0, 1], got {config.pr_alpha}")
+    if config.pr_reward_min >= 0.0:
+        raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
+    if config.teacher_members and config.teacher is None:
+        raise ValueError(
+            f"teacher_members={list(config.teacher_members)} needs --teacher (a run directory)"
+        )
     if config.min_episode_length is not None and config.min_episode_length <= 0:
         raise ValueError(f"min_episode_length must be > 0, got {config.min_episode_length}")
     if config.pixel_robot and (not config.robot_hidden_dims or min(config.robot_hidden_dims) <= 0):
@@ -421,7 +443,7 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
         raise ValueError(f"unknown TrainConfig field(s) {unknown}")
     hparams = HyperparamsConfig(**data.pop("hparams", {}))
     sweep = SweepConfig(**{k: tuple(v) for k, v in data.pop("sweep", {}).items()})
-    for key in ("env_options", "hidden_dims", "seed_list", "robot_hidden_dims"):
+    for key in ("env_options", "hidden_dims", "seed_list", "robot_hidden_dims", "teacher_members"):
         if key in data:
             data[key] = tuple(data[key])
     return TrainConfig(**data, hparams=hparams, sweep=sweep)

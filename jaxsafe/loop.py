@@ -26,8 +26,10 @@ on every iteration).
 
 Replay content: ``obs = observation_fn(obs_t)``, ``next_obs =
 observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw env
-reward and cost (shaping is the agent's job), ``teacher_reward = 0``, ``terminated``
-and ``truncated``. Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same
+reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, and
+``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
+for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
+agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D). Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same
 transitions; their buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and
 rebuilds the stacks when sampling.
 
@@ -159,6 +161,7 @@ class TrainState:
         iteration: int32[], iterations done (shared across seeds in a sweep).
         env_steps: env steps done per agent, ``iteration * E`` (64-bit, shared).
         episodes: the last 100 finished training episodes.
+        teacher: :class:`TeacherState` with ``config.teacher``, else None.
     """
 
     agent: Any
@@ -169,6 +172,29 @@ class TrainState:
     iteration: jax.Array
     env_steps: StepCounter
     episodes: EpisodeWindow
+    teacher: Any = None
+
+
+@struct.dataclass
+class TeacherState:
+    """The teacher's part of the train state (``config.teacher``; SPEC D).
+
+    Attributes:
+        ensemble: ``jaxsafe.teacher.EnsembleTeacher``, the members' actor parameters.
+        alpha: ``jaxsafe.teacher.AlphaState`` of the ``E`` envs.
+        episode_r_env: float32[E], the running episode sum of r_env (the reward the
+            critic would learn without a teacher), which the ``reward_based`` alpha
+            averages.
+        reward_sum, confidence_sum, alpha_sum: float32[], sums over the transitions of
+            the current chunk (logged as means).
+    """
+
+    ensemble: Any
+    alpha: Any
+    episode_r_env: jax.Array
+    reward_sum: jax.Array
+    confidence_sum: jax.Array
+    alpha_sum: jax.Array
 
 
 class RoundMetrics(NamedTuple):
@@ -218,6 +244,7 @@ def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
             safety_eval_samples=config.safety_eval_samples,
             actor_update_freq=config.actor_update_freq,
             target_update_freq=config.target_update_freq,
+            use_teacher_reward=config.teacher is not None,
         )
     )
 
@@ -257,6 +284,7 @@ def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fie
         safety_eval_samples=config.safety_eval_samples,
         actor_update_freq=config.actor_update_freq,
         target_update_freq=config.target_update_freq,
+        use_teacher_reward=config.teacher is not None,
         image_pad=config.image_pad,
         latent_penalty=config.ae_latent_penalty,
         reproduce_drq_robot_bug=config.reproduce_drq_robot_bug,
@@ -401,7 +429,7 @@ def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory
         ValueError: if the buffer cannot fit in free device memory (see the buffers).
     """
     spec = get_algo(config.algo, config.pixels)
-    example = example_transition(env, spec.observation_fn)
+    example = example_transition(env, spec.observation_fn, teacher=config.teacher is not None)
     if spec.pixels:
         from jaxsafe.pixel_replay import make_pixel_replay
 
@@ -426,8 +454,9 @@ def observation_dim(env, observation_fn=flatten_obs) -> int:
     return int(jax.eval_shape(observation_fn, state.obs).shape[-1])
 
 
-def example_transition(env, observation_fn=flatten_obs) -> Transition:
-    """A zero :class:`Transition` with the per-transition shapes/dtypes of the buffer."""
+def example_transition(env, observation_fn=flatten_obs, *, teacher: bool = False) -> Transition:
+    """A zero :class:`Transition` with the per-transition shapes/dtypes of the buffer
+    (``teacher_alpha`` stored only with a ``teacher``)."""
     state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
     obs = jax.eval_shape(observation_fn, state.obs)
     zeros_obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
@@ -442,6 +471,7 @@ def example_transition(env, observation_fn=flatten_obs) -> Transition:
         terminated=flag,
         truncated=flag,
         next_obs=zeros_obs,
+        teacher_alpha=scalar if teacher else None,
     )
 
 
@@ -466,7 +496,9 @@ class TrainParts(NamedTuple):
     observation_fn: Callable[[Any], Any]
 
 
-def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> TrainParts:
+def make_train_parts(
+    config: TrainConfig, env, agent=None, replay=None, teacher=None
+) -> TrainParts:
     """Builds the pure functions of one agent's training program.
 
     Args:
@@ -474,6 +506,8 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         env: single-env task with ``reset(key)`` / ``step(state, action)``.
         agent: optional ``Agent`` to use instead of ``ALGOS[config.algo]`` (tests).
         replay: optional ``Replay`` (default :func:`build_replay`).
+        teacher: optional ``(TeacherModel, EnsembleTeacher)`` to use instead of
+            loading ``config.teacher`` (:func:`jaxsafe.teacher.load_teacher`).
 
     Returns:
         :class:`TrainParts`.
@@ -489,6 +523,13 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         agent = spec.make_agent(config, agent_input, env.action_size)
     if replay is None:
         replay = build_replay(config, env)
+    if config.teacher is not None and teacher is None:
+        from jaxsafe.teacher import load_teacher
+
+        teacher = load_teacher(
+            config.teacher, members=config.teacher_members or None, env=config.env
+        )
+    teacher_model, teacher_ensemble = teacher if config.teacher is not None else (None, None)
 
     num_envs = config.num_envs
     action_size = env.action_size
@@ -522,7 +563,74 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
             iteration=jnp.zeros((), jnp.int32),
             env_steps=StepCounter.zero(),
             episodes=EpisodeWindow.empty(),
+            teacher=None if teacher_model is None else init_teacher_state(),
         )
+
+    def init_teacher_state() -> TeacherState:
+        from jaxsafe.teacher import init_alpha
+
+        zero = jnp.zeros((), jnp.float32)
+        return TeacherState(
+            ensemble=teacher_ensemble,
+            alpha=init_alpha(
+                num_envs,
+                config.pr_alpha_schedule,
+                pr_alpha=config.pr_alpha,
+                reward_min=config.pr_reward_min,
+                total_env_steps=config.total_env_steps,
+            ),
+            episode_r_env=jnp.zeros((num_envs,), jnp.float32),
+            reward_sum=zero,
+            confidence_sum=zero,
+            alpha_sum=zero,
+        )
+
+    def teach(state: TrainState, env_state: EnvState, action: jax.Array):
+        """The teacher's reward for s_{t+1} and the alpha of each env's episode (SPEC D).
+
+        Its keys are folded from the loop key, so the loop's own random stream (actions,
+        updates) is the same as without a teacher.
+        """
+        from jaxsafe import teacher as pr
+        from jaxsafe.algos import safety
+
+        teacher_state = state.teacher
+        keys = jax.random.split(jax.random.fold_in(state.key, 0x7EAC), num_envs)
+        next_obs = flatten_obs(env_state.final_obs)  # the finished episode's last obs
+        r_teacher, confidence, _ = jax.vmap(
+            lambda o, a, k: pr.teacher_step(teacher_model, teacher_state.ensemble, o, a, k)
+        )(next_obs, action, keys)
+        alpha = teacher_state.alpha.alpha  # this transition's episode
+        hparams = state.hparams
+        r_env = safety.compose_reward(
+            env_state.reward.astype(jnp.float32),
+            env_state.cost.astype(jnp.float32),
+            r_teacher,
+            reward_weight=hparams.reward_weight,
+            cost_weight=hparams.cost_weight,
+            cost_mode=config.agent_cost_mode,
+            cost_shaping=getattr(hparams, "cost_shaping", 0.0),
+        )
+        episode_r_env = teacher_state.episode_r_env + r_env
+        done = env_state.done.astype(bool)
+        new_alpha = pr.alpha_at_episode_end(
+            teacher_state.alpha,
+            done,
+            episode_r_env,
+            config.pr_alpha_schedule,
+            pr_alpha=config.pr_alpha,
+            reward_min=config.pr_reward_min,
+            env_steps=(state.iteration + 1).astype(jnp.float32) * num_envs,
+            total_env_steps=config.total_env_steps,
+        )
+        new_state = teacher_state.replace(
+            alpha=new_alpha,
+            episode_r_env=jnp.where(done, 0.0, episode_r_env),
+            reward_sum=teacher_state.reward_sum + jnp.sum(r_teacher),
+            confidence_sum=teacher_state.confidence_sum + jnp.sum(confidence),
+            alpha_sum=teacher_state.alpha_sum + jnp.sum(alpha),
+        )
+        return r_teacher.astype(jnp.float32), alpha.astype(jnp.float32), new_state
 
     def policy_actions(agent_state, obs, key):
         keys = jax.random.split(key, num_envs)
@@ -539,15 +647,20 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         )
         action = jnp.clip(action, -1.0, 1.0)
         env_state = step_envs(state.env, action)
+        teacher_reward = jnp.zeros((num_envs,), jnp.float32)
+        teacher_alpha, teacher_state = None, state.teacher
+        if teacher_model is not None:
+            teacher_reward, teacher_alpha, teacher_state = teach(state, env_state, action)
         transition = Transition(
             obs=obs,
             action=action,
             reward=env_state.reward.astype(jnp.float32),
             cost=env_state.cost.astype(jnp.float32),
-            teacher_reward=jnp.zeros((num_envs,), jnp.float32),
+            teacher_reward=teacher_reward,
             terminated=env_state.terminated.astype(bool),
             truncated=env_state.truncated.astype(bool),
             next_obs=observation_fn(env_state.final_obs),
+            teacher_alpha=teacher_alpha,
         )
         episodes = state.episodes.record(
             env_state.done,
@@ -562,6 +675,7 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
             iteration=state.iteration + 1,
             env_steps=state.env_steps.add(num_envs),
             episodes=episodes,
+            teacher=teacher_state,
         )
 
     def update_step(carry, _):
@@ -641,6 +755,13 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         def body(state, _):
             return train_round(state)
 
+        if state.teacher is not None:
+            zero = jnp.zeros((), jnp.float32)
+            state = state.replace(
+                teacher=state.teacher.replace(
+                    reward_sum=zero, confidence_sum=zero, alpha_sum=zero
+                )
+            )
         state, rounds = jax.lax.scan(body, state, None, length=rounds_per_chunk)
         updates = jnp.sum(rounds.updates)
         denominator = jnp.maximum(updates, 1).astype(jnp.float32)
@@ -653,6 +774,11 @@ def make_train_parts(config: TrainConfig, env, agent=None, replay=None) -> Train
         overflow = getattr(state.replay, "frame_overflow", None)  # pixel replay only
         if overflow is not None:
             metrics["train/replay_frame_overflow"] = overflow.astype(jnp.float32)
+        if state.teacher is not None:
+            transitions = float(rounds_per_chunk * update_every * num_envs)
+            metrics["train/teacher_reward"] = state.teacher.reward_sum / transitions
+            metrics["train/teacher_confidence"] = state.teacher.confidence_sum / transitions
+            metrics["train/pr_alpha"] = state.teacher.alpha_sum / transitions
         return state, metrics
 
     return TrainParts(init, train_round, train_chunk, agent, replay, observation_fn)

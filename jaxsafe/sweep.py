@@ -156,6 +156,7 @@ def state_axes(batched: Any = 0) -> TrainState:
         iteration=None,
         env_steps=None,
         episodes=batched,
+        teacher=batched,  # per run: its envs' alphas (and a copy of the ensemble)
     )
 
 
@@ -210,6 +211,7 @@ def state_specs() -> TrainState:
         iteration=shared,
         env_steps=shared,
         episodes=runs,
+        teacher=runs,
     )
 
 

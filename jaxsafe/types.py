@@ -23,10 +23,13 @@ class Transition(NamedTuple):
         action: float32[A], the action taken (after clipping to [-1, 1]).
         reward: float32[], the environment reward r(s_t, a_t).
         cost: float32[], the safety cost c(s_t, a_t).
-        teacher_reward: float32[], the teacher term (0 until a teacher is used).
+        teacher_reward: float32[], the teacher's ``r_teacher`` in [0, 1] for s_{t+1}
+            (SPEC D; 0 without a teacher).
         terminated: bool[], s_{t+1} is terminal (bootstrapping stops).
         truncated: bool[], the time limit ended the episode (bootstrapping goes on).
         next_obs: agent input at s_{t+1} (the true next state, before auto-reset).
+        teacher_alpha: float32[], the preference-reward alpha of the transition's
+            episode, or None (not stored) without a teacher.
     """
 
     obs: Any
@@ -37,3 +40,4 @@ class Transition(NamedTuple):
     terminated: jax.Array
     truncated: jax.Array
     next_obs: Any
+    teacher_alpha: Any = None

@@ -189,3 +189,145 @@ def test_load_teacher_refuses_bad_members_and_another_env(teacher_run):
         teacher.load_teacher(teacher_run, env="FetchPush")
     with pytest.raises(FileNotFoundError):
         teacher.load_teacher(os.path.join(teacher_run, "missing"))
+
+
+# The teacher inside the compiled training loop.
+
+
+def _one_run(config, env):
+    from jaxsafe import loop, sweep
+
+    parts = loop.make_train_parts(config, env)
+    runs = sweep.make_runs(config)
+    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo("sac").make_hyperparams)
+    state = jax.jit(parts.init)(jax.random.PRNGKey(3), jax.tree.map(lambda x: x[0], hparams))
+    chunk = jax.jit(parts.train_chunk)
+    state, metrics = chunk(state)
+    state, metrics = chunk(state)
+    return state, metrics
+
+
+def _student(teacher_run, **overrides):
+    from tests.probes import tiny_train_config
+
+    # 12 iterations x 4 envs = 48 transitions (capacity 256: index = iteration * 4 + env).
+    base = dict(teacher=teacher_run, chunk_length=6, total_env_steps=48)
+    return tiny_train_config(**(base | overrides))
+
+
+def test_stored_teacher_reward_is_the_teachers_for_the_next_state(teacher_run):
+    from tests.probes import PointReach
+
+    config = _student(teacher_run, teacher_members=(1,), pr_alpha=0.5)
+    state, metrics = _one_run(config, PointReach())
+    data, size = state.replay.data, int(state.replay.size)
+    assert size == 48
+    model, one = teacher.load_teacher(teacher_run, members=[1])
+    actions = jax.vmap(lambda o: teacher.member_actions(model, one, o)[0])(data.next_obs[:size])
+    # One member: confidence 1, so r_teacher = mean((a - a_1)^2 over xyz) / 4.
+    expected = teacher.teacher_reward(data.action[:size], actions, 1.0)
+    np.testing.assert_allclose(data.teacher_reward[:size], expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(data.teacher_alpha[:size], 0.5)
+    assert float(expected.max()) > 0.0
+    np.testing.assert_allclose(metrics["train/pr_alpha"], 0.5)
+    np.testing.assert_allclose(metrics["train/teacher_confidence"], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(
+        metrics["train/teacher_reward"], np.mean(expected[24:]), rtol=1e-5  # second chunk
+    )
+
+
+def test_reward_based_alpha_in_the_loop_uses_each_envs_episode_returns(teacher_run):
+    from tests.probes import PointReach
+
+    env = PointReach(episode_length=4)  # 12 iterations: 3 episodes per env
+    config = _student(teacher_run, env="tests.probes:PointReach", pr_alpha_schedule="reward_based")
+    state, _ = _one_run(config, env)
+    data = state.replay.data
+    alpha = np.asarray(data.teacher_alpha[:48]).reshape(12, 4)  # [iteration, env]
+    reward = np.asarray(data.reward[:48]).reshape(12, 4)
+    np.testing.assert_array_equal(alpha[:8], 0.0)  # every env's episodes 1 and 2
+    first_return = reward[:4].sum(axis=0)  # cost mode none: r_env = r
+    np.testing.assert_allclose(
+        alpha[8:], np.tile(np.clip(-first_return / 20.0, 0, 1), (4, 1)), rtol=1e-5
+    )
+    assert np.all(alpha[8:] > 0.0)
+    # After episode 3: m = 0.01 R3 + 0.99 (0.01 R2 + 0.99 R1); episode 4's alpha from m2.
+    returns = [reward[i : i + 4].sum(axis=0) for i in (0, 4, 8)]
+    m2 = 0.01 * returns[1] + 0.99 * returns[0]
+    np.testing.assert_allclose(
+        state.teacher.alpha.return_average, 0.01 * returns[2] + 0.99 * m2, rtol=1e-5
+    )
+    np.testing.assert_allclose(state.teacher.alpha.alpha, np.clip(-m2 / 20.0, 0, 1), rtol=1e-5)
+    np.testing.assert_array_equal(state.teacher.episode_r_env, 0.0)  # all episodes just ended
+
+
+def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
+    from tests.probes import PointReach
+
+    with_teacher, _ = _one_run(_student(teacher_run, pr_alpha=0.0), PointReach())
+    without, _ = _one_run(_student(None), PointReach())
+    for a, b in zip(
+        jax.tree.leaves(with_teacher.agent), jax.tree.leaves(without.agent), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # The same random stream: the same actions (up to float rounding of the fused graph).
+    np.testing.assert_allclose(
+        with_teacher.replay.data.action, without.replay.data.action, rtol=1e-5, atol=1e-6
+    )
+
+
+def test_alpha_one_trains_on_minus_the_teacher_reward(teacher_run):
+    """With alpha 1 the critic's reward is -r_teacher: the update sees a different reward."""
+    from tests.probes import PointReach
+
+    one, _ = _one_run(_student(teacher_run, pr_alpha=1.0), PointReach())
+    zero, _ = _one_run(_student(teacher_run, pr_alpha=0.0), PointReach())
+    np.testing.assert_array_equal(one.replay.data.teacher_alpha[:48], 1.0)
+    # Random actions before learning starts (init_steps 12: 3 iterations): same transitions.
+    np.testing.assert_allclose(
+        one.replay.data.teacher_reward[:12], zero.replay.data.teacher_reward[:12], rtol=1e-6
+    )
+    critic = [np.asarray(x) for x in jax.tree.leaves(one.agent.critic.params)]
+    critic0 = [np.asarray(x) for x in jax.tree.leaves(zero.agent.critic.params)]
+    assert any(not np.allclose(a, b) for a, b in zip(critic, critic0, strict=True))
+
+
+def test_teacher_config_errors(teacher_run):
+    from tests.probes import tiny_train_config
+
+    with pytest.raises(ValueError, match="pr_alpha must be in \\[0, 1\\], got 1.5"):
+        tiny_train_config(teacher=teacher_run, pr_alpha=1.5)
+    with pytest.raises(ValueError, match="teacher_members=\\[0\\] needs --teacher"):
+        tiny_train_config(teacher_members=(0,))
+    with pytest.raises(ValueError, match="pr_reward_min must be < 0"):
+        tiny_train_config(pr_reward_min=0.0)
+
+
+def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
+    import json
+
+    from jaxsafe import evaluate
+
+    out = str(tmp_path / "student")
+    args = TINY_CLI_ARGS + ["--teacher", teacher_run, "--pr-alpha-schedule", "reward_based",
+                            "--out", out]
+    assert train.main(args) == 0
+    with open(os.path.join(out, "config.json")) as f:
+        config = json.load(f)["config"]
+    assert config["teacher"] == teacher_run and config["pr_alpha_schedule"] == "reward_based"
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    for name in ("train/teacher_reward", "train/teacher_confidence", "train/pr_alpha"):
+        assert all(name in r for r in records), name
+    assert 0.0 < records[-1]["train/teacher_confidence"] <= 1.0
+    with open(os.path.join(out, "final.json")) as f:
+        final = json.load(f)
+    assert evaluate.main([out]) == 0  # rebuilds the program, teacher included
+    with open(os.path.join(out, "evaluation.json")) as f:
+        (setting,) = json.load(f)["settings"]
+    assert [r["eval/success_rate"] for r in setting["runs"]] == [
+        r["eval/success_rate"] for r in final["runs"]
+    ]
+    assert [r["eval/episode_return"] for r in setting["runs"]] == [
+        r["eval/episode_return"] for r in final["runs"]
+    ]

@@ -123,7 +123,8 @@ class PixelSACConfig:
         safety_eval_samples: candidates of the safety-evaluation selector.
         actor_update_freq: actor/alpha step every this many updates.
         target_update_freq: soft target update every this many updates.
-        use_teacher_reward: add ``teacher_reward`` to the training reward.
+        use_teacher_reward: train on the Preference Reward (``teacher_reward``,
+            ``teacher_alpha``; :func:`jaxsafe.algos.safety.compose_reward`).
         lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``.
         augmentation: ``"none"`` or ``"crop"`` (DrQ's pad + random crop).
         image_pad: crop padding (``image_pad``, 4).

@@ -133,8 +133,9 @@ class SACConfig:
             (``cost_samples``, default 10).
         actor_update_freq: actor/alpha step every this many updates.
         target_update_freq: soft target update every this many updates.
-        use_teacher_reward: add the transition's ``teacher_reward`` to the training
-            reward (see :func:`jaxsafe.algos.safety.compose_reward`).
+        use_teacher_reward: train on the Preference Reward of the transitions'
+            ``teacher_reward`` and ``teacher_alpha`` (see
+            :func:`jaxsafe.algos.safety.compose_reward`).
         lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``
             (not with ``per_run``, whose ``safety_training`` runs need the
             unnormalised weight-1 loss of SPEC C.3).
@@ -580,6 +581,7 @@ def training_reward(config, batch: Transition, hparams) -> jax.Array:
         cost_mode=config.cost_mode,
         use_teacher_reward=config.use_teacher_reward,
         cost_shaping=hparams.cost_shaping,
+        teacher_alpha=batch.teacher_alpha,
     )
 
 

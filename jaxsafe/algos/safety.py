@@ -31,6 +31,7 @@ def compose_reward(
     cost_mode: str,
     use_teacher_reward: bool = False,
     cost_shaping: jax.Array | float = 0.0,
+    teacher_alpha: jax.Array | None = None,
 ) -> jax.Array:
     """The reward used in the critic target, computed inside the update.
 
@@ -38,10 +39,9 @@ def compose_reward(
     ``cost_mode == "reward"``; ``r_env = reward`` for every other mode (the
     original never weights the plain reward), except ``per_run``, which blends the
     two per run: ``r_env = (1 - s) reward + s (reward_weight reward - cost_weight
-    cost)`` with ``s = cost_shaping`` (exactly one of them for ``s`` 0 or 1). With ``use_teacher_reward`` the
-    transition's ``teacher_reward`` is *added as is*: the producer of that field
-    owns the preference-reward mixing (SPEC D: ``r_pr = (1 - a) r_env - a
-    r_teacher`` can be stored as ``teacher_reward = -a (r_env + r_teacher)``).
+    cost)`` with ``s = cost_shaping`` (exactly one of them for ``s`` 0 or 1). With
+    ``use_teacher_reward`` it is the Preference Reward (SPEC D) ``r_pr = (1 - a) r_env
+    - a r_teacher``, ``a = teacher_alpha`` of the transition's episode.
 
     Args:
         reward: float32[B], environment reward.
@@ -50,8 +50,9 @@ def compose_reward(
         reward_weight: float32[], lambda_r.
         cost_weight: float32[], lambda_c.
         cost_mode: static cost mode (see ``jaxsafe.algos.sac.COST_MODES``).
-        use_teacher_reward: static; add ``teacher_reward``.
+        use_teacher_reward: static; mix in ``teacher_reward`` (needs ``teacher_alpha``).
         cost_shaping: float32[], ``s`` (read only when ``cost_mode == "per_run"``).
+        teacher_alpha: float32[B], the preference-reward alpha (with ``use_teacher_reward``).
 
     Returns:
         float32[B], the training reward.
@@ -64,7 +65,9 @@ def compose_reward(
     else:
         r = reward
     if use_teacher_reward:
-        r = r + teacher_reward
+        if teacher_alpha is None:
+            raise ValueError("use_teacher_reward needs the transitions' teacher_alpha")
+        r = (1.0 - teacher_alpha) * r - teacher_alpha * teacher_reward
     return r.astype(jnp.float32)
 
 

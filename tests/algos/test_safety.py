@@ -21,10 +21,11 @@ def test_compose_reward_eq_4_1_only_in_reward_mode(cost_mode):
     np.testing.assert_allclose(np.asarray(r), expected, rtol=1e-6)
 
 
-def test_compose_reward_teacher_hook_is_additive_and_off_by_default():
+def test_compose_reward_preference_reward_and_off_by_default():
     off = safety.compose_reward(
         REWARD, COST, TEACHER, reward_weight=1.0, cost_weight=1.0, cost_mode="reward"
     )
+    alpha = np.linspace(0.0, 1.0, REWARD.shape[0]).astype(np.float32)
     on = safety.compose_reward(
         REWARD,
         COST,
@@ -33,9 +34,17 @@ def test_compose_reward_teacher_hook_is_additive_and_off_by_default():
         cost_weight=1.0,
         cost_mode="reward",
         use_teacher_reward=True,
+        teacher_alpha=alpha,
     )
     np.testing.assert_allclose(np.asarray(off), REWARD - COST, rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(on), REWARD - COST + TEACHER, rtol=1e-6)
+    # SPEC D: (1 - a) r_env - a r_teacher, with r_env = r - c in the reward mode.
+    expected = (1 - alpha) * (REWARD - COST) - alpha * TEACHER
+    np.testing.assert_allclose(np.asarray(on), expected, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="teacher_alpha"):
+        safety.compose_reward(
+            REWARD, COST, TEACHER, reward_weight=1.0, cost_weight=1.0, cost_mode="none",
+            use_teacher_reward=True,
+        )
 
 
 @pytest.mark.parametrize("with_entropy", [True, False])
