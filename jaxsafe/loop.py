@@ -29,9 +29,10 @@ observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw e
 reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, and
 ``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
-agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D). Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same
-transitions; their buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and
-rebuilds the stacks when sampling.
+agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D).
+Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same transitions; their
+buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
+sampling.
 
 All functions returned here are pure and unjitted; :mod:`jaxsafe.sweep` adds the seed
 axis and the ``jit`` (with the train state donated).
@@ -523,6 +524,8 @@ def make_train_parts(
         agent = spec.make_agent(config, agent_input, env.action_size)
     if replay is None:
         replay = build_replay(config, env)
+    if teacher is not None and config.teacher is None:
+        raise ValueError("a teacher was given but config.teacher is None (set --teacher)")
     if config.teacher is not None and teacher is None:
         from jaxsafe.teacher import load_teacher
 
