@@ -331,3 +331,41 @@ def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
     assert [r["eval/episode_return"] for r in setting["runs"]] == [
         r["eval/episode_return"] for r in final["runs"]
     ]
+
+
+def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
+    """DrQ on the pixel probe with a one-member state teacher: the stored r_teacher of the
+    newest env step is the teacher's for the state entries of the env's final_obs."""
+    from jaxsafe import loop
+    from jaxsafe.config import HyperparamsConfig, TrainConfig
+    from tests.pixel_probes import PixelPointReach
+
+    config = TrainConfig(
+        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
+        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
+        total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,
+        init_steps=16, chunk_length=10, eval_interval=0, teacher=teacher_run,
+        teacher_members=(2,), pr_alpha=0.5,
+        hparams=HyperparamsConfig(gamma=0.9),
+    )
+    # The probe's state part is PointReach's: the state teacher applies (the env names
+    # differ, so the teacher is handed over instead of loaded with the name check).
+    model, one = teacher.load_teacher(teacher_run, members=[2])
+    env = PixelPointReach(cost_center=None)
+    parts = loop.make_train_parts(config, env, teacher=(model, one))
+    hparams = loop.get_algo("drq", True).make_hyperparams()
+    state = jax.jit(parts.init)(jax.random.PRNGKey(0), hparams)
+    state, metrics = jax.jit(parts.train_chunk)(state)
+    assert float(metrics["train/updates"]) > 0 and np.isfinite(float(metrics["loss/critic"]))
+    np.testing.assert_allclose(metrics["train/pr_alpha"], 0.5)
+    row = int(state.replay.insert_position) - 1  # the newest env step (one row of 4 envs)
+    stored = parts.replay.gather(state.replay, row * 4 + jnp.arange(4))
+    np.testing.assert_array_equal(stored.teacher_alpha, 0.5)
+    from jaxsafe.envs.base import flatten_obs
+
+    final = flatten_obs(state.env.final_obs)
+    taught = jax.vmap(lambda o: teacher.member_actions(model, one, o)[0])(final)
+    np.testing.assert_allclose(
+        stored.teacher_reward, teacher.teacher_reward(stored.action, taught, 1.0), rtol=1e-5,
+        atol=1e-7,
+    )
