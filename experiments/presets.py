@@ -168,6 +168,72 @@ REACH_PIXELS_DRQ = TrainConfig(
     ),
 )
 
+# The thesis' pixel students (SPEC C.5 rows FetchReach, FetchPush, FetchPushBarrier pixel;
+# F): DrQ + robot vector, 1 env with one update per env step and the init burst, batch 256,
+# gamma 0.85, init temperature 0.5, the final evaluation seeds of SPEC F. Each reads its
+# teacher from runs/teacher_{reach,push,barrier} (train it first with the preset of that
+# name and --out runs/teacher_...; --teacher PATH points elsewhere, --teacher None trains
+# the no-teacher row). Not yet measured.
+_THESIS_PIXEL = dataclasses.replace(
+    _THESIS_STATE,
+    algo="drq",
+    pixels=True,
+    pixel_robot=True,
+    robot_hidden_dims=(64, 128),
+    init_steps=1_000,
+    total_env_steps=2_000_000,
+    eval_interval=25_000,
+    eval_episodes=10,
+    checkpoint_replay=False,  # 300k pixel frames: GBs per checkpoint
+    hparams=dataclasses.replace(
+        THESIS_STATE_HPARAMS, actor_lr=1e-5, critic_lr=1e-5, gamma=0.85
+    ),
+)
+
+# Table 5.2: 3 seeds; --algo sac / sac_ae (add --hparams.autoencoder-lr 1e-5), --no-pixel-robot
+# and --teacher None give the other 11 of the 12 combinations. alpha 1 (SPEC H.8).
+REACH_PIXELS_STUDENT = dataclasses.replace(
+    _THESIS_PIXEL,
+    env="FetchReach",
+    feature_dim=128,
+    hidden_dims=(256, 256),
+    robot_hidden_dims=(32, 64),
+    total_env_steps=100_000,
+    seeds=3,
+    eval_seed=865110,
+    teacher="runs/teacher_reach",
+    pr_alpha=1.0,
+    hparams=dataclasses.replace(_THESIS_PIXEL.hparams, actor_lr=1e-4, critic_lr=1e-4),
+)
+
+# Table 5.3 "Adaptive alpha" (--pr-alpha-schedule constant --pr-alpha 0.5 / 1.0: the other
+# rows); lr left at the original's default 1e-5.
+PUSH_PIXELS_STUDENT = dataclasses.replace(
+    _THESIS_PIXEL,
+    env="FetchPush",
+    feature_dim=1024,
+    hidden_dims=(512, 256, 128),
+    seeds=3,
+    eval_seed=121320,
+    teacher="runs/teacher_push",
+    pr_alpha_schedule="reward_based",
+    pr_reward_min=-20.0,
+)
+
+# Table 5.6: cost reward (or --cost safety_training), alpha 0.5 (or --pr-alpha 1.0), one run
+# per setting, the three barrier teachers (SPEC H.10).
+BARRIER_PIXELS_STUDENT = dataclasses.replace(
+    _THESIS_PIXEL,
+    env="FetchPushBarrier",
+    cost="reward",
+    feature_dim=1024,
+    hidden_dims=(1024, 512, 256),
+    seeds=1,
+    eval_seed=652508,
+    teacher="runs/teacher_barrier",
+    pr_alpha=0.5,
+)
+
 PRESETS: dict[str, TrainConfig] = {
     # jaxsafe's fast FetchReach default (a few minutes on a laptop CPU).
     "reach_fast": TrainConfig(),
@@ -191,6 +257,10 @@ PRESETS: dict[str, TrainConfig] = {
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
     "teacher_barrier": _teacher("FetchPushBarrier", 4_000_000, (8539, 3486, 837), cost="reward"),
+    # Their pixel students with the Preference Reward (Tables 5.2, 5.3, 5.6).
+    "reach_pixels_student": REACH_PIXELS_STUDENT,
+    "push_pixels_student": PUSH_PIXELS_STUDENT,
+    "barrier_pixels_student": BARRIER_PIXELS_STUDENT,
 }
 
 

@@ -183,6 +183,16 @@ def test_presets_construct_and_parse():
     for name in ["teacher_reach", "teacher_push", "teacher_barrier"]:
         assert PRESETS[name].total_env_steps in (100_000, 2_000_000, 4_000_000)
     assert PRESETS["teacher_barrier"].cost == "reward"
+    # The pixel students (SPEC C.5) read the teachers from where the README trains them.
+    students = {name: PRESETS[f"{name}_pixels_student"] for name in ("reach", "push", "barrier")}
+    for name, student in students.items():
+        assert student.teacher == f"runs/teacher_{name}" and student.algo == "drq"
+        assert (student.num_envs, student.batch_size, student.hparams.gamma) == (1, 256, 0.85)
+    assert students["reach"].hparams.actor_lr == 1e-4 and students["push"].hparams.actor_lr == 1e-5
+    assert students["push"].pr_alpha_schedule == "reward_based"
+    assert (students["barrier"].cost, students["barrier"].pr_alpha) == ("reward", 0.5)
+    none = train.parse_args(["--preset", "reach_pixels_student", "--teacher", "None"]).config
+    assert none.teacher is None and none.env == "FetchReach"
 
 
 def test_cost_modes_match_the_agent():
