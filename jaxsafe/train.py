@@ -236,6 +236,8 @@ def run(
         The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
     """
     start_time = time.perf_counter()
+    if config.teacher is not None:  # config.json then finds it from any working directory
+        config = dataclasses.replace(config, teacher=os.path.abspath(config.teacher))
     spec = loop.get_algo(config.algo, config.pixels)
     loop.check_cost_modes(config, spec)
     env = make_env(config)

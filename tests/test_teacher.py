@@ -309,12 +309,14 @@ def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
     from jaxsafe import evaluate
 
     out = str(tmp_path / "student")
-    args = TINY_CLI_ARGS + ["--teacher", teacher_run, "--pr-alpha-schedule", "reward_based",
-                            "--out", out]
+    # A relative --teacher is stored as an absolute path (resume/evaluate from anywhere).
+    args = TINY_CLI_ARGS + ["--teacher", os.path.relpath(teacher_run), "--pr-alpha-schedule",
+                            "reward_based", "--out", out]
     assert train.main(args) == 0
     with open(os.path.join(out, "config.json")) as f:
         config = json.load(f)["config"]
-    assert config["teacher"] == teacher_run and config["pr_alpha_schedule"] == "reward_based"
+    assert config["teacher"] == os.path.abspath(teacher_run)
+    assert config["pr_alpha_schedule"] == "reward_based"
     with open(os.path.join(out, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f]
     for name in ("train/teacher_reward", "train/teacher_confidence", "train/pr_alpha"):
