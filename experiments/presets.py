@@ -82,6 +82,7 @@ def _teacher(env: str, steps: int, seeds: tuple[int, ...], cost: str = "none") -
         eval_episodes=5,
         seed_list=seeds,
         eval_seed=582784,
+        save_best_actors=True,  # the members are each run's best_model (SPEC E)
     )
 
 
@@ -184,6 +185,7 @@ _THESIS_PIXEL = dataclasses.replace(
     total_env_steps=2_000_000,
     eval_interval=25_000,
     eval_episodes=10,
+    teacher_checkpoint="best",  # each teacher member's best_model (SPEC E)
     checkpoint_replay=False,  # 300k pixel frames: GBs per checkpoint
     hparams=dataclasses.replace(
         THESIS_STATE_HPARAMS, actor_lr=1e-5, critic_lr=1e-5, gamma=0.85

@@ -224,3 +224,113 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+BEST_ACTORS_DIR = "best_actors"
+
+
+class BestActors:
+    """Each run's actor parameters at its best periodic evaluation (host only).
+
+    The original kept a ``best_model`` per run, the weights of the best periodic
+    evaluation reward (SPEC F), and the thesis' teachers are those (SPEC E). Here the
+    actors of all runs live in ``<out>/best_actors/``: ``params`` (orbax, every leaf with
+    the run axis ``[S, ...]``; run i's row is its best actor so far) and ``meta.json``
+    (per run: the best ``score`` and its ``env_steps``, None before the first evaluation).
+
+    Args:
+        out: the training run's output directory.
+    """
+
+    def __init__(self, out: str):
+        self.directory = os.path.join(os.path.abspath(out), BEST_ACTORS_DIR)
+        self._params = None  # host copy of the saved rows
+        self._meta: dict[str, Any] | None = None
+
+    @property
+    def meta_path(self) -> str:
+        return os.path.join(self.directory, "meta.json")
+
+    def exists(self) -> bool:
+        return os.path.exists(self.meta_path)
+
+    def clear(self) -> None:
+        """Removes an earlier run's best actors (a fresh run starts without)."""
+        import shutil
+
+        shutil.rmtree(self.directory, ignore_errors=True)
+        self._params, self._meta = None, None
+
+    def read_meta(self) -> dict[str, Any]:
+        """``{"score": [S], "env_steps": [S]}`` as saved."""
+        import json
+
+        if not self.exists():
+            raise FileNotFoundError(
+                f"no best actors in {self.directory}; train with --save-best-actors"
+            )
+        with open(self.meta_path) as f:
+            return json.load(f)
+
+    def restore(self, target):
+        """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...])."""
+        meta = self.read_meta()
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
+        checkpointer = ocp.StandardCheckpointer()
+        try:
+            params = checkpointer.restore(os.path.join(self.directory, "params"), abstract)
+        finally:
+            checkpointer.close()
+        self._params = jax.tree.map(np.asarray, params)
+        self._meta = meta
+        return params
+
+    def update(self, actor_params, scores: list[float], env_steps: int) -> list[int]:
+        """Keeps the rows of the runs whose ``scores`` beat their best; returns those runs.
+
+        Args:
+            actor_params: the current actors of all runs (leaves ``[S, ...]``).
+            scores: per run, the evaluation's score (higher is better).
+            env_steps: the env step of the evaluation.
+        """
+        import json
+
+        if self._meta is None:
+            if self.exists():
+                self.restore(actor_params)  # a resumed run continues its best
+            else:
+                self._meta = {"score": [None] * len(scores), "env_steps": [None] * len(scores)}
+        best = self._meta["score"]
+        if len(best) != len(scores):
+            raise ValueError(
+                f"{self.directory} holds {len(best)} runs, this program has {len(scores)}"
+            )
+        improved = [
+            i for i, s in enumerate(scores) if np.isfinite(s) and (best[i] is None or s > best[i])
+        ]
+        if not improved:
+            return []
+        current = jax.tree.map(lambda x: np.asarray(jax.device_get(x)), actor_params)
+        if self._params is None:
+            self._params = current
+        else:
+            rows = np.zeros(len(scores), bool)
+            rows[improved] = True
+            self._params = jax.tree.map(
+                lambda new, old: np.where(rows.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                current,
+                self._params,
+            )
+        for i in improved:
+            self._meta["score"][i] = float(scores[i])
+            self._meta["env_steps"][i] = int(env_steps)
+        os.makedirs(self.directory, exist_ok=True)
+        checkpointer = ocp.StandardCheckpointer()
+        try:
+            checkpointer.save(os.path.join(self.directory, "params"), self._params, force=True)
+            checkpointer.wait_until_finished()
+        finally:
+            checkpointer.close()
+        with open(self.meta_path, "w") as f:
+            json.dump(self._meta, f, indent=1)
+        return improved

@@ -170,6 +170,9 @@ class TrainConfig:
     the same env whose runs form the ensemble teacher (e.g. ``--preset teacher_push``)."""
     teacher_members: tuple[int, ...] = ()
     """Run indices of --teacher used as members (default: all its runs)."""
+    teacher_checkpoint: Literal["latest", "best"] = "latest"
+    """The teacher's weights: its latest checkpoint, or each member's best periodic
+    evaluation (best: the teacher was trained with --save-best-actors)."""
     pr_alpha_schedule: Literal["constant", "steps_based", "reward_based"] = "constant"
     """Preference-reward alpha, set per env at each episode start: constant (--pr-alpha),
     steps_based (1 - env steps / total_env_steps) or reward_based (the thesis' adaptive
@@ -261,6 +264,10 @@ class TrainConfig:
     (pixel) buffers; a resumed run then refills an empty buffer before updating."""
     keep_checkpoints: int = 2
     """How many checkpoints to keep."""
+    save_best_actors: bool = False
+    """Keep each run's actor of its best periodic evaluation (the return, minus the cost
+    for cost mode reward) in out/best_actors/: the original's best_model, which the
+    thesis' teachers are (--teacher-checkpoint best)."""
 
     seed: int = 0
     """Base seed; agent i of ``--seeds N`` uses seed + i."""
@@ -412,6 +419,8 @@ def validate(config: TrainConfig) -> None:
         raise ValueError(f"pr_alpha must be in [0, 1], got {config.pr_alpha}")
     if config.pr_reward_min >= 0.0:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
+    if config.save_best_actors and config.eval_interval <= 0:
+        raise ValueError("save_best_actors needs periodic evaluations; set eval_interval > 0")
     if config.teacher_members and config.teacher is None:
         raise ValueError(
             f"teacher_members={list(config.teacher_members)} needs --teacher (a run directory)"

@@ -530,7 +530,10 @@ def make_train_parts(
         from jaxsafe.teacher import load_teacher
 
         teacher = load_teacher(
-            config.teacher, members=config.teacher_members or None, env=config.env
+            config.teacher,
+            members=config.teacher_members or None,
+            env=config.env,
+            checkpoint=config.teacher_checkpoint,
         )
     teacher_model, teacher_ensemble = teacher if config.teacher is not None else (None, None)
 

@@ -26,8 +26,7 @@ The teacher is called on the observation that ``env.step(a)`` returned, i.e. on
 first observation of the next one. Shapes: ``M`` members, ``A`` action dims, ``O`` the
 teacher's observation size (``flatten_obs``: Reach 16, Push 31, Barrier 37).
 
-Not here yet: the call of the teacher inside the compiled training loop and its CLI
-flags; the thesis' "best_model" checkpoints (jaxsafe keeps the latest ones).
+:mod:`jaxsafe.loop` calls the teacher inside the compiled program (``--teacher RUN``).
 """
 
 from __future__ import annotations
@@ -277,6 +276,7 @@ def load_teacher(
     members: Sequence[int] | None = None,
     step: int | None = None,
     env: str | None = None,
+    checkpoint: Literal["latest", "best"] = "latest",
 ) -> tuple[TeacherModel, EnsembleTeacher]:
     """The ensemble of a finished ``python -m jaxsafe.train`` run of state SAC (host).
 
@@ -288,12 +288,16 @@ def load_teacher(
         step: checkpoint step (default: the latest).
         env: the student's env; if given, it must be the env the members were trained
             on (the observation layouts differ between tasks).
+        checkpoint: ``latest`` (the checkpoint ``step``), or ``best``: each member's actor
+            of its best periodic evaluation (``run_dir/best_actors``, written with
+            ``--save-best-actors``; the thesis' teachers are these, SPEC E).
 
     Raises:
         ValueError: the run is not state SAC, ``members`` is out of range or repeats,
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
+    from jaxsafe.checkpoint import BestActors
     from jaxsafe.evaluate import restore_run  # the CLI modules import the loop
 
     restored = restore_run(run_dir, step=step)
@@ -315,10 +319,18 @@ def load_teacher(
             f"which has runs 0..{num_runs - 1}: "
             + ", ".join(f"{r.index}={r.name}" for r in restored.runs)
         )
+    source = restored.state.agent.actor.params
+    if checkpoint == "best":
+        store = BestActors(run_dir)
+        never = [m for m in chosen if store.read_meta()["score"][m] is None]
+        if never:
+            raise ValueError(f"runs {never} of {run_dir} have no evaluated best actor yet")
+        source = store.restore(source)
+    elif checkpoint != "latest":
+        raise ValueError(f"unknown teacher checkpoint {checkpoint!r}; choose 'latest' or 'best'")
     index = np.asarray(chosen)
     actor_params = jax.tree.map(
-        lambda leaf: jnp.asarray(np.asarray(jax.device_get(leaf))[index]),
-        restored.state.agent.actor.params,
+        lambda leaf: jnp.asarray(np.asarray(jax.device_get(leaf))[index]), source
     )
     agent = restored.parts.agent
     model = TeacherModel(

@@ -54,7 +54,7 @@ import numpy as np
 import tyro
 
 from jaxsafe import loop, sweep
-from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
+from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.evaluation import default_policy, make_evaluate
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
@@ -324,6 +324,10 @@ def run(
     )
     writer = MetricsWriter(out, tensorboard=tensorboard, resume_step=env_steps if resume else None)
 
+    best_actors = BestActors(out) if config.save_best_actors else None
+    if best_actors is not None and not resume:
+        best_actors.clear()
+
     def save(env_steps: int, state) -> None:
         checkpointer.save(
             env_steps, state, {"config": config_dict, "host": host, "runs": [r.name for r in runs]}
@@ -364,6 +368,10 @@ def run(
                     periodic_eval(state.agent, state.hparams, eval_keys)
                 )
                 host["evals"] += 1
+                if best_actors is not None:
+                    best_actors.update(
+                        state.agent.actor.params, eval_scores(eval_metrics, runs), env_steps
+                    )
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                 success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
                 if config.target_success is not None and reaches_target(
@@ -471,6 +479,17 @@ def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
         }
         for name, indices in members.items()
     }
+
+
+def eval_scores(eval_metrics: list[dict[str, Any]], runs) -> list[float]:
+    """Per run, the score of a periodic evaluation for ``--save-best-actors``: the mean
+    return, minus the mean cost for cost mode ``reward`` (the original's eval reward of
+    those runs is r - c, SPEC F)."""
+    return [
+        float(m["eval/episode_return"])
+        - (float(m["eval/episode_cost"]) if run.cost == "reward" else 0.0)
+        for m, run in zip(eval_metrics, runs, strict=True)
+    ]
 
 
 def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict[str, Any]:

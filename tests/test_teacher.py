@@ -157,8 +157,11 @@ def test_member_actions_equal_each_members_own_actor():
 @pytest.fixture(scope="module")
 def teacher_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("teacher"))
-    # Three seeds: the three members (the later --seeds wins).
-    assert train.main(TINY_CLI_ARGS + ["--seeds", "3", "--out", out]) == 0
+    # Three seeds: the three members (the later --seeds wins); evaluations and checkpoints
+    # at 32, 64 and 96 env steps, each run's best actor kept.
+    extra = ["--seeds", "3", "--eval-interval", "32", "--checkpoint-interval", "32",
+             "--keep-checkpoints", "5", "--save-best-actors", "--out", out]
+    assert train.main(TINY_CLI_ARGS + extra) == 0
     return out
 
 
@@ -371,3 +374,61 @@ def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
         stored.teacher_reward, teacher.teacher_reward(stored.action, taught, 1.0), rtol=1e-5,
         atol=1e-7,
     )
+
+
+def test_best_actors_are_each_runs_best_evaluation(teacher_run):
+    import json
+
+    from jaxsafe.checkpoint import BestActors
+    from jaxsafe.evaluate import restore_run
+
+    with open(os.path.join(teacher_run, "metrics.jsonl")) as f:
+        evals = [r for r in map(json.loads, f) if "eval/success_rate" in r]
+    assert [r["env_steps"] for r in evals] == [32, 64, 96]
+    returns = np.asarray([r["per_run"]["eval/episode_return"] for r in evals])  # [T, S]
+    meta = BestActors(teacher_run).read_meta()
+    best = returns.argmax(axis=0)
+    assert meta["env_steps"] == [evals[t]["env_steps"] for t in best]
+    np.testing.assert_allclose(meta["score"], returns.max(axis=0), rtol=1e-6)
+    assert meta["env_steps"] != [96, 96, 96]  # some best actor is not the latest (a real check)
+    model, ensemble = teacher.load_teacher(teacher_run, checkpoint="best")
+    for i, step in enumerate(meta["env_steps"]):
+        at_best = restore_run(teacher_run, step=step).state.agent.actor.params
+        for got, want in zip(
+            jax.tree.leaves(ensemble.actor_params), jax.tree.leaves(at_best), strict=True
+        ):
+            np.testing.assert_array_equal(np.asarray(got)[i], np.asarray(want)[i])
+
+
+def test_best_teacher_needs_saved_best_actors(teacher_run, tmp_path):
+    import shutil
+
+    copy = str(tmp_path / "no_best")
+    shutil.copytree(teacher_run, copy, ignore=shutil.ignore_patterns("best_actors"))
+    with pytest.raises(FileNotFoundError, match="train with --save-best-actors"):
+        teacher.load_teacher(copy, checkpoint="best")
+    with pytest.raises(ValueError, match="save_best_actors needs periodic evaluations"):
+        from tests.probes import tiny_train_config
+
+        tiny_train_config(save_best_actors=True, eval_interval=0)
+
+
+def test_best_actors_continue_across_a_resume(teacher_run, tmp_path):
+    import json
+
+    from jaxsafe.checkpoint import BestActors
+
+    out = str(tmp_path / "resumed")
+    extra = ["--seeds", "3", "--eval-interval", "32", "--checkpoint-interval", "32",
+             "--keep-checkpoints", "5", "--save-best-actors", "--out", out]
+    assert train.main(TINY_CLI_ARGS + extra + ["--total-env-steps", "64"]) == 0
+    assert train.main(["--out", out, "--resume", "--total-env-steps", "96", "--no-progress"]) == 0
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        assert [r["env_steps"] for r in map(json.loads, f) if "eval/success_rate" in r] == [
+            32, 64, 96]
+    assert BestActors(out).read_meta() == BestActors(teacher_run).read_meta()
+    _, straight = teacher.load_teacher(teacher_run, checkpoint="best")
+    _, resumed = teacher.load_teacher(out, checkpoint="best")
+    for a, b in zip(jax.tree.leaves(straight.actor_params), jax.tree.leaves(resumed.actor_params),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
