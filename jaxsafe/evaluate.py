@@ -8,6 +8,7 @@ once per combination of the safety-evaluation settings given:
     python -m jaxsafe.evaluate runs/table54                        # as at the end of training
     python -m jaxsafe.evaluate runs/table54 --safety-eval-samples 1 2 5 10 \\
         --safety-threshold 0.0 0.05 0.1 0.2 0.5                   # Table 5.5's (n, delta) grid
+    python -m jaxsafe.evaluate runs/teacher_push --best-actors   # Table 5.1: best_model actors
 
 ``--safety-eval-samples`` (n, static: one compiled evaluation per value) and
 ``--safety-threshold`` (delta, traced: set for every run) change the selector of the
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import tyro
 
 from jaxsafe import loop, sweep
-from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
+from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
@@ -62,6 +63,10 @@ class EvaluateArgs:
     """Output JSON; default: RUN/evaluation.json."""
     devices: int = 1
     """Local devices (GPUs) to split the runs over (0: all); need not be the training's."""
+    best_actors: bool = False
+    """Act with each run's actor of its best periodic evaluation (RUN/best_actors, from
+    --save-best-actors; the thesis' Table 5.1 evaluates its teachers so); the critics, used
+    only by the safety-evaluation selector, stay the checkpoint's."""
 
 
 def _validate(args: EvaluateArgs) -> None:
@@ -173,6 +178,15 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     restored = restore_run(args.run, step=args.step, devices=args.devices, overrides=overrides)
     base, env, runs, parts = restored.config, restored.env, restored.runs, restored.parts
     program, replay, state = restored.program, restored.replay, restored.state
+    best_meta = None
+    if args.best_actors:
+        store = BestActors(args.run)
+        best_meta = store.read_meta()
+        never = [i for i, score in enumerate(best_meta["score"]) if score is None]
+        if never:
+            raise ValueError(f"runs {never} of {args.run} have no evaluated best actor yet")
+        actor = state.agent.actor.replace(params=store.restore(state.agent.actor.params))
+        state = program.place(state.replace(agent=state.agent.replace(actor=actor)))
     has_selector = any(r.cost == "safety_evaluation" for r in runs)
     if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
         print(
@@ -218,6 +232,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     return {
         "run": os.path.abspath(args.run),
         "checkpoint_step": restored.step,
+        "best_actors": best_meta,
         "env_steps": env_steps,
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,

@@ -432,3 +432,28 @@ def test_best_actors_continue_across_a_resume(teacher_run, tmp_path):
     for a, b in zip(jax.tree.leaves(straight.actor_params), jax.tree.leaves(resumed.actor_params),
                     strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_evaluate_best_actors_equals_evaluating_each_runs_best_checkpoint(teacher_run, tmp_path):
+    """Table 5.1's teacher evaluation: each run acts with its best actor."""
+    import json
+
+    from jaxsafe import evaluate
+    from jaxsafe.checkpoint import BestActors
+
+    def run_metrics(path, *flags):
+        assert evaluate.main([teacher_run, "--out", path, *flags]) == 0
+        with open(path) as f:
+            result = json.load(f)
+        return result, [
+            {k: v for k, v in r.items() if k.startswith("eval")} for r in result["settings"][0]["runs"]
+        ]
+
+    result, best = run_metrics(str(tmp_path / "best.json"), "--best-actors")
+    meta = BestActors(teacher_run).read_meta()
+    assert result["best_actors"] == meta
+    for step in sorted(set(meta["env_steps"])):
+        _, at_step = run_metrics(str(tmp_path / f"step{step}.json"), "--step", str(step))
+        for i, best_step in enumerate(meta["env_steps"]):
+            if best_step == step:
+                assert best[i] == at_step[i], (i, step)
