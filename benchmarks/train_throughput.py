@@ -17,6 +17,12 @@ Small CPU check::
     python benchmarks/train_throughput.py --num-envs 8 --ratios 0.25 --hidden-dims 64 64 \\
         --feature-dim 32 --chunk-length 20 --chunks 2
 
+The cost of the ensemble teacher in the loop (each setting with and without)::
+
+    python -m jaxsafe.train --seeds 3 --out runs/teacher_reach
+    python benchmarks/train_throughput.py --env FetchReach --network modern --feature-dim 64 \
+        --hidden-dims 128 128 --num-envs 16 256 --ratios 0.0625 --teacher runs/teacher_reach
+
 Writes JSON naming the device (``jax.devices()[0].device_kind``) and prints a table.
 Not part of the test suite.
 """
@@ -69,6 +75,10 @@ class Args:
     """Cost mode (safety modes add the cost critic)."""
     devices: int = 1
     """Local devices to split the --seeds agents over (0: all; must divide --seeds)."""
+    teacher: str | None = None
+    """Also measure every setting with this ensemble teacher in the loop (a finished
+    state-SAC run of --env, ``python -m jaxsafe.train --teacher``), in the same process,
+    and report the ratio of the two rates."""
     out: str = "benchmarks/results/train_throughput.json"
     """Output JSON path."""
 
@@ -83,7 +93,7 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
     return 1, max(1, round(1 / per_iteration))
 
 
-def measure(args: Args, num_envs: int, ratio: float) -> dict:
+def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None) -> dict:
     updates, every = update_schedule(ratio, num_envs)
     chunk_length = math.ceil(args.chunk_length / every) * every
     config = TrainConfig(
@@ -91,7 +101,7 @@ def measure(args: Args, num_envs: int, ratio: float) -> dict:
         hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
         replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
         init_steps=args.batch_size, init_burst=False, chunk_length=chunk_length,
-        eval_interval=0, seeds=args.seeds,
+        eval_interval=0, seeds=args.seeds, teacher=teacher,
     )
     env = make_env(config)
     runs = sweep.make_runs(config)
@@ -117,7 +127,7 @@ def measure(args: Args, num_envs: int, ratio: float) -> dict:
     env_steps = args.chunks * chunk_length * num_envs * len(runs)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
-        "update_every": every, "seeds": len(runs), "devices": len(devices),
+        "update_every": every, "seeds": len(runs), "devices": len(devices), "teacher": teacher,
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
         "updates_per_s": total_updates / elapsed,
@@ -129,22 +139,29 @@ def main(args: Args) -> list[dict]:
     rows = []
     for num_envs in args.num_envs:
         for ratio in args.ratios:
-            row = measure(args, num_envs, ratio)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            for teacher in (None, args.teacher) if args.teacher else (None,):
+                row = measure(args, num_envs, ratio, teacher)
+                if teacher is not None:  # the row before is the same setting without
+                    row["rate_vs_no_teacher"] = row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
+                rows.append(row)
+                print(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
         "device_info": device_info(),
         "args": json.loads(json.dumps(dataclasses.asdict(args))), "rows": rows,
     }
     write_json(args.out, result)
-    header = f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'compile s':>9} {'env steps/s':>12} {'updates/s':>10}"
+    header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'teacher':>7} {'compile s':>9} "
+              f"{'env steps/s':>12} {'updates/s':>10} {'vs none':>7}")
     print(f"\n{args.env} on {device.device_kind} ({len(rows)} settings, seeds={args.seeds})")
     print(header)
     for row in rows:
         schedule = f"{row['updates_per_iteration']}/{row['update_every']}"
-        print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} {row['compile_s']:>9.1f} "
-              f"{row['env_steps_per_s']:>12,.0f} {row['updates_per_s']:>10,.0f}")
+        versus = row.get("rate_vs_no_teacher")
+        print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} "
+              f"{'yes' if row['teacher'] else 'no':>7} {row['compile_s']:>9.1f} "
+              f"{row['env_steps_per_s']:>12,.0f} {row['updates_per_s']:>10,.0f} "
+              f"{'' if versus is None else f'{versus:.2f}x':>7}")
     print(f"wrote {args.out}")
     return rows
 
