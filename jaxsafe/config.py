@@ -176,7 +176,7 @@ class TrainConfig:
     pr_alpha_schedule: Literal["constant", "steps_based", "reward_based"] = "constant"
     """Preference-reward alpha, set per env at each episode start: constant (--pr-alpha),
     steps_based (1 - env steps / total_env_steps) or reward_based (the thesis' adaptive
-    alpha: clip(-m / -R_min) of the EMA m of episode returns; 0 for the first two)."""
+    alpha: clip(m / R_min, 0, 1) with m the EMA of episode returns; 0 for the first two)."""
     pr_alpha: float = 1.0
     """alpha of the constant schedule: r_pr = (1 - alpha) r_env - alpha r_teacher."""
     pr_reward_min: float = -20.0
