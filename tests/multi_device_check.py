@@ -149,12 +149,36 @@ def error_check(root: str) -> dict:
     return messages
 
 
+def teacher_check(root: str) -> dict:
+    """A student with the ensemble teacher (its state split per run) on 1 and 2 devices."""
+    teacher = os.path.join(root, "teacher")
+    codes = [train.main([*TINY_CLI_ARGS, "--no-tensorboard", "--out", teacher])]
+    student = [*TINY_CLI_ARGS, "--no-tensorboard", "--teacher", teacher,
+               "--pr-alpha-schedule", "reward_based"]  # fmt: skip
+    outputs = {}
+    for devices in (1, 2):
+        out = os.path.join(root, f"student_{devices}")
+        codes.append(train.main([*student, "--devices", str(devices), "--out", out]))
+        with open(os.path.join(out, "metrics.jsonl")) as f:
+            records = [json.loads(line) for line in f]
+        with open(os.path.join(out, "final.json")) as f:
+            final = json.load(f)
+        outputs[devices] = {
+            "teacher_reward": [r["train/teacher_reward"] for r in records],
+            "pr_alpha": [r["train/pr_alpha"] for r in records],
+            "final_return": [r["eval/episode_return"] for r in final["runs"]],
+            "num_devices": final["num_devices"],
+        }
+    return {"codes": codes, "one": outputs[1], "two": outputs[2]}
+
+
 def main(root: str) -> None:
     result = {
         "devices": len(jax.local_devices()),
         "program": program_check(),
         "cli": cli_check(root),
         "errors": error_check(root),
+        "teacher": teacher_check(root),
     }
     with open(os.path.join(root, "result.json"), "w") as f:
         json.dump(result, f, indent=1)

@@ -80,3 +80,14 @@ def test_bad_device_counts_are_named_errors(result):
     uneven = errors["uneven_split"]
     assert uneven["code"] == 1
     assert "3 run(s) cannot be split evenly over 2 devices" in uneven["stderr"]
+
+
+def test_teacher_student_on_two_devices_matches_one_device(result):
+    teacher = result["teacher"]
+    assert teacher["codes"] == [0, 0, 0]
+    one, two = teacher["one"], teacher["two"]
+    assert (one["num_devices"], two["num_devices"]) == (1, 2)
+    np.testing.assert_allclose(two["teacher_reward"], one["teacher_reward"], rtol=1e-5)
+    np.testing.assert_allclose(two["pr_alpha"], one["pr_alpha"], rtol=1e-5)
+    assert max(one["pr_alpha"]) > 0.0  # the reward-based alpha left 0 within the run
+    np.testing.assert_allclose(two["final_return"], one["final_return"], rtol=1e-4)
