@@ -21,7 +21,7 @@ Layout (``C_T = capacity // E`` time rows, ``F`` frame slots per env):
   ``add``) does not overwrite the final frame. Away from episode ends, the frame at
   ``head + 1`` *is* the next obs's frame and is rewritten with the same value.
 - ``data``: every other field (action, reward, cost, teacher_reward, terminated,
-  truncated, the non-pixel obs entries such as ``robot`` for obs and next_obs) with
+  truncated, teacher_alpha with a teacher, the non-pixel obs entries such as ``robot`` for obs and next_obs) with
   leaves ``[C_T, E, ...]``, plus per transition ``frame_index`` (int32, the absolute index
   of obs_t's newest frame) and ``history`` (uint8, ``min(steps since the episode start,
   k - 1)``).
