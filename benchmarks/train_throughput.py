@@ -76,9 +76,9 @@ class Args:
     devices: int = 1
     """Local devices to split the --seeds agents over (0: all; must divide --seeds)."""
     teacher: str | None = None
-    """Also measure every setting with this ensemble teacher in the loop (a finished
-    state-SAC run of --env, ``python -m jaxsafe.train --teacher``), in the same process,
-    and report the ratio of the two rates."""
+    """Also measure every setting with this ensemble teacher in the loop.
+    A finished state-SAC run of --env (as for jaxsafe.train --teacher);
+    the table gives the rate with it over the rate without."""
     out: str = "benchmarks/results/train_throughput.json"
     """Output JSON path."""
 

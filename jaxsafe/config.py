@@ -166,17 +166,20 @@ class TrainConfig:
     """Polyak-update the targets every n gradient steps."""
 
     teacher: str | None = None
-    """Preference Reward (SPEC D): the directory of a finished state-SAC training run of
-    the same env whose runs form the ensemble teacher (e.g. ``--preset teacher_push``)."""
+    """Preference Reward (SPEC D): a finished state-SAC run of the same env.
+    Its runs (seeds) are the ensemble teacher's members.
+    Train one with e.g. ``--preset teacher_push``."""
     teacher_members: tuple[int, ...] = ()
     """Run indices of --teacher used as members (default: all its runs)."""
     teacher_checkpoint: Literal["latest", "best"] = "latest"
-    """The teacher's weights: its latest checkpoint, or each member's best periodic
-    evaluation (best: the teacher was trained with --save-best-actors)."""
+    """The teacher's weights: latest (its last checkpoint) or best.
+    best: each member's actor of its best periodic evaluation
+    (the teacher was trained with --save-best-actors)."""
     pr_alpha_schedule: Literal["constant", "steps_based", "reward_based"] = "constant"
-    """Preference-reward alpha, set per env at each episode start: constant (--pr-alpha),
-    steps_based (1 - env steps / total_env_steps) or reward_based (the thesis' adaptive
-    alpha: clip(m / R_min, 0, 1) with m the EMA of episode returns; 0 for the first two)."""
+    """Preference-reward alpha, set per env at each episode start.
+    constant: --pr-alpha. steps_based: 1 - env steps / total_env_steps.
+    reward_based: the thesis' adaptive alpha, clip(m / R_min, 0, 1),
+    m the EMA of the episode returns (0 for an env's first 2 episodes)."""
     pr_alpha: float = 1.0
     """alpha of the constant schedule: r_pr = (1 - alpha) r_env - alpha r_teacher."""
     pr_reward_min: float = -20.0
@@ -265,8 +268,9 @@ class TrainConfig:
     keep_checkpoints: int = 2
     """How many checkpoints to keep."""
     save_best_actors: bool = False
-    """Keep each run's actor of its best periodic evaluation (the return, minus the cost
-    for cost mode reward) in out/best_actors/: the original's best_model, which the
+    """Keep each run's actor of its best periodic evaluation.
+    Written to out/best_actors/; the score is the return, minus the cost
+    for cost mode reward. It is the original's best_model, which the
     thesis' teachers are (--teacher-checkpoint best)."""
 
     seed: int = 0

@@ -64,9 +64,10 @@ class EvaluateArgs:
     devices: int = 1
     """Local devices (GPUs) to split the runs over (0: all); need not be the training's."""
     best_actors: bool = False
-    """Act with each run's actor of its best periodic evaluation (RUN/best_actors, from
-    --save-best-actors; the thesis' Table 5.1 evaluates its teachers so); the critics, used
-    only by the safety-evaluation selector, stay the checkpoint's."""
+    """Act with each run's actor of its best periodic evaluation.
+    They are in RUN/best_actors (trained with --save-best-actors);
+    Table 5.1 evaluates the teachers so. The critics (used only by
+    the safety-evaluation selector) stay the checkpoint's."""
 
 
 def _validate(args: EvaluateArgs) -> None:
