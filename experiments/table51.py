@@ -22,7 +22,7 @@ import os
 import sys
 from typing import Any
 
-from experiments.table54 import _load
+from experiments.table54 import load_json
 
 # SPEC E, Table 5.1: per member (success, reward, cost or None).
 THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
@@ -113,10 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tables = []
         for env, run in given:
-            trained_on = _load(os.path.join(run, "config.json"))["config"]["env"]
+            trained_on = load_json(os.path.join(run, "config.json"))["config"]["env"]
             if trained_on != env:
                 raise ValueError(f"{run} was trained on {trained_on}, not on {env}")
-            tables.append(teacher_rows(env, _load(os.path.join(run, args.evaluation))))
+            tables.append(teacher_rows(env, load_json(os.path.join(run, args.evaluation))))
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -58,7 +58,7 @@ ROWS: dict[str, tuple[str, str, str]] = {
 }
 
 
-def _load(path: str) -> dict[str, Any]:
+def load_json(path: str) -> dict[str, Any]:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} does not exist (is the run finished?)")
     with open(path) as f:
@@ -154,9 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="write the rows as JSON here")
     args = parser.parse_args(argv)
     try:
-        finals = [_load(os.path.join(run, "final.json")) for run in args.runs]
+        finals = [load_json(os.path.join(run, "final.json")) for run in args.runs]
         evaluations = [
-            _load(os.path.join(run, name))
+            load_json(os.path.join(run, name))
             for run in args.runs
             for name in sorted(os.listdir(run))
             if name.startswith("evaluation") and name.endswith(".json")

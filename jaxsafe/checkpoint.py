@@ -272,9 +272,19 @@ class BestActors:
         with open(self.meta_path) as f:
             return json.load(f)
 
-    def restore(self, target):
-        """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...])."""
+    def restore(self, target, required=None):
+        """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...]).
+
+        Args:
+            target: the layout of the actors of all runs.
+            required: run indices whose rows are used (default: all): each must have
+                had an evaluation, else ValueError naming them.
+        """
         meta = self.read_meta()
+        runs = range(len(meta["score"])) if required is None else required
+        never = [i for i in runs if meta["score"][i] is None]
+        if never:
+            raise ValueError(f"runs {never} in {self.directory} have no evaluated best actor yet")
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
         checkpointer = ocp.StandardCheckpointer()
         try:
@@ -297,7 +307,7 @@ class BestActors:
 
         if self._meta is None:
             if self.exists():
-                self.restore(actor_params)  # a resumed run continues its best
+                self.restore(actor_params, required=())  # a resumed run continues its best
             else:
                 self._meta = {"score": [None] * len(scores), "env_steps": [None] * len(scores)}
         best = self._meta["score"]

@@ -183,9 +183,6 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     if args.best_actors:
         store = BestActors(args.run)
         best_meta = store.read_meta()
-        never = [i for i, score in enumerate(best_meta["score"]) if score is None]
-        if never:
-            raise ValueError(f"runs {never} of {args.run} have no evaluated best actor yet")
         actor = state.agent.actor.replace(params=store.restore(state.agent.actor.params))
         state = program.place(state.replace(agent=state.agent.replace(actor=actor)))
     has_selector = any(r.cost == "safety_evaluation" for r in runs)

@@ -49,6 +49,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from jaxsafe import teacher as pr
+from jaxsafe.algos import safety
 from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import EnvState, flatten_obs
 from jaxsafe.types import Metrics, PRNGKey, Transition
@@ -527,9 +529,7 @@ def make_train_parts(
     if teacher is not None and config.teacher is None:
         raise ValueError("a teacher was given but config.teacher is None (set --teacher)")
     if config.teacher is not None and teacher is None:
-        from jaxsafe.teacher import load_teacher
-
-        teacher = load_teacher(
+        teacher = pr.load_teacher(
             config.teacher,
             members=config.teacher_members or None,
             env=config.env,
@@ -573,12 +573,10 @@ def make_train_parts(
         )
 
     def init_teacher_state() -> TeacherState:
-        from jaxsafe.teacher import init_alpha
-
         zero = jnp.zeros((), jnp.float32)
         return TeacherState(
             ensemble=teacher_ensemble,
-            alpha=init_alpha(
+            alpha=pr.init_alpha(
                 num_envs,
                 config.pr_alpha_schedule,
                 pr_alpha=config.pr_alpha,
@@ -597,9 +595,6 @@ def make_train_parts(
         Its keys are folded from the loop key, so the loop's own random stream (actions,
         updates) is the same as without a teacher.
         """
-        from jaxsafe import teacher as pr
-        from jaxsafe.algos import safety
-
         teacher_state = state.teacher
         keys = jax.random.split(jax.random.fold_in(state.key, 0x7EAC), num_envs)
         next_obs = flatten_obs(env_state.final_obs)  # the finished episode's last obs
@@ -611,11 +606,11 @@ def make_train_parts(
         r_env = safety.compose_reward(
             env_state.reward.astype(jnp.float32),
             env_state.cost.astype(jnp.float32),
-            r_teacher,
+            jnp.zeros_like(r_teacher),  # r_env: the reward without the teacher's term
             reward_weight=hparams.reward_weight,
             cost_weight=hparams.cost_weight,
             cost_mode=config.agent_cost_mode,
-            cost_shaping=getattr(hparams, "cost_shaping", 0.0),
+            cost_shaping=hparams.cost_shaping,
         )
         episode_r_env = teacher_state.episode_r_env + r_env
         done = env_state.done.astype(bool)

@@ -321,11 +321,7 @@ def load_teacher(
         )
     source = restored.state.agent.actor.params
     if checkpoint == "best":
-        store = BestActors(run_dir)
-        never = [m for m in chosen if store.read_meta()["score"][m] is None]
-        if never:
-            raise ValueError(f"runs {never} of {run_dir} have no evaluated best actor yet")
-        source = store.restore(source)
+        source = BestActors(run_dir).restore(source, required=chosen)
     elif checkpoint != "latest":
         raise ValueError(f"unknown teacher checkpoint {checkpoint!r}; choose 'latest' or 'best'")
     index = np.asarray(chosen)
