@@ -313,6 +313,20 @@ class FetchEnv:
             key=jax.tree.map(pick, fresh.key, state.key),
         )
 
+    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        """The task's reward for reaching ``achieved_goal`` when ``desired_goal`` is asked.
+
+        The same function :meth:`step` uses (dense ``-d`` or sparse ``-(d > 0.05)``), so a
+        relabelled goal (hindsight replay) gets exactly the reward the env would give.
+        Shapes: ``[..., 3], [..., 3] -> [...]`` (any batch axes).
+        """
+        return self._reward(goal_distance(achieved_goal, desired_goal))
+
+    def compute_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        """float32[...]: 1.0 where the goal distance is below the 0.05 threshold."""
+        d = goal_distance(achieved_goal, desired_goal)
+        return (d < DISTANCE_THRESHOLD).astype(jnp.float32)
+
     # ------------------------------------------------------------------ helpers
     def _reward(self, d: jax.Array) -> jax.Array:
         if self.config.reward_type == "sparse":
