@@ -45,7 +45,8 @@ if importlib.util.find_spec("mujoco") is None:
     _envs.__path__ = [os.path.join(os.path.dirname(jaxsafe.__file__), "envs")]
     sys.modules["jaxsafe.envs"] = _envs
 
-from jaxsafe.algos.pixel_sac import PixelSACConfig, default_hyperparams, make_pixel_sac
+from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
+from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
 from jaxsafe.networks import CNN_CONVS, resolve_cnn_conv
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.types import Transition

@@ -41,8 +41,9 @@ import tyro
 from bench_utils import device_info, write_json
 
 from jaxsafe import loop, sweep
+from jaxsafe import program as program_lib
+from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
-from jaxsafe.train import make_env
 
 
 @dataclass(frozen=True)
@@ -103,17 +104,18 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
         init_steps=args.batch_size, init_burst=False, chunk_length=chunk_length,
         eval_interval=0, seeds=args.seeds, teacher=teacher,
     )
-    env = make_env(config)
+    env = program_lib.make_env(config)
     runs = sweep.make_runs(config)
     devices = sweep.devices_for_runs(args.devices, len(runs))
-    replay = loop.build_replay(config, env, num_buffers=len(runs) // len(devices))
-    parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
-    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo(config.algo).make_hyperparams)
-    state = jax.block_until_ready(program.init(sweep.run_keys(runs), hparams))
+    spec = registry.get_algo(config.algo, config.pixels)
+    replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // len(devices))
+    parts = program_lib.make_train_parts(config, env, replay=replay)
+    swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
+    hparams = sweep.make_run_hyperparams(config, runs, spec)
+    state = jax.block_until_ready(swept.init(sweep.run_keys(runs), hparams))
 
     start = time.perf_counter()
-    compiled = program.train_chunk.lower(state).compile()
+    compiled = swept.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - start
 
     state, metrics = compiled(state)  # warm-up: past batch_size, updates running

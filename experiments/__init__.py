@@ -1,1 +1,1 @@
-"""Experiment presets (configs only, no library code): ``experiments.presets.PRESETS``."""
+"""Experiment scripts (tables, baselines); the run presets are ``jaxsafe.presets``."""

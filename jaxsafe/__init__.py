@@ -3,7 +3,8 @@
 Public entry points (imported lazily, so ``import jaxsafe`` stays cheap):
 
 - ``jaxsafe.make_env(name, **options)``: the Fetch tasks (:mod:`jaxsafe.envs`);
-- ``jaxsafe.make_train(config, env)``: the compiled training program (:mod:`jaxsafe.loop`);
+- ``jaxsafe.make_train(config, env)``: the training program of one agent
+  (:mod:`jaxsafe.program`, :mod:`jaxsafe.loop`);
 - ``jaxsafe.TrainConfig``: the static run configuration (:mod:`jaxsafe.config`);
 - ``jaxsafe.make_sac``: the SAC agent with safety critics (:mod:`jaxsafe.algos.sac`);
 - ``jaxsafe.make_pixel_sac`` / ``make_drq`` / ``make_sac_ae``: the pixel agents
@@ -31,13 +32,13 @@ if not os.environ.get("JAXSAFE_KEEP_XLA_FLAGS") and "concurrency_optimized_sched
 
 _EXPORTS = {
     "make_env": ("jaxsafe.envs", "make"),
-    "make_train": ("jaxsafe.loop", "make_train"),
+    "make_train": ("jaxsafe.program", "make_train"),
     "TrainState": ("jaxsafe.loop", "TrainState"),
     "TrainConfig": ("jaxsafe.config", "TrainConfig"),
     "make_sac": ("jaxsafe.algos.sac", "make_sac"),
     "make_pixel_sac": ("jaxsafe.algos.pixel_sac", "make_pixel_sac"),
-    "make_drq": ("jaxsafe.algos.drq", "make_drq"),
-    "make_sac_ae": ("jaxsafe.algos.sac_ae", "make_sac_ae"),
+    "make_drq": ("jaxsafe.algos.pixel_sac", "make_drq"),
+    "make_sac_ae": ("jaxsafe.algos.pixel_sac", "make_sac_ae"),
 }
 
 

@@ -25,18 +25,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-CostMode = Literal["none", "reward", "safety_training", "safety_evaluation", "lagrangian"]
-COST_MODES: tuple[str, ...] = (
-    "none",
-    "reward",
-    "safety_training",
-    "safety_evaluation",
-    "lagrangian",
-)
-"""Cost handling of the agent (the contract of ``jaxsafe.algos.sac.COST_MODES``):
-``none`` ignores cost; ``reward`` trains on r - c (SPEC C.3 CostWrapper); ``safety_training``
-adds the cost critic to the actor loss; ``safety_evaluation`` trains the cost critic and
-selects low-cost actions at evaluation; ``lagrangian`` learns a Lagrange multiplier."""
+from jaxsafe.algos.hyperparams import RUN_COST_MODES as COST_MODES
+from jaxsafe.algos.hyperparams import CostMode
 
 
 @dataclass(frozen=True)
@@ -290,6 +280,10 @@ class TrainConfig:
 
     def __post_init__(self):
         validate(self)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with ``changes`` (field names as the CLI flags), validated again."""
+        return dataclasses.replace(self, **changes)
 
     # Derived values (never written back).
     @property

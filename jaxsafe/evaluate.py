@@ -2,7 +2,7 @@
 
 Loads ``RUN/config.json`` and a checkpoint of ``RUN/checkpoints`` (the latest unless
 ``--step``), and evaluates every run of it with the final-evaluation code of
-:mod:`jaxsafe.train` (SPEC F: success at the final step, one eval seed for all runs),
+:mod:`jaxsafe.program` (SPEC F: success at the final step, one eval seed for all runs),
 once per combination of the safety-evaluation settings given:
 
     python -m jaxsafe.evaluate runs/table54                        # as at the end of training
@@ -20,22 +20,19 @@ setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, NamedTuple
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
 import tyro
 
-from jaxsafe import loop, sweep
-from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
-from jaxsafe.config import TrainConfig, to_dict
+from jaxsafe import program as program_lib
+from jaxsafe.checkpoint import BestActors, CheckpointMismatchError
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
-from jaxsafe.train import final_evaluation, load_run_config, make_env, make_evaluator
 
 
 @dataclass(frozen=True)
@@ -80,90 +77,6 @@ def _validate(args: EvaluateArgs) -> None:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
 
 
-class RestoredRun(NamedTuple):
-    """A finished training run rebuilt from its ``config.json`` and a checkpoint.
-
-    Attributes:
-        config: the run's config (with the ``overrides`` applied).
-        env: the single-env task.
-        runs: the program's run table (seeds x settings).
-        parts: the training program's pure functions (``parts.agent``: the agent).
-        program: the vmapped (and device-split) program of all runs.
-        replay: the replay functions (the buffer itself is not read).
-        state: the restored ``TrainState`` with ``replay=None``; leaves carry the run axis.
-        step: the checkpoint step (env steps).
-        num_devices: the devices the runs are split over.
-    """
-
-    config: TrainConfig
-    env: Any
-    runs: list[sweep.Run]
-    parts: loop.TrainParts
-    program: sweep.Sweep
-    replay: Any
-    state: loop.TrainState
-    step: int
-    num_devices: int
-
-
-def restore_run(
-    run_dir: str,
-    *,
-    step: int | None = None,
-    devices: int = 1,
-    overrides: dict[str, Any] | None = None,
-) -> RestoredRun:
-    """Rebuilds the program of ``run_dir`` and restores a checkpoint without the buffer.
-
-    Args:
-        run_dir: the run's ``--out``.
-        step: checkpoint step (default: the latest).
-        devices: local devices to split the runs over (0: all).
-        overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
-            layout must stay the checkpoint's).
-
-    Raises:
-        FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
-            message lists the steps there are).
-        CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
-    """
-    trained = load_run_config(run_dir)
-    config = dataclasses.replace(trained, **(overrides or {}))
-    runs = sweep.make_runs(config)
-    env = make_env(config)
-    spec = loop.get_algo(config.algo, config.pixels)
-    keys = sweep.run_keys(runs)
-    hparams = sweep.make_run_hyperparams(
-        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
-    )
-    device_list = sweep.devices_for_runs(devices, len(runs))
-    replay = loop.build_replay(config, env, num_buffers=len(runs), check_memory=False)
-    parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
-    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
-    try:
-        available = checkpointer.all_steps()
-        if not available:
-            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
-        if step is not None and step not in available:
-            raise FileNotFoundError(
-                f"no checkpoint at step {step} in {checkpointer.directory}; "
-                f"available steps: {sorted(available)}"
-            )
-        state, _ = checkpointer.restore(
-            program.abstract_state(keys, hparams),
-            step,
-            config=to_dict(trained),
-            skip_replay=True,
-        )
-        step = checkpointer.latest_step() if step is None else step
-    finally:
-        checkpointer.close()
-    return RestoredRun(
-        config, env, runs, parts, program, replay, state, int(step), len(device_list)
-    )
-
-
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
@@ -176,9 +89,11 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         )
         if value is not None
     }
-    restored = restore_run(args.run, step=args.step, devices=args.devices, overrides=overrides)
-    base, env, runs, parts = restored.config, restored.env, restored.runs, restored.parts
-    program, replay, state = restored.program, restored.replay, restored.state
+    restored = program_lib.restore_run(
+        args.run, step=args.step, devices=args.devices, overrides=overrides
+    )
+    base, runs, state = restored.config, restored.runs, restored.state
+    env, parts, program = restored.program.env, restored.parts, restored.program.sweep
     best_meta = None
     if args.best_actors:
         store = BestActors(args.run)
@@ -199,18 +114,18 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
 
     settings = []
     for n in samples:
-        config = dataclasses.replace(base, safety_eval_samples=int(n))
+        config = base.replace(safety_eval_samples=int(n))
         # Same parameters; only the (static) selector differs.
         parts_n = (
             parts
             if n == base.safety_eval_samples
-            else loop.make_train_parts(config, env, replay=replay)
+            else program_lib.make_train_parts(config, env, replay=restored.program.replay)
         )
         if args.policy == "deterministic":
             policy = "deterministic"
         else:
             policy = default_policy(config.agent_cost_mode)
-        evaluator = make_evaluator(config, env, parts_n, program.map_runs)
+        evaluator = program_lib.make_evaluator(config, env, parts_n, program.map_runs)
         for delta in thresholds:
             run_state = state
             if delta is not None:
@@ -218,7 +133,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
                 run_state = program.place(
                     state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
                 )
-            final = final_evaluation(config, env, parts_n, run_state, runs, policy, evaluator)
+            final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator)
             final.pop("status", None)
             settings.append(
                 {
@@ -234,7 +149,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "env_steps": env_steps,
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,
-        "num_devices": restored.num_devices,
+        "num_devices": restored.program.num_devices,
         "settings": settings,
     }
 

@@ -1,4 +1,9 @@
-"""The compiled training program: ``make_train(config, env) -> (init, train_chunk)``.
+"""The compiled training program: ``make_train_parts(config, env, spec, ...)``.
+
+``init`` and ``train_chunk`` of one agent, pure and unjitted. The program builder
+(:mod:`jaxsafe.program`) picks the algorithm (``spec``, from
+:mod:`jaxsafe.algos.registry`), loads the teacher and adds the run axis and ``jit``
+(:mod:`jaxsafe.sweep`); this module imports no concrete agent and reads no files.
 
 One **iteration** steps all ``E = num_envs`` envs once (a ``jax.vmap`` of the
 single-env ``step``) and writes the ``E`` transitions to the replay buffer. One
@@ -30,7 +35,7 @@ reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, 
 ``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
 agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D).
-Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same transitions; their
+Pixel agents (``config.pixels``, ``registry.PIXEL_ALGOS``) get the same transitions; their
 buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
 sampling.
 
@@ -51,8 +56,11 @@ from flax import struct
 
 from jaxsafe import teacher as pr
 from jaxsafe.algos import safety
+from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import EnvState, flatten_obs
+from jaxsafe.pixel_replay import make_pixel_replay
+from jaxsafe.replay import make_replay
 from jaxsafe.types import Metrics, PRNGKey, Transition
 
 EPISODE_WINDOW = 100  # train metrics average over the last 100 episodes (SPEC F)
@@ -207,222 +215,16 @@ class RoundMetrics(NamedTuple):
     updates: jax.Array
 
 
-class AlgoSpec(NamedTuple):
-    """How the loop builds an algorithm (registry entry of :data:`ALGOS`).
-
-    Attributes:
-        make_agent: ``(config, obs_dim, action_dim) -> Agent``.
-        make_hyperparams: ``(**overrides) -> hparams pytree`` (traced, scalar leaves).
-        observation_fn: env obs dict ``[..., *]`` -> agent input stored in the buffer.
-        cost_modes: the cost modes the algorithm supports.
-        pixels: the agent reads pixel observations; ``make_agent`` then takes the
-            agent-input spec (a tree of ShapeDtypeStructs) instead of ``obs_dim``, and the
-            replay is a :func:`jaxsafe.pixel_replay.make_pixel_replay` buffer.
-        cost_mode_hyperparams: ``cost_mode -> {name: value}``, the traced
-            hyper-parameters that make a run of the agent's ``per_run`` cost mode act as
-            ``cost_mode`` (``jaxsafe.algos.sac.cost_mode_hyperparams``); None: the agent
-            cannot train several cost modes in one program (``--sweep.cost``).
-    """
-
-    make_agent: Callable[..., Any]
-    make_hyperparams: Callable[..., Any]
-    observation_fn: Callable[[Any], Any]
-    cost_modes: tuple[str, ...]
-    pixels: bool = False
-    cost_mode_hyperparams: Callable[[str], dict[str, float]] | None = None
-
-
-def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
-    from jaxsafe.algos import sac
-
-    return sac.make_sac(
-        sac.SACConfig(
-            obs_dim=obs_dim,
-            action_dim=action_dim,
-            network=config.network,
-            feature_dim=config.feature_dim,
-            hidden_dims=tuple(config.hidden_dims),
-            cost_mode=config.agent_cost_mode,
-            entropy_in_cost_target=config.entropy_in_cost_target,
-            safety_eval_samples=config.safety_eval_samples,
-            actor_update_freq=config.actor_update_freq,
-            target_update_freq=config.target_update_freq,
-            use_teacher_reward=config.teacher is not None,
-        )
-    )
-
-
-def _sac_hyperparams(**overrides):
-    from jaxsafe.algos import sac
-
-    return sac.default_hyperparams(**overrides)
-
-
-def _sac_cost_mode_hyperparams(cost_mode: str) -> dict[str, float]:
-    from jaxsafe.algos import sac
-
-    return sac.cost_mode_hyperparams(cost_mode)
-
-
-def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fields):
-    from jaxsafe.algos import pixel_sac
-
-    robot_dim = 0
-    if config.pixel_robot:
-        if "robot" not in obs_spec:
-            raise ValueError("--pixel-robot needs obs['robot'] from the env; pass --no-pixel-robot")
-        robot_dim = int(obs_spec["robot"].shape[-1])
-    return pixel_sac.PixelSACConfig(
-        image_shape=tuple(obs_spec["pixels"].shape),
-        action_dim=action_dim,
-        robot_dim=robot_dim,
-        network=config.network,
-        feature_dim=config.feature_dim,
-        hidden_dims=tuple(config.hidden_dims),
-        robot_hidden_dims=tuple(config.robot_hidden_dims),
-        cnn_dtype=config.cnn_dtype,
-        cnn_conv=config.cnn_conv,
-        cost_mode=config.agent_cost_mode,
-        entropy_in_cost_target=config.entropy_in_cost_target,
-        safety_eval_samples=config.safety_eval_samples,
-        actor_update_freq=config.actor_update_freq,
-        target_update_freq=config.target_update_freq,
-        use_teacher_reward=config.teacher is not None,
-        image_pad=config.image_pad,
-        latent_penalty=config.ae_latent_penalty,
-        reproduce_drq_robot_bug=config.reproduce_drq_robot_bug,
-        **algo_fields,
-    )
-
-
-def _make_pixel_sac_agent(config: TrainConfig, obs_spec, action_dim: int):
-    from jaxsafe.algos import pixel_sac
-
-    return pixel_sac.make_pixel_sac(_pixel_sac_config(config, obs_spec, action_dim))
-
-
-def _make_drq_agent(config: TrainConfig, obs_spec, action_dim: int):
-    from jaxsafe.algos import drq
-
-    return drq.make_drq(
-        _pixel_sac_config(
-            config,
-            obs_spec,
-            action_dim,
-            augmentation="crop",
-            target_augmentations=config.drq_target_augmentations,
-            q_augmentations=config.drq_q_augmentations,
-        )
-    )
-
-
-def _make_sac_ae_agent(config: TrainConfig, obs_spec, action_dim: int):
-    from jaxsafe.algos import sac_ae
-
-    return sac_ae.make_sac_ae(_pixel_sac_config(config, obs_spec, action_dim, autoencoder=True))
-
-
-def _pixel_hyperparams(**overrides):
-    from jaxsafe.algos import pixel_sac
-
-    return pixel_sac.default_hyperparams(**overrides)
-
-
-def _pixel_observation(obs):
-    from jaxsafe.algos.pixel_sac import pixel_observation
-
-    return pixel_observation(obs)
-
-
-_ALL_COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
-
-
-def _pixel_spec(make_agent) -> AlgoSpec:
-    return AlgoSpec(
-        make_agent=make_agent,
-        make_hyperparams=_pixel_hyperparams,
-        observation_fn=_pixel_observation,
-        cost_modes=_ALL_COST_MODES,
-        pixels=True,
-    )
-
-
-ALGOS: dict[str, AlgoSpec] = {
-    "sac": AlgoSpec(
-        make_agent=_make_sac_agent,
-        make_hyperparams=_sac_hyperparams,
-        observation_fn=flatten_obs,
-        cost_modes=_ALL_COST_MODES,
-        cost_mode_hyperparams=_sac_cost_mode_hyperparams,
-    ),
-    "drq": _pixel_spec(_make_drq_agent),
-    "sac_ae": _pixel_spec(_make_sac_ae_agent),
-}
-"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels. Only
-the state agent trains several cost modes in one program (``--sweep.cost``)."""
-
-PIXEL_ALGOS: dict[str, AlgoSpec] = {
-    "sac": _pixel_spec(_make_pixel_sac_agent),
-    "drq": ALGOS["drq"],
-    "sac_ae": ALGOS["sac_ae"],
-}
-"""``--algo`` name -> spec with ``--pixels``: plain pixel SAC, DrQ, SAC-AE (SPEC C.2)."""
-
-
-def get_algo(name: str, pixels: bool = False) -> AlgoSpec:
-    """Registry lookup (:data:`PIXEL_ALGOS` if ``pixels``, else :data:`ALGOS`).
-
-    Raises:
-        ValueError: unknown name (listing the registered ones), or a pixel agent asked
-            for without ``pixels``.
-    """
-    table = PIXEL_ALGOS if pixels else ALGOS
-    if name not in table:
-        kind = "pixel " if pixels else ""
-        raise ValueError(f"unknown {kind}algo {name!r}; available: {sorted(table)}")
-    spec = table[name]
-    if spec.pixels and not pixels:
-        raise ValueError(f"algo {name!r} reads pixel observations: pass --pixels")
-    return spec
-
-
-def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
-    """Raises ValueError unless ``spec``'s agent supports the cost mode(s) of ``config``.
-
-    ``config.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
-    listed mode must be, and the agent must train several modes in one program
-    (``spec.cost_mode_hyperparams``).
-    """
-    kind = "pixel " if spec.pixels else ""
-    if config.sweep.cost:
-        if spec.cost_mode_hyperparams is None:
-            raise ValueError(
-                f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.algo!r} "
-                "cannot train several cost modes in one program; give one --cost per "
-                f"program (one of {list(spec.cost_modes)}), or use the state agent "
-                "(--algo sac without --pixels)"
-            )
-        unsupported = [mode for mode in config.sweep.cost if mode not in spec.cost_modes]
-        if unsupported:
-            raise ValueError(
-                f"{kind}algo {config.algo!r} does not support cost mode(s) {unsupported}; "
-                f"supported: {list(spec.cost_modes)}"
-            )
-    if config.cost not in spec.cost_modes:
-        raise ValueError(
-            f"{kind}algo {config.algo!r} does not support cost mode {config.cost!r}; "
-            f"supported: {list(spec.cost_modes)}"
-        )
-
-
 def observation_spec(env, observation_fn=flatten_obs):
     """The agent input of one env as a tree of ShapeDtypeStructs (``jax.eval_shape``)."""
     state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
     return jax.eval_shape(observation_fn, state.obs)
 
 
-def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory: bool = True):
-    """The replay buffer of ``config``'s algorithm (host function, NOT jittable).
+def build_replay(
+    config: TrainConfig, env, spec: AlgoSpec, *, num_buffers: int = 1, check_memory: bool = True
+):
+    """The replay buffer of ``config``'s algorithm ``spec`` (host function, NOT jittable).
 
     State agents: :func:`jaxsafe.replay.make_replay`. Pixel agents:
     :func:`jaxsafe.pixel_replay.make_pixel_replay` for ``config.num_envs`` envs, frame rings
@@ -431,11 +233,8 @@ def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory
     Raises:
         ValueError: if the buffer cannot fit in free device memory (see the buffers).
     """
-    spec = get_algo(config.algo, config.pixels)
     example = example_transition(env, spec.observation_fn, teacher=config.teacher is not None)
     if spec.pixels:
-        from jaxsafe.pixel_replay import make_pixel_replay
-
         return make_pixel_replay(
             config.replay_capacity,
             example,
@@ -444,8 +243,6 @@ def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory
             check_memory=check_memory,
             num_buffers=num_buffers,
         )
-    from jaxsafe.replay import make_replay
-
     return make_replay(
         config.replay_capacity, example, check_memory=check_memory, num_buffers=num_buffers
     )
@@ -479,7 +276,7 @@ def example_transition(env, observation_fn=flatten_obs, *, teacher: bool = False
 
 
 class TrainParts(NamedTuple):
-    """The pieces :func:`make_train` is built from (exposed for tests and benchmarks).
+    """The pure functions of one agent's training program (:func:`make_train_parts`).
 
     Attributes:
         init: ``(key uint32[2], hparams) -> TrainState``.
@@ -500,23 +297,29 @@ class TrainParts(NamedTuple):
 
 
 def make_train_parts(
-    config: TrainConfig, env, agent=None, replay=None, teacher=None
+    config: TrainConfig, env, spec: AlgoSpec, *, agent=None, replay=None, teacher=None
 ) -> TrainParts:
     """Builds the pure functions of one agent's training program.
+
+    The program builder (:func:`jaxsafe.program.make_train_parts`) looks the algorithm up
+    in the registry and loads the teacher; this function reads no files.
 
     Args:
         config: static configuration (closed over).
         env: single-env task with ``reset(key)`` / ``step(state, action)``.
-        agent: optional ``Agent`` to use instead of ``ALGOS[config.algo]`` (tests).
+        spec: the algorithm (:func:`jaxsafe.algos.registry.get_algo`): builds the agent
+            and gives the observation function.
+        agent: optional ``Agent`` to use instead of ``spec.make_agent``'s (tests).
         replay: optional ``Replay`` (default :func:`build_replay`).
-        teacher: optional ``(TeacherModel, EnsembleTeacher)`` to use instead of
-            loading ``config.teacher`` (:func:`jaxsafe.teacher.load_teacher`).
+        teacher: ``(TeacherModel, EnsembleTeacher)`` when ``config.teacher`` is set
+            (:func:`jaxsafe.program.load_teacher`), else None.
 
     Returns:
         :class:`TrainParts`.
+
+    Raises:
+        ValueError: a teacher without ``config.teacher`` or the other way round.
     """
-    spec = get_algo(config.algo, config.pixels)
-    check_cost_modes(config, spec)
     observation_fn = spec.observation_fn
     if agent is None:
         if spec.pixels:
@@ -525,15 +328,13 @@ def make_train_parts(
             agent_input = observation_dim(env, observation_fn)
         agent = spec.make_agent(config, agent_input, env.action_size)
     if replay is None:
-        replay = build_replay(config, env)
+        replay = build_replay(config, env, spec)
     if teacher is not None and config.teacher is None:
         raise ValueError("a teacher was given but config.teacher is None (set --teacher)")
     if config.teacher is not None and teacher is None:
-        teacher = pr.load_teacher(
-            config.teacher,
-            members=config.teacher_members or None,
-            env=config.env,
-            checkpoint=config.teacher_checkpoint,
+        raise ValueError(
+            f"config.teacher is {config.teacher!r} but no teacher was given (load it with "
+            "jaxsafe.program.load_teacher, or build with jaxsafe.program.make_train_parts)"
         )
     teacher_model, teacher_ensemble = teacher if config.teacher is not None else (None, None)
 
@@ -788,19 +589,3 @@ def make_train_parts(
 def _metric_name(name: str) -> str:
     """Agent metrics without a namespace go under ``agent/``."""
     return name if "/" in name else f"agent/{name}"
-
-
-def make_train(config: TrainConfig, env, agent=None) -> tuple[Callable, Callable]:
-    """``(init, train_chunk)`` of one agent; see the module docstring.
-
-    Args:
-        config: static configuration.
-        env: single-env task (``reset(key)``, ``step(state, action)``).
-        agent: optional ``Agent`` replacing the registry's.
-
-    Returns:
-        ``init(key uint32[2], hparams) -> TrainState`` and
-        ``train_chunk(TrainState) -> (TrainState, Metrics)``, both pure and unjitted.
-    """
-    parts = make_train_parts(config, env, agent)
-    return parts.init, parts.train_chunk

@@ -6,7 +6,7 @@ the same seed index share it: common random numbers across the grid) and its own
 hyper-parameters. With ``--sweep.cost`` the grid is ``cost modes x hyper-parameter grid``
 (cost the slowest axis, ``grid_index = cost_index * G_h + h``); the agent then runs its
 ``per_run`` cost mode, and each run's mode enters as the traced hyper-parameters of
-``AlgoSpec.cost_mode_hyperparams`` (for SAC: ``jaxsafe.algos.sac.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
+``AlgoSpec.cost_mode_hyperparams`` (for SAC: ``jaxsafe.algos.hyperparams.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
 :mod:`jaxsafe.loop` in ``jax.vmap`` over ``S`` and ``jax.jit`` (train state donated).
 
 Shared leaves: ``TrainState.iteration`` and ``TrainState.env_steps`` are identical for
@@ -33,6 +33,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
 from jaxsafe.loop import TrainState
 
@@ -93,12 +94,7 @@ def make_runs(config: TrainConfig) -> list[Run]:
     return runs
 
 
-def make_run_hyperparams(
-    config: TrainConfig,
-    runs: list[Run],
-    make_hyperparams: Callable,
-    cost_mode_hyperparams: Callable[[str], dict[str, float]] | None = None,
-):
+def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
     """Stacked traced hyper-parameters ``[S]`` (float32, not weak-typed).
 
     A run's values are, by precedence: its cost mode's fixed values (swept cost only),
@@ -107,21 +103,21 @@ def make_run_hyperparams(
     Args:
         config: gives the base values (``config.hparams``).
         runs: the run table.
-        make_hyperparams: ``(**overrides) -> hparams`` (e.g. ``default_hyperparams``).
-        cost_mode_hyperparams: ``cost_mode -> {name: value}`` for runs with a swept cost
-            mode; None: ``loop.get_algo(config.algo, config.pixels).cost_mode_hyperparams``.
+        spec: the algorithm (:func:`jaxsafe.algos.registry.get_algo`):
+            ``spec.make_hyperparams(**overrides)`` and, for runs with a swept cost mode,
+            ``spec.cost_mode_hyperparams``.
 
     Raises:
         ValueError: the agent cannot train several cost modes in one program, or the grid
             sweeps a hyper-parameter that a run's cost mode fixes (the run would not have
             the value its name says).
     """
+    cost_mode_hyperparams = spec.cost_mode_hyperparams
     if any(run.cost_swept for run in runs) and cost_mode_hyperparams is None:
-        from jaxsafe.loop import check_cost_modes, get_algo
-
-        spec = get_algo(config.algo, config.pixels)
-        check_cost_modes(config, spec)
-        cost_mode_hyperparams = spec.cost_mode_hyperparams
+        raise ValueError(
+            f"--sweep.cost {' '.join(config.sweep.cost)}: algo {config.algo!r} cannot train "
+            "several cost modes in one program (see jaxsafe.algos.registry.check_cost_modes)"
+        )
     per_run = []
     for run in runs:
         values = {**config.hparams.overrides(), **run.grid}
@@ -136,7 +132,7 @@ def make_run_hyperparams(
                     "separate program or leave that mode out"
                 )
             values |= fixed
-        per_run.append(make_hyperparams(**values))
+        per_run.append(spec.make_hyperparams(**values))
     return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *per_run)
 
 

@@ -17,9 +17,10 @@ The thesis guides a student with an ensemble of trained state agents (the *teach
   recomputed once per episode with the original's order (alpha from the old return
   average, then the average is updated), so ``reward_based`` gives alpha = 0 for an
   env's first two episodes (SPEC D).
-* :func:`load_teacher`: the teacher from a finished jaxsafe state-SAC run; its runs
-  (seeds) are the members. ``python -m jaxsafe.train --preset teacher_push`` trains the
-  thesis' three FetchPush teachers in one program.
+* ``jaxsafe.program.load_teacher`` (host side, reads a run directory): the teacher from a
+  finished jaxsafe state-SAC run; its runs (seeds) are the members.
+  ``python -m jaxsafe.train --preset teacher_push`` trains the thesis' three FetchPush
+  teachers in one program.
 
 The teacher is called on the observation that ``env.step(a)`` returned, i.e. on
 ``s_{t+1}`` (SPEC H.1), and of a finished episode on its final observation, not on the
@@ -27,16 +28,16 @@ first observation of the next one. Shapes: ``M`` members, ``A`` action dims, ``O
 teacher's observation size (``flatten_obs``: Reach 16, Push 31, Barrier 37).
 
 :mod:`jaxsafe.loop` calls the teacher inside the compiled program (``--teacher RUN``).
+Nothing here reads files.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from jaxsafe.types import Params, PRNGKey
@@ -265,76 +266,3 @@ def alpha_at_episode_end(
         alpha=jnp.where(done, new_alpha, state.alpha).astype(jnp.float32),
         return_average=jnp.where(done, updated, state.return_average).astype(jnp.float32),
     )
-
-
-# Loading a teacher from a training run.
-
-
-def load_teacher(
-    run_dir: str,
-    *,
-    members: Sequence[int] | None = None,
-    step: int | None = None,
-    env: str | None = None,
-    checkpoint: Literal["latest", "best"] = "latest",
-) -> tuple[TeacherModel, EnsembleTeacher]:
-    """The ensemble of a finished ``python -m jaxsafe.train`` run of state SAC (host).
-
-    Every run of the program (seed x setting) is a member unless ``members`` picks some.
-
-    Args:
-        run_dir: the run's ``--out`` (config.json, checkpoints/).
-        members: run indices to use (default: all).
-        step: checkpoint step (default: the latest).
-        env: the student's env; if given, it must be the env the members were trained
-            on (the observation layouts differ between tasks).
-        checkpoint: ``latest`` (the checkpoint ``step``), or ``best``: each member's actor
-            of its best periodic evaluation (``run_dir/best_actors``, written with
-            ``--save-best-actors``; the thesis' teachers are these, SPEC E).
-
-    Raises:
-        ValueError: the run is not state SAC, ``members`` is out of range or repeats,
-            or ``env`` differs from the teacher's.
-        FileNotFoundError: no config.json or checkpoint.
-    """
-    from jaxsafe.checkpoint import BestActors
-    from jaxsafe.evaluate import restore_run  # the CLI modules import the loop
-
-    restored = restore_run(run_dir, step=step)
-    config = restored.config
-    if config.algo != "sac" or config.pixels:
-        raise ValueError(
-            f"a teacher must be a state SAC run (algo 'sac' without pixels); {run_dir} has "
-            f"algo {config.algo!r}, pixels={config.pixels}"
-        )
-    if env is not None and env != config.env:
-        raise ValueError(
-            f"teacher {run_dir} was trained on {config.env}, not on the student's env {env}"
-        )
-    num_runs = len(restored.runs)
-    chosen = list(range(num_runs)) if members is None else [int(m) for m in members]
-    if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= m < num_runs for m in chosen):
-        raise ValueError(
-            f"members {list(members or [])} must be distinct run indices of {run_dir}, "
-            f"which has runs 0..{num_runs - 1}: "
-            + ", ".join(f"{r.index}={r.name}" for r in restored.runs)
-        )
-    source = restored.state.agent.actor.params
-    if checkpoint == "best":
-        source = BestActors(run_dir).restore(source, required=chosen)
-    elif checkpoint != "latest":
-        raise ValueError(f"unknown teacher checkpoint {checkpoint!r}; choose 'latest' or 'best'")
-    index = np.asarray(chosen)
-    actor_params = jax.tree.map(
-        lambda leaf: jnp.asarray(np.asarray(jax.device_get(leaf))[index]), source
-    )
-    agent = restored.parts.agent
-    model = TeacherModel(
-        actor_apply=agent.networks.actor.apply,
-        num_members=len(chosen),
-        obs_dim=agent.config.obs_dim,
-        action_dim=agent.config.action_dim,
-        env=config.env,
-        source=run_dir,
-    )
-    return model, EnsembleTeacher(actor_params=actor_params)

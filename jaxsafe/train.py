@@ -1,8 +1,10 @@
-"""``python -m jaxsafe.train``: the host driver (the only module with side effects).
+"""``python -m jaxsafe.train``: the training CLI and its host loop.
 
-Builds the env, agent and the compiled program of :mod:`jaxsafe.loop`, vmapped over all
-runs (seeds x hyper-parameter grid, :mod:`jaxsafe.sweep`), then alternates compiled
-chunks with host work: logging, evaluation, checkpointing, NaN checks.
+:func:`run` builds the program of all runs (:func:`jaxsafe.program.build`: env, agent,
+replay, teacher, the vmapped program of :mod:`jaxsafe.loop` over seeds x hyper-parameter
+grid), restores or initialises the train state, then alternates compiled chunks with host
+work (logging, evaluation, checkpointing, NaN checks) and ends with the final evaluation
+(:func:`jaxsafe.program.final_evaluation`).
 
 Examples::
 
@@ -39,25 +41,25 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
-import json
 import os
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from jaxsafe import loop, sweep
+from jaxsafe import presets, sweep
+from jaxsafe import program as program_lib
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
-from jaxsafe.config import TrainConfig, from_dict, to_dict
-from jaxsafe.evaluation import default_policy, make_evaluate
+from jaxsafe.config import TrainConfig, to_dict
+from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
+from jaxsafe.program import load_run_config
 
 
 class NonFiniteError(RuntimeError):
@@ -76,7 +78,7 @@ class Args:
     out: str = "runs/default"
     """Output directory (config.json, metrics.jsonl, tb/, checkpoints/, final.json)."""
     preset: str | None = None
-    """Start from a preset of experiments/presets.py (reach_fast, barrier_state, ...);
+    """Start from a preset of jaxsafe/presets.py (reach_fast, barrier_state, ...);
     other flags override its fields."""
     resume: bool = False
     """Continue from the last checkpoint in --out; its config.json gives the defaults."""
@@ -90,35 +92,6 @@ class Args:
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
-
-
-def make_env(config: TrainConfig):
-    """The single env of ``config``: a registry name or ``module:factory``.
-
-    With ``config.pixels`` the env is wrapped with :class:`jaxsafe.envs.pixels.
-    PixelObsWrapper` (pure-JAX renderer, ``config.frame_stack`` frames), unless its
-    observation already has ``pixels`` (e.g. a test env).
-
-    Raises:
-        ValueError: unknown env (listing the registered ones) or bad option.
-    """
-    options = config.env_option_dict
-    if ":" in config.env:
-        module_name, attr = config.env.split(":", 1)
-        try:
-            factory = getattr(importlib.import_module(module_name), attr)
-        except (ImportError, AttributeError) as error:
-            raise ValueError(f"cannot load env factory {config.env!r}: {error}") from error
-        env = factory(**options)
-    else:
-        from jaxsafe import envs
-
-        env = envs.make(config.env, **options)
-    if config.pixels and "pixels" not in loop.observation_spec(env, lambda obs: obs):
-        from jaxsafe.envs.pixels import PixelObsWrapper
-
-        env = PixelObsWrapper(env, frame_stack=config.frame_stack)
-    return env
 
 
 SUCCESS_TOLERANCE = 1e-6
@@ -178,35 +151,274 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
         raise NonFiniteError(f"non-finite parameter(s) at env step {env_steps}: {names}")
 
 
-def make_evaluator(
-    config: TrainConfig, env, parts, map_runs: Callable | None = None
-) -> Callable[[int, str, str], Callable]:
-    """``evaluator(episodes, policy, prefix)``: a jitted evaluation of all runs at once.
-
-    The returned function maps ``(agent_state [S], hparams [S], keys [S, 2])`` to metrics
-    ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs, by
-    ``map_runs``: the program's :attr:`jaxsafe.sweep.Sweep.map_runs`, default
-    ``jit(vmap(f))`` on one device).
-    """
-    map_runs = map_runs or (lambda fn: jax.jit(jax.vmap(fn)))
-
-    def evaluator(episodes: int, policy: str, prefix: str):
-        evaluate = make_evaluate(
-            env,
-            parts.agent,
-            num_episodes=episodes,
-            num_envs=config.num_eval_envs,
-            policy=policy,
-            observation_fn=parts.observation_fn,
-            prefix=prefix,
-        )
-        return map_runs(evaluate)
-
-    return evaluator
-
-
 def _state_deleted(state) -> bool:
     return any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state))
+
+
+class _Stop(NamedTuple):
+    """How the chunk loop ended."""
+
+    state: Any
+    env_steps: int
+    reason: str  # total_env_steps, target_success, max_train_seconds or interrupted
+    reached: dict[str, Any] | None
+
+
+def _next_multiple(value: int, interval: int) -> int | float:
+    return (value // interval + 1) * interval if interval > 0 else float("inf")
+
+
+class _Trainer:
+    """The host side of one training run: restore, chunk loop, final evaluation.
+
+    Holds the program, the output files (checkpointer, metrics writer, best actors) and
+    the bookkeeping between chunks; :func:`run` drives it and closes the files.
+    """
+
+    def __init__(self, program: program_lib.Program, out: str, start_time: float):
+        config = program.config
+        self.program, self.config, self.out, self.start_time = program, config, out, start_time
+        self.runs = program.runs
+        self.config_dict = to_dict(config)
+        self.host: dict[str, Any] = {"evals": 0}
+        self.policy = default_policy(config.agent_cost_mode)  # per_run: each run's own
+        self.evaluator = program_lib.make_evaluator(
+            config, program.env, program.parts, program.sweep.map_runs
+        )
+        self.periodic_eval = (
+            self.evaluator(config.eval_episodes, self.policy, "eval")
+            if config.eval_interval
+            else None
+        )
+        self.nonfinite = make_nonfinite_check()
+        os.makedirs(out, exist_ok=True)
+        self.checkpointer = Checkpointer(
+            os.path.join(out, "checkpoints"),
+            max_to_keep=config.keep_checkpoints,
+            include_replay=config.checkpoint_replay,
+        )
+        self.writer: MetricsWriter | None = None
+        self.bar: Progress | None = None
+        self.compile_s = 0.0
+
+    def close(self) -> None:
+        """Closes the progress line, the metrics writer and the checkpointer."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        self.checkpointer.close()
+
+    def save(self, env_steps: int, state) -> None:
+        meta = {"config": self.config_dict, "host": self.host, "runs": [r.name for r in self.runs]}
+        self.checkpointer.save(env_steps, state, meta)
+
+    def start(self, resume: bool, tensorboard: bool):
+        """The initial state (restored with ``resume`` if there is a checkpoint); writes
+        ``config.json`` and opens the metrics writer. Returns ``(state, resumed)``."""
+        program, checkpointer = self.program, self.checkpointer
+        if resume and checkpointer.latest_step() is not None:
+            state = self._restore()
+            print(
+                f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}",
+                file=sys.stderr,
+            )
+        else:
+            if resume:
+                print(f"no checkpoint in {checkpointer.directory}; starting fresh", file=sys.stderr)
+            resume = False
+            state = program.sweep.init(program.keys, program.hparams)
+        env_steps = int(state.env_steps.value())
+        self._write_config()
+        self.writer = MetricsWriter(
+            self.out, tensorboard=tensorboard, resume_step=env_steps if resume else None
+        )
+        self.best_actors = BestActors(self.out) if self.config.save_best_actors else None
+        if self.best_actors is not None and not resume:
+            self.best_actors.clear()
+        return state, resume
+
+    def _restore(self):
+        program = self.program
+        target = program.sweep.abstract_state(program.keys, program.hparams)
+        state, meta = self.checkpointer.restore(target, config=self.config_dict)
+        if state.replay is None:  # checkpoint without buffer: start from an empty one
+            # Made on the devices of its runs (not all on the first one).
+            empty = program.sweep.map_runs(lambda _: program.replay.init())(
+                jnp.arange(len(self.runs))
+            )
+            state = state.replace(replay=empty)
+        self.host.update(meta.get("host", {}))
+        # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).
+        saved = jax.tree.leaves(jax.device_get(state.hparams))
+        current = jax.tree.leaves(jax.device_get(program.hparams))
+        if any(not np.array_equal(a, b) for a, b in zip(saved, current, strict=True)):
+            print(
+                "note: hyper-parameters differ from the checkpoint's; using the current ones",
+                file=sys.stderr,
+            )
+        return program.sweep.place(state.replace(hparams=program.hparams))
+
+    def _write_config(self) -> None:
+        program, config = self.program, self.config
+        resolved = sweep.per_run_metrics(
+            {
+                jax.tree_util.keystr(p).lstrip("."): v
+                for p, v in jax.tree_util.tree_flatten_with_path(program.hparams)[0]
+            }
+        )
+        write_json(
+            os.path.join(self.out, "config.json"),
+            {
+                "config": self.config_dict,
+                "runs": [dataclasses.asdict(r) | {"name": r.name} for r in self.runs],
+                "hyperparams": resolved,
+                "device": jax.devices()[0].device_kind,
+                "num_devices": program.num_devices,
+                "jax_version": jax.__version__,
+                "iterations_per_chunk": config.iterations_per_chunk,
+                "env_steps_per_chunk": config.env_steps_per_chunk,
+            },
+        )
+
+    def compile(self, state) -> Callable:
+        """The compiled ``train_chunk`` of all runs (timed in ``compile_s``)."""
+        compile_start = time.perf_counter()
+        train_chunk = self.program.sweep.train_chunk.lower(state).compile()
+        self.compile_s = time.perf_counter() - compile_start
+        config = self.config
+        print(
+            f"compiled train_chunk for {len(self.runs)} run(s) x {config.num_envs} envs in "
+            f"{self.compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)",
+            file=sys.stderr,
+        )
+        return train_chunk
+
+    def evaluate(self, state, env_steps: int) -> list[dict[str, float]]:
+        """A periodic evaluation of every run (updates the best actors)."""
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(
+            self.program.keys, self.host["evals"] + 1
+        )
+        eval_metrics = sweep.per_run_metrics(self.periodic_eval(state.agent, state.hparams, keys))
+        self.host["evals"] += 1
+        if self.best_actors is not None:
+            self.best_actors.update(
+                state.agent.actor.params, eval_scores(eval_metrics, self.runs), env_steps
+            )
+        return eval_metrics
+
+    def train(self, state, train_chunk: Callable, on_chunk: Callable | None) -> _Stop:
+        """Runs chunks until ``total_env_steps``, the target success, the time limit or
+        Ctrl-C (then saves a checkpoint unless the state was lost mid-chunk)."""
+        config, runs = self.config, self.runs
+        env_steps = int(state.env_steps.value())
+        next_log = _next_multiple(env_steps, config.log_interval)
+        next_eval = _next_multiple(env_steps, config.eval_interval)
+        next_ckpt = _next_multiple(env_steps, config.checkpoint_interval)
+        log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
+        record: dict[str, Any] = {}
+        reached: dict[str, Any] | None = None
+        try:
+            while env_steps < config.total_env_steps:
+                state, metrics = train_chunk(state)
+                per_run = sweep.per_run_metrics(metrics)
+                env_steps = int(state.env_steps.value())
+                check_finite(per_run, state.agent, self.nonfinite, runs, env_steps)
+                check_replay(per_run, runs, env_steps)
+                done = env_steps >= config.total_env_steps
+                if env_steps >= next_eval and self.periodic_eval is not None:
+                    eval_start = time.perf_counter()
+                    eval_metrics = self.evaluate(state, env_steps)
+                    per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
+                    reached = self._target_reached(eval_metrics, env_steps)
+                    done = done or reached is not None
+                    next_eval = _next_multiple(env_steps, config.eval_interval)
+                    eval_s += time.perf_counter() - eval_start
+                if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
+                    now = time.perf_counter()
+                    record = self._record(state, per_run, env_steps, log_steps, log_time, now, eval_s)
+                    self.writer.write(record)
+                    log_time, log_steps, eval_s = now, env_steps, 0.0
+                    next_log = _next_multiple(env_steps, config.log_interval)
+                if env_steps >= next_ckpt:
+                    self.save(env_steps, state)
+                    next_ckpt = _next_multiple(env_steps, config.checkpoint_interval)
+                if self.bar is not None:
+                    success = np.mean([m["train/success_rate"] for m in per_run])
+                    self.bar.update(env_steps, f"train success {success:.2f}")
+                if on_chunk is not None:
+                    on_chunk(env_steps, state, record)
+                if reached is not None:
+                    return _Stop(state, env_steps, "target_success", reached)
+                elapsed = time.perf_counter() - self.start_time
+                if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
+                    return _Stop(state, env_steps, "max_train_seconds", None)
+        except KeyboardInterrupt:
+            if self.bar is not None:
+                self.bar.close()
+                self.bar = None
+            if _state_deleted(state):
+                print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
+            else:
+                self.save(env_steps, state)
+                print(
+                    f"\ninterrupted: checkpoint saved at env step {env_steps} in "
+                    f"{self.checkpointer.directory}; continue with --resume",
+                    file=sys.stderr,
+                )
+            return _Stop(state, env_steps, "interrupted", None)
+        return _Stop(state, env_steps, "total_env_steps", None)
+
+    def _target_reached(self, eval_metrics, env_steps: int) -> dict[str, Any] | None:
+        target = self.config.target_success
+        success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
+        if target is None or not reaches_target(success, target):
+            return None
+        return {
+            "target_success": target,
+            "eval_success_rate": success,
+            "env_steps": env_steps,
+            "seconds": time.perf_counter() - self.start_time,
+        }
+
+    def _record(self, state, per_run, env_steps, log_steps, log_time, now, eval_s) -> dict:
+        # Training throughput: evaluation time is left out.
+        rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
+        record = {"env_steps": env_steps, "iteration": int(state.iteration)}
+        record |= summarize(per_run)
+        return record | {
+            "env_steps_per_s": rate,
+            "total_env_steps_per_s": rate * len(self.runs),
+            "time/elapsed_s": now - self.start_time,
+            "time/compile_s": self.compile_s,
+            "time/eval_s": eval_s,
+        }
+
+    def finish(self, stop: _Stop) -> dict[str, Any]:
+        """Last checkpoint, the final evaluation and ``final.json``."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        if self.checkpointer.latest_step() != stop.env_steps:
+            self.save(stop.env_steps, stop.state)
+        self.writer.close()
+        self.writer = None
+        final = program_lib.final_evaluation(
+            self.config, stop.state, self.runs, self.policy, self.evaluator
+        )
+        final |= {
+            "stop_reason": stop.reason,
+            "target_reached": stop.reached,
+            "env_steps": stop.env_steps,
+            "wall_time_s": time.perf_counter() - self.start_time,
+            "compile_s": self.compile_s,
+            "device": jax.devices()[0].device_kind,
+            "num_devices": self.program.num_devices,
+        }
+        write_json(os.path.join(self.out, "final.json"), final)
+        return final
 
 
 def run(
@@ -220,6 +432,10 @@ def run(
     on_chunk: Callable[[int, Any, dict], None] | None = None,
 ) -> dict[str, Any]:
     """Trains all runs of ``config`` and writes the output directory (host function).
+
+    Four parts: build the program (:func:`jaxsafe.program.build`), restore or initialise
+    the state, the chunk loop, the final evaluation; the files are closed whatever
+    happens.
 
     Args:
         config: the run configuration.
@@ -237,248 +453,21 @@ def run(
     """
     start_time = time.perf_counter()
     if config.teacher is not None:  # config.json then finds it from any working directory
-        config = dataclasses.replace(config, teacher=os.path.abspath(config.teacher))
-    spec = loop.get_algo(config.algo, config.pixels)
-    loop.check_cost_modes(config, spec)
-    env = make_env(config)
-    runs = sweep.make_runs(config)
-    num_runs = len(runs)
-    device_list = sweep.devices_for_runs(devices, num_runs)
-
-    # Each device holds the buffers of its own runs.
-    replay = loop.build_replay(config, env, num_buffers=num_runs // len(device_list))
-    parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
-    keys = sweep.run_keys(runs)
-    hparams = sweep.make_run_hyperparams(
-        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
-    )
-
-    policy = default_policy(config.agent_cost_mode)  # per_run: each run's own (eval_act)
-
-    evaluator = make_evaluator(config, env, parts, program.map_runs)
-    periodic_eval = (
-        evaluator(config.eval_episodes, policy, "eval") if config.eval_interval else None
-    )
-    nonfinite = make_nonfinite_check()
-
-    os.makedirs(out, exist_ok=True)
-    checkpointer = Checkpointer(
-        os.path.join(out, "checkpoints"),
-        max_to_keep=config.keep_checkpoints,
-        include_replay=config.checkpoint_replay,
-    )
-    config_dict = to_dict(config)
-    host: dict[str, Any] = {"evals": 0}
-    if resume and checkpointer.latest_step() is not None:
-        target = program.abstract_state(keys, hparams)
-        state, meta = checkpointer.restore(target, config=config_dict)
-        if state.replay is None:  # checkpoint without buffer: start from an empty one
-            # Made on the devices of its runs (not all on the first one).
-            empty = program.map_runs(lambda _: replay.init())(jnp.arange(num_runs))
-            state = state.replace(replay=empty)
-        host.update(meta.get("host", {}))
-        # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).
-        saved_hparams = jax.device_get(state.hparams)
-        if any(
-            not np.array_equal(a, b)
-            for a, b in zip(
-                jax.tree.leaves(saved_hparams),
-                jax.tree.leaves(jax.device_get(hparams)),
-                strict=True,
-            )
-        ):
-            print(
-                "note: hyper-parameters differ from the checkpoint's; using the current ones",
-                file=sys.stderr,
-            )
-        state = program.place(state.replace(hparams=hparams))
-        print(
-            f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr
-        )
-    else:
-        if resume:
-            print(f"no checkpoint in {checkpointer.directory}; starting fresh", file=sys.stderr)
-        resume = False
-        state = program.init(keys, hparams)
-    env_steps = int(state.env_steps.value())
-
-    resolved = sweep.per_run_metrics(
-        {
-            jax.tree_util.keystr(p).lstrip("."): v
-            for p, v in jax.tree_util.tree_flatten_with_path(hparams)[0]
-        }
-    )
-    write_json(
-        os.path.join(out, "config.json"),
-        {
-            "config": config_dict,
-            "runs": [dataclasses.asdict(r) | {"name": r.name} for r in runs],
-            "hyperparams": resolved,
-            "device": jax.devices()[0].device_kind,
-            "num_devices": len(device_list),
-            "jax_version": jax.__version__,
-            "iterations_per_chunk": config.iterations_per_chunk,
-            "env_steps_per_chunk": config.env_steps_per_chunk,
-        },
-    )
-    writer = MetricsWriter(out, tensorboard=tensorboard, resume_step=env_steps if resume else None)
-
-    best_actors = BestActors(out) if config.save_best_actors else None
-    if best_actors is not None and not resume:
-        best_actors.clear()
-
-    def save(env_steps: int, state) -> None:
-        checkpointer.save(
-            env_steps, state, {"config": config_dict, "host": host, "runs": [r.name for r in runs]}
-        )
-
-    def next_multiple(value: int, interval: int) -> int | float:
-        return (value // interval + 1) * interval if interval > 0 else float("inf")
-
-    compile_start = time.perf_counter()
-    train_chunk = program.train_chunk.lower(state).compile()
-    compile_s = time.perf_counter() - compile_start
-    print(
-        f"compiled train_chunk for {num_runs} run(s) x {config.num_envs} envs in "
-        f"{compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)",
-        file=sys.stderr,
-    )
-
-    bar = Progress(config.total_env_steps, start=env_steps) if progress else None
-    next_log = next_multiple(env_steps, config.log_interval)
-    next_eval = next_multiple(env_steps, config.eval_interval)
-    next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
-    log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
-    record: dict[str, Any] = {}
-    stop_reason = "total_env_steps"
-    reached: dict[str, Any] | None = None
+        config = config.replace(teacher=os.path.abspath(config.teacher))
+    trainer = _Trainer(program_lib.build(config, devices=devices), out, start_time)
     try:
-        while env_steps < config.total_env_steps:
-            state, metrics = train_chunk(state)
-            per_run = sweep.per_run_metrics(metrics)
-            env_steps = int(state.env_steps.value())
-            check_finite(per_run, state.agent, nonfinite, runs, env_steps)
-            check_replay(per_run, runs, env_steps)
-            done = env_steps >= config.total_env_steps
-            if env_steps >= next_eval and periodic_eval is not None:
-                eval_start = time.perf_counter()
-                eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, host["evals"] + 1)
-                eval_metrics = sweep.per_run_metrics(
-                    periodic_eval(state.agent, state.hparams, eval_keys)
-                )
-                host["evals"] += 1
-                if best_actors is not None:
-                    best_actors.update(
-                        state.agent.actor.params, eval_scores(eval_metrics, runs), env_steps
-                    )
-                per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
-                success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
-                if config.target_success is not None and reaches_target(
-                    success, config.target_success
-                ):
-                    reached = {
-                        "target_success": config.target_success,
-                        "eval_success_rate": success,
-                        "env_steps": env_steps,
-                        "seconds": time.perf_counter() - start_time,
-                    }
-                    done = True
-                next_eval = next_multiple(env_steps, config.eval_interval)
-                eval_s += time.perf_counter() - eval_start
-            if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
-                now = time.perf_counter()
-                # Training throughput: evaluation time is left out.
-                rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
-                record = {"env_steps": env_steps, "iteration": int(state.iteration)}
-                record |= summarize(per_run)
-                record |= {
-                    "env_steps_per_s": rate,
-                    "total_env_steps_per_s": rate * num_runs,
-                    "time/elapsed_s": now - start_time,
-                    "time/compile_s": compile_s,
-                    "time/eval_s": eval_s,
-                }
-                writer.write(record)
-                log_time, log_steps, eval_s = now, env_steps, 0.0
-                next_log = next_multiple(env_steps, config.log_interval)
-            if env_steps >= next_ckpt:
-                save(env_steps, state)
-                next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
-            if bar is not None:
-                success = np.mean([m["train/success_rate"] for m in per_run])
-                bar.update(env_steps, f"train success {success:.2f}")
-            if on_chunk is not None:
-                on_chunk(env_steps, state, record)
-            if reached is not None:
-                stop_reason = "target_success"
-                break
-            elapsed = time.perf_counter() - start_time
-            if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
-                stop_reason = "max_train_seconds"
-                break
-    except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        if _state_deleted(state):
-            print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
-        else:
-            save(env_steps, state)
-            print(
-                f"\ninterrupted: checkpoint saved at env step {env_steps} in "
-                f"{checkpointer.directory}; continue with --resume",
-                file=sys.stderr,
-            )
-        writer.close()
-        checkpointer.close()
-        return {"status": "interrupted", "env_steps": env_steps}
-    except (NonFiniteError, ReplayOverflowError):
-        if bar is not None:
-            bar.close()
-        writer.close()
-        checkpointer.close()
-        raise
-    if bar is not None:
-        bar.close()
-    if checkpointer.latest_step() != env_steps:
-        save(env_steps, state)
-    writer.close()
-
-    final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
-    final |= {
-        "stop_reason": stop_reason,
-        "target_reached": reached,
-        "env_steps": env_steps,
-        "wall_time_s": time.perf_counter() - start_time,
-        "compile_s": compile_s,
-        "device": jax.devices()[0].device_kind,
-        "num_devices": len(device_list),
-    }
-    write_json(os.path.join(out, "final.json"), final)
-    checkpointer.close()
+        state, _ = trainer.start(resume, tensorboard)
+        train_chunk = trainer.compile(state)
+        if progress:
+            trainer.bar = Progress(config.total_env_steps, start=int(state.env_steps.value()))
+        stop = trainer.train(state, train_chunk, on_chunk)
+        if stop.reason == "interrupted":
+            return {"status": "interrupted", "env_steps": stop.env_steps}
+        final = trainer.finish(stop)
+    finally:
+        trainer.close()
     print(_final_summary(final), file=sys.stderr)
     return final
-
-
-def _mean_over(per_run: list[dict[str, float]]) -> dict[str, float]:
-    """Means of the metrics that every one of ``per_run`` has."""
-    keys = [k for k in per_run[0] if all(k in m for m in per_run)]
-    return {k: float(np.mean([m[k] for m in per_run])) for k in keys}
-
-
-def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
-    """``{key(run): {"runs", "seeds", "mean"}}``, in run order."""
-    members: dict[str, list[int]] = {}
-    for run in runs:
-        members.setdefault(key(run), []).append(run.index)
-    return {
-        name: {
-            "runs": indices,
-            "seeds": [runs[i].seed for i in indices],
-            "mean": _mean_over([per_run[i] for i in indices]),
-        }
-        for name, indices in members.items()
-    }
 
 
 def eval_scores(eval_metrics: list[dict[str, Any]], runs) -> list[float]:
@@ -490,69 +479,6 @@ def eval_scores(eval_metrics: list[dict[str, Any]], runs) -> list[float]:
         - (float(m["eval/episode_cost"]) if run.cost == "reward" else 0.0)
         for m, run in zip(eval_metrics, runs, strict=True)
     ]
-
-
-def final_evaluation(config, env, parts, state, runs, policy, evaluator) -> dict[str, Any]:
-    """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs.
-
-    Every run is evaluated with its own policy (``policy``; for a ``per_run`` program
-    ``eval_act`` chooses per run); ``safety_evaluation`` runs are evaluated again with
-    tanh(mu) under ``eval_deterministic/*`` (Table 5.4 "Safety Evaluation deactivated"),
-    and ``reward`` runs get ``eval/episode_return_minus_cost`` (SPEC H.13). With swept
-    cost modes ``by_cost_mode`` gives each mode's mean over its runs; with a
-    hyper-parameter grid ``by_setting`` gives each setting's mean over its seeds.
-    """
-    key = jax.random.PRNGKey(config.eval_seed)
-    keys = jnp.stack([key] * len(runs))
-    per_run = sweep.per_run_metrics(
-        evaluator(config.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
-    )
-    selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
-    if policy == "safety" and selector_runs:
-        agent_state, hparams = state.agent, state.hparams
-        if len(selector_runs) < len(runs):
-            index = np.asarray(selector_runs)
-            agent_state, hparams = jax.tree.map(lambda x: x[index], (agent_state, hparams))
-        deterministic = evaluator(config.final_eval_episodes, "deterministic", "eval_deterministic")
-        extra = sweep.per_run_metrics(
-            deterministic(agent_state, hparams, keys[: len(selector_runs)])
-        )
-        for i, metrics in zip(selector_runs, extra, strict=True):
-            per_run[i] = per_run[i] | metrics
-    for run, metrics in zip(runs, per_run, strict=True):
-        if run.cost == "reward":  # SPEC H.13: the thesis' reward column includes -cost
-            metrics["eval/episode_return_minus_cost"] = (
-                metrics["eval/episode_return"] - metrics["eval/episode_cost"]
-            )
-
-    def run_policy(run) -> str:
-        selector = policy == "safety" and run.cost == "safety_evaluation"
-        return "safety" if selector else "deterministic"
-
-    final = {
-        "status": "finished",
-        "episodes": config.final_eval_episodes,
-        "policy": config.agent_cost_mode if config.sweep.cost and policy == "safety" else policy,
-        "eval_seed": config.eval_seed,
-        "mean": _mean_over(per_run),
-        "runs": [
-            {
-                "index": r.index,
-                "name": r.name,
-                "seed": r.seed,
-                "cost_mode": r.cost,
-                "policy": run_policy(r),
-                "grid": r.grid,
-                **m,
-            }
-            for r, m in zip(runs, per_run, strict=True)
-        ],
-    }
-    if config.sweep.cost:
-        final["by_cost_mode"] = _groups(runs, per_run, lambda r: r.cost)
-    if config.sweep.axes():
-        final["by_setting"] = _groups(runs, per_run, lambda r: r.setting)
-    return final
 
 
 def _final_summary(final: dict[str, Any]) -> str:
@@ -577,26 +503,6 @@ def _final_summary(final: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _presets():
-    """``experiments.presets`` (the repo root is put on sys.path if needed)."""
-    try:
-        return importlib.import_module("experiments.presets")
-    except ImportError:
-        sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        return importlib.import_module("experiments.presets")
-
-
-def load_run_config(out: str) -> TrainConfig:
-    """The ``TrainConfig`` a run wrote to ``out/config.json``. Raises FileNotFoundError."""
-    path = os.path.join(out, "config.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(
-            f"{path} not found: pass the --out directory of a jaxsafe.train run"
-        )
-    with open(path) as f:
-        return from_dict(json.load(f)["config"])
-
-
 def parse_args(argv: list[str] | None = None) -> Args:
     """Two-stage parse: ``--preset`` / ``--resume`` pick the defaults, tyro the rest."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -608,7 +514,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if known.resume and os.path.exists(os.path.join(known.out, "config.json")):
         config = load_run_config(known.out)
     elif known.preset is not None:
-        config = _presets().get_preset(known.preset)
+        config = presets.get_preset(known.preset)
     else:
         config = TrainConfig()
     if _flag_given(argv, "--sweep.cost"):
@@ -618,7 +524,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
                 "--sweep.cost only (it trains every listed mode in one program)"
             )
         # The listed modes replace the preset's (or checkpoint's) single --cost.
-        config = dataclasses.replace(config, cost="none")
+        config = config.replace(cost="none")
     return tyro.cli(
         Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset)
     )

@@ -23,6 +23,8 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", "/tmp/jaxsafe_test_jax_cache")
 
 from jaxsafe import evaluate, loop, sweep, train  # noqa: E402
+from jaxsafe import program as program_lib  # noqa: E402
+from jaxsafe.algos import registry  # noqa: E402
 from tests.probes import TINY_CLI_ARGS  # noqa: E402
 
 # The CLI tests' tiny run with 2 seeds x 2 cost modes = 4 runs (the selector runs also
@@ -47,21 +49,19 @@ def max_difference(a, b) -> dict:
 def program_check() -> dict:
     # The CLI runs' own config: their programs then come from the compilation cache.
     config = train.parse_args([*ARGS, "--total-env-steps", "96"]).config
-    env = train.make_env(config)
+    env = program_lib.make_env(config)
     runs = sweep.make_runs(config)
-    spec = loop.get_algo(config.algo, config.pixels)
-    hparams = sweep.make_run_hyperparams(
-        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
-    )
+    spec = registry.get_algo(config.algo, config.pixels)
+    hparams = sweep.make_run_hyperparams(config, runs, spec)
     keys = sweep.run_keys(runs)
     results, layout = {}, {}
     for count in (1, 2):
-        replay = loop.build_replay(config, env, num_buffers=len(runs) // count)
-        parts = loop.make_train_parts(config, env, replay=replay)
-        program = sweep.make_sweep(parts.init, parts.train_chunk, devices=sweep.local_devices(count))
-        state = program.init(keys, hparams)
+        replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // count)
+        parts = program_lib.make_train_parts(config, env, replay=replay)
+        swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=sweep.local_devices(count))
+        state = swept.init(keys, hparams)
         for _ in range(3):
-            state, metrics = program.train_chunk(state)
+            state, metrics = swept.train_chunk(state)
         if count == 2:
             leaf = jax.tree.leaves(state.agent)[0]
             layout = {
@@ -78,7 +78,7 @@ def program_check() -> dict:
             # map_runs on all runs (split) and on 3 of them (not splittable over 2).
             # Per-run values (runs of one seed share the key, hence the index).
             words = (state.key[:, 0] % 1024).astype(np.float32) + 2048.0 * np.arange(len(runs))
-            doubled = program.map_runs(lambda w: 2.0 * w)
+            doubled = swept.map_runs(lambda w: 2.0 * w)
             layout["map_all"] = np.asarray(doubled(words)).tolist()
             layout["map_all_devices"] = len(doubled(words).sharding.device_set)
             layout["map_subset"] = np.asarray(doubled(words[np.array([0, 1, 3])])).tolist()

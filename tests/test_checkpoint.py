@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxsafe import loop, sweep
+from jaxsafe import program as program_lib
+from jaxsafe import sweep
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
 from jaxsafe.config import to_dict
 from tests.probes import PointReach
@@ -20,7 +21,7 @@ jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_tes
 
 @pytest.fixture(scope="module")
 def program():
-    parts = loop.make_train_parts(TINY, PointReach())
+    parts = program_lib.make_train_parts(TINY, PointReach())
     runs = sweep.make_runs(TINY)
     return dict(
         parts=parts,
@@ -73,7 +74,7 @@ def test_other_config_gives_clear_error(program, tmp_path):
     checkpointer = Checkpointer(str(tmp_path / "ckpt"))
     checkpointer.save(0, state, {"config": to_dict(TINY)})
     other = dataclasses.replace(TINY, hidden_dims=(32,))
-    parts = loop.make_train_parts(other, PointReach())
+    parts = program_lib.make_train_parts(other, PointReach())
     target = sweep.make_sweep(parts.init, parts.train_chunk).abstract_state(
         program["keys"], program["hparams"]
     )

@@ -19,11 +19,11 @@ def test_batched_thesis_init_does_not_deadlock():
     code = textwrap.dedent(
         """
         import jax, jax.numpy as jnp
-        from jaxsafe.algos import sac
+        from jaxsafe.algos import hyperparams, sac
         cfg = sac.SACConfig(obs_dim=31, action_dim=4, network="thesis",
                             cost_mode="safety_training")
         agent = sac.make_sac(cfg)
-        hp = jax.tree.map(lambda x: jnp.stack([x, x]), sac.default_hyperparams())
+        hp = jax.tree.map(lambda x: jnp.stack([x, x]), hyperparams.default_hyperparams())
         keys = jax.random.split(jax.random.PRNGKey(0), 2)
         jax.block_until_ready(jax.jit(jax.vmap(agent.init))(keys, hp))
         print("ok")

@@ -14,7 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsafe import loop, sweep
+from jaxsafe import program as program_lib
+from jaxsafe import sweep
+from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
 from jaxsafe.loop import EpisodeWindow, StepCounter
 from tests.probes import CountingEnv, PointReach, tiny_train_config
@@ -25,7 +27,7 @@ TINY = tiny_train_config(seeds=2)
 
 
 def _hparams(config, runs):
-    return sweep.make_run_hyperparams(config, runs, loop.get_algo("sac").make_hyperparams)
+    return sweep.make_run_hyperparams(config, runs, registry.get_algo("sac"))
 
 
 def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
@@ -48,7 +50,7 @@ def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
 def single():
     """Unvmapped jitted init/chunk/round of run 1 on a counting env."""
     env = CountingEnv(PointReach())
-    parts = loop.make_train_parts(TINY, env)
+    parts = program_lib.make_train_parts(TINY, env)
     counts_after_build = (env.reset_count, env.step_count)
     runs = sweep.make_runs(TINY)
     hparams = _hparams(TINY, runs)
@@ -108,7 +110,7 @@ def test_scan_equals_python_loop(single):
 
 def test_vmapped_seed_equals_single_run(single):
     env = PointReach()
-    init, train_chunk = loop.make_train(TINY, env)
+    init, train_chunk = program_lib.make_train(TINY, env)
     program = sweep.make_sweep(init, train_chunk)
     runs = sweep.make_runs(TINY)
     state = program.init(sweep.run_keys(runs), _hparams(TINY, runs))
@@ -126,7 +128,7 @@ def test_fractional_update_ratio():
     config = dataclasses.replace(
         TINY, update_every=2, updates_per_iteration=1, chunk_length=8, init_burst=False, seeds=1
     )
-    init, train_chunk = loop.make_train(config, PointReach())
+    init, train_chunk = program_lib.make_train(config, PointReach())
     runs = sweep.make_runs(config)
     hparams = jax.tree.map(lambda x: x[0], _hparams(config, runs))
     state, metrics = jax.jit(train_chunk)(jax.jit(init)(jax.random.PRNGKey(0), hparams))

@@ -16,7 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsafe import loop, sweep, train
+from jaxsafe import program as program_lib
+from jaxsafe import sweep, train
+from jaxsafe.algos import registry
 from jaxsafe.config import HyperparamsConfig, SweepConfig
 from jaxsafe.evaluation import default_policy, make_evaluate
 from tests.probes import PointReach, tiny_train_config
@@ -61,7 +63,7 @@ def assert_trees_close(a, b, rtol=1e-4, atol=1e-5):
 
 def _hparams(config):
     runs = sweep.make_runs(config)
-    return runs, sweep.make_run_hyperparams(config, runs, loop.get_algo("sac").make_hyperparams)
+    return runs, sweep.make_run_hyperparams(config, runs, registry.get_algo("sac"))
 
 
 def _evaluator(env, agent, policy):
@@ -73,7 +75,7 @@ def _evaluator(env, agent, policy):
 def mixed():
     """Two chunks of the one vmapped program over the five modes, and its evaluation."""
     env = PointReach()
-    parts = loop.make_train_parts(MIXED, env)
+    parts = program_lib.make_train_parts(MIXED, env)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     runs, hparams = _hparams(MIXED)
     state = program.init(sweep.run_keys(runs), hparams)
@@ -137,7 +139,7 @@ def test_bad_combinations_give_clear_errors(tmp_path, capsys):
     # The pixel agents train one cost mode per program.
     pixel = dataclasses.replace(MIXED, pixels=True)
     with pytest.raises(ValueError, match="cannot train several cost modes") as info:
-        loop.check_cost_modes(pixel, loop.get_algo("sac", pixels=True))
+        registry.check_cost_modes(pixel, registry.get_algo("sac", pixels=True))
     assert "safety_evaluation" in str(info.value)
     # Through the CLI: status 1 (2 for names tyro rejects) with the reason on stderr.
     for args, status, text in [
@@ -163,7 +165,7 @@ def test_preset_cost_gives_way_to_sweep_cost():
 def test_mixed_program_run_equals_the_dedicated_program(mixed, mode):
     config = dataclasses.replace(TINY, cost=mode)
     env = PointReach()
-    parts = loop.make_train_parts(config, env)
+    parts = program_lib.make_train_parts(config, env)
     runs, hparams = _hparams(config)
     state = jax.jit(parts.init)(
         jax.random.PRNGKey(runs[0].seed), jax.tree.map(lambda x: x[0], hparams)

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from jaxsafe import networks, teacher, train
+from jaxsafe import program as program_lib
+from jaxsafe.algos import registry
 from tests.probes import TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -166,9 +168,9 @@ def teacher_run(tmp_path_factory):
 
 
 def test_loaded_teacher_acts_as_the_runs_agents(teacher_run):
-    from jaxsafe.evaluate import restore_run
+    from jaxsafe.program import restore_run
 
-    model, ensemble = teacher.load_teacher(teacher_run, env="tests.probes:PointReach")
+    model, ensemble = program_lib.load_teacher(teacher_run, env="tests.probes:PointReach")
     assert (model.num_members, model.obs_dim, model.action_dim) == (3, 12, 4)
     restored = restore_run(teacher_run)
     obs = jax.random.normal(jax.random.PRNGKey(3), (12,))
@@ -178,31 +180,31 @@ def test_loaded_teacher_acts_as_the_runs_agents(teacher_run):
         agent_i = jax.tree.map(lambda leaf, i=i: leaf[i], restored.state.agent)
         expected = restored.parts.agent.act(agent_i, obs, key, True)
         np.testing.assert_allclose(actions[i], expected, rtol=1e-6, atol=1e-7)
-    _, pair = teacher.load_teacher(teacher_run, members=[2, 0])
+    _, pair = program_lib.load_teacher(teacher_run, members=[2, 0])
     np.testing.assert_allclose(teacher.member_actions(model._replace(num_members=2), pair, obs),
                                actions[jnp.asarray([2, 0])], rtol=1e-6, atol=1e-7)
 
 
 def test_load_teacher_refuses_bad_members_and_another_env(teacher_run):
     with pytest.raises(ValueError, match="distinct run indices.*runs 0..2"):
-        teacher.load_teacher(teacher_run, members=[0, 3])
+        program_lib.load_teacher(teacher_run, members=[0, 3])
     with pytest.raises(ValueError, match="distinct run indices"):
-        teacher.load_teacher(teacher_run, members=[1, 1])
+        program_lib.load_teacher(teacher_run, members=[1, 1])
     with pytest.raises(ValueError, match="trained on tests.probes:PointReach, not on .*FetchPush"):
-        teacher.load_teacher(teacher_run, env="FetchPush")
+        program_lib.load_teacher(teacher_run, env="FetchPush")
     with pytest.raises(FileNotFoundError):
-        teacher.load_teacher(os.path.join(teacher_run, "missing"))
+        program_lib.load_teacher(os.path.join(teacher_run, "missing"))
 
 
 # The teacher inside the compiled training loop.
 
 
 def _one_run(config, env):
-    from jaxsafe import loop, sweep
+    from jaxsafe import sweep
 
-    parts = loop.make_train_parts(config, env)
+    parts = program_lib.make_train_parts(config, env)
     runs = sweep.make_runs(config)
-    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo("sac").make_hyperparams)
+    hparams = sweep.make_run_hyperparams(config, runs, registry.get_algo("sac"))
     state = jax.jit(parts.init)(jax.random.PRNGKey(3), jax.tree.map(lambda x: x[0], hparams))
     chunk = jax.jit(parts.train_chunk)
     state, metrics = chunk(state)
@@ -225,7 +227,7 @@ def test_stored_teacher_reward_is_the_teachers_for_the_next_state(teacher_run):
     state, metrics = _one_run(config, PointReach())
     data, size = state.replay.data, int(state.replay.size)
     assert size == 48
-    model, one = teacher.load_teacher(teacher_run, members=[1])
+    model, one = program_lib.load_teacher(teacher_run, members=[1])
     actions = jax.vmap(lambda o: teacher.member_actions(model, one, o)[0])(data.next_obs[:size])
     # One member: confidence 1, so r_teacher = mean((a - a_1)^2 over xyz) / 4.
     expected = teacher.teacher_reward(data.action[:size], actions, 1.0)
@@ -341,7 +343,6 @@ def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
 def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
     """DrQ on the pixel probe with a one-member state teacher: the stored r_teacher of the
     newest env step is the teacher's for the state entries of the env's final_obs."""
-    from jaxsafe import loop
     from jaxsafe.config import HyperparamsConfig, TrainConfig
     from tests.pixel_probes import PixelPointReach
 
@@ -355,10 +356,10 @@ def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
     )
     # The probe's state part is PointReach's: the state teacher applies (the env names
     # differ, so the teacher is handed over instead of loaded with the name check).
-    model, one = teacher.load_teacher(teacher_run, members=[2])
+    model, one = program_lib.load_teacher(teacher_run, members=[2])
     env = PixelPointReach(cost_center=None)
-    parts = loop.make_train_parts(config, env, teacher=(model, one))
-    hparams = loop.get_algo("drq", True).make_hyperparams()
+    parts = program_lib.make_train_parts(config, env, teacher=(model, one))
+    hparams = registry.get_algo("drq", True).make_hyperparams()
     state = jax.jit(parts.init)(jax.random.PRNGKey(0), hparams)
     state, metrics = jax.jit(parts.train_chunk)(state)
     assert float(metrics["train/updates"]) > 0 and np.isfinite(float(metrics["loss/critic"]))
@@ -380,7 +381,7 @@ def test_best_actors_are_each_runs_best_evaluation(teacher_run):
     import json
 
     from jaxsafe.checkpoint import BestActors
-    from jaxsafe.evaluate import restore_run
+    from jaxsafe.program import restore_run
 
     with open(os.path.join(teacher_run, "metrics.jsonl")) as f:
         evals = [r for r in map(json.loads, f) if "eval/success_rate" in r]
@@ -391,7 +392,7 @@ def test_best_actors_are_each_runs_best_evaluation(teacher_run):
     assert meta["env_steps"] == [evals[t]["env_steps"] for t in best]
     np.testing.assert_allclose(meta["score"], returns.max(axis=0), rtol=1e-6)
     assert meta["env_steps"] != [96, 96, 96]  # some best actor is not the latest (a real check)
-    model, ensemble = teacher.load_teacher(teacher_run, checkpoint="best")
+    model, ensemble = program_lib.load_teacher(teacher_run, checkpoint="best")
     for i, step in enumerate(meta["env_steps"]):
         at_best = restore_run(teacher_run, step=step).state.agent.actor.params
         for got, want in zip(
@@ -406,7 +407,7 @@ def test_best_teacher_needs_saved_best_actors(teacher_run, tmp_path):
     copy = str(tmp_path / "no_best")
     shutil.copytree(teacher_run, copy, ignore=shutil.ignore_patterns("best_actors"))
     with pytest.raises(FileNotFoundError, match="train with --save-best-actors"):
-        teacher.load_teacher(copy, checkpoint="best")
+        program_lib.load_teacher(copy, checkpoint="best")
     with pytest.raises(ValueError, match="save_best_actors needs periodic evaluations"):
         from tests.probes import tiny_train_config
 
@@ -427,8 +428,8 @@ def test_best_actors_continue_across_a_resume(teacher_run, tmp_path):
         assert [r["env_steps"] for r in map(json.loads, f) if "eval/success_rate" in r] == [
             32, 64, 96]
     assert BestActors(out).read_meta() == BestActors(teacher_run).read_meta()
-    _, straight = teacher.load_teacher(teacher_run, checkpoint="best")
-    _, resumed = teacher.load_teacher(out, checkpoint="best")
+    _, straight = program_lib.load_teacher(teacher_run, checkpoint="best")
+    _, resumed = program_lib.load_teacher(out, checkpoint="best")
     for a, b in zip(jax.tree.leaves(straight.actor_params), jax.tree.leaves(resumed.actor_params),
                     strict=True):
         np.testing.assert_array_equal(a, b)

@@ -168,7 +168,7 @@ def test_unknown_cost_mode_lists_choices(tmp_path, capsys):
 
 
 def test_presets_construct_and_parse():
-    from experiments.presets import PRESETS
+    from jaxsafe.presets import PRESETS
 
     assert PRESETS["reach_fast"] == TrainConfig()
     barrier = PRESETS["barrier_state"]
@@ -196,16 +196,16 @@ def test_presets_construct_and_parse():
 
 
 def test_cost_modes_match_the_agent():
-    from jaxsafe.algos import pixel_sac, sac
+    from jaxsafe.algos import hyperparams as hp
     from jaxsafe.config import COST_MODES, HyperparamsConfig, SweepConfig
 
-    assert COST_MODES == sac.RUN_COST_MODES and sac.COST_MODES == COST_MODES + (sac.PER_RUN,)
+    assert COST_MODES == hp.RUN_COST_MODES and hp.COST_MODES == COST_MODES + (hp.PER_RUN,)
     # The config mirrors the pixel agents' hyper-parameters: SAC's plus autoencoder_lr,
     # except those that per_run programs derive from each run's cost mode.
-    sac_fields = [f.name for f in dataclasses.fields(sac.SACHyperparams)]
-    fields = [f.name for f in dataclasses.fields(pixel_sac.PixelSACHyperparams)]
+    sac_fields = [f.name for f in dataclasses.fields(hp.SACHyperparams)]
+    fields = [f.name for f in dataclasses.fields(hp.PixelSACHyperparams)]
     assert fields == sac_fields + ["autoencoder_lr"]
-    configured = [name for name in fields if name not in sac.PER_RUN_HYPERPARAMS]
+    configured = [name for name in fields if name not in hp.PER_RUN_HYPERPARAMS]
     assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == configured
     assert [f.name for f in dataclasses.fields(SweepConfig)] == ["cost"] + configured
 

@@ -1,44 +1,16 @@
-"""Agents. ``AGENTS`` maps an algorithm name to its ``make_*`` factory.
+"""Agents as pure functions, and the registry that builds them from a run config.
 
-``sac`` is state SAC (:mod:`jaxsafe.algos.sac`); ``pixel_sac``, ``drq`` and ``sac_ae``
-are the pixel agents (:mod:`jaxsafe.algos.pixel_sac`, built from a
-:class:`~jaxsafe.algos.pixel_sac.PixelSACConfig`). The training loop's registry,
-``jaxsafe.loop.ALGOS`` / ``PIXEL_ALGOS``, builds them from a ``TrainConfig``.
+- :mod:`jaxsafe.algos.registry`: ``--algo`` name -> :class:`~jaxsafe.algos.common.AlgoSpec`
+  (``get_algo``, ``check_cost_modes``); the only module that knows every agent.
+- :mod:`jaxsafe.algos.common`: the agent protocol (``Agent``, ``AlgoSpec``), learners,
+  the optimiser and the update steps every agent shares.
+- :mod:`jaxsafe.algos.hyperparams`: the cost modes and the traced hyper-parameters,
+  declared once.
+- :mod:`jaxsafe.algos.sac`: state SAC; :mod:`jaxsafe.algos.pixel_sac`: pixel SAC, DrQ
+  (:mod:`jaxsafe.algos.drq`) and SAC-AE (:mod:`jaxsafe.algos.sac_ae`), configured by
+  :mod:`jaxsafe.algos.pixel_types`.
+- :mod:`jaxsafe.algos.safety`, :mod:`jaxsafe.algos.augment`: array functions (cost
+  critic target, safety selector, Lagrange multiplier; random crops).
+
+Nothing is imported here, so importing one agent module does not import the others.
 """
-
-from jaxsafe.algos.drq import make_drq
-from jaxsafe.algos.pixel_sac import (
-    PixelAgentState,
-    PixelSACConfig,
-    PixelSACHyperparams,
-    make_pixel_sac,
-)
-from jaxsafe.algos.sac import (
-    COST_MODES,
-    Agent,
-    AgentState,
-    SACConfig,
-    SACHyperparams,
-    default_hyperparams,
-    make_sac,
-)
-from jaxsafe.algos.sac_ae import make_sac_ae
-
-AGENTS = {"sac": make_sac, "pixel_sac": make_pixel_sac, "drq": make_drq, "sac_ae": make_sac_ae}
-
-__all__ = [
-    "AGENTS",
-    "COST_MODES",
-    "Agent",
-    "AgentState",
-    "PixelAgentState",
-    "PixelSACConfig",
-    "PixelSACHyperparams",
-    "SACConfig",
-    "SACHyperparams",
-    "default_hyperparams",
-    "make_drq",
-    "make_pixel_sac",
-    "make_sac",
-    "make_sac_ae",
-]

@@ -21,22 +21,24 @@ through ``stop_gradient`` (the original trains the CNN with it), and the second 
 uses ``next_obs`` (``reproduce_drq_robot_bug=True`` restores the original's use of the
 current obs when a robot vector is used).
 
+The views of a batch (:func:`make_views`) and the targets and losses over them are here;
+:func:`jaxsafe.algos.pixel_sac.make_pixel_sac` uses them for every pixel agent (plain pixel
+SAC and SAC-AE have one un-augmented view, K = M = 1) and
+:func:`jaxsafe.algos.pixel_sac.make_drq` builds DrQ.
+
 Shapes: ``K`` target views, ``M`` Q views, ``B`` batch.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from typing import TYPE_CHECKING
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from jaxsafe.algos import safety
-
-if TYPE_CHECKING:
-    from jaxsafe.algos.pixel_sac import PixelSACConfig
-    from jaxsafe.algos.sac import Agent
+from jaxsafe.algos import augment, safety
+from jaxsafe.algos.common import obs_pixels, obs_robot
+from jaxsafe.types import PRNGKey, Transition
 
 
 def drq_target(
@@ -113,15 +115,65 @@ def multi_view_twin_mse(q: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.sum(jnp.mean(jnp.square(q - target), axis=-1))
 
 
-def make_drq(config: PixelSACConfig) -> Agent:
-    """The DrQ agent: :func:`jaxsafe.algos.pixel_sac.make_pixel_sac` with crops.
+class PixelViews(NamedTuple):
+    """V views of a batch of pixel observations.
 
-    ``config.augmentation`` is forced to ``"crop"``; K and M are taken from the config
-    (``PixelSACConfig.drq()`` gives the thesis' K = M = 2, pad 4).
+    Attributes:
+        pixels: [V, B, H, W, C] (uint8, possibly augmented).
+        robot: float32[V, B, R], or None without a robot vector.
     """
-    from jaxsafe.algos.pixel_sac import make_pixel_sac
 
-    return make_pixel_sac(dataclasses.replace(config, augmentation="crop"))
+    pixels: jax.Array
+    robot: jax.Array | None
 
 
-__all__ = ["drq_cost_target", "drq_target", "make_drq", "multi_view_twin_mse"]
+def make_views(config, batch: Transition, key: PRNGKey) -> tuple[PixelViews, PixelViews]:
+    """The M obs views and K next-obs views of a stored (un-augmented) batch.
+
+    ``augmentation="crop"``: ``key_obs, key_next, key_bug = jax.random.split(key, 3)``;
+    obs views ``random_crop_views(key_obs, obs, M, pad)``, next views
+    ``random_crop_views(key_next, next_obs, K, pad)`` (independent crops). With
+    ``reproduce_drq_robot_bug`` and a robot vector, next view 0 is
+    ``random_crop_views(key_next, next_obs, 1, pad)`` and views 1..K-1 are
+    ``random_crop_views(key_bug, obs, K - 1, pad)`` with the *obs* robot vector (SPEC
+    H.5). ``augmentation="none"``: one view each, the batch itself. Robot vectors are
+    never augmented.
+
+    Returns:
+        ``(obs_views [M, B, ...], next_views [K, B, ...])``, pixels uint8.
+    """
+    pixels, next_pixels = obs_pixels(config, batch.obs), obs_pixels(config, batch.next_obs)
+    robot, next_robot = obs_robot(config, batch.obs), obs_robot(config, batch.next_obs)
+    num_q_views, num_target_views = config.q_augmentations, config.target_augmentations
+    pad = config.image_pad
+    buggy = (
+        config.augmentation == "crop"
+        and config.reproduce_drq_robot_bug
+        and config.use_robot
+        and num_target_views > 1
+    )
+    if config.augmentation == "crop":
+        key_obs, key_next, key_bug = jax.random.split(key, 3)
+        q_view_pixels = augment.random_crop_views(key_obs, pixels, num_q_views, pad)
+        if buggy:  # SPEC H.5: views k >= 1 are augmented copies of the current obs.
+            first = augment.random_crop_views(key_next, next_pixels, 1, pad)
+            rest = augment.random_crop_views(key_bug, pixels, num_target_views - 1, pad)
+            next_views_pixels = jnp.concatenate([first, rest], axis=0)
+        else:
+            next_views_pixels = augment.random_crop_views(
+                key_next, next_pixels, num_target_views, pad
+            )
+    else:
+        q_view_pixels, next_views_pixels = pixels[None], next_pixels[None]
+    q_view_robot = next_views_robot = None
+    if config.use_robot:
+        q_view_robot = jnp.broadcast_to(robot, (num_q_views,) + robot.shape)
+        if buggy:
+            rest = jnp.broadcast_to(robot, (num_target_views - 1,) + robot.shape)
+            next_views_robot = jnp.concatenate([next_robot[None], rest], axis=0)
+        else:
+            next_views_robot = jnp.broadcast_to(next_robot, (num_target_views,) + robot.shape)
+    return PixelViews(q_view_pixels, q_view_robot), PixelViews(next_views_pixels, next_views_robot)
+
+
+__all__ = ["PixelViews", "drq_cost_target", "drq_target", "make_views", "multi_view_twin_mse"]

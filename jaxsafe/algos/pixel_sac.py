@@ -1,15 +1,15 @@
 """Pixel SAC agents as pure functions: plain pixel SAC, DrQ and SAC-AE (SPEC B, C.1-C.3).
 
-``make_pixel_sac(config)`` closes over the static :class:`PixelSACConfig` and returns a
-:class:`jaxsafe.algos.sac.Agent` (the same ``init``/``update``/``act``/``eval_act``
+``make_pixel_sac(config)`` closes over the static :class:`PixelSACConfig`
+(:mod:`jaxsafe.algos.pixel_types`) and returns a :class:`jaxsafe.algos.common.Agent` (the same ``init``/``update``/``act``/``eval_act``
 interface as state SAC, so the loop, evaluation, sweeps and checkpoints are unchanged).
 The three thesis agents are configurations of it:
 
 - ``sac`` on pixels: no augmentation, no autoencoder;
-- ``drq`` (:func:`jaxsafe.algos.drq.make_drq`): random crops, K = 2 target views,
-  M = 2 Q views;
-- ``sac_ae`` (:func:`jaxsafe.algos.sac_ae.make_sac_ae`): a reconstruction step on the
-  critic encoder after every update.
+- ``drq`` (:func:`make_drq`): random crops, K = 2 target views, M = 2 Q views (the views,
+  targets and multi-view losses: :mod:`jaxsafe.algos.drq`);
+- ``sac_ae`` (:func:`make_sac_ae`): a reconstruction step on the critic encoder after
+  every update (its loss, state and step: :mod:`jaxsafe.algos.sac_ae`).
 
 Observations are dicts ``{"pixels": uint8[..., H, W, C], "robot": float32[..., R]}``
 (``C = 3k``, the channels-last frame stack of :mod:`jaxsafe.envs.pixels`; ``robot``
@@ -59,423 +59,36 @@ features, ``A`` action dims, ``K``/``M`` target/Q views, ``N`` safety candidates
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
-import optax
-from flax import struct
 
 from jaxsafe import networks as nets
-from jaxsafe.algos import augment, drq, sac_ae, safety
-from jaxsafe.algos.sac import (
+from jaxsafe.algos import drq, sac_ae, safety
+from jaxsafe.algos.common import (
     COST_CRITIC_METRICS,
-    COST_CRITIC_MODES,
-    PER_RUN,
     REWARD_CRITIC_METRICS,
-    RUN_COST_MODES,
     ActorAux,
     Agent,
-    Learner,
-    SACHyperparams,
-    _select,
+    actor_objective,
     apply_actor_step,
     apply_critic_step,
-    apply_gradients,
     apply_target_step,
     init_learner,
     make_adam,
+    make_alpha_loss,
+    obs_pixels,
+    obs_robot,
     polyak_update,
+    soft_update,
     target_taus,
     training_reward,
 )
-from jaxsafe.algos.sac import default_hyperparams as sac_default_hyperparams
+from jaxsafe.algos.drq import PixelViews, make_views
+from jaxsafe.algos.hyperparams import PixelSACHyperparams
+from jaxsafe.algos.pixel_types import AUGMENTATIONS, PixelAgentState, PixelLosses, PixelSACConfig
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
-
-AUGMENTATIONS = ("none", "crop")
-PIXELS_KEY = "pixels"
-ROBOT_KEY = "robot"
-
-
-@dataclass(frozen=True)
-class PixelSACConfig:
-    """Static (hashable) configuration of the pixel agents.
-
-    Attributes:
-        image_shape: ``(H, W, C)`` of the stacked pixels, (84, 84, 9) in the thesis.
-        action_dim: ``A`` (4 for Fetch).
-        robot_dim: ``R``, length of ``obs["robot"]`` fed to the RobotEncoder (10, the
-            thesis' ``--robot_shape 10``), or 0 for pixels only.
-        network: ``"thesis"`` (SPEC C.1) or ``"modern"`` (see :mod:`jaxsafe.networks`).
-        feature_dim: projection width ``F`` of every head (Reach 128, Push/Barrier 1024).
-        hidden_dims: trunk widths (Reach (256, 256), Barrier (1024, 512, 256)).
-        robot_hidden_dims: RobotEncoder widths (Push/Barrier (64, 128), Reach (32, 64)).
-        cnn_layers: conv layers of the SharedCNN (4).
-        cnn_filters: filters per conv layer (32).
-        cnn_dtype: the CNN's compute dtype, ``"float32"`` (original) or ``"bfloat16"``.
-        cnn_conv: how the CNN convolves, one of ``networks.CNN_CONVS`` (``"auto"``: slices
-            on the CPU, XLA's convolution elsewhere).
-        cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
-            ``per_run`` is state-agent only).
-        entropy_in_cost_target: the cost target includes ``-alpha log pi`` (SPEC C.3).
-        safety_eval_samples: candidates of the safety-evaluation selector.
-        actor_update_freq: actor/alpha step every this many updates.
-        target_update_freq: soft target update every this many updates.
-        use_teacher_reward: train on the Preference Reward (``teacher_reward``,
-            ``teacher_alpha``; :func:`jaxsafe.algos.safety.compose_reward`).
-        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``.
-        augmentation: ``"none"`` or ``"crop"`` (DrQ's pad + random crop).
-        image_pad: crop padding (``image_pad``, 4).
-        target_augmentations: K, next-obs views averaged in the target (DrQ 2).
-        q_augmentations: M, obs views in the critic loss (DrQ 2).
-        autoencoder: add the SAC-AE decoder and reconstruction step.
-        autoencoder_update_freq: SAC-AE step every this many updates (1).
-        latent_penalty: weight of SAC-AE's latent L2 term (0: none, as in the thesis).
-        reproduce_drq_robot_bug: SPEC H.5; target views k >= 1 use augmented copies of the
-            current obs (image and robot) instead of next_obs (only with a robot vector).
-    """
-
-    image_shape: tuple[int, int, int]
-    action_dim: int
-    robot_dim: int = 0
-    network: str = "thesis"
-    feature_dim: int = 1024
-    hidden_dims: tuple[int, ...] = (1024, 512, 256)
-    robot_hidden_dims: tuple[int, ...] = (64, 128)
-    cnn_layers: int = 4
-    cnn_filters: int = 32
-    cnn_dtype: str = "float32"
-    cnn_conv: str = "auto"
-    cost_mode: str = "none"
-    entropy_in_cost_target: bool = True
-    safety_eval_samples: int = 10
-    actor_update_freq: int = 1
-    target_update_freq: int = 1
-    use_teacher_reward: bool = False
-    lagrange_normalize: bool = False
-    augmentation: str = "none"
-    image_pad: int = 4
-    target_augmentations: int = 1
-    q_augmentations: int = 1
-    autoencoder: bool = False
-    autoencoder_update_freq: int = 1
-    latent_penalty: float = 0.0
-    reproduce_drq_robot_bug: bool = False
-
-    def __post_init__(self):
-        for name in ("image_shape", "hidden_dims", "robot_hidden_dims"):
-            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
-        if len(self.image_shape) != 3 or min(self.image_shape) < 1:
-            raise ValueError(
-                f"PixelSACConfig.image_shape must be (H, W, C), got {self.image_shape}"
-            )
-        if self.cost_mode == PER_RUN:
-            raise ValueError(
-                "the pixel agents do not support cost_mode 'per_run' (several cost modes in "
-                f"one program, --sweep.cost); use one cost mode per program, one of "
-                f"{RUN_COST_MODES}, or the state agent (jaxsafe.algos.sac)"
-            )
-        if self.cost_mode not in RUN_COST_MODES:
-            raise ValueError(
-                f"unknown cost_mode {self.cost_mode!r}; expected one of {RUN_COST_MODES}"
-            )
-        if self.network not in nets.PRESETS:
-            raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
-        if self.cnn_conv not in nets.CNN_CONVS:
-            raise ValueError(
-                f"unknown cnn_conv {self.cnn_conv!r}; expected one of {nets.CNN_CONVS}"
-            )
-        if self.cnn_dtype not in nets.CNN_DTYPES:
-            raise ValueError(
-                f"unknown cnn_dtype {self.cnn_dtype!r}; expected one of {nets.CNN_DTYPES}"
-            )
-        if self.augmentation not in AUGMENTATIONS:
-            raise ValueError(
-                f"unknown augmentation {self.augmentation!r}; expected one of {AUGMENTATIONS}"
-            )
-        for name in (
-            "action_dim",
-            "feature_dim",
-            "cnn_layers",
-            "cnn_filters",
-            "safety_eval_samples",
-            "actor_update_freq",
-            "target_update_freq",
-            "target_augmentations",
-            "q_augmentations",
-            "autoencoder_update_freq",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"PixelSACConfig.{name} must be an int >= 1, got {value!r}")
-        for name in ("robot_dim", "image_pad"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"PixelSACConfig.{name} must be an int >= 0, got {value!r}")
-        if not self.hidden_dims or min(self.hidden_dims) < 1:
-            raise ValueError(f"PixelSACConfig.hidden_dims must be positive, got {self.hidden_dims}")
-        if self.robot_dim and (not self.robot_hidden_dims or min(self.robot_hidden_dims) < 1):
-            raise ValueError(
-                f"PixelSACConfig.robot_hidden_dims must be positive, got {self.robot_hidden_dims}"
-            )
-        if self.augmentation == "none" and (self.target_augmentations, self.q_augmentations) != (
-            1,
-            1,
-        ):
-            raise ValueError(
-                "target_augmentations and q_augmentations > 1 need augmentation='crop' "
-                f"(got K={self.target_augmentations}, M={self.q_augmentations} without it)"
-            )
-        if self.latent_penalty < 0:
-            raise ValueError(f"latent_penalty must be >= 0, got {self.latent_penalty}")
-        nets.conv_output_hw(self.image_shape[:2], self.cnn_layers)  # raises if too small
-
-    @classmethod
-    def drq(cls, image_shape, action_dim, **fields) -> PixelSACConfig:
-        """DrQ defaults (SPEC C.2): crops with pad 4, K = M = 2."""
-        defaults = {
-            "augmentation": "crop",
-            "image_pad": 4,
-            "target_augmentations": 2,
-            "q_augmentations": 2,
-        }
-        return cls(image_shape=image_shape, action_dim=action_dim, **{**defaults, **fields})
-
-    @classmethod
-    def sac_ae(cls, image_shape, action_dim, **fields) -> PixelSACConfig:
-        """SAC-AE defaults (SPEC C.2): the autoencoder step, no augmentation."""
-        return cls(image_shape=image_shape, action_dim=action_dim, autoencoder=True, **fields)
-
-    @property
-    def use_cost_critic(self) -> bool:
-        return self.cost_mode in COST_CRITIC_MODES
-
-    @property
-    def use_robot(self) -> bool:
-        return self.robot_dim > 0
-
-    @property
-    def target_entropy(self) -> float:
-        return -float(self.action_dim)
-
-
-@struct.dataclass
-class PixelSACHyperparams(SACHyperparams):
-    """:class:`jaxsafe.algos.sac.SACHyperparams` plus the SAC-AE learning rate (traced).
-
-    Attributes:
-        autoencoder_lr: Adam learning rate of the SAC-AE step (``sacae_autoencoder_lr``,
-            1e-5); unused by pixel SAC and DrQ.
-    """
-
-    autoencoder_lr: jax.Array
-
-    @classmethod
-    def default(cls, **overrides: Any) -> PixelSACHyperparams:
-        return default_hyperparams(**overrides)
-
-
-# The state defaults of jaxsafe.algos.sac, with the thesis pixel runs' discount 0.85
-# (SPEC C.5, H.16) and the SAC-AE lr 1e-5. Pixel Reach runs use lr 1e-4 (the default);
-# Push / pixel Barrier runs 1e-5.
-_PIXEL_OVERRIDES = {"gamma": 0.85, "autoencoder_lr": 1e-5}
-
-
-def default_hyperparams(**overrides: Any) -> PixelSACHyperparams:
-    """Pixel-agent hyperparameters as float32 arrays, with overrides.
-
-    Raises:
-        TypeError: for an unknown field name.
-    """
-    values = {**_PIXEL_OVERRIDES, **overrides}
-    autoencoder_lr = values.pop("autoencoder_lr")
-    base = sac_default_hyperparams(**values)
-    fields = {f.name: getattr(base, f.name) for f in dataclasses.fields(base)}
-    return PixelSACHyperparams(**fields, autoencoder_lr=jnp.asarray(autoencoder_lr, jnp.float32))
-
-
-@struct.dataclass
-class AutoencoderState:
-    """The SAC-AE decoder and the autoencoder's own Adam state.
-
-    Attributes:
-        decoder: decoder parameters.
-        opt_state: Adam state over ``{"cnn", "projection", "decoder"}`` (the shared CNN,
-            the critic head's projection and the decoder), separate from the critic's.
-    """
-
-    decoder: Params
-    opt_state: optax.OptState
-
-
-@struct.dataclass
-class PixelAgentState:
-    """All state of one pixel agent (see the module docstring for the ownership).
-
-    Attributes:
-        actor: actor head (projection + trunk) + Adam state.
-        critic: ``{"encoder": {"cnn", "robot_encoder"}, "head": twin critic}`` + Adam.
-        critic_target: ``{"encoder": ..., "head": ...}``, the targets' encoder copy and
-            the target critic head.
-        cost_critic: the cost-critic head + Adam (None without a cost critic).
-        cost_critic_target: the target cost head (None without a cost critic); reads
-            ``critic_target["encoder"]``.
-        log_alpha: ``log alpha`` + Adam state.
-        lagrange: the Lagrange multiplier (``cost_mode == "lagrangian"``) or None.
-        autoencoder: SAC-AE decoder + Adam state (None unless ``autoencoder``).
-        update_step: int32[], number of updates done.
-    """
-
-    actor: Learner
-    critic: Learner
-    critic_target: Params
-    cost_critic: Learner | None
-    cost_critic_target: Params | None
-    log_alpha: Learner
-    lagrange: safety.LagrangeState | None
-    autoencoder: AutoencoderState | None
-    update_step: jax.Array
-
-    @property
-    def alpha(self) -> jax.Array:
-        return jnp.exp(self.log_alpha.params)
-
-
-class PixelViews(NamedTuple):
-    """V views of a batch of pixel observations.
-
-    Attributes:
-        pixels: [V, B, H, W, C] (uint8, possibly augmented).
-        robot: float32[V, B, R], or None without a robot vector.
-    """
-
-    pixels: jax.Array
-    robot: jax.Array | None
-
-
-class PixelLosses(NamedTuple):
-    """The pure loss functions of :func:`make_pixel_sac` (exposed for tests).
-
-    Attributes:
-        critic: ``(critic_params, critic_target_params, actor_params, alpha, obs_views
-            [M], next_views [K], action [B, A], reward [B], not_done [B], gamma, key) ->
-            (loss, aux)``; ``key`` draws the next-action noise ``normal(key, [K, B, A])``.
-        cost_critic: ``(cost_params, cost_target_params, critic_params,
-            critic_target_params, actor_params, alpha, obs_views, next_views, action,
-            cost [B], terminated [B], gamma, key) -> (loss, aux)``; same key use. Reads
-            the online encoder through ``stop_gradient``.
-        actor: ``(actor_params, critic_params, cost_critic_params, alpha, multiplier,
-            pixels [B, H, W, C], robot [B, R] | None, key) -> (loss, ActorAux)``; ``key``
-            draws ``normal(key, [B, A])``; the encoder is read through ``stop_gradient``.
-        alpha: ``(log_alpha, log_prob [B]) -> loss``.
-        autoencoder: ``(ae_params {"cnn", "projection", "decoder"}, pixels [B, H, W, C],
-            key) -> (loss, aux)``; ``key`` draws the target noise.
-    """
-
-    critic: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-    cost_critic: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-    actor: Callable[..., tuple[jax.Array, ActorAux]]
-    alpha: Callable[..., jax.Array]
-    autoencoder: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-
-
-def pixel_observation(obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-    """The pixel agents' input: ``obs["pixels"]`` and, if present, ``obs["robot"]``.
-
-    Used as the loop's ``observation_fn`` (what the replay buffer stores). The robot
-    vector is kept even for agents that ignore it (80 bytes per transition).
-    """
-    if PIXELS_KEY not in obs:
-        raise ValueError(
-            f"pixel agents need obs[{PIXELS_KEY!r}] (wrap the env with "
-            f"jaxsafe.envs.pixels.PixelObsWrapper); got keys {sorted(obs)}"
-        )
-    return {k: obs[k] for k in (PIXELS_KEY, ROBOT_KEY) if k in obs}
-
-
-def _soft(tau: jax.Array, online: Params, target: Params) -> Params:
-    return jax.tree.map(lambda n, o: (tau * n + (1.0 - tau) * o).astype(o.dtype), online, target)
-
-
-def _obs_robot(config: PixelSACConfig, obs: Mapping[str, jax.Array]) -> jax.Array | None:
-    if not config.use_robot:
-        return None
-    if ROBOT_KEY not in obs:
-        raise ValueError(
-            f"PixelSACConfig.robot_dim={config.robot_dim} but the observation has no "
-            f"{ROBOT_KEY!r} entry (keys {sorted(obs)})"
-        )
-    robot = obs[ROBOT_KEY].astype(jnp.float32)
-    if robot.shape[-1] != config.robot_dim:
-        raise ValueError(
-            f"obs[{ROBOT_KEY!r}] has {robot.shape[-1]} dims, config {config.robot_dim}"
-        )
-    return robot
-
-
-def _obs_pixels(config: PixelSACConfig, obs: Mapping[str, jax.Array]) -> jax.Array:
-    if not isinstance(obs, Mapping) or PIXELS_KEY not in obs:
-        raise ValueError(f"pixel agents take obs dicts with a {PIXELS_KEY!r} entry")
-    pixels = obs[PIXELS_KEY]
-    if tuple(pixels.shape[-3:]) != config.image_shape:
-        raise ValueError(
-            f"obs[{PIXELS_KEY!r}] has trailing shape {tuple(pixels.shape[-3:])}, "
-            f"config image_shape {config.image_shape}"
-        )
-    return pixels
-
-
-def make_views(
-    config: PixelSACConfig, batch: Transition, key: PRNGKey
-) -> tuple[PixelViews, PixelViews]:
-    """The M obs views and K next-obs views of a stored (un-augmented) batch.
-
-    ``augmentation="crop"``: ``key_obs, key_next, key_bug = jax.random.split(key, 3)``;
-    obs views ``random_crop_views(key_obs, obs, M, pad)``, next views
-    ``random_crop_views(key_next, next_obs, K, pad)`` (independent crops). With
-    ``reproduce_drq_robot_bug`` and a robot vector, next view 0 is
-    ``random_crop_views(key_next, next_obs, 1, pad)`` and views 1..K-1 are
-    ``random_crop_views(key_bug, obs, K - 1, pad)`` with the *obs* robot vector (SPEC
-    H.5). ``augmentation="none"``: one view each, the batch itself. Robot vectors are
-    never augmented.
-
-    Returns:
-        ``(obs_views [M, B, ...], next_views [K, B, ...])``, pixels uint8.
-    """
-    pixels, next_pixels = _obs_pixels(config, batch.obs), _obs_pixels(config, batch.next_obs)
-    robot, next_robot = _obs_robot(config, batch.obs), _obs_robot(config, batch.next_obs)
-    num_q_views, num_target_views = config.q_augmentations, config.target_augmentations
-    pad = config.image_pad
-    buggy = (
-        config.augmentation == "crop"
-        and config.reproduce_drq_robot_bug
-        and config.use_robot
-        and num_target_views > 1
-    )
-    if config.augmentation == "crop":
-        key_obs, key_next, key_bug = jax.random.split(key, 3)
-        obs_pixels = augment.random_crop_views(key_obs, pixels, num_q_views, pad)
-        if buggy:  # SPEC H.5: views k >= 1 are augmented copies of the current obs.
-            first = augment.random_crop_views(key_next, next_pixels, 1, pad)
-            rest = augment.random_crop_views(key_bug, pixels, num_target_views - 1, pad)
-            next_views_pixels = jnp.concatenate([first, rest], axis=0)
-        else:
-            next_views_pixels = augment.random_crop_views(
-                key_next, next_pixels, num_target_views, pad
-            )
-    else:
-        obs_pixels, next_views_pixels = pixels[None], next_pixels[None]
-    obs_robot = next_views_robot = None
-    if config.use_robot:
-        obs_robot = jnp.broadcast_to(robot, (num_q_views,) + robot.shape)
-        if buggy:
-            rest = jnp.broadcast_to(robot, (num_target_views - 1,) + robot.shape)
-            next_views_robot = jnp.concatenate([next_robot[None], rest], axis=0)
-        else:
-            next_views_robot = jnp.broadcast_to(next_robot, (num_target_views,) + robot.shape)
-    return PixelViews(obs_pixels, obs_robot), PixelViews(next_views_pixels, next_views_robot)
 
 
 def make_pixel_sac(config: PixelSACConfig) -> Agent:
@@ -485,7 +98,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         config: the :class:`PixelSACConfig`.
 
     Returns:
-        A :class:`jaxsafe.algos.sac.Agent` whose ``networks`` are
+        A :class:`jaxsafe.algos.common.Agent` whose ``networks`` are
         :class:`jaxsafe.networks.PixelSACNetworks` and ``losses`` :class:`PixelLosses`.
     """
     networks = nets.make_pixel_sac_networks(
@@ -596,39 +209,18 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         mu, log_std = actor_apply(actor_params, features, robot_features)
         action, log_prob = nets.sample_tanh_gaussian(mu, log_std, key)
         q_pi = jnp.min(critic_apply(critic_params["head"], features, robot_features, action), 0)
-        per_sample = alpha * log_prob - q_pi
         if use_cost_critic:
             cost_q_pi = jnp.max(
                 critic_apply(cost_critic_params, features, robot_features, action), axis=0
             )
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
-        if config.cost_mode == "safety_training":
-            per_sample = per_sample + cost_q_pi
-        elif config.cost_mode == "lagrangian":
-            per_sample = per_sample + multiplier * cost_q_pi
-            if config.lagrange_normalize:
-                per_sample = per_sample / (1.0 + multiplier)
+        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier)
         aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
-        return jnp.mean(per_sample), jax.tree.map(jax.lax.stop_gradient, aux)
+        return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
-    def alpha_loss(log_alpha, log_prob):
-        """``mean(alpha (-log pi - target_entropy).detach())`` (SPEC C.2)."""
-        entropy_gap = jax.lax.stop_gradient(-log_prob - target_entropy)
-        return jnp.mean(jnp.exp(log_alpha) * entropy_gap)
-
-    def autoencoder_loss(ae_params, pixels, key):
-        """SAC-AE: ``MSE(decoder(projection(cnn(obs))), reconstruction_target(obs))``."""
-        latent = networks.critic_latent(
-            ae_params["projection"], networks.cnn(ae_params["cnn"], pixels)
-        )
-        decoded = networks.decoder.apply(ae_params["decoder"], latent)
-        target = sac_ae.reconstruction_target(pixels, key)
-        reconstruction = sac_ae.reconstruction_loss(decoded, target)
-        loss = reconstruction
-        if config.latent_penalty > 0:
-            loss = loss + config.latent_penalty * sac_ae.latent_l2(latent)
-        return loss, {"reconstruction": reconstruction}
+    alpha_loss = make_alpha_loss(target_entropy)
+    autoencoder_loss = sac_ae.make_autoencoder_loss(config, networks)
 
     losses = PixelLosses(
         critic=critic_loss,
@@ -639,13 +231,6 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
     )
 
     # Agent functions.
-
-    def autoencoder_params(critic_params: Params, decoder_params: Params) -> Params:
-        return {
-            "cnn": critic_params["encoder"]["cnn"],
-            "projection": critic_params["head"]["params"]["projection"],
-            "decoder": decoder_params,
-        }
 
     def init(key: PRNGKey, hparams: PixelSACHyperparams) -> PixelAgentState:
         """Fresh agent state; the targets start equal to their online networks.
@@ -668,11 +253,9 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             cost_critic, cost_critic_target = None, None
         autoencoder = None
         if config.autoencoder:
-            decoder = networks.decoder.init(key_decoder)
-            learner = init_learner(
-                autoencoder_tx, autoencoder_params(critic_params, decoder), hparams.autoencoder_lr
+            autoencoder = sac_ae.init_autoencoder(
+                autoencoder_tx, networks, critic_params, key_decoder, hparams.autoencoder_lr
             )
-            autoencoder = AutoencoderState(decoder=decoder, opt_state=learner.opt_state)
         log_alpha = jnp.log(jnp.asarray(hparams.init_temperature, jnp.float32))
         return PixelAgentState(
             actor=init_learner(actor_tx, networks.actor.init(key_actor), hparams.actor_lr),
@@ -795,7 +378,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         )
         # 4. Soft target updates: encoder and projections encoder_tau, Q heads critic_tau.
         critic_target = {
-            "encoder": _soft(
+            "encoder": soft_update(
                 hparams.encoder_tau, critic.params["encoder"], state.critic_target["encoder"]
             ),
             "head": polyak_update(
@@ -809,26 +392,18 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         # 5. SAC-AE: the critic encoder + decoder, own Adam, un-augmented obs.
         autoencoder = state.autoencoder
         if config.autoencoder:
-            learner = Learner(
-                params=autoencoder_params(critic.params, autoencoder.decoder),
-                opt_state=autoencoder.opt_state,
+            critic, autoencoder = sac_ae.autoencoder_step(
+                config,
+                autoencoder_tx,
+                autoencoder_loss,
+                state.update_step,
+                critic,
+                autoencoder,
+                obs_pixels(config, batch.obs),
+                key_ae,
+                hparams.autoencoder_lr,
+                metrics,
             )
-            (loss, ae_aux), grads = jax.value_and_grad(autoencoder_loss, has_aux=True)(
-                learner.params, _obs_pixels(config, batch.obs), key_ae
-            )
-            learner = apply_gradients(autoencoder_tx, learner, grads, hparams.autoencoder_lr)
-            new_params = learner.params
-            head = critic.params["head"]
-            head = {**head, "params": {**head["params"], "projection": new_params["projection"]}}
-            encoder = {**critic.params["encoder"], "cnn": new_params["cnn"]}
-            ae_critic = critic.replace(params={"encoder": encoder, "head": head})
-            ae_state = AutoencoderState(decoder=new_params["decoder"], opt_state=learner.opt_state)
-            if config.autoencoder_update_freq > 1:
-                do_ae = state.update_step % config.autoencoder_update_freq == 0
-                ae_critic, ae_state = _select(do_ae, (ae_critic, ae_state), (critic, autoencoder))
-            critic, autoencoder = ae_critic, ae_state
-            metrics["loss/autoencoder"] = loss
-            metrics["train/reconstruction_mse"] = ae_aux["reconstruction"]
 
         new_state = PixelAgentState(
             actor=actor,
@@ -845,7 +420,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
 
     def features(state: PixelAgentState, obs: Mapping[str, jax.Array]):
         return encode(
-            state.critic.params["encoder"], _obs_pixels(config, obs), _obs_robot(config, obs)
+            state.critic.params["encoder"], obs_pixels(config, obs), obs_robot(config, obs)
         )
 
     def act(
@@ -924,16 +499,38 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
     )
 
 
+def make_drq(config: PixelSACConfig) -> Agent:
+    """The DrQ agent (:mod:`jaxsafe.algos.drq`): :func:`make_pixel_sac` with crops.
+
+    ``config.augmentation`` is forced to ``"crop"``; K and M are taken from the config
+    (``PixelSACConfig.drq()`` gives the thesis' K = M = 2, pad 4).
+    """
+    return make_pixel_sac(dataclasses.replace(config, augmentation="crop"))
+
+
+def make_sac_ae(config: PixelSACConfig) -> Agent:
+    """The SAC-AE agent (:mod:`jaxsafe.algos.sac_ae`): :func:`make_pixel_sac` with the
+    autoencoder step.
+
+    ``config.autoencoder`` is forced on; no augmentation (``augmentation="none"``).
+    """
+    return make_pixel_sac(
+        dataclasses.replace(
+            config,
+            autoencoder=True,
+            augmentation="none",
+            target_augmentations=1,
+            q_augmentations=1,
+        )
+    )
+
+
 __all__ = [
     "AUGMENTATIONS",
-    "AutoencoderState",
     "PixelAgentState",
     "PixelLosses",
     "PixelSACConfig",
-    "PixelSACHyperparams",
-    "PixelViews",
-    "default_hyperparams",
+    "make_drq",
     "make_pixel_sac",
-    "make_views",
-    "pixel_observation",
+    "make_sac_ae",
 ]

@@ -1,10 +1,12 @@
 """State SAC with the thesis' safety variants, as pure functions (SPEC C.1-C.3).
 
 ``make_sac(config)`` closes over the static :class:`SACConfig` and returns an
-:class:`Agent` of pure functions. Everything that may be swept (learning rates,
-discount, taus, temperatures, safety weights and limits) lives in the traced
-:class:`SACHyperparams` pytree, so ``jax.vmap(agent.init)(keys, hparams)`` and a
-vmapped ``agent.update`` run many seeds / hyperparameter settings at once.
+:class:`~jaxsafe.algos.common.Agent` of pure functions (the update steps it shares with
+the pixel agents are in :mod:`jaxsafe.algos.common`). Everything that may be swept
+(learning rates, discount, taus, temperatures, safety weights and limits) lives in the
+traced :class:`~jaxsafe.algos.hyperparams.SACHyperparams` pytree, so
+``jax.vmap(agent.init)(keys, hparams)`` and a vmapped ``agent.update`` run many seeds /
+hyperparameter settings at once.
 
 One ``update`` is one gradient step in the order of SPEC C.2:
 
@@ -22,7 +24,7 @@ both frequencies 1, as in every thesis experiment, this makes no difference).
 When a frequency is > 1 the skipped step is still computed and discarded with a
 ``jnp.where`` (so its loss is still reported in the metrics).
 
-Cost modes (``COST_MODES``):
+Cost modes (:data:`jaxsafe.algos.hyperparams.COST_MODES`):
 
 * ``none``: plain SAC, no cost critic.
 * ``reward``: train on ``reward_weight * r - cost_weight * c`` (eq. 4.1).
@@ -42,7 +44,7 @@ Cost modes (``COST_MODES``):
   ``s = cost_shaping``; actor loss ``alpha log pi - min Q + lambda max QC`` (never
   normalised) with ``lambda`` the multiplier (fixed when ``lagrange_lr = 0``); the
   evaluation action is the safety-evaluation selector where ``safety_selector = 1``,
-  else ``tanh(mu)``. :data:`COST_MODE_HYPERPARAMS` gives the values that make a run
+  else ``tanh(mu)``. ``hyperparams.COST_MODE_HYPERPARAMS`` gives the values that make a run
   behave like each of the other modes (``safety_training``: ``lambda`` fixed at 1;
   ``none``/``reward``/``safety_evaluation``: fixed at 0; ``lagrangian``: its own
   ``init_lagrange``/``lagrange_lr``); such a run matches the dedicated program of
@@ -55,64 +57,42 @@ safety-evaluation candidates and ``...`` any leading axes.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from jaxsafe import networks as nets
 from jaxsafe.algos import safety
-from jaxsafe.envs.base import flatten_obs
+from jaxsafe.algos.common import (
+    COST_CRITIC_METRICS,
+    REWARD_CRITIC_METRICS,
+    ActorAux,
+    Agent,
+    Learner,
+    actor_objective,
+    apply_actor_step,
+    apply_critic_step,
+    apply_target_step,
+    as_flat_obs,
+    init_learner,
+    make_adam,
+    make_alpha_loss,
+    polyak_update,
+    target_taus,
+    training_reward,
+)
+from jaxsafe.algos.hyperparams import (
+    COST_CRITIC_MODES,
+    COST_MODES,
+    LAGRANGE_MODES,
+    PER_RUN,
+    SACHyperparams,
+)
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
-
-RUN_COST_MODES = ("none", "reward", "safety_training", "safety_evaluation", "lagrangian")
-"""The cost modes a single run can have (``TrainConfig.cost``, ``--sweep.cost``)."""
-PER_RUN = "per_run"
-"""The static cost mode whose runs each take their cost mode from traced hyperparameters."""
-COST_MODES = RUN_COST_MODES + (PER_RUN,)
-COST_CRITIC_MODES = ("safety_training", "safety_evaluation", "lagrangian", PER_RUN)
-LAGRANGE_MODES = ("lagrangian", PER_RUN)
-"""Cost modes whose agent state carries a Lagrange multiplier."""
-
-# What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
-# weight s, the Lagrange multiplier (fixed when lagrange_lr = 0) and the eval selector.
-# Values not listed (``lagrangian``'s ``init_lagrange``, ``lagrange_lr``) are the run's own.
-COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
-    mode: {"cost_shaping": shaping, **multiplier, "safety_selector": selector}
-    for mode, shaping, multiplier, selector in (
-        ("none", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
-        ("reward", 1.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
-        ("safety_training", 0.0, {"init_lagrange": 1.0, "lagrange_lr": 0.0}, 0.0),
-        ("safety_evaluation", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 1.0),
-        ("lagrangian", 0.0, {}, 0.0),
-    )
-}
-"""Run cost mode -> the traced hyperparameters it fixes in a ``per_run`` program."""
-
-
-def cost_mode_hyperparams(cost_mode: str) -> dict[str, float]:
-    """The hyperparameter overrides that make a ``per_run`` run act as ``cost_mode``.
-
-    Args:
-        cost_mode: one of :data:`RUN_COST_MODES`.
-
-    Returns:
-        ``{name: value}`` for :func:`default_hyperparams` (a copy of
-        :data:`COST_MODE_HYPERPARAMS` ``[cost_mode]``).
-
-    Raises:
-        ValueError: for an unknown cost mode.
-    """
-    if cost_mode not in COST_MODE_HYPERPARAMS:
-        raise ValueError(
-            f"unknown cost mode {cost_mode!r} for a per_run program; "
-            f"expected one of {RUN_COST_MODES}"
-        )
-    return dict(COST_MODE_HYPERPARAMS[cost_mode])
 
 
 @dataclass(frozen=True)
@@ -199,120 +179,6 @@ class SACConfig:
 
 
 @struct.dataclass
-class SACHyperparams:
-    """Traced SAC hyperparameters; every field a float32 array (scalar per run).
-
-    Add a leading axis to any subset of runs and ``jax.vmap`` over it.
-
-    Attributes:
-        actor_lr: actor Adam learning rate.
-        critic_lr: critic and cost-critic Adam learning rate.
-        alpha_lr: temperature Adam learning rate (betas 0.5, 0.999).
-        gamma: discount (reward and cost critic).
-        critic_tau: soft-update rate of the Q heads (0.01).
-        encoder_tau: soft-update rate of the projection heads (0.05).
-        init_temperature: initial alpha; ``log_alpha = log(init_temperature)``.
-        reward_weight: lambda_r of eq. 4.1 (``reward`` cost mode).
-        cost_weight: lambda_c of eq. 4.1 (``reward`` cost mode).
-        safety_threshold: delta of the safety-evaluation selector (0.05).
-        cost_limit: Lagrangian constraint threshold, in discounted cost-value units.
-        lagrange_lr: Lagrange multiplier ascent step size.
-        init_lagrange: initial Lagrange multiplier (>= 0).
-        cost_shaping: ``per_run`` only: weight ``s`` of the eq. 4.1 shaping in the
-            training reward ``(1 - s) r + s (reward_weight r - cost_weight c)``
-            (1 for ``reward`` runs, 0 otherwise). Set from the run's cost mode
-            (:func:`cost_mode_hyperparams`), not a user hyperparameter.
-        safety_selector: ``per_run`` only: 1 evaluates with the safety-evaluation
-            selector, 0 with ``tanh(mu)`` (1 for ``safety_evaluation`` runs). Set from
-            the run's cost mode, not a user hyperparameter.
-    """
-
-    actor_lr: jax.Array
-    critic_lr: jax.Array
-    alpha_lr: jax.Array
-    gamma: jax.Array
-    critic_tau: jax.Array
-    encoder_tau: jax.Array
-    init_temperature: jax.Array
-    reward_weight: jax.Array
-    cost_weight: jax.Array
-    safety_threshold: jax.Array
-    cost_limit: jax.Array
-    lagrange_lr: jax.Array
-    init_lagrange: jax.Array
-    cost_shaping: jax.Array
-    safety_selector: jax.Array
-
-    @classmethod
-    def default(cls, **overrides: Any) -> SACHyperparams:
-        """Same as :func:`default_hyperparams`."""
-        return default_hyperparams(**overrides)
-
-
-# Thesis state-agent values (FetchPushBarrier state runs and all teachers, SPEC
-# C.5): lr 1e-4, gamma 0.99, init_temperature 0.5, taus 0.01 / 0.05,
-# lambda_r = lambda_c = 1, delta 0.05. The Lagrangian values are jaxsafe's own.
-_DEFAULT_HYPERPARAMS = {
-    "actor_lr": 1e-4,
-    "critic_lr": 1e-4,
-    "alpha_lr": 1e-4,
-    "gamma": 0.99,
-    "critic_tau": 0.01,
-    "encoder_tau": 0.05,
-    "init_temperature": 0.5,
-    "reward_weight": 1.0,
-    "cost_weight": 1.0,
-    "safety_threshold": 0.05,
-    "cost_limit": 1.0,
-    "lagrange_lr": 1e-3,
-    "init_lagrange": 0.0,
-    # Read only by cost_mode "per_run"; its runs set them from their cost mode.
-    "cost_shaping": 0.0,
-    "safety_selector": 0.0,
-}
-PER_RUN_HYPERPARAMS = ("cost_shaping", "safety_selector")
-"""Traced fields that only the ``per_run`` cost mode reads; derived from each run's cost
-mode, so they are not in ``jaxsafe.config.HyperparamsConfig``."""
-
-
-def default_hyperparams(**overrides: Any) -> SACHyperparams:
-    """Thesis state-agent hyperparameters as float32 arrays, with overrides.
-
-    Args:
-        **overrides: field name -> value (a scalar, or an array with a leading
-            sweep axis).
-
-    Returns:
-        A :class:`SACHyperparams`.
-
-    Raises:
-        TypeError: for an unknown field name.
-    """
-    unknown = set(overrides) - set(_DEFAULT_HYPERPARAMS)
-    if unknown:
-        raise TypeError(
-            f"unknown SAC hyperparameter(s) {sorted(unknown)}; valid: {sorted(_DEFAULT_HYPERPARAMS)}"
-        )
-    values = {**_DEFAULT_HYPERPARAMS, **overrides}
-    return SACHyperparams(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
-
-
-@struct.dataclass
-class Learner:
-    """One trained parameter set and its optimiser state.
-
-    Attributes:
-        params: the parameters (a tree, or float32[] for ``log_alpha``).
-        opt_state: the ``optax.inject_hyperparams(adam)`` state; its
-            ``hyperparams["learning_rate"]`` is overwritten from the
-            hyperparameters at every step.
-    """
-
-    params: Params
-    opt_state: optax.OptState
-
-
-@struct.dataclass
 class AgentState:
     """All SAC state of one run.
 
@@ -343,20 +209,6 @@ class AgentState:
         return jnp.exp(self.log_alpha.params)
 
 
-class ActorAux(NamedTuple):
-    """Side outputs of the actor loss (all without gradient).
-
-    Attributes:
-        log_prob: float32[B], ``log pi(a|s)`` of the reparameterised sample.
-        q_pi: float32[B], ``min(Q1, Q2)(s, a)``.
-        cost_q_pi: float32[B], ``max(QC1, QC2)(s, a)`` (zeros without cost critic).
-    """
-
-    log_prob: jax.Array
-    q_pi: jax.Array
-    cost_q_pi: jax.Array
-
-
 class SACLosses(NamedTuple):
     """The pure loss functions of :func:`make_sac` (exposed for tests/diagnostics).
 
@@ -376,243 +228,6 @@ class SACLosses(NamedTuple):
     cost_critic: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
     actor: Callable[..., tuple[jax.Array, ActorAux]]
     alpha: Callable[..., jax.Array]
-
-
-class Agent(NamedTuple):
-    """The pure functions of a SAC agent.
-
-    Attributes:
-        init: ``(key, hparams) -> AgentState``.
-        update: ``(agent_state, batch [B, ...], hparams, key) -> (agent_state,
-            metrics)``; one gradient step (module docstring).
-        act: ``(agent_state, obs [..., O], key, deterministic) -> action [..., A]``;
-            ``deterministic`` is a static Python bool (``tanh(mu)`` if True, else a
-            tanh-Gaussian sample).
-        eval_act: ``(agent_state, obs [..., O], key, hparams) -> action [..., A]``;
-            ``tanh(mu)``, or the safety-evaluation selector for
-            ``cost_mode == "safety_evaluation"``.
-        networks: the underlying :class:`jaxsafe.networks.SACNetworks`.
-        losses: the :class:`SACLosses` used by ``update``.
-        config: the static config the agent was built from.
-    """
-
-    init: Callable[[PRNGKey, SACHyperparams], AgentState]
-    update: Callable[[AgentState, Transition, SACHyperparams, PRNGKey], tuple[AgentState, Metrics]]
-    act: Callable[..., jax.Array]
-    eval_act: Callable[[AgentState, jax.Array, PRNGKey, SACHyperparams], jax.Array]
-    networks: nets.SACNetworks
-    losses: SACLosses
-    config: SACConfig
-
-
-def make_adam(b1: float) -> optax.GradientTransformation:
-    """Adam with a learning rate injected into its state (traced, sweepable).
-
-    The constructed learning rate is a placeholder: :func:`init_learner` and
-    :func:`apply_gradients` write the hyperparameter value into the state.
-    """
-    return optax.inject_hyperparams(
-        optax.adam, static_args=("b1", "b2"), hyperparam_dtype=jnp.float32
-    )(learning_rate=0.0, b1=b1, b2=0.999)
-
-
-def _with_learning_rate(opt_state: Any, learning_rate: jax.Array) -> Any:
-    hyperparams = {
-        **opt_state.hyperparams,
-        "learning_rate": jnp.asarray(learning_rate, jnp.float32),
-    }
-    return opt_state._replace(hyperparams=hyperparams)
-
-
-def init_learner(
-    tx: optax.GradientTransformation, params: Params, learning_rate: jax.Array
-) -> Learner:
-    """A :class:`Learner` with a fresh optimiser state using ``learning_rate``."""
-    return Learner(params=params, opt_state=_with_learning_rate(tx.init(params), learning_rate))
-
-
-def apply_gradients(
-    tx: optax.GradientTransformation, learner: Learner, grads: Params, learning_rate: jax.Array
-) -> Learner:
-    """One optimiser step with the given (traced) learning rate."""
-    opt_state = _with_learning_rate(learner.opt_state, learning_rate)
-    updates, opt_state = tx.update(grads, opt_state, learner.params)
-    return Learner(params=optax.apply_updates(learner.params, updates), opt_state=opt_state)
-
-
-def polyak_update(
-    online: Params, target: Params, *, head_tau: jax.Array, encoder_tau: jax.Array
-) -> Params:
-    """Soft target update ``theta' <- tau theta + (1 - tau) theta'`` (SPEC C.2 step 4).
-
-    Leaves in the projection (encoder) group use ``encoder_tau``, all others (the
-    Q heads) ``head_tau``; the split is :func:`jaxsafe.networks.encoder_mask`.
-
-    Args:
-        online: the online critic parameters.
-        target: the target parameters (same structure).
-        head_tau: float32[], ``critic_tau``.
-        encoder_tau: float32[], ``encoder_tau``.
-
-    Returns:
-        The new target parameters.
-    """
-    mask = nets.encoder_mask(online)
-
-    def soft(is_encoder: bool, new: jax.Array, old: jax.Array) -> jax.Array:
-        tau = encoder_tau if is_encoder else head_tau
-        return (tau * new + (1.0 - tau) * old).astype(old.dtype)
-
-    return jax.tree.map(soft, mask, online, target)
-
-
-def as_flat_obs(obs: Any) -> jax.Array:
-    """The state-agent input: ``obs`` itself, or ``flatten_obs`` of an env obs dict.
-
-    Shapes: ``[..., O]`` or ``{"observation": [..., O - 6], "achieved_goal": [..., 3],
-    "desired_goal": [..., 3], ...} -> [..., O]``.
-    """
-    if isinstance(obs, Mapping):
-        return flatten_obs(obs)
-    return obs
-
-
-def _select(pred: jax.Array, new: Any, old: Any) -> Any:
-    return jax.tree.map(lambda n, o: jnp.where(pred, n, o), new, old)
-
-
-def apply_actor_step(
-    config,
-    state,
-    *,
-    actor_tx,
-    alpha_tx,
-    alpha_loss: Callable,
-    grads: Params,
-    loss: jax.Array,
-    actor_aux: ActorAux,
-    alpha: jax.Array,
-    hparams,
-    use_cost_critic: bool,
-    metrics: Metrics,
-):
-    """Step 3 of the update (SPEC C.2), shared by state and pixel SAC.
-
-    Applies the actor gradients, the temperature update and, for ``lagrangian`` and
-    ``per_run``, the multiplier update; skips all three on steps that
-    ``actor_update_freq`` leaves out. Writes its metrics into ``metrics``.
-
-    Returns:
-        (actor, log_alpha, lagrange).
-    """
-    actor = apply_gradients(actor_tx, state.actor, grads, hparams.actor_lr)
-    metrics["loss/actor"] = loss
-    metrics["train/entropy"] = -jnp.mean(actor_aux.log_prob)
-    metrics["train/q_pi_mean"] = jnp.mean(actor_aux.q_pi)
-    metrics["train/alpha"] = alpha
-
-    loss, grad = jax.value_and_grad(alpha_loss)(state.log_alpha.params, actor_aux.log_prob)
-    log_alpha = apply_gradients(alpha_tx, state.log_alpha, grad, hparams.alpha_lr)
-    metrics["loss/alpha"] = loss
-
-    lagrange = state.lagrange
-    if config.cost_mode in LAGRANGE_MODES:
-        lagrange = safety.lagrange_update(
-            state.lagrange,
-            jnp.mean(actor_aux.cost_q_pi),
-            cost_limit=hparams.cost_limit,
-            learning_rate=hparams.lagrange_lr,
-        )
-    if use_cost_critic:
-        metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)
-
-    if config.actor_update_freq > 1:
-        do_actor = state.update_step % config.actor_update_freq == 0
-        actor, log_alpha, lagrange = _select(
-            do_actor,
-            (actor, log_alpha, lagrange),
-            (state.actor, state.log_alpha, state.lagrange),
-        )
-    if lagrange is not None:
-        metrics["train/lagrange_multiplier"] = lagrange.multiplier
-    return actor, log_alpha, lagrange
-
-
-REWARD_CRITIC_METRICS = ("loss/critic", "train/q_mean", "train/target_q_mean")
-COST_CRITIC_METRICS = ("loss/cost_critic", "train/cost_q_mean", "train/cost_target_mean")
-
-
-def apply_critic_step(
-    tx: optax.GradientTransformation,
-    learner: Learner,
-    loss_fn: Callable,
-    loss_args: tuple,
-    learning_rate: jax.Array,
-    *,
-    metric_names: tuple[str, str, str],
-    metrics: Metrics,
-) -> Learner:
-    """Steps 1 and 2 of the update (SPEC C.2), shared by state and pixel SAC.
-
-    One gradient step of a (reward or cost) critic whose loss is
-    ``loss_fn(learner.params, *loss_args) -> (loss, {"q": ..., "target": ...})``. Writes
-    the loss and the mean Q and target into ``metrics`` under ``metric_names`` (loss,
-    Q, target; :data:`REWARD_CRITIC_METRICS` or :data:`COST_CRITIC_METRICS`).
-
-    Returns:
-        The updated :class:`Learner`.
-    """
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(learner.params, *loss_args)
-    loss_name, q_name, target_name = metric_names
-    metrics[loss_name] = loss
-    metrics[q_name] = jnp.mean(aux["q"])
-    metrics[target_name] = jnp.mean(aux["target"])
-    return apply_gradients(tx, learner, grads, learning_rate)
-
-
-def training_reward(config, batch: Transition, hparams) -> jax.Array:
-    """The reward of the critic target for ``config.cost_mode`` (:func:`safety.compose_reward`)."""
-    return safety.compose_reward(
-        batch.reward.astype(jnp.float32),
-        batch.cost.astype(jnp.float32),
-        batch.teacher_reward.astype(jnp.float32),
-        reward_weight=hparams.reward_weight,
-        cost_weight=hparams.cost_weight,
-        cost_mode=config.cost_mode,
-        use_teacher_reward=config.use_teacher_reward,
-        cost_shaping=hparams.cost_shaping,
-        teacher_alpha=batch.teacher_alpha,
-    )
-
-
-def target_taus(hparams) -> dict[str, jax.Array]:
-    """The :func:`polyak_update` rates: heads ``critic_tau``, encoders ``encoder_tau``."""
-    return {"head_tau": hparams.critic_tau, "encoder_tau": hparams.encoder_tau}
-
-
-def apply_target_step(config, state, critic_target: Params, cost_critic, hparams, use_cost_critic):
-    """Step 4 of the update (SPEC C.2), shared by state and pixel SAC.
-
-    Takes the reward critic's new soft target (computed by the agent, whose parameter
-    layout it knows), adds the cost critic's and keeps both old targets on the steps that
-    ``target_update_freq`` leaves out.
-
-    Returns:
-        (critic_target, cost_critic_target).
-    """
-    cost_critic_target = state.cost_critic_target
-    if use_cost_critic:
-        cost_critic_target = polyak_update(
-            cost_critic.params, state.cost_critic_target, **target_taus(hparams)
-        )
-    if config.target_update_freq > 1:
-        do_target = state.update_step % config.target_update_freq == 0
-        critic_target, cost_critic_target = _select(
-            do_target,
-            (critic_target, cost_critic_target),
-            (state.critic_target, state.cost_critic_target),
-        )
-    return critic_target, cost_critic_target
 
 
 def make_sac(config: SACConfig) -> Agent:
@@ -685,24 +300,15 @@ def make_sac(config: SACConfig) -> Agent:
         """
         action, log_prob = sample_action(actor_params, obs, key)
         q_pi = jnp.min(critic_apply(critic_params, obs, action), axis=0)
-        per_sample = alpha * log_prob - q_pi
         if use_cost_critic:
             cost_q_pi = jnp.max(critic_apply(cost_critic_params, obs, action), axis=0)
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
-        if config.cost_mode == "safety_training":
-            per_sample = per_sample + cost_q_pi
-        elif config.cost_mode in LAGRANGE_MODES:
-            per_sample = per_sample + multiplier * cost_q_pi
-            if config.lagrange_normalize:
-                per_sample = per_sample / (1.0 + multiplier)
+        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier)
         aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
-        return jnp.mean(per_sample), jax.tree.map(jax.lax.stop_gradient, aux)
+        return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
-    def alpha_loss(log_alpha, log_prob):
-        """``mean(alpha (-log pi - target_entropy).detach())``; uses alpha, not log alpha."""
-        entropy_gap = jax.lax.stop_gradient(-log_prob - target_entropy)
-        return jnp.mean(jnp.exp(log_alpha) * entropy_gap)
+    alpha_loss = make_alpha_loss(target_entropy)
 
     losses = SACLosses(
         critic=critic_loss, cost_critic=cost_critic_loss, actor=actor_loss, alpha=alpha_loss
@@ -944,29 +550,4 @@ def make_sac(config: SACConfig) -> Agent:
     )
 
 
-def stack_hyperparams(hparams: list[SACHyperparams]) -> SACHyperparams:
-    """Stacks per-run hyperparameters along a new leading sweep axis ``[S]``."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *hparams)
-
-
-__all__ = [
-    "COST_MODES",
-    "COST_MODE_HYPERPARAMS",
-    "PER_RUN",
-    "PER_RUN_HYPERPARAMS",
-    "RUN_COST_MODES",
-    "Agent",
-    "AgentState",
-    "Learner",
-    "SACConfig",
-    "SACHyperparams",
-    "SACLosses",
-    "apply_gradients",
-    "cost_mode_hyperparams",
-    "default_hyperparams",
-    "init_learner",
-    "make_adam",
-    "make_sac",
-    "polyak_update",
-    "stack_hyperparams",
-]
+__all__ = ["AgentState", "SACConfig", "SACLosses", "make_sac"]

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe.algos import augment
-from jaxsafe.algos.pixel_sac import PixelSACConfig, make_views
+from jaxsafe.algos.drq import make_views
+from jaxsafe.algos.pixel_sac import PixelSACConfig
 from jaxsafe.types import Transition
 
 PAD = 4

@@ -18,7 +18,11 @@ import pytest
 
 from jaxsafe import loop, sweep
 from jaxsafe import networks as nets
-from jaxsafe.algos.pixel_sac import PixelSACConfig, PixelViews, default_hyperparams, make_pixel_sac
+from jaxsafe import program as program_lib
+from jaxsafe.algos import registry
+from jaxsafe.algos.drq import PixelViews
+from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
+from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
 from jaxsafe.config import HyperparamsConfig, TrainConfig
 from jaxsafe.types import Transition
 from tests.pixel_probes import PixelPointReach
@@ -198,7 +202,7 @@ def test_cost_modes_under_seed_and_hparam_vmap(algo, cost_modes):
     one_obs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[2:], x.dtype), obs)
     keys = jax.ShapeDtypeStruct((seeds, 2), jnp.uint32)
     hparams = jax.tree.map(lambda x: jnp.stack([x, 2 * x]), default_hyperparams())
-    spec = loop.get_algo(algo, pixels=True)
+    spec = registry.get_algo(algo, pixels=True)
     for cost in cost_modes:
         config = TrainConfig(algo=algo, pixels=True, cost=cost, network="thesis", feature_dim=4,
                              hidden_dims=(8,), robot_hidden_dims=(4,))
@@ -222,10 +226,10 @@ def test_cost_modes_under_seed_and_hparam_vmap(algo, cost_modes):
 
 def test_registry_needs_pixels_for_pixel_agents():
     with pytest.raises(ValueError, match="pass --pixels"):
-        loop.get_algo("drq")
+        registry.get_algo("drq")
     with pytest.raises(ValueError, match="unknown pixel algo"):
-        loop.get_algo("ppo", pixels=True)
-    assert not loop.get_algo("sac").pixels and loop.get_algo("sac", pixels=True).pixels
+        registry.get_algo("ppo", pixels=True)
+    assert not registry.get_algo("sac").pixels and registry.get_algo("sac", pixels=True).pixels
     with pytest.raises(ValueError, match="pixel agents only"):
         TrainConfig(hparams=HyperparamsConfig(autoencoder_lr=1e-4))
 
@@ -243,16 +247,16 @@ def test_cli_builds_the_pixel_env_agent_and_replay():
     config = args.config
     assert config.algo == "drq" and config.pixels and config.reproduce_drq_robot_bug
     assert config.hparams.autoencoder_lr == 3e-5 and config.robot_hidden_dims == (32, 64)
-    env = train.make_env(config)
+    env = program_lib.make_env(config)
     assert type(env).__name__ == "PixelObsWrapper" and env.frame_stack == 3
-    spec = loop.get_algo(config.algo, config.pixels)
+    spec = registry.get_algo(config.algo, config.pixels)
     agent_input = loop.observation_spec(env, spec.observation_fn)
     assert agent_input["pixels"].shape == (84, 84, 9) and agent_input["robot"].shape == (10,)
     agent = spec.make_agent(config, agent_input, env.action_size)
     assert agent.networks.feature_dim == 39200  # SPEC C.1: 32 x 35 x 35
     assert (agent.config.target_augmentations, agent.config.q_augmentations) == (2, 2)
     assert agent.config.image_pad == 4 and agent.config.reproduce_drq_robot_bug
-    replay = loop.build_replay(config, env)
+    replay = loop.build_replay(config, env, spec)
     assert replay.capacity == 1000 and replay.frame_slots == 250 + 5 + 3  # episodes of 50
     runs = sweep.make_runs(config)
     train.check_replay([{"train/replay_frame_overflow": 0.0}], runs, 10)
@@ -273,10 +277,10 @@ def test_drq_training_run_lowers_the_critic_loss_and_stores_raw_frames():
                                   init_temperature=0.1),
     )
     env = PixelPointReach(cost_center=None)
-    parts = loop.make_train_parts(config, env)
+    parts = program_lib.make_train_parts(config, env)
     assert parts.replay.frame_slots == 250 + 25 + 3  # C_T + C_T / episode_length + k
     runs = sweep.make_runs(config)
-    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo("drq", True).make_hyperparams)
+    hparams = sweep.make_run_hyperparams(config, runs, registry.get_algo("drq", True))
     axes = sweep.state_axes()
     init = jit(jax.vmap(parts.init, in_axes=(0, 0), out_axes=axes))
     chunk = jit_loop(jax.vmap(parts.train_chunk, in_axes=(axes,), out_axes=(axes, 0)))

@@ -16,14 +16,9 @@ import pytest
 
 from jaxsafe import networks as nets
 from jaxsafe.algos import safety
-from jaxsafe.algos.sac import (
-    SACConfig,
-    SACHyperparams,
-    default_hyperparams,
-    make_sac,
-    polyak_update,
-    stack_hyperparams,
-)
+from jaxsafe.algos.common import polyak_update
+from jaxsafe.algos.hyperparams import SACHyperparams, default_hyperparams, stack_hyperparams
+from jaxsafe.algos.sac import SACConfig, make_sac
 from jaxsafe.types import Transition
 
 OBS, A, B = 3, 2, 6

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe.algos import sac_ae
-from jaxsafe.algos.pixel_sac import PixelSACConfig, default_hyperparams, make_pixel_sac
+from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
+from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
 from jaxsafe.types import Transition
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))

@@ -18,17 +18,16 @@ import numpy as np
 import pytest
 
 from jaxsafe.algos import safety
-from jaxsafe.algos.pixel_sac import PixelSACConfig
-from jaxsafe.algos.sac import (
+from jaxsafe.algos.hyperparams import (
     COST_MODE_HYPERPARAMS,
     PER_RUN,
     RUN_COST_MODES,
-    SACConfig,
     cost_mode_hyperparams,
     default_hyperparams,
-    make_sac,
     stack_hyperparams,
 )
+from jaxsafe.algos.pixel_sac import PixelSACConfig
+from jaxsafe.algos.sac import SACConfig, make_sac
 from jaxsafe.types import Transition
 
 OBS, A, B = 3, 2, 8

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxsafe.algos import safety
-from jaxsafe.algos.sac import COST_MODES
+from jaxsafe.algos.hyperparams import COST_MODES
 
 REWARD = np.array([1.0, -2.0, 0.5], np.float32)
 COST = np.array([0.0, 1.0, 0.25], np.float32)

@@ -1,0 +1,169 @@
+"""The algorithm registry: ``--algo`` name -> how to build the agent from a run config.
+
+:func:`get_algo` looks an entry up (:data:`ALGOS` for state observations,
+:data:`PIXEL_ALGOS` with ``--pixels``); :func:`check_cost_modes` checks that the agent
+supports the run's cost mode(s). Each entry is a :class:`~jaxsafe.algos.common.AlgoSpec`:
+the agent factory, its hyper-parameter defaults, the observation function (what the
+replay buffer stores) and its cost modes. This is the one module that imports every
+agent; the training loop (:mod:`jaxsafe.loop`) gets the spec from the program builder
+(:mod:`jaxsafe.program`) and imports none.
+"""
+
+from __future__ import annotations
+
+from jaxsafe.algos import pixel_sac, sac
+from jaxsafe.algos.common import AlgoSpec, pixel_observation
+from jaxsafe.algos.hyperparams import (
+    RUN_COST_MODES,
+    cost_mode_hyperparams,
+    default_hyperparams,
+    pixel_default_hyperparams,
+)
+from jaxsafe.config import TrainConfig
+from jaxsafe.envs.base import flatten_obs
+
+
+def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
+    return sac.make_sac(
+        sac.SACConfig(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            network=config.network,
+            feature_dim=config.feature_dim,
+            hidden_dims=tuple(config.hidden_dims),
+            cost_mode=config.agent_cost_mode,
+            entropy_in_cost_target=config.entropy_in_cost_target,
+            safety_eval_samples=config.safety_eval_samples,
+            actor_update_freq=config.actor_update_freq,
+            target_update_freq=config.target_update_freq,
+            use_teacher_reward=config.teacher is not None,
+        )
+    )
+
+
+def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fields):
+    robot_dim = 0
+    if config.pixel_robot:
+        if "robot" not in obs_spec:
+            raise ValueError("--pixel-robot needs obs['robot'] from the env; pass --no-pixel-robot")
+        robot_dim = int(obs_spec["robot"].shape[-1])
+    return pixel_sac.PixelSACConfig(
+        image_shape=tuple(obs_spec["pixels"].shape),
+        action_dim=action_dim,
+        robot_dim=robot_dim,
+        network=config.network,
+        feature_dim=config.feature_dim,
+        hidden_dims=tuple(config.hidden_dims),
+        robot_hidden_dims=tuple(config.robot_hidden_dims),
+        cnn_dtype=config.cnn_dtype,
+        cnn_conv=config.cnn_conv,
+        cost_mode=config.agent_cost_mode,
+        entropy_in_cost_target=config.entropy_in_cost_target,
+        safety_eval_samples=config.safety_eval_samples,
+        actor_update_freq=config.actor_update_freq,
+        target_update_freq=config.target_update_freq,
+        use_teacher_reward=config.teacher is not None,
+        image_pad=config.image_pad,
+        latent_penalty=config.ae_latent_penalty,
+        reproduce_drq_robot_bug=config.reproduce_drq_robot_bug,
+        **algo_fields,
+    )
+
+
+def _make_pixel_sac_agent(config: TrainConfig, obs_spec, action_dim: int):
+    return pixel_sac.make_pixel_sac(_pixel_sac_config(config, obs_spec, action_dim))
+
+
+def _make_drq_agent(config: TrainConfig, obs_spec, action_dim: int):
+    return pixel_sac.make_drq(
+        _pixel_sac_config(
+            config,
+            obs_spec,
+            action_dim,
+            augmentation="crop",
+            target_augmentations=config.drq_target_augmentations,
+            q_augmentations=config.drq_q_augmentations,
+        )
+    )
+
+
+def _make_sac_ae_agent(config: TrainConfig, obs_spec, action_dim: int):
+    return pixel_sac.make_sac_ae(_pixel_sac_config(config, obs_spec, action_dim, autoencoder=True))
+
+
+def _pixel_spec(make_agent) -> AlgoSpec:
+    return AlgoSpec(
+        make_agent=make_agent,
+        make_hyperparams=pixel_default_hyperparams,
+        observation_fn=pixel_observation,
+        cost_modes=RUN_COST_MODES,
+        pixels=True,
+    )
+
+
+ALGOS: dict[str, AlgoSpec] = {
+    "sac": AlgoSpec(
+        make_agent=_make_sac_agent,
+        make_hyperparams=default_hyperparams,
+        observation_fn=flatten_obs,
+        cost_modes=RUN_COST_MODES,
+        cost_mode_hyperparams=cost_mode_hyperparams,
+    ),
+    "drq": _pixel_spec(_make_drq_agent),
+    "sac_ae": _pixel_spec(_make_sac_ae_agent),
+}
+"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels. Only
+the state agent trains several cost modes in one program (``--sweep.cost``)."""
+
+PIXEL_ALGOS: dict[str, AlgoSpec] = {
+    "sac": _pixel_spec(_make_pixel_sac_agent),
+    "drq": ALGOS["drq"],
+    "sac_ae": ALGOS["sac_ae"],
+}
+"""``--algo`` name -> spec with ``--pixels``: plain pixel SAC, DrQ, SAC-AE (SPEC C.2)."""
+
+
+def get_algo(name: str, pixels: bool = False) -> AlgoSpec:
+    """Registry lookup (:data:`PIXEL_ALGOS` if ``pixels``, else :data:`ALGOS`).
+
+    Raises:
+        ValueError: unknown name (listing the registered ones), or a pixel agent asked
+            for without ``pixels``.
+    """
+    table = PIXEL_ALGOS if pixels else ALGOS
+    if name not in table:
+        kind = "pixel " if pixels else ""
+        raise ValueError(f"unknown {kind}algo {name!r}; available: {sorted(table)}")
+    spec = table[name]
+    if spec.pixels and not pixels:
+        raise ValueError(f"algo {name!r} reads pixel observations: pass --pixels")
+    return spec
+
+
+def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
+    """Raises ValueError unless ``spec``'s agent supports the cost mode(s) of ``config``.
+
+    ``config.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
+    listed mode must be, and the agent must train several modes in one program
+    (``spec.cost_mode_hyperparams``).
+    """
+    kind = "pixel " if spec.pixels else ""
+    if config.sweep.cost:
+        if spec.cost_mode_hyperparams is None:
+            raise ValueError(
+                f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.algo!r} "
+                "cannot train several cost modes in one program; give one --cost per "
+                f"program (one of {list(spec.cost_modes)}), or use the state agent "
+                "(--algo sac without --pixels)"
+            )
+        unsupported = [mode for mode in config.sweep.cost if mode not in spec.cost_modes]
+        if unsupported:
+            raise ValueError(
+                f"{kind}algo {config.algo!r} does not support cost mode(s) {unsupported}; "
+                f"supported: {list(spec.cost_modes)}"
+            )
+    if config.cost not in spec.cost_modes:
+        raise ValueError(
+            f"{kind}algo {config.algo!r} does not support cost mode {config.cost!r}; "
+            f"supported: {list(spec.cost_modes)}"
+        )

@@ -1,0 +1,461 @@
+"""The program builder (host side): config -> env -> agent -> sweep -> compiled parts.
+
+Every host entry point builds its program here: the training CLI (:mod:`jaxsafe.train`),
+the evaluation CLI (:mod:`jaxsafe.evaluate`), teacher loading, tests and benchmarks.
+
+- :func:`make_env`: the env of a config (a registry name or ``module:factory``, wrapped
+  for pixels);
+- :func:`make_train_parts`: the algorithm from :mod:`jaxsafe.algos.registry`, the teacher
+  (:func:`load_teacher`) and the pure single-agent functions of :mod:`jaxsafe.loop`;
+- :func:`build`: all of it for every run of the config (:mod:`jaxsafe.sweep`: seeds x
+  grid, split over devices) as a :class:`Program`;
+- :func:`restore_run`: the program of a finished run directory with its checkpoint;
+- :func:`make_evaluator`, :func:`final_evaluation`: the evaluation of all runs (SPEC F).
+
+Data flow of one training run: ``TrainConfig`` -> :func:`build` (env, ``AlgoSpec``,
+agent, replay, teacher, ``TrainParts``, ``Sweep``, run keys and hyper-parameters) ->
+``Program.sweep.init`` -> ``Program.sweep.train_chunk`` per chunk (the one compiled
+boundary; the host logs, evaluates and checkpoints between chunks, :mod:`jaxsafe.train`)
+-> :func:`final_evaluation`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsafe import envs, loop, sweep
+from jaxsafe.algos import registry
+from jaxsafe.algos.common import AlgoSpec
+from jaxsafe.checkpoint import BestActors, Checkpointer
+from jaxsafe.config import TrainConfig, from_dict, to_dict
+from jaxsafe.envs.pixels import PixelObsWrapper
+from jaxsafe.evaluation import make_evaluate
+from jaxsafe.teacher import EnsembleTeacher, TeacherModel
+
+
+def make_env(config: TrainConfig):
+    """The single env of ``config``: a registry name or ``module:factory``.
+
+    With ``config.pixels`` the env is wrapped with :class:`jaxsafe.envs.pixels.
+    PixelObsWrapper` (pure-JAX renderer, ``config.frame_stack`` frames), unless its
+    observation already has ``pixels`` (e.g. a test env).
+
+    Raises:
+        ValueError: unknown env (listing the registered ones) or bad option.
+    """
+    options = config.env_option_dict
+    if ":" in config.env:
+        module_name, attr = config.env.split(":", 1)
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(f"cannot load env factory {config.env!r}: {error}") from error
+        env = factory(**options)
+    else:
+        env = envs.make(config.env, **options)
+    if config.pixels and "pixels" not in loop.observation_spec(env, lambda obs: obs):
+        env = PixelObsWrapper(env, frame_stack=config.frame_stack)
+    return env
+
+
+def make_train_parts(
+    config: TrainConfig, env, *, agent=None, replay=None, teacher=None
+) -> loop.TrainParts:
+    """The pure functions of one agent's program (:func:`jaxsafe.loop.make_train_parts`).
+
+    Looks ``config.algo`` up in the registry, checks its cost modes and loads
+    ``config.teacher`` (:func:`load_teacher`) unless ``teacher`` is given.
+
+    Args:
+        config: the run config.
+        env: the single env (:func:`make_env`).
+        agent: optional ``Agent`` instead of the registry's (tests).
+        replay: optional ``Replay`` (default :func:`jaxsafe.loop.build_replay`).
+        teacher: optional ``(TeacherModel, EnsembleTeacher)`` instead of loading
+            ``config.teacher``.
+
+    Raises:
+        ValueError: unknown algo, unsupported cost mode or bad teacher.
+        FileNotFoundError: the teacher's run directory has no config or checkpoint.
+    """
+    spec = algo_spec(config)
+    if config.teacher is not None and teacher is None:
+        teacher = load_teacher(
+            config.teacher,
+            members=config.teacher_members or None,
+            env=config.env,
+            checkpoint=config.teacher_checkpoint,
+        )
+    return loop.make_train_parts(config, env, spec, agent=agent, replay=replay, teacher=teacher)
+
+
+def algo_spec(config: TrainConfig) -> AlgoSpec:
+    """The registry entry of ``config`` after checking its cost modes. Raises ValueError."""
+    spec = registry.get_algo(config.algo, config.pixels)
+    registry.check_cost_modes(config, spec)
+    return spec
+
+
+def make_train(config: TrainConfig, env, agent=None) -> tuple[Callable, Callable]:
+    """``(init, train_chunk)`` of one agent (:mod:`jaxsafe.loop`), pure and unjitted.
+
+    Args:
+        config: static configuration.
+        env: single-env task (``reset(key)``, ``step(state, action)``).
+        agent: optional ``Agent`` replacing the registry's.
+
+    Returns:
+        ``init(key uint32[2], hparams) -> TrainState`` and
+        ``train_chunk(TrainState) -> (TrainState, Metrics)``.
+    """
+    parts = make_train_parts(config, env, agent=agent)
+    return parts.init, parts.train_chunk
+
+
+class Program(NamedTuple):
+    """Everything the host needs to run (or restore) all runs of a config.
+
+    Attributes:
+        config: the run config.
+        env: the single-env task.
+        spec: the algorithm's registry entry.
+        runs: the run table (seeds x cost modes x grid).
+        keys: uint32[S, 2], the runs' PRNG keys.
+        hparams: the runs' traced hyper-parameters ``[S]``.
+        replay: the replay functions (sized per device).
+        parts: the single-agent pure functions (``parts.agent``: the agent).
+        sweep: the vmapped, jitted (and device-split) program of all runs.
+        num_devices: the devices the runs are split over.
+    """
+
+    config: TrainConfig
+    env: Any
+    spec: AlgoSpec
+    runs: list[sweep.Run]
+    keys: jax.Array
+    hparams: Any
+    replay: Any
+    parts: loop.TrainParts
+    sweep: sweep.Sweep
+    num_devices: int
+
+
+def build(config: TrainConfig, *, devices: int = 1, check_memory: bool = True) -> Program:
+    """Builds the program of every run of ``config`` (host function; compiles nothing).
+
+    Args:
+        config: the run config.
+        devices: local devices to split the runs over (0: all); the run count must be a
+            multiple of it.
+        check_memory: check that the replay buffers fit in free device memory (each
+            device holds the buffers of its own runs).
+
+    Raises:
+        ValueError: bad config for the algorithm, runs that do not split over the
+            devices, or buffers that do not fit.
+    """
+    spec = algo_spec(config)
+    env = make_env(config)
+    runs = sweep.make_runs(config)
+    device_list = sweep.devices_for_runs(devices, len(runs))
+    replay = loop.build_replay(
+        config,
+        env,
+        spec,
+        num_buffers=len(runs) // len(device_list),
+        check_memory=check_memory,
+    )
+    parts = make_train_parts(config, env, replay=replay)
+    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
+    hparams = sweep.make_run_hyperparams(config, runs, spec)
+    return Program(
+        config=config,
+        env=env,
+        spec=spec,
+        runs=runs,
+        keys=sweep.run_keys(runs),
+        hparams=hparams,
+        replay=replay,
+        parts=parts,
+        sweep=program,
+        num_devices=len(device_list),
+    )
+
+
+def load_run_config(out: str) -> TrainConfig:
+    """The ``TrainConfig`` a run wrote to ``out/config.json``. Raises FileNotFoundError."""
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"{path} not found: pass the --out directory of a jaxsafe.train run"
+        )
+    with open(path) as f:
+        return from_dict(json.load(f)["config"])
+
+
+class RestoredRun(NamedTuple):
+    """A finished training run rebuilt from its ``config.json`` and a checkpoint.
+
+    Attributes:
+        program: the rebuilt :class:`Program` (``program.config`` with the overrides).
+        state: the restored ``TrainState`` with ``replay=None``; leaves carry the run axis.
+        step: the checkpoint step (env steps).
+    """
+
+    program: Program
+    state: loop.TrainState
+    step: int
+
+    @property
+    def config(self) -> TrainConfig:
+        return self.program.config
+
+    @property
+    def runs(self) -> list[sweep.Run]:
+        return self.program.runs
+
+    @property
+    def parts(self) -> loop.TrainParts:
+        return self.program.parts
+
+
+def restore_run(
+    run_dir: str,
+    *,
+    step: int | None = None,
+    devices: int = 1,
+    overrides: dict[str, Any] | None = None,
+) -> RestoredRun:
+    """Rebuilds the program of ``run_dir`` and restores a checkpoint without the buffer.
+
+    Args:
+        run_dir: the run's ``--out``.
+        step: checkpoint step (default: the latest).
+        devices: local devices to split the runs over (0: all).
+        overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
+            layout must stay the checkpoint's).
+
+    Raises:
+        FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
+            message lists the steps there are).
+        CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
+    """
+    trained = load_run_config(run_dir)
+    config = trained.replace(**(overrides or {}))
+    program = build(config, devices=devices, check_memory=False)
+    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        available = checkpointer.all_steps()
+        if not available:
+            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
+        if step is not None and step not in available:
+            raise FileNotFoundError(
+                f"no checkpoint at step {step} in {checkpointer.directory}; "
+                f"available steps: {sorted(available)}"
+            )
+        state, _ = checkpointer.restore(
+            program.sweep.abstract_state(program.keys, program.hparams),
+            step,
+            config=to_dict(trained),
+            skip_replay=True,
+        )
+        step = checkpointer.latest_step() if step is None else step
+    finally:
+        checkpointer.close()
+    return RestoredRun(program, state, int(step))
+
+
+def load_teacher(
+    run_dir: str,
+    *,
+    members: Sequence[int] | None = None,
+    step: int | None = None,
+    env: str | None = None,
+    checkpoint: Literal["latest", "best"] = "latest",
+) -> tuple[TeacherModel, EnsembleTeacher]:
+    """The ensemble of a finished ``python -m jaxsafe.train`` run of state SAC (host).
+
+    Every run of the program (seed x setting) is a member unless ``members`` picks some.
+
+    Args:
+        run_dir: the run's ``--out`` (config.json, checkpoints/).
+        members: run indices to use (default: all).
+        step: checkpoint step (default: the latest).
+        env: the student's env; if given, it must be the env the members were trained
+            on (the observation layouts differ between tasks).
+        checkpoint: ``latest`` (the checkpoint ``step``), or ``best``: each member's actor
+            of its best periodic evaluation (``run_dir/best_actors``, written with
+            ``--save-best-actors``; the thesis' teachers are these, SPEC E).
+
+    Raises:
+        ValueError: the run is not state SAC, ``members`` is out of range or repeats,
+            or ``env`` differs from the teacher's.
+        FileNotFoundError: no config.json or checkpoint.
+    """
+    restored = restore_run(run_dir, step=step)
+    config = restored.config
+    if config.algo != "sac" or config.pixels:
+        raise ValueError(
+            f"a teacher must be a state SAC run (algo 'sac' without pixels); {run_dir} has "
+            f"algo {config.algo!r}, pixels={config.pixels}"
+        )
+    if env is not None and env != config.env:
+        raise ValueError(
+            f"teacher {run_dir} was trained on {config.env}, not on the student's env {env}"
+        )
+    num_runs = len(restored.runs)
+    chosen = list(range(num_runs)) if members is None else [int(m) for m in members]
+    if not chosen or len(set(chosen)) != len(chosen) or not all(0 <= m < num_runs for m in chosen):
+        raise ValueError(
+            f"members {list(members or [])} must be distinct run indices of {run_dir}, "
+            f"which has runs 0..{num_runs - 1}: "
+            + ", ".join(f"{r.index}={r.name}" for r in restored.runs)
+        )
+    source = restored.state.agent.actor.params
+    if checkpoint == "best":
+        source = BestActors(run_dir).restore(source, required=chosen)
+    elif checkpoint != "latest":
+        raise ValueError(f"unknown teacher checkpoint {checkpoint!r}; choose 'latest' or 'best'")
+    index = np.asarray(chosen)
+    actor_params = jax.tree.map(
+        lambda leaf: jnp.asarray(np.asarray(jax.device_get(leaf))[index]), source
+    )
+    agent = restored.parts.agent
+    model = TeacherModel(
+        actor_apply=agent.networks.actor.apply,
+        num_members=len(chosen),
+        obs_dim=agent.config.obs_dim,
+        action_dim=agent.config.action_dim,
+        env=config.env,
+        source=run_dir,
+    )
+    return model, EnsembleTeacher(actor_params=actor_params)
+
+
+def make_evaluator(
+    config: TrainConfig, env, parts, map_runs: Callable | None = None
+) -> Callable[[int, str, str], Callable]:
+    """``evaluator(episodes, policy, prefix)``: a jitted evaluation of all runs at once.
+
+    The returned function maps ``(agent_state [S], hparams [S], keys [S, 2])`` to metrics
+    ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs, by
+    ``map_runs``: the program's :attr:`jaxsafe.sweep.Sweep.map_runs`, default
+    ``jit(vmap(f))`` on one device).
+    """
+    map_runs = map_runs or (lambda fn: jax.jit(jax.vmap(fn)))
+
+    def evaluator(episodes: int, policy: str, prefix: str):
+        evaluate = make_evaluate(
+            env,
+            parts.agent,
+            num_episodes=episodes,
+            num_envs=config.num_eval_envs,
+            policy=policy,
+            observation_fn=parts.observation_fn,
+            prefix=prefix,
+        )
+        return map_runs(evaluate)
+
+    return evaluator
+
+
+def _mean_over(per_run: list[dict[str, float]]) -> dict[str, float]:
+    """Means of the metrics that every one of ``per_run`` has."""
+    keys = [k for k in per_run[0] if all(k in m for m in per_run)]
+    return {k: float(np.mean([m[k] for m in per_run])) for k in keys}
+
+
+def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
+    """``{key(run): {"runs", "seeds", "mean"}}``, in run order."""
+    members: dict[str, list[int]] = {}
+    for run in runs:
+        members.setdefault(key(run), []).append(run.index)
+    return {
+        name: {
+            "runs": indices,
+            "seeds": [runs[i].seed for i in indices],
+            "mean": _mean_over([per_run[i] for i in indices]),
+        }
+        for name, indices in members.items()
+    }
+
+
+def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -> dict[str, Any]:
+    """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs.
+
+    Every run is evaluated with its own policy (``policy``; for a ``per_run`` program
+    ``eval_act`` chooses per run); ``safety_evaluation`` runs are evaluated again with
+    tanh(mu) under ``eval_deterministic/*`` (Table 5.4 "Safety Evaluation deactivated"),
+    and ``reward`` runs get ``eval/episode_return_minus_cost`` (SPEC H.13). With swept
+    cost modes ``by_cost_mode`` gives each mode's mean over its runs; with a
+    hyper-parameter grid ``by_setting`` gives each setting's mean over its seeds.
+
+    Args:
+        config: the run config (eval seed and episodes).
+        state: the swept ``TrainState`` (``agent`` and ``hparams`` with the run axis).
+        runs: the run table.
+        policy: the program's policy (:func:`jaxsafe.evaluation.default_policy`).
+        evaluator: :func:`make_evaluator` of the program.
+
+    Returns:
+        The ``final.json`` dict (without the training's timings).
+    """
+    key = jax.random.PRNGKey(config.eval_seed)
+    keys = jnp.stack([key] * len(runs))
+    per_run = sweep.per_run_metrics(
+        evaluator(config.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
+    )
+    selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
+    if policy == "safety" and selector_runs:
+        agent_state, hparams = state.agent, state.hparams
+        if len(selector_runs) < len(runs):
+            index = np.asarray(selector_runs)
+            agent_state, hparams = jax.tree.map(lambda x: x[index], (agent_state, hparams))
+        deterministic = evaluator(config.final_eval_episodes, "deterministic", "eval_deterministic")
+        extra = sweep.per_run_metrics(
+            deterministic(agent_state, hparams, keys[: len(selector_runs)])
+        )
+        for i, metrics in zip(selector_runs, extra, strict=True):
+            per_run[i] = per_run[i] | metrics
+    for run, metrics in zip(runs, per_run, strict=True):
+        if run.cost == "reward":  # SPEC H.13: the thesis' reward column includes -cost
+            metrics["eval/episode_return_minus_cost"] = (
+                metrics["eval/episode_return"] - metrics["eval/episode_cost"]
+            )
+
+    def run_policy(run) -> str:
+        selector = policy == "safety" and run.cost == "safety_evaluation"
+        return "safety" if selector else "deterministic"
+
+    final = {
+        "status": "finished",
+        "episodes": config.final_eval_episodes,
+        "policy": config.agent_cost_mode if config.sweep.cost and policy == "safety" else policy,
+        "eval_seed": config.eval_seed,
+        "mean": _mean_over(per_run),
+        "runs": [
+            {
+                "index": r.index,
+                "name": r.name,
+                "seed": r.seed,
+                "cost_mode": r.cost,
+                "policy": run_policy(r),
+                "grid": r.grid,
+                **m,
+            }
+            for r, m in zip(runs, per_run, strict=True)
+        ],
+    }
+    if config.sweep.cost:
+        final["by_cost_mode"] = _groups(runs, per_run, lambda r: r.cost)
+    if config.sweep.axes():
+        final["by_setting"] = _groups(runs, per_run, lambda r: r.setting)
+    return final
