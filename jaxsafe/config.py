@@ -23,7 +23,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 CostMode = Literal["none", "reward", "safety_training", "safety_evaluation", "lagrangian"]
 COST_MODES: tuple[str, ...] = (
@@ -37,6 +37,23 @@ COST_MODES: tuple[str, ...] = (
 ``none`` ignores cost; ``reward`` trains on r - c (SPEC C.3 CostWrapper); ``safety_training``
 adds the cost critic to the actor loss; ``safety_evaluation`` trains the cost critic and
 selects low-cost actions at evaluation; ``lagrangian`` learns a Lagrange multiplier."""
+
+HerStrategy = Literal["none", "future", "final", "episode"]
+HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
+"""Hindsight replay strategies (``jaxsafe.her``): none (off); future, final, episode (where
+the relabelled goal comes from in the sample's episode)."""
+
+
+def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
+    """Raises ValueError for a bad hindsight strategy, relabel ratio or n-step length."""
+    if her not in HER_STRATEGIES:
+        raise ValueError(f"unknown her strategy {her!r}; choose one of {list(HER_STRATEGIES)}")
+    if isinstance(her_ratio, bool) or not isinstance(her_ratio, int | float):
+        raise ValueError(f"her_ratio must be a number in [0, 1], got {her_ratio!r}")
+    if not 0.0 <= her_ratio <= 1.0:
+        raise ValueError(f"her_ratio must be in [0, 1], got {her_ratio}")
+    if isinstance(n_step, bool) or not isinstance(n_step, int) or n_step < 1:
+        raise ValueError(f"n_step must be an int >= 1 (1: one-step targets), got {n_step!r}")
 
 
 @dataclass(frozen=True)
@@ -239,6 +256,20 @@ class TrainConfig:
     init_burst: bool = False
     """Run ``init_steps`` gradient updates at once when ``init_steps`` is reached
     (SPEC C.2, the original loop) instead of the regular round."""
+    her: HerStrategy = "none"
+    """Hindsight experience replay (state SAC): relabel --her-ratio of every sampled batch
+    with an achieved goal of the same episode. future: of a uniformly drawn step from this
+    one to the episode's newest stored step; final: of that newest stored step; episode: of
+    any stored step of the episode; none: off. The reward is recomputed with the env's
+    compute_reward for the new goal, the cost is kept. Not with --teacher (its reward is
+    not recomputed) nor --pixels (the goal is in the image)."""
+    her_ratio: float = 0.8
+    """Share of each batch whose goal --her relabels (exactly round(ratio * batch_size)
+    samples; 0.8 is the original HER's k = 4)."""
+    n_step: int = 1
+    """n-step returns: discounted sums of up to N consecutive stored steps of the same
+    episode, bootstrapped with gamma^n from the last one's next observation (a truncation
+    bootstraps, a termination does not). 1: one-step targets. State SAC only."""
 
     chunk_length: int | None = None
     """Iterations per compiled chunk (the host logs/evaluates/checkpoints between
@@ -299,6 +330,12 @@ class TrainConfig:
             return self.chunk_length
         iterations = math.ceil(self.log_interval / self.num_envs)
         return math.ceil(iterations / self.update_every) * self.update_every
+
+    @property
+    def episode_replay(self) -> bool:
+        """The replay stores ``episode_step`` and samples with :mod:`jaxsafe.her`
+        (hindsight replay or n-step returns)."""
+        return self.her != "none" or self.n_step > 1
 
     @property
     def agent_cost_mode(self) -> str:
@@ -439,6 +476,19 @@ def validate(config: TrainConfig) -> None:
         config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
     ):
         raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
+    check_goal_replay_options(config.her, config.her_ratio, config.n_step)
+    if config.her != "none" and config.teacher is not None:
+        raise ValueError(
+            f"her={config.her!r} with --teacher: the teacher reward is computed for the "
+            "episode's own goal and is not recomputed for a relabelled one; use --her none "
+            "with a teacher, or train without --teacher"
+        )
+    if config.pixels and config.episode_replay:
+        raise ValueError(
+            f"her={config.her!r} / n_step={config.n_step} apply to the state agents only "
+            "(a pixel agent's goal is drawn in its image); use --her none --n-step 1 with "
+            "--pixels"
+        )
     parse_env_options(config.env_options)
 
 

@@ -424,7 +424,8 @@ def observation_spec(env, observation_fn=flatten_obs):
 def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory: bool = True):
     """The replay buffer of ``config``'s algorithm (host function, NOT jittable).
 
-    State agents: :func:`jaxsafe.replay.make_replay`. Pixel agents:
+    State agents: :func:`jaxsafe.replay.make_replay`, or with hindsight replay or n-step
+    returns (``config.episode_replay``) :func:`jaxsafe.her.make_goal_replay`. Pixel agents:
     :func:`jaxsafe.pixel_replay.make_pixel_replay` for ``config.num_envs`` envs, frame rings
     sized for ``config.min_episode_length`` (default ``env.episode_length``).
 
@@ -432,7 +433,27 @@ def build_replay(config: TrainConfig, env, *, num_buffers: int = 1, check_memory
         ValueError: if the buffer cannot fit in free device memory (see the buffers).
     """
     spec = get_algo(config.algo, config.pixels)
-    example = example_transition(env, spec.observation_fn, teacher=config.teacher is not None)
+    example = example_transition(
+        env,
+        spec.observation_fn,
+        teacher=config.teacher is not None,
+        episode_step=config.episode_replay,
+    )
+    if config.episode_replay:
+        from jaxsafe import her
+
+        return her.make_goal_replay(
+            config.replay_capacity,
+            example,
+            num_envs=config.num_envs,
+            episode_length=int(env.episode_length),
+            strategy=config.her,
+            ratio=config.her_ratio,
+            n_step=config.n_step,
+            compute_reward=her.env_reward_fn(env) if config.her != "none" else None,
+            check_memory=check_memory,
+            num_buffers=num_buffers,
+        )
     if spec.pixels:
         from jaxsafe.pixel_replay import make_pixel_replay
 
@@ -457,9 +478,12 @@ def observation_dim(env, observation_fn=flatten_obs) -> int:
     return int(jax.eval_shape(observation_fn, state.obs).shape[-1])
 
 
-def example_transition(env, observation_fn=flatten_obs, *, teacher: bool = False) -> Transition:
+def example_transition(
+    env, observation_fn=flatten_obs, *, teacher: bool = False, episode_step: bool = False
+) -> Transition:
     """A zero :class:`Transition` with the per-transition shapes/dtypes of the buffer
-    (``teacher_alpha`` stored only with a ``teacher``)."""
+    (``teacher_alpha`` stored only with a ``teacher``, ``episode_step`` only with
+    ``episode_step``)."""
     state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
     obs = jax.eval_shape(observation_fn, state.obs)
     zeros_obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
@@ -475,6 +499,7 @@ def example_transition(env, observation_fn=flatten_obs, *, teacher: bool = False
         truncated=flag,
         next_obs=zeros_obs,
         teacher_alpha=scalar if teacher else None,
+        episode_step=jnp.zeros((), jnp.int32) if episode_step else None,
     )
 
 
@@ -543,6 +568,7 @@ def make_train_parts(
     updates_per_round = config.updates_per_iteration
     burst_updates = config.init_steps if config.init_burst else 0
     batch_size = config.batch_size
+    episode_replay, n_step = config.episode_replay, config.n_step
     if config.iterations_per_chunk % update_every:
         raise ValueError(
             f"iterations_per_chunk ({config.iterations_per_chunk}) must be a multiple of "
@@ -662,6 +688,7 @@ def make_train_parts(
             truncated=env_state.truncated.astype(bool),
             next_obs=observation_fn(env_state.final_obs),
             teacher_alpha=teacher_alpha,
+            episode_step=state.env.step_count.astype(jnp.int32) if episode_replay else None,
         )
         episodes = state.episodes.record(
             env_state.done,
@@ -679,15 +706,20 @@ def make_train_parts(
             teacher=teacher_state,
         )
 
+    def sample(replay_state, key, hparams):
+        if n_step > 1:  # the n-step sampler discounts with the run's gamma
+            return replay.sample(replay_state, key, batch_size, gamma=hparams.gamma)
+        return replay.sample(replay_state, key, batch_size)
+
     def update_step(carry, _):
         agent_state, replay_state, hparams, key = carry
         key, key_sample, key_update = jax.random.split(key, 3)
-        batch = replay.sample(replay_state, key_sample, batch_size)
+        batch = sample(replay_state, key_sample, hparams)
         agent_state, metrics = agent.update(agent_state, batch, hparams, key_update)
         return (agent_state, replay_state, hparams, key), metrics
 
     def metric_shapes(agent_state, replay_state, hparams, key):
-        batch = jax.eval_shape(lambda r, k: replay.sample(r, k, batch_size), replay_state, key)
+        batch = jax.eval_shape(sample, replay_state, key, hparams)
         _, metrics = jax.eval_shape(agent.update, agent_state, batch, hparams, key)
         return metrics
 

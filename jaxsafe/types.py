@@ -30,6 +30,12 @@ class Transition(NamedTuple):
         next_obs: agent input at s_{t+1} (the true next state, before auto-reset).
         teacher_alpha: float32[], the preference-reward alpha of the transition's
             episode, or None (not stored) without a teacher.
+        episode_step: int32[], the env's step within its episode at s_t (0 at a reset),
+            or None (not stored) unless hindsight replay or n-step returns are on
+            (:mod:`jaxsafe.her`).
+        discount: float32[], the discount of the bootstrap term of a sampled n-step
+            transition, ``gamma ** n_eff``; None (the critic uses ``gamma``) otherwise.
+            Never stored in the buffer.
     """
 
     obs: Any
@@ -41,3 +47,5 @@ class Transition(NamedTuple):
     truncated: jax.Array
     next_obs: Any
     teacher_alpha: Any = None
+    episode_step: Any = None
+    discount: Any = None

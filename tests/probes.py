@@ -62,6 +62,10 @@ class PointReach:
             "robot": jnp.concatenate([pos, zeros, disp, zeros]),
         }
 
+    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        """The step's reward ``-||achieved - desired||`` for any goal pair (``[..., 3]``)."""
+        return -jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+
     def _cost(self, pos):
         if self.cost_center is None:
             return jnp.zeros((), jnp.float32)
@@ -94,7 +98,7 @@ class PointReach:
         pos = jnp.clip(state.data["pos"] + _MAX_DELTA * action[:3], -0.3, 0.3)
         disp = pos - state.data["pos"]
         distance = jnp.linalg.norm(pos - state.goal)
-        reward = -distance
+        reward = self.compute_reward(pos, state.goal)
         cost = self._cost(pos)
         is_success = (distance < _SUCCESS_DISTANCE).astype(jnp.float32)
         step_count = state.step_count + 1

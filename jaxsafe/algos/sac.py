@@ -762,7 +762,9 @@ def make_sac(config: SACConfig) -> Agent:
             batch: a :class:`Transition` with leaves ``[B, ...]``; ``obs`` and
                 ``next_obs`` are float32[B, O] or env obs dicts (flattened with
                 ``flatten_obs``). ``truncated`` is unused: bootstrapping stops
-                only at ``terminated`` (SPEC H.19).
+                only at ``terminated`` (SPEC H.19). An n-step batch
+                (:mod:`jaxsafe.her`) carries ``discount`` float32[B], which replaces
+                ``gamma`` in the reward and cost critic targets.
             hparams: the run's hyperparameters.
             key: PRNG key, split as ``key_cost_critic, key_critic, key_actor``.
 
@@ -775,6 +777,8 @@ def make_sac(config: SACConfig) -> Agent:
         key_cost_critic, key_critic, key_actor = jax.random.split(key, 3)
         alpha = jax.lax.stop_gradient(state.alpha)
         metrics: dict[str, jax.Array] = {}
+        # n-step batches (jaxsafe.her) carry each sample's bootstrap discount gamma^n.
+        gamma = hparams.gamma if batch.discount is None else batch.discount.astype(jnp.float32)
 
         # 1. Cost critic.
         cost_critic = state.cost_critic
@@ -788,7 +792,7 @@ def make_sac(config: SACConfig) -> Agent:
                     state.actor.params,
                     alpha,
                     batch,
-                    hparams.gamma,
+                    gamma,
                     key_cost_critic,
                 ),
                 hparams.critic_lr,
@@ -809,7 +813,7 @@ def make_sac(config: SACConfig) -> Agent:
                 alpha,
                 batch,
                 reward,
-                hparams.gamma,
+                gamma,
                 key_critic,
             ),
             hparams.critic_lr,
