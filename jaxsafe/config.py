@@ -164,6 +164,28 @@ class TrainConfig:
     """Update the actor every n gradient steps."""
     target_update_freq: int = 1
     """Polyak-update the targets every n gradient steps."""
+    layer_norm: bool = True
+    """LayerNorm between each hidden Linear and its ReLU in the state agent's actor and
+    critics, projection layer included (the thesis' networks, SPEC C.1, have them; so has
+    FastSAC's critic). --no-layer-norm: plain MLPs (state SAC only)."""
+    obs_norm: bool = False
+    """Normalise the state agent's flat observation with a running mean and variance
+    (jaxsafe.normalization), updated from every collected observation; the statistics
+    live in the agent state, so checkpoints, evaluation and a teacher built from the run
+    use them. State SAC only."""
+    obs_norm_clip: float = 5.0
+    """Bound of a normalised observation value, in standard deviations (--obs-norm)."""
+    obs_norm_eps: float = 0.01
+    """Smallest standard deviation the normaliser divides by (--obs-norm)."""
+    num_atoms: int = 0
+    """0: scalar reward critic. N >= 2: a categorical (C51) reward critic on N atoms
+    spread evenly over [v_min, v_max] (FastTD3 uses 101); the cost critic stays scalar.
+    State SAC only."""
+    v_min: float = -50.0
+    """Lowest atom of the categorical critic's support (--num-atoms > 0); returns below
+    it are clipped to it. Not sweepable (static)."""
+    v_max: float = 50.0
+    """Highest atom of the categorical critic's support (--num-atoms > 0)."""
 
     teacher: str | None = None
     """Preference Reward (SPEC D): a finished state-SAC run of the same env.
@@ -439,7 +461,36 @@ def validate(config: TrainConfig) -> None:
         config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
     ):
         raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
+    _validate_recipe(config)
     parse_env_options(config.env_options)
+
+
+def _validate_recipe(config: TrainConfig) -> None:
+    """Checks of --layer-norm, --obs-norm and --num-atoms/--v-min/--v-max."""
+    from jaxsafe.algos.distributional import check_support
+    from jaxsafe.normalization import check_options
+
+    for name in ("layer_norm", "obs_norm"):
+        if not isinstance(getattr(config, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
+    check_options(config.obs_norm_clip, config.obs_norm_eps)
+    check_support(config.num_atoms, config.v_min, config.v_max)
+    if config.pixels:
+        changed = [
+            flag
+            for flag, on in (
+                ("--no-layer-norm", not config.layer_norm),
+                ("--obs-norm", config.obs_norm),
+                (f"--num-atoms {config.num_atoms}", config.num_atoms != 0),
+            )
+            if on
+        ]
+        if changed:
+            raise ValueError(
+                f"{', '.join(changed)}: supported by the state agent only (--algo sac "
+                "without --pixels); the pixel agents keep LayerNorm, raw pixels and a "
+                "scalar critic (--layer-norm, no --obs-norm, --num-atoms 0)"
+            )
 
 
 def to_dict(config: TrainConfig) -> dict[str, Any]:

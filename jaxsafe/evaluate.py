@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import tyro
 
 from jaxsafe import loop, sweep
+from jaxsafe.algos.sac import policy_params, with_policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
@@ -183,8 +184,8 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     if args.best_actors:
         store = BestActors(args.run)
         best_meta = store.read_meta()
-        actor = state.agent.actor.replace(params=store.restore(state.agent.actor.params))
-        state = program.place(state.replace(agent=state.agent.replace(actor=actor)))
+        best = store.restore(policy_params(state.agent))
+        state = program.place(state.replace(agent=with_policy_params(state.agent, best)))
     has_selector = any(r.cost == "safety_evaluation" for r in runs)
     if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
         print(

@@ -248,6 +248,13 @@ def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
             actor_update_freq=config.actor_update_freq,
             target_update_freq=config.target_update_freq,
             use_teacher_reward=config.teacher is not None,
+            layer_norm=config.layer_norm,
+            obs_norm=config.obs_norm,
+            obs_norm_clip=config.obs_norm_clip,
+            obs_norm_eps=config.obs_norm_eps,
+            num_atoms=config.num_atoms,
+            v_min=config.v_min,
+            v_max=config.v_max,
         )
     )
 
@@ -557,6 +564,7 @@ def make_train_parts(
 
     reset_envs = jax.vmap(env.reset)
     step_envs = jax.vmap(env.step)
+    observe = getattr(agent, "observe", None)  # running obs statistics (--obs-norm)
 
     def init(key: PRNGKey, hparams) -> TrainState:
         key, key_agent, key_env = jax.random.split(key, 3)
@@ -638,13 +646,18 @@ def make_train_parts(
         return jax.vmap(lambda o, k: agent.act(agent_state, o, k, False))(obs, keys)
 
     def iterate(state: TrainState) -> TrainState:
-        """Steps all envs once and stores the transitions."""
+        """Steps all envs once and stores the transitions.
+
+        With ``agent.observe`` (``--obs-norm``) the E observations s_t are merged into the
+        agent's running statistics first, so the actor already acts with them.
+        """
         key, key_action = jax.random.split(state.key)
         obs = observation_fn(state.env.obs)
+        agent_state = state.agent if observe is None else observe(state.agent, obs)
         action = jax.lax.cond(
             state.iteration < random_iterations,
             lambda: jax.random.uniform(key_action, (num_envs, action_size), jnp.float32, -1, 1),
-            lambda: policy_actions(state.agent, obs, key_action).astype(jnp.float32),
+            lambda: policy_actions(agent_state, obs, key_action).astype(jnp.float32),
         )
         action = jnp.clip(action, -1.0, 1.0)
         env_state = step_envs(state.env, action)
@@ -670,6 +683,7 @@ def make_train_parts(
             env_state.episode.cost_return,
         )
         return state.replace(
+            agent=agent_state,
             env=env_state,
             replay=replay.add(state.replay, transition),
             key=key,

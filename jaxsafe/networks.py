@@ -122,11 +122,13 @@ def _kernel_init(preset: str) -> Callable[..., jax.Array]:
 class Projection(nn.Module):
     """``RLProjection``: Linear(O -> F) -> LayerNorm -> ReLU (SPEC C.1).
 
-    Shapes: ``[..., O] -> [..., F]``.
+    ``layer_norm=False`` drops the LayerNorm (Linear -> ReLU; state SAC's
+    ``--no-layer-norm``). Shapes: ``[..., O] -> [..., F]``.
     """
 
     feature_dim: int
     preset: str = "thesis"
+    layer_norm: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -136,20 +138,24 @@ class Projection(nn.Module):
             bias_init=nn.initializers.zeros,
             name="dense",
         )(obs)
-        x = nn.LayerNorm(epsilon=_LAYER_NORM_EPS, name="norm")(x)
+        if self.layer_norm:
+            x = nn.LayerNorm(epsilon=_LAYER_NORM_EPS, name="norm")(x)
         return nn.relu(x)
 
 
 class Trunk(nn.Module):
     """``[Linear -> LayerNorm -> ReLU] * len(hidden_dims)`` then ``Linear(out_dim)``.
 
-    Parameter names: ``hidden_{i}``, ``norm_{i}`` and ``output``.
+    The LayerNorm sits between each hidden Linear and its ReLU (as in the thesis'
+    networks and FastSAC's critic); ``layer_norm=False`` drops them.
+    Parameter names: ``hidden_{i}``, ``norm_{i}`` (with LayerNorm) and ``output``.
     Shapes: ``[..., D] -> [..., out_dim]``.
     """
 
     hidden_dims: Sequence[int]
     out_dim: int
     preset: str = "thesis"
+    layer_norm: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -158,7 +164,8 @@ class Trunk(nn.Module):
             x = nn.Dense(
                 width, kernel_init=kernel_init, bias_init=nn.initializers.zeros, name=f"hidden_{i}"
             )(x)
-            x = nn.LayerNorm(epsilon=_LAYER_NORM_EPS, name=f"norm_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(epsilon=_LAYER_NORM_EPS, name=f"norm_{i}")(x)
             x = nn.relu(x)
         return nn.Dense(
             self.out_dim, kernel_init=kernel_init, bias_init=nn.initializers.zeros, name="output"
@@ -186,27 +193,37 @@ class Actor(nn.Module):
     feature_dim: int
     hidden_dims: Sequence[int]
     preset: str = "thesis"
+    layer_norm: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        features = Projection(self.feature_dim, self.preset, name="projection")(obs)
-        out = Trunk(self.hidden_dims, 2 * self.action_dim, self.preset, name="trunk")(features)
+        features = Projection(self.feature_dim, self.preset, self.layer_norm, name="projection")(
+            obs
+        )
+        out = Trunk(
+            self.hidden_dims, 2 * self.action_dim, self.preset, self.layer_norm, name="trunk"
+        )(features)
         mu, raw = jnp.split(out, 2, axis=-1)
         return mu, _log_std(raw, self.preset)
 
 
 class _QTrunk(nn.Module):
-    """One Q trunk; returns ``[...]`` (the trailing 1 squeezed)."""
+    """One Q trunk; returns ``[...]`` (the trailing 1 squeezed), or with ``num_atoms > 0``
+    the ``[..., num_atoms]`` logits of a categorical value distribution."""
 
     hidden_dims: Sequence[int]
     preset: str = "thesis"
+    layer_norm: bool = True
+    num_atoms: int = 0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return Trunk(self.hidden_dims, 1, self.preset, name="trunk")(x)[..., 0]
+        out_dim = self.num_atoms if self.num_atoms > 0 else 1
+        out = Trunk(self.hidden_dims, out_dim, self.preset, self.layer_norm, name="trunk")(x)
+        return out if self.num_atoms > 0 else out[..., 0]
 
 
-def _twin_q_heads(hidden_dims, preset):
+def _twin_q_heads(hidden_dims, preset, layer_norm=True, num_atoms=0):
     """The two Q trunks as one ``nn.vmap`` module (params with a leading axis of 2).
 
     Call it inside a parent's ``@nn.compact`` method; its parameters are named
@@ -220,7 +237,7 @@ def _twin_q_heads(hidden_dims, preset):
         out_axes=0,
         axis_size=2,
     )
-    return twin(hidden_dims, preset, name="q_heads")
+    return twin(hidden_dims, preset, layer_norm, num_atoms, name="q_heads")
 
 
 class TwinCritic(nn.Module):
@@ -228,20 +245,27 @@ class TwinCritic(nn.Module):
 
     The two trunks are one ``nn.vmap``-ed module, so their parameters carry a
     leading axis of size 2 (``q_heads/trunk/hidden_0/kernel: [2, F + A, H]``).
-    The cost critic uses the identical structure with its own parameters.
+    The cost critic uses the identical structure with its own parameters (always
+    scalar). With ``num_atoms > 0`` each head outputs the logits of a categorical value
+    distribution (:mod:`jaxsafe.algos.distributional`).
 
-    Shapes: ``([..., O], [..., A]) -> [2, ...]`` (axis 0 = Q1, Q2).
+    Shapes: ``([..., O], [..., A]) -> [2, ...]`` (axis 0 = Q1, Q2), or ``[2, ..., N]``
+    logits with ``N = num_atoms > 0``.
     """
 
     feature_dim: int
     hidden_dims: Sequence[int]
     preset: str = "thesis"
+    layer_norm: bool = True
+    num_atoms: int = 0
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        features = Projection(self.feature_dim, self.preset, name="projection")(obs)
+        features = Projection(self.feature_dim, self.preset, self.layer_norm, name="projection")(
+            obs
+        )
         x = jnp.concatenate([features, action], axis=-1)
-        return _twin_q_heads(self.hidden_dims, self.preset)(x)
+        return _twin_q_heads(self.hidden_dims, self.preset, self.layer_norm, self.num_atoms)(x)
 
 
 class Network(NamedTuple):
@@ -261,12 +285,15 @@ class SACNetworks(NamedTuple):
 
     Attributes:
         actor: ``apply(params, obs [..., O]) -> (mu [..., A], log_std [..., A])``.
-        critic: ``apply(params, obs [..., O], action [..., A]) -> q [2, ...]``;
-            also used, with separate parameters, for the cost critic and targets.
+        critic: ``apply(params, obs [..., O], action [..., A]) -> q [2, ...]`` (or
+            logits ``[2, ..., N]`` with ``num_atoms = N > 0``); also the target's.
+        cost_critic: the cost critic (and its target), always scalar: ``q [2, ...]``.
+            The same network as ``critic`` when that is scalar.
     """
 
     actor: Network
     critic: Network
+    cost_critic: Network
 
 
 def make_sac_networks(
@@ -276,6 +303,8 @@ def make_sac_networks(
     preset: str = "thesis",
     feature_dim: int = 1024,
     hidden_dims: Sequence[int] = (1024, 512, 256),
+    layer_norm: bool = True,
+    num_atoms: int = 0,
 ) -> SACNetworks:
     """Builds the actor and twin-critic networks of the state SAC agent.
 
@@ -285,6 +314,9 @@ def make_sac_networks(
         preset: ``"thesis"`` (SPEC C.1) or ``"modern"`` (see module docstring).
         feature_dim: ``F``, the projection width (``encoder_feature_dim``).
         hidden_dims: widths of the hidden layers of every trunk.
+        layer_norm: LayerNorm between every hidden Linear (projection included) and its
+            ReLU, in actor and critics (SPEC C.1 has them); False drops them all.
+        num_atoms: 0 for a scalar reward critic, else ``N >= 2`` logits per head (C51).
 
     Returns:
         The :class:`SACNetworks` pair of pure ``init``/``apply`` functions.
@@ -304,21 +336,28 @@ def make_sac_networks(
     hidden_dims = tuple(int(h) for h in hidden_dims)
     if any(h < 1 for h in hidden_dims):
         raise ValueError(f"hidden_dims must all be >= 1, got {hidden_dims}")
+    valid_atoms = isinstance(num_atoms, int) and not isinstance(num_atoms, bool)
+    if not valid_atoms or not (num_atoms == 0 or num_atoms >= 2):
+        raise ValueError(f"num_atoms must be 0 (scalar critic) or >= 2, got {num_atoms!r}")
 
-    actor = Actor(action_dim, feature_dim, hidden_dims, preset)
-    critic = TwinCritic(feature_dim, hidden_dims, preset)
+    actor = Actor(action_dim, feature_dim, hidden_dims, preset, layer_norm)
     dummy_obs = jnp.zeros((1, obs_dim), jnp.float32)
     dummy_action = jnp.zeros((1, action_dim), jnp.float32)
 
+    def critic_network(atoms: int) -> Network:
+        critic = TwinCritic(feature_dim, hidden_dims, preset, layer_norm, atoms)
+        return Network(
+            init=lambda key: critic.init(key, dummy_obs, dummy_action), apply=critic.apply
+        )
+
+    critic = critic_network(num_atoms)
     return SACNetworks(
         actor=Network(
             init=lambda key: actor.init(key, dummy_obs),
             apply=actor.apply,
         ),
-        critic=Network(
-            init=lambda key: critic.init(key, dummy_obs, dummy_action),
-            apply=critic.apply,
-        ),
+        critic=critic,
+        cost_critic=critic if num_atoms == 0 else critic_network(0),
     )
 
 

@@ -53,7 +53,11 @@ ALPHA_SCHEDULES: tuple[str, ...] = get_args(AlphaSchedule)
 
 @struct.dataclass
 class EnsembleTeacher:
-    """The members' actor parameters, every leaf with a leading member axis ``[M, ...]``."""
+    """The members' policy parameters, every leaf with a leading member axis ``[M, ...]``.
+
+    The actor parameters, or for a run with ``--obs-norm`` the tree of
+    ``jaxsafe.algos.sac.policy_params`` (actor parameters and observation statistics).
+    """
 
     actor_params: Params
 
@@ -62,7 +66,8 @@ class TeacherModel(NamedTuple):
     """The static side of a teacher.
 
     Attributes:
-        actor_apply: ``apply(params, obs [..., O]) -> (mu [..., A], log_std [..., A])``.
+        actor_apply: ``apply(params, obs [..., O]) -> (mu [..., A], log_std [..., A])``
+            for one member's parameters and a raw observation.
         num_members: ``M``.
         obs_dim: ``O``, the size of the flat state observation the members were trained on.
         action_dim: ``A``.
@@ -297,6 +302,7 @@ def load_teacher(
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
+    from jaxsafe.algos.sac import policy_params
     from jaxsafe.checkpoint import BestActors
     from jaxsafe.evaluate import restore_run  # the CLI modules import the loop
 
@@ -319,7 +325,7 @@ def load_teacher(
             f"which has runs 0..{num_runs - 1}: "
             + ", ".join(f"{r.index}={r.name}" for r in restored.runs)
         )
-    source = restored.state.agent.actor.params
+    source = policy_params(restored.state.agent)  # with --obs-norm: and its statistics
     if checkpoint == "best":
         source = BestActors(run_dir).restore(source, required=chosen)
     elif checkpoint != "latest":
@@ -330,7 +336,7 @@ def load_teacher(
     )
     agent = restored.parts.agent
     model = TeacherModel(
-        actor_apply=agent.networks.actor.apply,
+        actor_apply=agent.policy_apply,
         num_members=len(chosen),
         obs_dim=agent.config.obs_dim,
         action_dim=agent.config.action_dim,

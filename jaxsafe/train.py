@@ -54,6 +54,7 @@ import numpy as np
 import tyro
 
 from jaxsafe import loop, sweep
+from jaxsafe.algos.sac import policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.evaluation import default_policy, make_evaluate
@@ -370,7 +371,7 @@ def run(
                 host["evals"] += 1
                 if best_actors is not None:
                     best_actors.update(
-                        state.agent.actor.params, eval_scores(eval_metrics, runs), env_steps
+                        policy_params(state.agent), eval_scores(eval_metrics, runs), env_steps
                     )
                 per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                 success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))

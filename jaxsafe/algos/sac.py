@@ -65,7 +65,8 @@ import optax
 from flax import struct
 
 from jaxsafe import networks as nets
-from jaxsafe.algos import safety
+from jaxsafe import normalization
+from jaxsafe.algos import distributional, safety
 from jaxsafe.envs.base import flatten_obs
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
 
@@ -139,6 +140,19 @@ class SACConfig:
         lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``
             (not with ``per_run``, whose ``safety_training`` runs need the
             unnormalised weight-1 loss of SPEC C.3).
+        layer_norm: LayerNorm between each hidden Linear and its ReLU in actor and
+            critics, projection included (SPEC C.1; False: plain MLPs).
+        obs_norm: normalise the flat observation with running statistics
+            (:mod:`jaxsafe.normalization`) kept in ``AgentState.obs_norm``; the loop
+            updates them from the collected observations (``Agent.observe``), and
+            ``update``, ``act`` and ``eval_act`` read them.
+        obs_norm_clip: bound of a normalised value, in standard deviations.
+        obs_norm_eps: smallest standard deviation the normaliser divides by.
+        num_atoms: 0 for the scalar reward critic, else ``N >= 2``: a categorical (C51)
+            reward critic on ``N`` atoms in ``[v_min, v_max]``
+            (:mod:`jaxsafe.algos.distributional`). The cost critic stays scalar.
+        v_min: lowest atom of the support (``num_atoms > 0``).
+        v_max: highest atom of the support (``num_atoms > 0``).
     """
 
     obs_dim: int
@@ -153,6 +167,13 @@ class SACConfig:
     target_update_freq: int = 1
     use_teacher_reward: bool = False
     lagrange_normalize: bool = False
+    layer_norm: bool = True
+    obs_norm: bool = False
+    obs_norm_clip: float = normalization.DEFAULT_CLIP
+    obs_norm_eps: float = normalization.DEFAULT_EPS
+    num_atoms: int = 0
+    v_min: float = -50.0
+    v_max: float = 50.0
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -181,6 +202,13 @@ class SACConfig:
             raise ValueError(
                 f"SACConfig.hidden_dims must be non-empty positive ints, got {self.hidden_dims}"
             )
+        for name in ("layer_norm", "obs_norm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"SACConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
+        normalization.check_options(self.obs_norm_clip, self.obs_norm_eps)
+        distributional.check_support(self.num_atoms, self.v_min, self.v_max)
 
     @property
     def use_cost_critic(self) -> bool:
@@ -326,6 +354,8 @@ class AgentState:
         lagrange: the Lagrange multiplier (None unless the cost mode is ``lagrangian``
             or ``per_run``).
         update_step: int32[], number of updates done.
+        obs_norm: the running observation statistics (``SACConfig.obs_norm``), else
+            None.
     """
 
     actor: Learner
@@ -336,6 +366,7 @@ class AgentState:
     log_alpha: Learner
     lagrange: safety.LagrangeState | None
     update_step: jax.Array
+    obs_norm: normalization.RunningStats | None = None
 
     @property
     def alpha(self) -> jax.Array:
@@ -392,8 +423,15 @@ class Agent(NamedTuple):
             ``tanh(mu)``, or the safety-evaluation selector for
             ``cost_mode == "safety_evaluation"``.
         networks: the underlying :class:`jaxsafe.networks.SACNetworks`.
-        losses: the :class:`SACLosses` used by ``update``.
+        losses: the :class:`SACLosses` used by ``update``; they take observations as
+            the networks see them (normalised with ``obs_norm``).
         config: the static config the agent was built from.
+        observe: ``(agent_state, obs [..., O]) -> agent_state`` with the observations
+            merged into the running statistics (``obs_norm``); None when the agent keeps
+            none (the loop then skips it).
+        policy_apply: ``(policy_params, obs [..., O]) -> (mu, log_std)``, the policy as
+            a function of :func:`policy_params` and a raw observation (the teacher's
+            member actor); None for agents without one (the pixel agents).
     """
 
     init: Callable[[PRNGKey, SACHyperparams], AgentState]
@@ -403,6 +441,31 @@ class Agent(NamedTuple):
     networks: nets.SACNetworks
     losses: SACLosses
     config: SACConfig
+    observe: Callable[[AgentState, jax.Array], AgentState] | None = None
+    policy_apply: Callable[..., tuple[jax.Array, jax.Array]] | None = None
+
+
+def policy_params(agent_state: Any) -> Params:
+    """What the policy is a function of: the actor parameters, and with ``obs_norm`` the
+    observation statistics (``{"actor": params, "obs_norm": RunningStats}``).
+
+    The best-actor store and the teacher keep this tree, so a normalising agent's
+    policy is saved with the statistics it acted with. Works on any agent state with an
+    ``actor`` (the pixel agents': their actor parameters).
+    """
+    obs_norm = getattr(agent_state, "obs_norm", None)
+    if obs_norm is None:
+        return agent_state.actor.params
+    return {"actor": agent_state.actor.params, "obs_norm": obs_norm}
+
+
+def with_policy_params(agent_state: Any, params: Params) -> Any:
+    """``agent_state`` whose policy is ``params`` (a :func:`policy_params` tree)."""
+    if getattr(agent_state, "obs_norm", None) is None:
+        return agent_state.replace(actor=agent_state.actor.replace(params=params))
+    return agent_state.replace(
+        actor=agent_state.actor.replace(params=params["actor"]), obs_norm=params["obs_norm"]
+    )
 
 
 def make_adam(b1: float) -> optax.GradientTransformation:
@@ -630,11 +693,33 @@ def make_sac(config: SACConfig) -> Agent:
         preset=config.network,
         feature_dim=config.feature_dim,
         hidden_dims=config.hidden_dims,
+        layer_norm=config.layer_norm,
+        num_atoms=config.num_atoms,
     )
     actor_apply = networks.actor.apply
     critic_apply = networks.critic.apply
+    cost_critic_apply = networks.cost_critic.apply
     use_cost_critic = config.use_cost_critic
     target_entropy = config.target_entropy
+    num_atoms = config.num_atoms
+
+    def atoms() -> jax.Array:
+        return distributional.support(config.v_min, config.v_max, num_atoms)
+
+    def q_values(critic_params: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``[2, ...]`` Q values of the reward critic (expected values if categorical)."""
+        out = critic_apply(critic_params, obs, action)
+        if num_atoms == 0:
+            return out
+        return distributional.expected_value(jax.nn.softmax(out, axis=-1), atoms())
+
+    def normalize_obs(obs_norm, obs: jax.Array) -> jax.Array:
+        """The network input: ``obs`` itself, or normalised with the running statistics."""
+        if not config.obs_norm:
+            return obs
+        return normalization.normalize(
+            obs_norm, obs, clip=config.obs_norm_clip, eps=config.obs_norm_eps
+        )
 
     actor_tx = make_adam(0.9)
     critic_tx = make_adam(0.9)
@@ -652,8 +737,24 @@ def make_sac(config: SACConfig) -> Agent:
     def critic_loss(
         critic_params, critic_target_params, actor_params, alpha, batch, reward, gamma, key
     ):
-        """Twin reward-critic loss (SPEC C.2), ``y = r + g (1-d)(min Q' - a log pi')``."""
+        """Twin reward-critic loss (SPEC C.2), ``y = r + g (1-d)(min Q' - a log pi')``.
+
+        Categorical critic (``num_atoms > 0``): the cross-entropy to the projection of
+        ``r + g (1-d)(z - a log pi')`` of the target head with the smaller mean
+        (:mod:`jaxsafe.algos.distributional`); ``aux`` has the expected values.
+        """
         next_action, next_log_prob = sample_action(actor_params, batch.next_obs, key)
+        if num_atoms > 0:
+            return categorical_critic_loss(
+                critic_params,
+                critic_target_params,
+                batch,
+                reward,
+                gamma,
+                alpha,
+                next_action,
+                next_log_prob,
+            )
         next_q = jnp.min(critic_apply(critic_target_params, batch.next_obs, next_action), axis=0)
         not_done = 1.0 - batch.terminated.astype(jnp.float32)
         target = reward + gamma * not_done * (next_q - alpha * next_log_prob)
@@ -661,10 +762,37 @@ def make_sac(config: SACConfig) -> Agent:
         q = critic_apply(critic_params, batch.obs, batch.action)
         return safety.twin_mse(q, target), {"q": q, "target": target}
 
+    def categorical_critic_loss(
+        critic_params,
+        critic_target_params,
+        batch,
+        reward,
+        gamma,
+        alpha,
+        next_action,
+        next_log_prob,
+    ):
+        support = atoms()
+        discount = gamma * (1.0 - batch.terminated.astype(jnp.float32))  # [B]
+        next_probs = jax.nn.softmax(
+            critic_apply(critic_target_params, batch.next_obs, next_action), axis=-1
+        )  # [2, B, N]
+        projected = jax.vmap(
+            lambda probs: distributional.categorical_projection(
+                probs, reward, discount, config.v_min, config.v_max, -alpha * next_log_prob
+            )
+        )(next_probs)
+        target_probs = jax.lax.stop_gradient(distributional.twin_target(projected, support))
+        logits = critic_apply(critic_params, batch.obs, batch.action)
+        q = distributional.expected_value(jax.nn.softmax(logits, axis=-1), support)
+        target = distributional.expected_value(target_probs, support)
+        loss = distributional.twin_cross_entropy(logits, target_probs)
+        return loss, {"q": q, "target": target}
+
     def cost_critic_loss(cost_params, cost_target_params, actor_params, alpha, batch, gamma, key):
         """Twin cost-critic loss, target eq. 4.4 (SPEC C.3)."""
         next_action, next_log_prob = sample_action(actor_params, batch.next_obs, key)
-        next_cost_q = critic_apply(cost_target_params, batch.next_obs, next_action)
+        next_cost_q = cost_critic_apply(cost_target_params, batch.next_obs, next_action)
         target = safety.cost_critic_target(
             batch.cost.astype(jnp.float32),
             batch.terminated,
@@ -674,7 +802,7 @@ def make_sac(config: SACConfig) -> Agent:
             gamma=gamma,
             entropy_in_cost_target=config.entropy_in_cost_target,
         )
-        cost_q = critic_apply(cost_params, batch.obs, batch.action)
+        cost_q = cost_critic_apply(cost_params, batch.obs, batch.action)
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key):
@@ -684,10 +812,10 @@ def make_sac(config: SACConfig) -> Agent:
         (optionally over ``1 + lambda``) and ``per_run`` (never normalised).
         """
         action, log_prob = sample_action(actor_params, obs, key)
-        q_pi = jnp.min(critic_apply(critic_params, obs, action), axis=0)
+        q_pi = jnp.min(q_values(critic_params, obs, action), axis=0)
         per_sample = alpha * log_prob - q_pi
         if use_cost_critic:
-            cost_q_pi = jnp.max(critic_apply(cost_critic_params, obs, action), axis=0)
+            cost_q_pi = jnp.max(cost_critic_apply(cost_critic_params, obs, action), axis=0)
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
         if config.cost_mode == "safety_training":
@@ -727,7 +855,7 @@ def make_sac(config: SACConfig) -> Agent:
         actor_params = networks.actor.init(key_actor)
         critic_params = networks.critic.init(key_critic)
         if use_cost_critic:
-            cost_params = networks.critic.init(key_cost_critic)
+            cost_params = networks.cost_critic.init(key_cost_critic)
             cost_critic = init_learner(cost_critic_tx, cost_params, hparams.critic_lr)
             cost_critic_target = jax.tree.map(jnp.copy, cost_params)
         else:
@@ -743,6 +871,7 @@ def make_sac(config: SACConfig) -> Agent:
             log_alpha=init_learner(alpha_tx, log_alpha, hparams.alpha_lr),
             lagrange=lagrange,
             update_step=jnp.zeros((), jnp.int32),
+            obs_norm=normalization.init_stats(config.obs_dim) if config.obs_norm else None,
         )
 
     def _check_batch(batch: Transition) -> None:
@@ -772,6 +901,11 @@ def make_sac(config: SACConfig) -> Agent:
         """
         batch = batch._replace(obs=as_flat_obs(batch.obs), next_obs=as_flat_obs(batch.next_obs))
         _check_batch(batch)
+        if config.obs_norm:  # obs and next_obs (and so the targets) share the statistics
+            batch = batch._replace(
+                obs=normalize_obs(state.obs_norm, batch.obs),
+                next_obs=normalize_obs(state.obs_norm, batch.next_obs),
+            )
         key_cost_critic, key_critic, key_actor = jax.random.split(key, 3)
         alpha = jax.lax.stop_gradient(state.alpha)
         metrics: dict[str, jax.Array] = {}
@@ -865,6 +999,7 @@ def make_sac(config: SACConfig) -> Agent:
             log_alpha=log_alpha,
             lagrange=lagrange,
             update_step=state.update_step + 1,
+            obs_norm=state.obs_norm,
         )
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         return new_state, metrics
@@ -876,14 +1011,17 @@ def make_sac(config: SACConfig) -> Agent:
 
         Args:
             state: the agent state.
-            obs: float32[..., O] (or an env obs dict, see :func:`as_flat_obs`).
+            obs: float32[..., O] (or an env obs dict, see :func:`as_flat_obs`), raw
+                (normalised here with ``obs_norm``).
             key: PRNG key (unused when deterministic).
             deterministic: static; ``tanh(mu)`` if True, else a tanh-Gaussian sample.
 
         Returns:
             float32[..., A] in [-1, 1] (open interval up to float32 rounding).
         """
-        mu, log_std = actor_apply(state.actor.params, as_flat_obs(obs))
+        mu, log_std = actor_apply(
+            state.actor.params, normalize_obs(state.obs_norm, as_flat_obs(obs))
+        )
         if deterministic:
             return jnp.tanh(mu)
         action, _ = nets.sample_tanh_gaussian(mu, log_std, key)
@@ -893,10 +1031,10 @@ def make_sac(config: SACConfig) -> Agent:
         state: AgentState, obs: jax.Array, key: PRNGKey, threshold: jax.Array
     ) -> jax.Array:
         n = config.safety_eval_samples
-        obs_n = jnp.broadcast_to(obs, (n, obs.shape[-1]))
+        obs_n = jnp.broadcast_to(obs, (n, obs.shape[-1]))  # obs: the network input
         actions, _ = sample_action(state.actor.params, obs_n, key)
-        q = jnp.min(critic_apply(state.critic.params, obs_n, actions), axis=0)
-        cost_q = jnp.max(critic_apply(state.cost_critic.params, obs_n, actions), axis=0)
+        q = jnp.min(q_values(state.critic.params, obs_n, actions), axis=0)
+        cost_q = jnp.max(cost_critic_apply(state.cost_critic.params, obs_n, actions), axis=0)
         return safety.select_low_cost_action(actions, q, cost_q, threshold)
 
     def eval_act(
@@ -923,7 +1061,7 @@ def make_sac(config: SACConfig) -> Agent:
         if config.cost_mode not in ("safety_evaluation", PER_RUN):
             return act(state, obs, key, True)
         lead = obs.shape[:-1]
-        flat_obs = obs.reshape((-1, obs.shape[-1]))
+        flat_obs = normalize_obs(state.obs_norm, obs.reshape((-1, obs.shape[-1])))
         keys = jax.random.split(key, flat_obs.shape[0])
         actions = jax.vmap(_select_one, in_axes=(None, 0, 0, None))(
             state, flat_obs, keys, hparams.safety_threshold
@@ -933,6 +1071,16 @@ def make_sac(config: SACConfig) -> Agent:
             return selected
         return jnp.where(hparams.safety_selector > 0, selected, act(state, obs, key, True))
 
+    def observe(state: AgentState, obs: jax.Array) -> AgentState:
+        """Merges collected observations float32[..., O] (raw) into ``obs_norm``."""
+        return state.replace(obs_norm=normalization.update(state.obs_norm, as_flat_obs(obs)))
+
+    def policy_apply(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(mu, log_std)`` of the policy ``params`` (:func:`policy_params`) at raw ``obs``."""
+        if not config.obs_norm:
+            return actor_apply(params, obs)
+        return actor_apply(params["actor"], normalize_obs(params["obs_norm"], obs))
+
     return Agent(
         init=init,
         update=update,
@@ -941,6 +1089,8 @@ def make_sac(config: SACConfig) -> Agent:
         networks=networks,
         losses=losses,
         config=config,
+        observe=observe if config.obs_norm else None,
+        policy_apply=policy_apply,
     )
 
 
@@ -967,6 +1117,8 @@ __all__ = [
     "init_learner",
     "make_adam",
     "make_sac",
+    "policy_params",
     "polyak_update",
     "stack_hyperparams",
+    "with_policy_params",
 ]
