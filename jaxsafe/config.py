@@ -1,4 +1,4 @@
-"""Run configuration: the static/traced split (STYLE 4.3, 6).
+"""Run configuration: the static/traced split (STYLE 3, 6).
 
 - :class:`TrainConfig` is **static**: shapes, loop lengths, intervals, network sizes,
   booleans that change the graph. It is frozen and hashable; ``make_train`` closes over
@@ -342,7 +342,7 @@ def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
 
 
 def validate(config: TrainConfig) -> None:
-    """Eager checks with precise messages (STYLE 4.2). Raises ValueError."""
+    """Eager checks with precise messages (STYLE 2). Raises ValueError."""
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
     if config.sweep.cost:

@@ -1,4 +1,4 @@
-"""The seed / hyper-parameter axis ``S``: added here and nowhere else (STYLE 4.4).
+"""The seed / hyper-parameter axis ``S``: added here and nowhere else (STYLE 4).
 
 A run table is ``seeds x grid`` flattened seed-major (run ``r = seed_index * G +
 grid_index``); every run gets the key ``PRNGKey(seed)`` (``TrainConfig.run_seeds``) (runs with
