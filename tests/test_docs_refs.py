@@ -66,7 +66,9 @@ def heading_ids(markdown: str, pattern: re.Pattern) -> list[str]:
 def unresolved(texts: dict[str, str], refs_of, ids: set[str]) -> list[str]:
     """``"path: REF"`` for every reference of ``texts`` (path -> text) not in ``ids``."""
     return [
-        f"{path}: {ref}" for path, text in sorted(texts.items()) for ref in refs_of(text)
+        f"{path}: {ref}"
+        for path, text in sorted(texts.items())
+        for ref in refs_of(text)
         if ref not in ids
     ]
 
@@ -74,10 +76,7 @@ def unresolved(texts: dict[str, str], refs_of, ids: set[str]) -> list[str]:
 def github_slug(heading: str) -> str:
     """The anchor GitHub gives a heading: lower case, punctuation dropped, spaces -> '-'."""
     text = heading.strip().lower()
-    kept = "".join(
-        ch for ch in text
-        if ch in " -_" or unicodedata.category(ch)[0] in "LN"
-    )
+    kept = "".join(ch for ch in text if ch in " -_" or unicodedata.category(ch)[0] in "LN")
     return kept.replace(" ", "-")
 
 
@@ -118,8 +117,12 @@ def broken_links(path: pathlib.Path, text: str, root: pathlib.Path) -> list[str]
 
 def _sources() -> dict[str, str]:
     files = [README] + [
-        p for d in SOURCE_DIRS for p in sorted((ROOT / d).rglob("*"))
-        if p.suffix in SOURCE_SUFFIXES and p.is_file() and p.resolve() != SELF
+        p
+        for d in SOURCE_DIRS
+        for p in sorted((ROOT / d).rglob("*"))
+        if p.suffix in SOURCE_SUFFIXES
+        and p.is_file()
+        and p.resolve() != SELF
         and "__pycache__" not in p.parts
     ]
     return {str(p.relative_to(ROOT)): p.read_text(encoding="utf-8") for p in files}
@@ -132,9 +135,7 @@ def _markdown_docs() -> list[pathlib.Path]:
 def test_every_spec_reference_has_a_heading():
     ids = heading_ids(SPEC_DOC.read_text(encoding="utf-8"), _SPEC_HEADING_RE)
     missing = unresolved(_sources(), spec_refs, set(ids))
-    assert not missing, "SPEC references without a heading in docs/spec.md:\n" + "\n".join(
-        missing
-    )
+    assert not missing, "SPEC references without a heading in docs/spec.md:\n" + "\n".join(missing)
 
 
 def test_every_style_reference_has_a_heading():
