@@ -193,7 +193,10 @@ def _alpha(
     if schedule == "constant":
         return jnp.full_like(return_average, pr_alpha)
     if schedule == "steps_based":
-        return jnp.full_like(return_average, 1.0 - jnp.asarray(env_steps) / total_env_steps)
+        # Clipped to [0, 1]: the last chunk runs past total_env_steps (chunk counts round
+        # up), and a negative alpha would reward disagreeing with the teacher.
+        fraction = jnp.asarray(env_steps, jnp.float32) / total_env_steps
+        return jnp.full_like(return_average, jnp.clip(1.0 - fraction, 0.0, 1.0))
     return reward_based_alpha(return_average, reward_min, reward_max)
 
 

@@ -120,6 +120,13 @@ def test_constant_and_steps_based_alpha():
         env_steps=250, total_env_steps=1000,
     )
     np.testing.assert_allclose(state.alpha, [0.75, 1.0])
+    # The last chunk runs past total_env_steps (chunk counts round up): alpha stays at 0
+    # instead of going negative (which would reward disagreeing with the teacher).
+    state = teacher.alpha_at_episode_end(
+        state, jnp.asarray([True, True]), jnp.zeros(2), "steps_based",
+        env_steps=1008, total_env_steps=1000,
+    )
+    np.testing.assert_allclose(state.alpha, [0.0, 0.0])
 
 
 def test_unknown_alpha_schedule_is_refused():
