@@ -33,7 +33,7 @@ import numpy as np
 
 from jaxsafe import envs, loop, sweep
 from jaxsafe.algos import registry
-from jaxsafe.algos.common import AlgoSpec
+from jaxsafe.algos.common import AlgoSpec, policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.envs.pixels import PixelObsWrapper
@@ -319,7 +319,7 @@ def load_teacher(
             f"which has runs 0..{num_runs - 1}: "
             + ", ".join(f"{r.index}={r.name}" for r in restored.runs)
         )
-    source = restored.state.agent.actor.params
+    source = policy_params(restored.state.agent)  # with --obs-norm: and its statistics
     if checkpoint == "best":
         source = BestActors(run_dir).restore(source, required=chosen)
     elif checkpoint != "latest":
@@ -330,7 +330,7 @@ def load_teacher(
     )
     agent = restored.parts.agent
     model = TeacherModel(
-        actor_apply=agent.networks.actor.apply,
+        actor_apply=agent.policy_apply,
         num_members=len(chosen),
         obs_dim=agent.config.obs_dim,
         action_dim=agent.config.action_dim,

@@ -54,7 +54,11 @@ ALPHA_SCHEDULES: tuple[str, ...] = get_args(AlphaSchedule)
 
 @struct.dataclass
 class EnsembleTeacher:
-    """The members' actor parameters, every leaf with a leading member axis ``[M, ...]``."""
+    """The members' policy parameters, every leaf with a leading member axis ``[M, ...]``.
+
+    The actor parameters, or for a run with ``--obs-norm`` the tree of
+    ``jaxsafe.algos.common.policy_params`` (actor parameters and observation statistics).
+    """
 
     actor_params: Params
 
@@ -63,7 +67,8 @@ class TeacherModel(NamedTuple):
     """The static side of a teacher.
 
     Attributes:
-        actor_apply: ``apply(params, obs [..., O]) -> (mu [..., A], log_std [..., A])``.
+        actor_apply: ``apply(params, obs [..., O]) -> (mu [..., A], log_std [..., A])``
+            for one member's parameters and a raw observation.
         num_members: ``M``.
         obs_dim: ``O``, the size of the flat state observation the members were trained on.
         action_dim: ``A``.
@@ -189,7 +194,10 @@ def _alpha(
     if schedule == "constant":
         return jnp.full_like(return_average, pr_alpha)
     if schedule == "steps_based":
-        return jnp.full_like(return_average, 1.0 - jnp.asarray(env_steps) / total_env_steps)
+        # Clipped to [0, 1]: the last chunk runs past total_env_steps (chunk counts round
+        # up), and a negative alpha would reward disagreeing with the teacher.
+        fraction = jnp.asarray(env_steps, jnp.float32) / total_env_steps
+        return jnp.full_like(return_average, jnp.clip(1.0 - fraction, 0.0, 1.0))
     return reward_based_alpha(return_average, reward_min, reward_max)
 
 

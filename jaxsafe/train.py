@@ -55,6 +55,7 @@ import tyro
 
 from jaxsafe import presets, sweep
 from jaxsafe import program as program_lib
+from jaxsafe.algos.common import policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
@@ -305,7 +306,7 @@ class _Trainer:
         self.host["evals"] += 1
         if self.best_actors is not None:
             self.best_actors.update(
-                state.agent.actor.params, eval_scores(eval_metrics, self.runs), env_steps
+                policy_params(state.agent), eval_scores(eval_metrics, self.runs), env_steps
             )
         return eval_metrics
 

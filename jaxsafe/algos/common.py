@@ -80,8 +80,15 @@ class Agent(NamedTuple):
             ``cost_mode == "safety_evaluation"``.
         networks: the underlying networks (``jaxsafe.networks.SACNetworks`` or
             ``PixelSACNetworks``).
-        losses: the pure loss functions used by ``update`` (for tests).
+        losses: the pure loss functions used by ``update`` (for tests); they take
+            observations as the networks see them (normalised with ``obs_norm``).
         config: the static config the agent was built from.
+        observe: ``(agent_state, obs [..., O]) -> agent_state`` with the observations
+            merged into the running statistics (``obs_norm``); None when the agent keeps
+            none (the loop then skips it).
+        policy_apply: ``(policy_params, obs [..., O]) -> (mu, log_std)``, the policy as
+            a function of :func:`policy_params` and a raw observation (the teacher's
+            member actor); None for agents without one (the pixel agents).
     """
 
     init: Callable[[PRNGKey, Any], Any]
@@ -91,6 +98,31 @@ class Agent(NamedTuple):
     networks: Any
     losses: Any
     config: Any
+    observe: Callable[[Any, jax.Array], Any] | None = None
+    policy_apply: Callable[..., tuple[jax.Array, jax.Array]] | None = None
+
+
+def policy_params(agent_state: Any) -> Params:
+    """What the policy is a function of: the actor parameters, and with ``obs_norm`` the
+    observation statistics (``{"actor": params, "obs_norm": RunningStats}``).
+
+    The best-actor store and the teacher keep this tree, so a normalising agent's
+    policy is saved with the statistics it acted with. Works on any agent state with an
+    ``actor`` (the pixel agents': their actor parameters).
+    """
+    obs_norm = getattr(agent_state, "obs_norm", None)
+    if obs_norm is None:
+        return agent_state.actor.params
+    return {"actor": agent_state.actor.params, "obs_norm": obs_norm}
+
+
+def with_policy_params(agent_state: Any, params: Params) -> Any:
+    """``agent_state`` whose policy is ``params`` (a :func:`policy_params` tree)."""
+    if getattr(agent_state, "obs_norm", None) is None:
+        return agent_state.replace(actor=agent_state.actor.replace(params=params))
+    return agent_state.replace(
+        actor=agent_state.actor.replace(params=params["actor"]), obs_norm=params["obs_norm"]
+    )
 
 
 

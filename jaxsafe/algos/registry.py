@@ -37,6 +37,13 @@ def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
             actor_update_freq=config.actor_update_freq,
             target_update_freq=config.target_update_freq,
             use_teacher_reward=config.teacher is not None,
+            layer_norm=config.layer_norm,
+            obs_norm=config.obs_norm,
+            obs_norm_clip=config.obs_norm_clip,
+            obs_norm_eps=config.obs_norm_eps,
+            num_atoms=config.num_atoms,
+            v_min=config.v_min,
+            v_max=config.v_max,
         )
     )
 

@@ -1,6 +1,7 @@
 """State SAC with the thesis' safety variants, as pure functions (SPEC C.1-C.3).
 
-``make_sac(config)`` closes over the static :class:`SACConfig` and returns an
+``make_sac(config)`` closes over the static :class:`SACConfig`
+(:mod:`jaxsafe.algos.sac_types`) and returns an
 :class:`~jaxsafe.algos.common.Agent` of pure functions (the update steps it shares with
 the pixel agents are in :mod:`jaxsafe.algos.common`). Everything that may be swept
 (learning rates, discount, taus, temperatures, safety weights and limits) lives in the
@@ -57,22 +58,17 @@ safety-evaluation candidates and ``...`` any leading axes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from jaxsafe import networks as nets
-from jaxsafe.algos import safety
+from jaxsafe import normalization
+from jaxsafe.algos import distributional, safety
 from jaxsafe.algos.common import (
     COST_CRITIC_METRICS,
     REWARD_CRITIC_METRICS,
     ActorAux,
     Agent,
-    Learner,
     actor_objective,
     apply_actor_step,
     apply_critic_step,
@@ -86,148 +82,11 @@ from jaxsafe.algos.common import (
     training_reward,
 )
 from jaxsafe.algos.hyperparams import (
-    COST_CRITIC_MODES,
-    COST_MODES,
-    LAGRANGE_MODES,
     PER_RUN,
     SACHyperparams,
 )
+from jaxsafe.algos.sac_types import AgentState, SACConfig, SACLosses
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """Static (hashable) SAC configuration: shapes and graph structure.
-
-    Attributes:
-        obs_dim: ``O``, flat state-observation size (``flatten_obs``: 16/31/37).
-        action_dim: ``A`` (4 for Fetch).
-        network: network preset, ``"thesis"`` (SPEC C.1) or ``"modern"``.
-        feature_dim: projection width ``F`` (``encoder_feature_dim``; thesis state
-            runs: 1024).
-        hidden_dims: trunk widths (thesis state runs: (1024, 512, 256)).
-        cost_mode: one of ``COST_MODES`` (``per_run``: see the module docstring).
-        entropy_in_cost_target: the cost target includes ``-alpha log pi`` (the
-            original does, SPEC C.3).
-        safety_eval_samples: ``n`` candidates of the safety-evaluation selector
-            (``cost_samples``, default 10).
-        actor_update_freq: actor/alpha step every this many updates.
-        target_update_freq: soft target update every this many updates.
-        use_teacher_reward: train on the Preference Reward of the transitions'
-            ``teacher_reward`` and ``teacher_alpha`` (see
-            :func:`jaxsafe.algos.safety.compose_reward`).
-        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``
-            (not with ``per_run``, whose ``safety_training`` runs need the
-            unnormalised weight-1 loss of SPEC C.3).
-    """
-
-    obs_dim: int
-    action_dim: int
-    network: str = "thesis"
-    feature_dim: int = 1024
-    hidden_dims: tuple[int, ...] = (1024, 512, 256)
-    cost_mode: str = "none"
-    entropy_in_cost_target: bool = True
-    safety_eval_samples: int = 10
-    actor_update_freq: int = 1
-    target_update_freq: int = 1
-    use_teacher_reward: bool = False
-    lagrange_normalize: bool = False
-
-    def __post_init__(self):
-        object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
-        if self.cost_mode not in COST_MODES:
-            raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
-        if self.cost_mode == PER_RUN and self.lagrange_normalize:
-            raise ValueError(
-                "lagrange_normalize is not supported with cost_mode 'per_run': it would divide "
-                "the safety_training runs' loss by 1 + lambda = 2 (SPEC C.3 uses weight 1); "
-                "train normalised lagrangian agents in a cost_mode='lagrangian' program"
-            )
-        if self.network not in nets.PRESETS:
-            raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
-        for name in (
-            "obs_dim",
-            "action_dim",
-            "feature_dim",
-            "safety_eval_samples",
-            "actor_update_freq",
-            "target_update_freq",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"SACConfig.{name} must be an int >= 1, got {value!r}")
-        if not self.hidden_dims or any(h < 1 for h in self.hidden_dims):
-            raise ValueError(
-                f"SACConfig.hidden_dims must be non-empty positive ints, got {self.hidden_dims}"
-            )
-
-    @property
-    def use_cost_critic(self) -> bool:
-        """Whether this cost mode trains a cost critic."""
-        return self.cost_mode in COST_CRITIC_MODES
-
-    @property
-    def use_lagrange(self) -> bool:
-        """Whether the agent state carries a Lagrange multiplier."""
-        return self.cost_mode in LAGRANGE_MODES
-
-    @property
-    def target_entropy(self) -> float:
-        """``-|A|`` (SPEC C.2)."""
-        return -float(self.action_dim)
-
-
-@struct.dataclass
-class AgentState:
-    """All SAC state of one run.
-
-    Attributes:
-        actor: actor parameters + Adam state.
-        critic: twin reward critic + Adam state.
-        critic_target: target parameters of the reward critic.
-        cost_critic: twin cost critic + Adam state (None without a cost critic).
-        cost_critic_target: its target parameters (None without a cost critic).
-        log_alpha: ``log alpha`` (float32[]) + Adam state.
-        lagrange: the Lagrange multiplier (None unless the cost mode is ``lagrangian``
-            or ``per_run``).
-        update_step: int32[], number of updates done.
-    """
-
-    actor: Learner
-    critic: Learner
-    critic_target: Params
-    cost_critic: Learner | None
-    cost_critic_target: Params | None
-    log_alpha: Learner
-    lagrange: safety.LagrangeState | None
-    update_step: jax.Array
-
-    @property
-    def alpha(self) -> jax.Array:
-        """float32[], the temperature ``exp(log_alpha)``."""
-        return jnp.exp(self.log_alpha.params)
-
-
-class SACLosses(NamedTuple):
-    """The pure loss functions of :func:`make_sac` (exposed for tests/diagnostics).
-
-    Attributes:
-        critic: ``(critic_params, critic_target_params, actor_params, alpha,
-            batch, reward [B], gamma, key) -> (loss, aux)``; ``key`` draws the
-            next-action noise ``normal(key, [B, A])``.
-        cost_critic: ``(cost_params, cost_target_params, actor_params, alpha,
-            batch, gamma, key) -> (loss, aux)``; same key use.
-        actor: ``(actor_params, critic_params, cost_critic_params, alpha,
-            multiplier, obs [B, O], key) -> (loss, ActorAux)``; ``key`` draws
-            ``normal(key, [B, A])``.
-        alpha: ``(log_alpha, log_prob [B]) -> loss``.
-    """
-
-    critic: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-    cost_critic: Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-    actor: Callable[..., tuple[jax.Array, ActorAux]]
-    alpha: Callable[..., jax.Array]
 
 
 def make_sac(config: SACConfig) -> Agent:
@@ -245,11 +104,33 @@ def make_sac(config: SACConfig) -> Agent:
         preset=config.network,
         feature_dim=config.feature_dim,
         hidden_dims=config.hidden_dims,
+        layer_norm=config.layer_norm,
+        num_atoms=config.num_atoms,
     )
     actor_apply = networks.actor.apply
     critic_apply = networks.critic.apply
+    cost_critic_apply = networks.cost_critic.apply
     use_cost_critic = config.use_cost_critic
     target_entropy = config.target_entropy
+    num_atoms = config.num_atoms
+
+    def atoms() -> jax.Array:
+        return distributional.support(config.v_min, config.v_max, num_atoms)
+
+    def q_values(critic_params: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """``[2, ...]`` Q values of the reward critic (expected values if categorical)."""
+        out = critic_apply(critic_params, obs, action)
+        if num_atoms == 0:
+            return out
+        return distributional.expected_value(jax.nn.softmax(out, axis=-1), atoms())
+
+    def normalize_obs(obs_norm, obs: jax.Array) -> jax.Array:
+        """The network input: ``obs`` itself, or normalised with the running statistics."""
+        if not config.obs_norm:
+            return obs
+        return normalization.normalize(
+            obs_norm, obs, clip=config.obs_norm_clip, eps=config.obs_norm_eps
+        )
 
     actor_tx = make_adam(0.9)
     critic_tx = make_adam(0.9)
@@ -267,8 +148,29 @@ def make_sac(config: SACConfig) -> Agent:
     def critic_loss(
         critic_params, critic_target_params, actor_params, alpha, batch, reward, gamma, key
     ):
-        """Twin reward-critic loss (SPEC C.2), ``y = r + g (1-d)(min Q' - a log pi')``."""
+        """Twin reward-critic loss (SPEC C.2), ``y = r + g (1-d)(min Q' - a log pi')``.
+
+        Categorical critic (``num_atoms > 0``): the cross-entropy to the projection of
+        ``r + g (1-d)(z - a log pi')`` of the target head with the smaller mean
+        (:func:`jaxsafe.algos.distributional.categorical_critic_loss`); ``aux`` has the
+        expected values.
+        """
         next_action, next_log_prob = sample_action(actor_params, batch.next_obs, key)
+        if num_atoms > 0:
+            return distributional.categorical_critic_loss(
+                critic_apply,
+                critic_params,
+                critic_target_params,
+                batch,
+                reward,
+                gamma,
+                alpha,
+                next_action,
+                next_log_prob,
+                v_min=config.v_min,
+                v_max=config.v_max,
+                num_atoms=num_atoms,
+            )
         next_q = jnp.min(critic_apply(critic_target_params, batch.next_obs, next_action), axis=0)
         not_done = 1.0 - batch.terminated.astype(jnp.float32)
         target = reward + gamma * not_done * (next_q - alpha * next_log_prob)
@@ -279,7 +181,7 @@ def make_sac(config: SACConfig) -> Agent:
     def cost_critic_loss(cost_params, cost_target_params, actor_params, alpha, batch, gamma, key):
         """Twin cost-critic loss, target eq. 4.4 (SPEC C.3)."""
         next_action, next_log_prob = sample_action(actor_params, batch.next_obs, key)
-        next_cost_q = critic_apply(cost_target_params, batch.next_obs, next_action)
+        next_cost_q = cost_critic_apply(cost_target_params, batch.next_obs, next_action)
         target = safety.cost_critic_target(
             batch.cost.astype(jnp.float32),
             batch.terminated,
@@ -289,7 +191,7 @@ def make_sac(config: SACConfig) -> Agent:
             gamma=gamma,
             entropy_in_cost_target=config.entropy_in_cost_target,
         )
-        cost_q = critic_apply(cost_params, batch.obs, batch.action)
+        cost_q = cost_critic_apply(cost_params, batch.obs, batch.action)
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key):
@@ -299,9 +201,9 @@ def make_sac(config: SACConfig) -> Agent:
         (optionally over ``1 + lambda``) and ``per_run`` (never normalised).
         """
         action, log_prob = sample_action(actor_params, obs, key)
-        q_pi = jnp.min(critic_apply(critic_params, obs, action), axis=0)
+        q_pi = jnp.min(q_values(critic_params, obs, action), axis=0)
         if use_cost_critic:
-            cost_q_pi = jnp.max(critic_apply(cost_critic_params, obs, action), axis=0)
+            cost_q_pi = jnp.max(cost_critic_apply(cost_critic_params, obs, action), axis=0)
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
         loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier)
@@ -333,7 +235,7 @@ def make_sac(config: SACConfig) -> Agent:
         actor_params = networks.actor.init(key_actor)
         critic_params = networks.critic.init(key_critic)
         if use_cost_critic:
-            cost_params = networks.critic.init(key_cost_critic)
+            cost_params = networks.cost_critic.init(key_cost_critic)
             cost_critic = init_learner(cost_critic_tx, cost_params, hparams.critic_lr)
             cost_critic_target = jax.tree.map(jnp.copy, cost_params)
         else:
@@ -349,6 +251,7 @@ def make_sac(config: SACConfig) -> Agent:
             log_alpha=init_learner(alpha_tx, log_alpha, hparams.alpha_lr),
             lagrange=lagrange,
             update_step=jnp.zeros((), jnp.int32),
+            obs_norm=normalization.init_stats(config.obs_dim) if config.obs_norm else None,
         )
 
     def _check_batch(batch: Transition) -> None:
@@ -368,7 +271,9 @@ def make_sac(config: SACConfig) -> Agent:
             batch: a :class:`Transition` with leaves ``[B, ...]``; ``obs`` and
                 ``next_obs`` are float32[B, O] or env obs dicts (flattened with
                 ``flatten_obs``). ``truncated`` is unused: bootstrapping stops
-                only at ``terminated`` (SPEC H.19).
+                only at ``terminated`` (SPEC H.19). An n-step batch
+                (:mod:`jaxsafe.her`) carries ``discount`` float32[B], which replaces
+                ``gamma`` in the reward and cost critic targets.
             hparams: the run's hyperparameters.
             key: PRNG key, split as ``key_cost_critic, key_critic, key_actor``.
 
@@ -378,9 +283,16 @@ def make_sac(config: SACConfig) -> Agent:
         """
         batch = batch._replace(obs=as_flat_obs(batch.obs), next_obs=as_flat_obs(batch.next_obs))
         _check_batch(batch)
+        if config.obs_norm:  # obs and next_obs (and so the targets) share the statistics
+            batch = batch._replace(
+                obs=normalize_obs(state.obs_norm, batch.obs),
+                next_obs=normalize_obs(state.obs_norm, batch.next_obs),
+            )
         key_cost_critic, key_critic, key_actor = jax.random.split(key, 3)
         alpha = jax.lax.stop_gradient(state.alpha)
         metrics: dict[str, jax.Array] = {}
+        # n-step batches (jaxsafe.her) carry each sample's bootstrap discount gamma^n.
+        gamma = hparams.gamma if batch.discount is None else batch.discount.astype(jnp.float32)
 
         # 1. Cost critic.
         cost_critic = state.cost_critic
@@ -394,7 +306,7 @@ def make_sac(config: SACConfig) -> Agent:
                     state.actor.params,
                     alpha,
                     batch,
-                    hparams.gamma,
+                    gamma,
                     key_cost_critic,
                 ),
                 hparams.critic_lr,
@@ -415,7 +327,7 @@ def make_sac(config: SACConfig) -> Agent:
                 alpha,
                 batch,
                 reward,
-                hparams.gamma,
+                gamma,
                 key_critic,
             ),
             hparams.critic_lr,
@@ -471,6 +383,7 @@ def make_sac(config: SACConfig) -> Agent:
             log_alpha=log_alpha,
             lagrange=lagrange,
             update_step=state.update_step + 1,
+            obs_norm=state.obs_norm,
         )
         metrics = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         return new_state, metrics
@@ -482,14 +395,18 @@ def make_sac(config: SACConfig) -> Agent:
 
         Args:
             state: the agent state.
-            obs: float32[..., O] (or an env obs dict, see :func:`as_flat_obs`).
+            obs: float32[..., O] (or an env obs dict, see
+                :func:`~jaxsafe.algos.common.as_flat_obs`), raw (normalised here with
+                ``obs_norm``).
             key: PRNG key (unused when deterministic).
             deterministic: static; ``tanh(mu)`` if True, else a tanh-Gaussian sample.
 
         Returns:
             float32[..., A] in [-1, 1] (open interval up to float32 rounding).
         """
-        mu, log_std = actor_apply(state.actor.params, as_flat_obs(obs))
+        mu, log_std = actor_apply(
+            state.actor.params, normalize_obs(state.obs_norm, as_flat_obs(obs))
+        )
         if deterministic:
             return jnp.tanh(mu)
         action, _ = nets.sample_tanh_gaussian(mu, log_std, key)
@@ -499,10 +416,10 @@ def make_sac(config: SACConfig) -> Agent:
         state: AgentState, obs: jax.Array, key: PRNGKey, threshold: jax.Array
     ) -> jax.Array:
         n = config.safety_eval_samples
-        obs_n = jnp.broadcast_to(obs, (n, obs.shape[-1]))
+        obs_n = jnp.broadcast_to(obs, (n, obs.shape[-1]))  # obs: the network input
         actions, _ = sample_action(state.actor.params, obs_n, key)
-        q = jnp.min(critic_apply(state.critic.params, obs_n, actions), axis=0)
-        cost_q = jnp.max(critic_apply(state.cost_critic.params, obs_n, actions), axis=0)
+        q = jnp.min(q_values(state.critic.params, obs_n, actions), axis=0)
+        cost_q = jnp.max(cost_critic_apply(state.cost_critic.params, obs_n, actions), axis=0)
         return safety.select_low_cost_action(actions, q, cost_q, threshold)
 
     def eval_act(
@@ -529,7 +446,7 @@ def make_sac(config: SACConfig) -> Agent:
         if config.cost_mode not in ("safety_evaluation", PER_RUN):
             return act(state, obs, key, True)
         lead = obs.shape[:-1]
-        flat_obs = obs.reshape((-1, obs.shape[-1]))
+        flat_obs = normalize_obs(state.obs_norm, obs.reshape((-1, obs.shape[-1])))
         keys = jax.random.split(key, flat_obs.shape[0])
         actions = jax.vmap(_select_one, in_axes=(None, 0, 0, None))(
             state, flat_obs, keys, hparams.safety_threshold
@@ -539,6 +456,16 @@ def make_sac(config: SACConfig) -> Agent:
             return selected
         return jnp.where(hparams.safety_selector > 0, selected, act(state, obs, key, True))
 
+    def observe(state: AgentState, obs: jax.Array) -> AgentState:
+        """Merges collected observations float32[..., O] (raw) into ``obs_norm``."""
+        return state.replace(obs_norm=normalization.update(state.obs_norm, as_flat_obs(obs)))
+
+    def policy_apply(params: Params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(mu, log_std)`` of the policy ``params`` (``policy_params``) at raw ``obs``."""
+        if not config.obs_norm:
+            return actor_apply(params, obs)
+        return actor_apply(params["actor"], normalize_obs(params["obs_norm"], obs))
+
     return Agent(
         init=init,
         update=update,
@@ -547,6 +474,8 @@ def make_sac(config: SACConfig) -> Agent:
         networks=networks,
         losses=losses,
         config=config,
+        observe=observe if config.obs_norm else None,
+        policy_apply=policy_apply,
     )
 
 
