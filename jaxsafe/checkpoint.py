@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxsafe import distributed
+
 
 class CheckpointMismatchError(ValueError):
     """The checkpoint does not fit the current configuration."""
@@ -192,7 +194,7 @@ class Checkpointer:
     def _restore_without_replay(self, step: int, target):
         """Partial restore of everything but the buffer (a fresh read-only manager: orbax
         picks the item handler from the first call's arguments)."""
-        default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         item = _drop_empty(target)
         restore_args = jax.tree.map(
             lambda leaf: ocp.ArrayRestoreArgs(
@@ -255,10 +257,14 @@ class BestActors:
         return os.path.exists(self.meta_path)
 
     def clear(self) -> None:
-        """Removes an earlier run's best actors (a fresh run starts without)."""
+        """Removes an earlier run's best actors (a fresh run starts without).
+
+        Every process calls it (process 0 removes the files, the others wait for it)."""
         import shutil
 
-        shutil.rmtree(self.directory, ignore_errors=True)
+        if distributed.is_primary():
+            shutil.rmtree(self.directory, ignore_errors=True)
+        distributed.barrier("jaxsafe_best_actors_cleared")
         self._params, self._meta = None, None
 
     def read_meta(self) -> dict[str, Any]:
@@ -285,13 +291,16 @@ class BestActors:
         never = [i for i in runs if meta["score"][i] is None]
         if never:
             raise ValueError(f"runs {never} in {self.directory} have no evaluated best actor yet")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+            target,
+        )
         checkpointer = ocp.StandardCheckpointer()
         try:
             params = checkpointer.restore(os.path.join(self.directory, "params"), abstract)
         finally:
             checkpointer.close()
-        self._params = jax.tree.map(np.asarray, params)
+        self._params = distributed.to_host(params)
         self._meta = meta
         return params
 
@@ -320,7 +329,7 @@ class BestActors:
         ]
         if not improved:
             return []
-        current = jax.tree.map(lambda x: np.asarray(jax.device_get(x)), actor_params)
+        current = distributed.to_host(actor_params)
         if self._params is None:
             self._params = current
         else:
@@ -335,12 +344,13 @@ class BestActors:
             self._meta["score"][i] = float(scores[i])
             self._meta["env_steps"][i] = int(env_steps)
         os.makedirs(self.directory, exist_ok=True)
-        checkpointer = ocp.StandardCheckpointer()
+        checkpointer = ocp.StandardCheckpointer()  # every process calls it; process 0 writes
         try:
             checkpointer.save(os.path.join(self.directory, "params"), self._params, force=True)
             checkpointer.wait_until_finished()
         finally:
             checkpointer.close()
-        with open(self.meta_path, "w") as f:
-            json.dump(self._meta, f, indent=1)
+        if distributed.is_primary():
+            with open(self.meta_path, "w") as f:
+                json.dump(self._meta, f, indent=1)
         return improved

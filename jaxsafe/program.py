@@ -148,15 +148,19 @@ class Program(NamedTuple):
     num_devices: int
 
 
-def build(config: TrainConfig, *, devices: int = 1, check_memory: bool = True) -> Program:
+def build(
+    config: TrainConfig, *, devices: int = 1, check_memory: bool = True, local: bool = False
+) -> Program:
     """Builds the program of every run of ``config`` (host function; compiles nothing).
 
     Args:
         config: the run config.
-        devices: local devices to split the runs over (0: all); the run count must be a
-            multiple of it.
+        devices: local devices (of each process, :mod:`jaxsafe.distributed`) to split the
+            runs over (0: all); the run count must be a multiple of their total.
         check_memory: check that the replay buffers fit in free device memory (each
             device holds the buffers of its own runs).
+        local: this process's devices only, even with several processes (a program
+            that every process holds whole, e.g. a teacher).
 
     Raises:
         ValueError: bad config for the algorithm, runs that do not split over the
@@ -165,7 +169,7 @@ def build(config: TrainConfig, *, devices: int = 1, check_memory: bool = True) -
     spec = algo_spec(config)
     env = make_env(config)
     runs = sweep.make_runs(config)
-    device_list = sweep.devices_for_runs(devices, len(runs))
+    device_list = sweep.devices_for_runs(devices, len(runs), local=local)
     replay = loop.build_replay(
         config,
         env,
@@ -233,6 +237,7 @@ def restore_run(
     step: int | None = None,
     devices: int = 1,
     overrides: dict[str, Any] | None = None,
+    local: bool = False,
 ) -> RestoredRun:
     """Rebuilds the program of ``run_dir`` and restores a checkpoint without the buffer.
 
@@ -242,6 +247,7 @@ def restore_run(
         devices: local devices to split the runs over (0: all).
         overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
             layout must stay the checkpoint's).
+        local: restore on this process's devices only (see :func:`build`).
 
     Raises:
         FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
@@ -250,7 +256,7 @@ def restore_run(
     """
     trained = load_run_config(run_dir)
     config = trained.replace(**(overrides or {}))
-    program = build(config, devices=devices, check_memory=False)
+    program = build(config, devices=devices, check_memory=False, local=local)
     checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
     try:
         available = checkpointer.all_steps()
@@ -300,7 +306,7 @@ def load_teacher(
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
-    restored = restore_run(run_dir, step=step)
+    restored = restore_run(run_dir, step=step, local=True)  # each process holds it whole
     config = restored.config
     if config.algo != "sac" or config.pixels:
         raise ValueError(

@@ -18,6 +18,11 @@ are independent, so the ``S`` axis is split evenly over a one-axis mesh (``"runs
 ``jax.shard_map``: every device runs the same vmapped program on its ``S / D`` runs, with
 no communication; the shared counters are replicated. Run ``r`` computes exactly what it
 computes on one device (``tests/test_multi_device.py``).
+
+Several processes (:mod:`jaxsafe.distributed`, e.g. one per host): the mesh holds every
+process's devices (:func:`run_devices`), each process runs the chunks of the runs on its
+own devices, and the host gathers the per-run metrics from all of them between chunks
+(:func:`per_run_metrics`).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jaxsafe import distributed
 from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
 from jaxsafe.loop import TrainState
@@ -177,9 +183,39 @@ def local_devices(count: int = 1) -> list[jax.Device]:
     return available if count == 0 else available[:count]
 
 
-def devices_for_runs(count: int, num_runs: int) -> list[jax.Device]:
-    """:func:`local_devices` of ``count`` after checking that ``num_runs`` split evenly."""
-    devices = local_devices(count)
+def run_devices(count: int = 1) -> list[jax.Device]:
+    """The devices the runs are split over: every process's first ``count`` (0: all).
+
+    One process (the usual case): :func:`local_devices` of ``count``. Several processes
+    (:mod:`jaxsafe.distributed`): process 0's first ``count`` devices, then process 1's,
+    ... (each in id order), the same list on every process; run blocks are placed on
+    them in this order, so process ``p`` holds a contiguous block of runs.
+
+    Raises:
+        ValueError: ``count`` is negative or more than a process has.
+    """
+    if jax.process_count() == 1:
+        return local_devices(count)
+    local_devices(count)  # this process has them (same message as one process)
+    per_process: dict[int, list[jax.Device]] = {}
+    for device in sorted(jax.devices(), key=lambda d: d.id):
+        per_process.setdefault(device.process_index, []).append(device)
+    owner = min(per_process, key=lambda p: len(per_process[p]))
+    if count > len(per_process[owner]):
+        raise ValueError(
+            f"devices={count} per process, but process {owner} has "
+            f"{len(per_process[owner])} device(s); choose 1..{len(per_process[owner])} (0: all)"
+        )
+    return [d for p in sorted(per_process) for d in per_process[p][: count or None]]
+
+
+def devices_for_runs(count: int, num_runs: int, *, local: bool = False) -> list[jax.Device]:
+    """:func:`run_devices` of ``count`` after checking that ``num_runs`` split evenly.
+
+    ``local``: this process's devices only (:func:`local_devices`), e.g. for a program
+    that every process runs whole (a teacher's restore).
+    """
+    devices = local_devices(count) if local else run_devices(count)
     check_run_split(num_runs, len(devices))
     return devices
 
@@ -188,8 +224,9 @@ def check_run_split(num_runs: int, num_devices: int) -> None:
     """Raises if ``num_runs`` runs cannot be split evenly over ``num_devices`` devices."""
     if num_runs % num_devices:
         divisors = [d for d in range(1, num_runs + 1) if num_runs % d == 0]
+        where = f" of {jax.process_count()} processes" if jax.process_count() > 1 else ""
         raise ValueError(
-            f"{num_runs} run(s) cannot be split evenly over {num_devices} devices; use a "
+            f"{num_runs} run(s) cannot be split evenly over {num_devices} devices{where}; use a "
             f"number of devices that divides {num_runs} ({divisors}) or change "
             "--seeds/--sweep.* so that the run count is a multiple of the devices"
         )
@@ -242,8 +279,8 @@ def make_sweep(
     Args:
         init: single-agent ``(key, hparams) -> TrainState``.
         train_chunk: single-agent ``TrainState -> (TrainState, metrics)``.
-        devices: split the runs over these devices (:func:`local_devices`); None or one
-            device: everything on the default device.
+        devices: split the runs over these devices (:func:`run_devices`, those of every
+            process); None or one device: everything on the default device.
     """
     axes = state_axes()
     init_many = jax.vmap(init, in_axes=(0, 0), out_axes=axes)
@@ -348,7 +385,7 @@ def select_run(state: TrainState, index: int) -> TrainState:
 
 
 def per_run_metrics(metrics: dict[str, Any]) -> list[dict[str, float]]:
-    """Host: ``{k: [S]}`` -> one ``{k: float}`` per run."""
-    host = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+    """Host: ``{k: [S]}`` -> one ``{k: float}`` per run (gathered from every process)."""
+    host = {k: np.asarray(v) for k, v in distributed.to_host(metrics).items()}
     size = len(next(iter(host.values()))) if host else 0
     return [{k: float(v[i]) for k, v in host.items()} for i in range(size)]

@@ -53,11 +53,12 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from jaxsafe import presets, sweep
+from jaxsafe import distributed, presets, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
+from jaxsafe.distributed import DistributedArgs
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
 from jaxsafe.program import load_run_config
@@ -89,10 +90,15 @@ class Args:
     """Show a progress line on stderr."""
     devices: int = 1
     """Local devices (GPUs) to split the runs (seeds x sweep grid) over; 0: all.
-    The run count must be a multiple of it; the results do not depend on it."""
+    With several processes: per process. The run count must be a multiple of the
+    devices in all; the results do not depend on it."""
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
+    distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
+        default_factory=DistributedArgs
+    )
+    """Several processes (hosts) in one program (jaxsafe.distributed)."""
 
 
 SUCCESS_TOLERANCE = 1e-6
@@ -142,7 +148,7 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
                     f"non-finite metric {key!r} = {value} in run {run.index} ({run.name}) "
                     f"at env step {env_steps}"
                 )
-    flags = jax.device_get(checker(agent_state))
+    flags = distributed.to_host(checker(agent_state))
     bad = []
     for path, flag in jax.tree_util.tree_flatten_with_path(flags)[0]:
         for index in np.flatnonzero(np.asarray(flag)):
@@ -220,6 +226,7 @@ class _Trainer:
         """The initial state (restored with ``resume`` if there is a checkpoint); writes
         ``config.json`` and opens the metrics writer. Returns ``(state, resumed)``."""
         program, checkpointer = self.program, self.checkpointer
+        distributed.check_same(self.config_dict, "config")
         if resume and checkpointer.latest_step() is not None:
             state = self._restore()
             print(
@@ -232,10 +239,11 @@ class _Trainer:
             resume = False
             state = program.sweep.init(program.keys, program.hparams)
         env_steps = int(state.env_steps.value())
-        self._write_config()
-        self.writer = MetricsWriter(
-            self.out, tensorboard=tensorboard, resume_step=env_steps if resume else None
-        )
+        if distributed.is_primary():  # process 0 writes the run directory's files
+            self._write_config()
+            self.writer = MetricsWriter(
+                self.out, tensorboard=tensorboard, resume_step=env_steps if resume else None
+            )
         self.best_actors = BestActors(self.out) if self.config.save_best_actors else None
         if self.best_actors is not None and not resume:
             self.best_actors.clear()
@@ -253,8 +261,8 @@ class _Trainer:
             state = state.replace(replay=empty)
         self.host.update(meta.get("host", {}))
         # The current --hparams win over the checkpoint's (e.g. a lower lr on resume).
-        saved = jax.tree.leaves(jax.device_get(state.hparams))
-        current = jax.tree.leaves(jax.device_get(program.hparams))
+        saved = jax.tree.leaves(distributed.to_host(state.hparams))
+        current = jax.tree.leaves(distributed.to_host(program.hparams))
         if any(not np.array_equal(a, b) for a, b in zip(saved, current, strict=True)):
             print(
                 "note: hyper-parameters differ from the checkpoint's; using the current ones",
@@ -278,6 +286,7 @@ class _Trainer:
                 "hyperparams": resolved,
                 "device": jax.devices()[0].device_kind,
                 "num_devices": program.num_devices,
+                **distributed.describe(),
                 "jax_version": jax.__version__,
                 "iterations_per_chunk": config.iterations_per_chunk,
                 "env_steps_per_chunk": config.env_steps_per_chunk,
@@ -340,7 +349,8 @@ class _Trainer:
                 if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
                     now = time.perf_counter()
                     record = self._record(state, per_run, env_steps, log_steps, log_time, now, eval_s)
-                    self.writer.write(record)
+                    if self.writer is not None:
+                        self.writer.write(record)
                     log_time, log_steps, eval_s = now, env_steps, 0.0
                     next_log = _next_multiple(env_steps, config.log_interval)
                 if env_steps >= next_ckpt:
@@ -353,9 +363,11 @@ class _Trainer:
                     on_chunk(env_steps, state, record)
                 if reached is not None:
                     return _Stop(state, env_steps, "target_success", reached)
-                elapsed = time.perf_counter() - self.start_time
-                if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
-                    return _Stop(state, env_steps, "max_train_seconds", None)
+                if config.max_train_seconds is not None:
+                    # Process 0's clock decides for all processes.
+                    elapsed = distributed.primary_value(time.perf_counter() - self.start_time)
+                    if elapsed >= config.max_train_seconds:
+                        return _Stop(state, env_steps, "max_train_seconds", None)
         except KeyboardInterrupt:
             if self.bar is not None:
                 self.bar.close()
@@ -404,8 +416,9 @@ class _Trainer:
             self.bar = None
         if self.checkpointer.latest_step() != stop.env_steps:
             self.save(stop.env_steps, stop.state)
-        self.writer.close()
-        self.writer = None
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
         final = program_lib.final_evaluation(
             self.config, stop.state, self.runs, self.policy, self.evaluator
         )
@@ -417,8 +430,10 @@ class _Trainer:
             "compile_s": self.compile_s,
             "device": jax.devices()[0].device_kind,
             "num_devices": self.program.num_devices,
+            **distributed.describe(),
         }
-        write_json(os.path.join(self.out, "final.json"), final)
+        if distributed.is_primary():
+            write_json(os.path.join(self.out, "final.json"), final)
         return final
 
 
@@ -459,7 +474,7 @@ def run(
     try:
         state, _ = trainer.start(resume, tensorboard)
         train_chunk = trainer.compile(state)
-        if progress:
+        if progress and distributed.is_primary():
             trainer.bar = Progress(config.total_env_steps, start=int(state.env_steps.value()))
         stop = trainer.train(state, train_chunk, on_chunk)
         if stop.reason == "interrupted":
@@ -539,6 +554,7 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     try:
         args = parse_args(argv)
+        distributed.initialize(args.distributed)  # before JAX starts its backend
         if args.compilation_cache:
             jax.config.update(
                 "jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache)
