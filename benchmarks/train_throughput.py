@@ -23,6 +23,11 @@ The cost of the ensemble teacher in the loop (each setting with and without)::
     python benchmarks/train_throughput.py --env FetchReach --network modern --feature-dim 64 \
         --hidden-dims 128 128 --num-envs 16 256 --ratios 0.0625 --teacher runs/teacher_reach
 
+Several processes (hosts), as for ``jaxsafe.train`` (``--coordinator-address``,
+``--num-processes``, ``--process-id`` or ``--distributed auto``): the ``--seeds`` agents are
+split over every process's ``--devices``; the rates count all of them, and process 0
+writes the JSON.
+
 Writes JSON naming the device (``jax.devices()[0].device_kind``) and prints a table.
 Not part of the test suite.
 """
@@ -33,17 +38,19 @@ import dataclasses
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Annotated
 
 import jax
 import numpy as np
 import tyro
 from bench_utils import device_info, write_json
 
-from jaxsafe import loop, sweep
+from jaxsafe import distributed, loop, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
+from jaxsafe.distributed import DistributedArgs
 
 
 @dataclass(frozen=True)
@@ -75,13 +82,18 @@ class Args:
     cost: str = "none"
     """Cost mode (safety modes add the cost critic)."""
     devices: int = 1
-    """Local devices to split the --seeds agents over (0: all; must divide --seeds)."""
+    """Local devices to split the --seeds agents over (0: all; per process with several
+    processes; their total must divide --seeds)."""
     teacher: str | None = None
     """Also measure every setting with this ensemble teacher in the loop.
     A finished state-SAC run of --env (as for jaxsafe.train --teacher);
     the table gives the rate with it over the rate without."""
     out: str = "benchmarks/results/train_throughput.json"
     """Output JSON path."""
+    distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
+        default_factory=DistributedArgs
+    )
+    """Several processes (hosts) in one program (jaxsafe.distributed)."""
 
 
 def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
@@ -124,12 +136,13 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     start = time.perf_counter()
     for _ in range(args.chunks):
         state, metrics = compiled(state)
-        total_updates += float(np.sum(jax.device_get(metrics["train/updates"])))
+        total_updates += float(np.sum(distributed.to_host(metrics["train/updates"])))
     elapsed = time.perf_counter() - start
     env_steps = args.chunks * chunk_length * num_envs * len(runs)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
         "update_every": every, "seeds": len(runs), "devices": len(devices), "teacher": teacher,
+        "processes": jax.process_count(),
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
         "updates_per_s": total_updates / elapsed,
@@ -137,7 +150,9 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
 
 
 def main(args: Args) -> list[dict]:
+    distributed.initialize(args.distributed)  # before JAX starts its backend
     device = jax.devices()[0]
+    say = print if distributed.is_primary() else (lambda *a, **k: None)
     rows = []
     for num_envs in args.num_envs:
         for ratio in args.ratios:
@@ -146,12 +161,14 @@ def main(args: Args) -> list[dict]:
                 if teacher is not None:  # the row before is the same setting without
                     row["rate_vs_no_teacher"] = row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
                 rows.append(row)
-                print(json.dumps(row), flush=True)
+                say(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
-        "device_info": device_info(),
+        "device_info": device_info() | distributed.describe(),
         "args": json.loads(json.dumps(dataclasses.asdict(args))), "rows": rows,
     }
+    if not distributed.is_primary():
+        return rows
     write_json(args.out, result)
     header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'teacher':>7} {'compile s':>9} "
               f"{'env steps/s':>12} {'updates/s':>10} {'vs none':>7}")

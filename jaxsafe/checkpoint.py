@@ -53,6 +53,19 @@ def _fill_empty(restored, target):
     return jax.tree.unflatten(treedef, filled)
 
 
+def _placed(target):
+    """``target`` with this process's first device for leaves that name no sharding (a
+    checkpoint saved by several processes names theirs, which orbax would refuse)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def place(leaf):
+        if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
+            return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device)
+        return leaf
+
+    return jax.tree.map(place, target)
+
+
 def layout(tree: Any) -> dict[str, list]:
     """``{path: [shape, dtype]}`` of every leaf (arrays or ShapeDtypeStructs)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
@@ -186,7 +199,8 @@ class Checkpointer:
         restored = self._manager.restore(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_drop_empty(target)), meta=ocp.args.JsonRestore()
+                state=ocp.args.StandardRestore(_placed(_drop_empty(target))),
+                meta=ocp.args.JsonRestore(),
             ),
         )
         return _fill_empty(restored["state"], target), dict(restored["meta"])

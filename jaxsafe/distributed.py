@@ -141,14 +141,6 @@ def initialize(args: DistributedArgs) -> bool:
     return True
 
 
-def process_count() -> int:
-    return jax.process_count()
-
-
-def process_index() -> int:
-    return jax.process_index()
-
-
 def is_primary() -> bool:
     """Process 0, the one that writes the run directory's files."""
     return jax.process_index() == 0
@@ -159,7 +151,10 @@ def describe() -> dict[str, Any]:
     counts: dict[int, int] = {}
     for device in jax.devices():
         counts[device.process_index] = counts.get(device.process_index, 0) + 1
-    return {"num_processes": jax.process_count(), "process_devices": [counts[p] for p in sorted(counts)]}
+    return {
+        "num_processes": jax.process_count(),
+        "process_devices": [counts[p] for p in sorted(counts)],
+    }
 
 
 def to_host(tree: Any) -> Any:
@@ -247,3 +242,45 @@ def barrier(name: str) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
+
+
+def error_message(error: BaseException) -> str:
+    """``error: ...`` for a CLI; with several processes it names this process, and an
+    error of a collective says that another process may have failed."""
+    if jax.process_count() == 1:
+        return f"error: {error}"
+    where = f"process {jax.process_index()} of {jax.process_count()}"
+    text = str(error)
+    if any(word in text for word in ("Gloo", "NCCL", "heartbeat", "Connection reset")):
+        text += " (another process probably failed or was stopped: see its log)"
+    return f"error ({where}): {text}"
+
+
+def stop_on_error(error: BaseException) -> bool:
+    """With several processes: prints ``error`` (traceback and :func:`error_message`) and
+    ends this process at once (status 1); one process: returns False (re-raise it)."""
+    if jax.process_count() == 1:
+        return False
+    import sys
+    import traceback
+
+    traceback.print_exception(error, file=sys.stderr)
+    print(error_message(error), file=sys.stderr)
+    exit_status(1)
+    return True  # not reached
+
+
+def exit_status(code: int) -> int:
+    """A CLI's exit status; after an error with several processes, exits at once.
+
+    JAX's normal shutdown would wait for every process at a barrier (up to
+    ``--shutdown-timeout-seconds``), which a failed or stopped process never reaches.
+    """
+    if code != 0 and jax.process_count() > 1:
+        import os
+        import sys
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code

@@ -22,16 +22,18 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
 import tyro
 
+from jaxsafe import distributed
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params, with_policy_params
 from jaxsafe.checkpoint import BestActors, CheckpointMismatchError
+from jaxsafe.distributed import DistributedArgs
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
 
@@ -60,12 +62,18 @@ class EvaluateArgs:
     out: str | None = None
     """Output JSON; default: RUN/evaluation.json."""
     devices: int = 1
-    """Local devices (GPUs) to split the runs over (0: all); need not be the training's."""
+    """Local devices (GPUs) to split the runs over (0: all; per process with several
+    processes); need not be the training's."""
     best_actors: bool = False
     """Act with each run's actor of its best periodic evaluation.
     They are in RUN/best_actors (trained with --save-best-actors);
     Table 5.1 evaluates the teachers so. The critics (used only by
     the safety-evaluation selector) stay the checkpoint's."""
+    distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
+        default_factory=DistributedArgs
+    )
+    """Several processes (hosts) in one program (jaxsafe.distributed); need not be the
+    training's."""
 
 
 def _validate(args: EvaluateArgs) -> None:
@@ -151,6 +159,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,
         "num_devices": restored.program.num_devices,
+        **distributed.describe(),
         "settings": settings,
     }
 
@@ -175,10 +184,16 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     args = tyro.cli(EvaluateArgs, args=argv)
     try:
+        distributed.initialize(args.distributed)  # before JAX starts its backend
         result = evaluate_run(args)
     except (ValueError, CheckpointMismatchError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        print(distributed.error_message(error), file=sys.stderr)
+        return distributed.exit_status(1)
+    except Exception as error:  # several processes: this one stops now, naming the cause
+        if not distributed.stop_on_error(error):
+            raise
+    if not distributed.is_primary():  # every process has the result; process 0 writes it
+        return 0
     out = args.out or os.path.join(args.run, "evaluation.json")
     write_json(out, result)
     print(_summary(result), file=sys.stderr)

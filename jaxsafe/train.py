@@ -574,8 +574,11 @@ def main(argv: list[str] | None = None) -> int:
         ReplayOverflowError,
         FileNotFoundError,
     ) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        print(distributed.error_message(error), file=sys.stderr)
+        return distributed.exit_status(1)
+    except Exception as error:  # several processes: this one stops now, naming the cause
+        if not distributed.stop_on_error(error):
+            raise
     return 130 if result.get("status") == "interrupted" else 0
 
 
