@@ -13,7 +13,7 @@ Measures, on the default JAX device:
   backend runs convolution gradients inside loops far slower than outside
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
 - with ``--cnn-conv xla slices``, both ways of convolving (``auto``, the default, is
-  ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.networks.sliced_conv``);
+  ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.pixel_networks.sliced_conv``);
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
   episodes): bytes per transition (computed, and measured from the device's memory
   stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.

@@ -97,7 +97,7 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
 def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None) -> dict:
     updates, every = update_schedule(ratio, num_envs)
     chunk_length = math.ceil(args.chunk_length / every) * every
-    config = TrainConfig(
+    config = TrainConfig.from_flat(
         env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
         hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
         replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
@@ -107,7 +107,7 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     env = program_lib.make_env(config)
     runs = sweep.make_runs(config)
     devices = sweep.devices_for_runs(args.devices, len(runs))
-    spec = registry.get_algo(config.algo, config.pixels)
+    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
     replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // len(devices))
     parts = program_lib.make_train_parts(config, env, replay=replay)
     swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)

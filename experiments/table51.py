@@ -23,6 +23,7 @@ import sys
 from typing import Any
 
 from experiments.table54 import load_json
+from jaxsafe.config import from_dict
 
 # SPEC E, Table 5.1: per member (success, reward, cost or None).
 THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tables = []
         for env, run in given:
-            trained_on = load_json(os.path.join(run, "config.json"))["config"]["env"]
+            trained_on = from_dict(load_json(os.path.join(run, "config.json"))["config"]).env.name
             if trained_on != env:
                 raise ValueError(f"{run} was trained on {trained_on}, not on {env}")
             tables.append(teacher_rows(env, load_json(os.path.join(run, args.evaluation))))

@@ -108,7 +108,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
             "--safety-eval-samples/--safety-threshold change nothing",
             file=sys.stderr,
         )
-    samples = args.safety_eval_samples or (base.safety_eval_samples,)
+    samples = args.safety_eval_samples or (base.agent.safety_eval_samples,)
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
     env_steps = int(state.env_steps.value())
@@ -119,7 +119,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         # Same parameters; only the (static) selector differs.
         parts_n = (
             parts
-            if n == base.safety_eval_samples
+            if n == base.agent.safety_eval_samples
             else program_lib.make_train_parts(config, env, replay=restored.program.replay)
         )
         if args.policy == "deterministic":

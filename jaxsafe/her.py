@@ -67,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe.config import check_goal_replay_options
+from jaxsafe.config_checks import check_goal_replay_options
 from jaxsafe.replay import Replay, ReplayState, gather, make_replay
 from jaxsafe.types import PRNGKey, Transition
 

@@ -32,12 +32,12 @@ on every iteration).
 Replay content: ``obs = observation_fn(obs_t)``, ``next_obs =
 observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw env
 reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, and
-``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
+``teacher_reward`` = 0, or with ``config.teacher.run`` the ensemble teacher's ``r_teacher``
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
 agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D),
-and with hindsight replay or n-step returns (``config.episode_replay``) ``episode_step``,
+and with hindsight replay or n-step returns (``config.replay.episode_replay``) ``episode_step``,
 the env's step count at s_t, which :mod:`jaxsafe.her` samples by.
-Pixel agents (``config.pixels``, ``registry.PIXEL_ALGOS``) get the same transitions; their
+Pixel agents (``config.pixels.enabled``, ``registry.PIXEL_ALGOS``) get the same transitions; their
 buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
 sampling.
 
@@ -54,7 +54,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
 from jaxsafe import her
 from jaxsafe import teacher as pr
@@ -64,151 +63,8 @@ from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import EnvState, flatten_obs
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.replay import make_replay
+from jaxsafe.train_state import EpisodeWindow, StepCounter, TeacherState, TrainState
 from jaxsafe.types import Metrics, PRNGKey, Transition
-
-EPISODE_WINDOW = 100  # train metrics average over the last 100 episodes (SPEC F)
-
-
-@struct.dataclass
-class StepCounter:
-    """A 64-bit counter as two uint32 words (JAX runs without x64); no overflow.
-
-    ``int(counter)`` is not possible under jit; use :meth:`value` on host.
-    """
-
-    hi: jax.Array
-    lo: jax.Array
-
-    @classmethod
-    def zero(cls) -> StepCounter:
-        return cls(hi=jnp.zeros((), jnp.uint32), lo=jnp.zeros((), jnp.uint32))
-
-    def add(self, n: int) -> StepCounter:
-        """Adds a static ``0 <= n < 2**32``."""
-        lo = self.lo + jnp.uint32(n)
-        return StepCounter(hi=self.hi + (lo < self.lo).astype(jnp.uint32), lo=lo)
-
-    def value(self) -> Any:
-        """Host only: the count as Python int (or a numpy int array with a seed axis)."""
-        import numpy as np
-
-        return np.asarray(self.hi).astype(np.uint64) * (2**32) + np.asarray(self.lo).astype(
-            np.uint64
-        )
-
-
-@struct.dataclass
-class EpisodeWindow:
-    """Ring buffer of the last ``W = 100`` finished training episodes.
-
-    Attributes:
-        success: float32[W], final-step ``is_success`` of each episode (SPEC F).
-        return_: float32[W], episode sum of raw env rewards.
-        cost: float32[W], episode sum of costs.
-        position: int32[], next slot to write.
-        count: int32[], valid slots (<= W); slots ``[0, count)`` are valid.
-    """
-
-    success: jax.Array
-    return_: jax.Array
-    cost: jax.Array
-    position: jax.Array
-    count: jax.Array
-
-    @classmethod
-    def empty(cls, size: int = EPISODE_WINDOW) -> EpisodeWindow:
-        zeros = jnp.zeros((size,), jnp.float32)
-        return cls(
-            success=zeros,
-            return_=zeros,
-            cost=zeros,
-            position=jnp.zeros((), jnp.int32),
-            count=jnp.zeros((), jnp.int32),
-        )
-
-    def record(self, done, success, return_, cost) -> EpisodeWindow:
-        """Writes the episodes that ended (``done`` bool[E]); keeps the newest W if E > W."""
-        size = self.success.shape[0]
-        done = done.astype(jnp.int32)
-        rank = jnp.cumsum(done) - 1
-        total = jnp.sum(done)
-        keep = (done > 0) & (rank >= total - size)
-        index = jnp.where(keep, (self.position + rank) % size, size)  # size -> dropped
-
-        def write(buffer, values):
-            return buffer.at[index].set(values.astype(jnp.float32), mode="drop")
-
-        return EpisodeWindow(
-            success=write(self.success, success),
-            return_=write(self.return_, return_),
-            cost=write(self.cost, cost),
-            position=(self.position + total) % size,
-            count=jnp.minimum(self.count + total, size),
-        )
-
-    def means(self) -> Metrics:
-        """Means over the valid slots (0 while no episode has finished)."""
-        valid = (jnp.arange(self.success.shape[0]) < self.count).astype(jnp.float32)
-        denominator = jnp.maximum(self.count, 1).astype(jnp.float32)
-
-        def mean(values):
-            return jnp.sum(values * valid) / denominator
-
-        return {
-            "train/success_rate": mean(self.success),
-            "train/episode_return": mean(self.return_),
-            "train/episode_cost": mean(self.cost),
-            "train/episodes_in_window": self.count.astype(jnp.float32),
-        }
-
-
-@struct.dataclass
-class TrainState:
-    """Everything the compiled program carries (one agent; sweeps add a leading S axis).
-
-    Attributes:
-        agent: the agent's ``AgentState``.
-        env: ``EnvState`` with a leading ``[E]`` axis.
-        replay: ``ReplayState`` (leaves ``[C, ...]``).
-        hparams: the traced agent hyper-parameters (``SACHyperparams``).
-        key: uint32[2], the loop's PRNG key.
-        iteration: int32[], iterations done (shared across seeds in a sweep).
-        env_steps: env steps done per agent, ``iteration * E`` (64-bit, shared).
-        episodes: the last 100 finished training episodes.
-        teacher: :class:`TeacherState` with ``config.teacher``, else None.
-    """
-
-    agent: Any
-    env: EnvState
-    replay: Any
-    hparams: Any
-    key: jax.Array
-    iteration: jax.Array
-    env_steps: StepCounter
-    episodes: EpisodeWindow
-    teacher: Any = None
-
-
-@struct.dataclass
-class TeacherState:
-    """The teacher's part of the train state (``config.teacher``; SPEC D).
-
-    Attributes:
-        ensemble: ``jaxsafe.teacher.EnsembleTeacher``, the members' actor parameters.
-        alpha: ``jaxsafe.teacher.AlphaState`` of the ``E`` envs.
-        episode_r_env: float32[E], the running episode sum of r_env (the reward the
-            critic would learn without a teacher), which the ``reward_based`` alpha
-            averages.
-        reward_sum, confidence_sum, alpha_sum: float32[], sums over the transitions of
-            the current chunk (logged as means).
-    """
-
-    ensemble: Any
-    alpha: Any
-    episode_r_env: jax.Array
-    reward_sum: jax.Array
-    confidence_sum: jax.Array
-    alpha_sum: jax.Array
 
 
 class RoundMetrics(NamedTuple):
@@ -230,9 +86,9 @@ def build_replay(
     """The replay buffer of ``config``'s algorithm ``spec`` (host function, NOT jittable).
 
     State agents: :func:`jaxsafe.replay.make_replay`, or with hindsight replay or n-step
-    returns (``config.episode_replay``) :func:`jaxsafe.her.make_goal_replay`. Pixel agents:
-    :func:`jaxsafe.pixel_replay.make_pixel_replay` for ``config.num_envs`` envs, frame rings
-    sized for ``config.min_episode_length`` (default ``env.episode_length``).
+    returns (``config.replay.episode_replay``) :func:`jaxsafe.her.make_goal_replay`. Pixel agents:
+    :func:`jaxsafe.pixel_replay.make_pixel_replay` for ``config.env.num_envs`` envs, frame rings
+    sized for ``config.env.min_episode_length`` (default ``env.episode_length``).
 
     Raises:
         ValueError: if the buffer cannot fit in free device memory (see the buffers).
@@ -240,33 +96,33 @@ def build_replay(
     example = example_transition(
         env,
         spec.observation_fn,
-        teacher=config.teacher is not None,
-        episode_step=config.episode_replay,
+        teacher=config.teacher.run is not None,
+        episode_step=config.replay.episode_replay,
     )
-    if config.episode_replay:
+    if config.replay.episode_replay:
         return her.make_goal_replay(
-            config.replay_capacity,
+            config.replay.replay_capacity,
             example,
-            num_envs=config.num_envs,
+            num_envs=config.env.num_envs,
             episode_length=int(env.episode_length),
-            strategy=config.her,
-            ratio=config.her_ratio,
-            n_step=config.n_step,
-            compute_reward=her.env_reward_fn(env) if config.her != "none" else None,
+            strategy=config.replay.her,
+            ratio=config.replay.her_ratio,
+            n_step=config.replay.n_step,
+            compute_reward=her.env_reward_fn(env) if config.replay.her != "none" else None,
             check_memory=check_memory,
             num_buffers=num_buffers,
         )
     if spec.pixels:
         return make_pixel_replay(
-            config.replay_capacity,
+            config.replay.replay_capacity,
             example,
-            num_envs=config.num_envs,
-            min_episode_length=int(config.min_episode_length or env.episode_length),
+            num_envs=config.env.num_envs,
+            min_episode_length=int(config.env.min_episode_length or env.episode_length),
             check_memory=check_memory,
             num_buffers=num_buffers,
         )
     return make_replay(
-        config.replay_capacity, example, check_memory=check_memory, num_buffers=num_buffers
+        config.replay.replay_capacity, example, check_memory=check_memory, num_buffers=num_buffers
     )
 
 
@@ -337,14 +193,14 @@ def make_train_parts(
             and gives the observation function.
         agent: optional ``Agent`` to use instead of ``spec.make_agent``'s (tests).
         replay: optional ``Replay`` (default :func:`build_replay`).
-        teacher: ``(TeacherModel, EnsembleTeacher)`` when ``config.teacher`` is set
+        teacher: ``(TeacherModel, EnsembleTeacher)`` when ``config.teacher.run`` is set
             (:func:`jaxsafe.program.load_teacher`), else None.
 
     Returns:
         :class:`TrainParts`.
 
     Raises:
-        ValueError: a teacher without ``config.teacher`` or the other way round.
+        ValueError: a teacher without ``config.teacher.run`` or the other way round.
     """
     observation_fn = spec.observation_fn
     if agent is None:
@@ -355,22 +211,22 @@ def make_train_parts(
         agent = spec.make_agent(config, agent_input, env.action_size)
     if replay is None:
         replay = build_replay(config, env, spec)
-    if teacher is not None and config.teacher is None:
-        raise ValueError("a teacher was given but config.teacher is None (set --teacher)")
-    if config.teacher is not None and teacher is None:
+    if teacher is not None and config.teacher.run is None:
+        raise ValueError("a teacher was given but config.teacher.run is None (set --teacher)")
+    if config.teacher.run is not None and teacher is None:
         raise ValueError(
-            f"config.teacher is {config.teacher!r} but no teacher was given (load it with "
+            f"config.teacher.run is {config.teacher.run!r} but no teacher was given (load it with "
             "jaxsafe.program.load_teacher, or build with jaxsafe.program.make_train_parts)"
         )
-    teacher_model, teacher_ensemble = teacher if config.teacher is not None else (None, None)
+    teacher_model, teacher_ensemble = teacher if config.teacher.run is not None else (None, None)
 
-    num_envs = config.num_envs
+    num_envs = config.env.num_envs
     action_size = env.action_size
-    update_every = config.update_every
-    updates_per_round = config.updates_per_iteration
-    burst_updates = config.init_steps if config.init_burst else 0
-    batch_size = config.batch_size
-    episode_replay, n_step = config.episode_replay, config.n_step
+    update_every = config.schedule.update_every
+    updates_per_round = config.schedule.updates_per_iteration
+    burst_updates = config.schedule.init_steps if config.schedule.init_burst else 0
+    batch_size = config.schedule.batch_size
+    episode_replay, n_step = config.replay.episode_replay, config.replay.n_step
     if config.iterations_per_chunk % update_every:
         raise ValueError(
             f"iterations_per_chunk ({config.iterations_per_chunk}) must be a multiple of "
@@ -380,8 +236,8 @@ def make_train_parts(
     # Iteration thresholds (static ints; comparing iterations avoids int32 overflow of
     # iteration * E): iteration i acts randomly while i * E < init_steps, and a round
     # updates once (iterations done) * E >= max(init_steps, batch_size).
-    random_iterations = math.ceil(config.init_steps / num_envs)
-    learn_iterations = math.ceil(max(config.init_steps, batch_size) / num_envs)
+    random_iterations = math.ceil(config.schedule.init_steps / num_envs)
+    learn_iterations = math.ceil(max(config.schedule.init_steps, batch_size) / num_envs)
 
     reset_envs = jax.vmap(env.reset)
     step_envs = jax.vmap(env.step)
@@ -407,10 +263,10 @@ def make_train_parts(
             ensemble=teacher_ensemble,
             alpha=pr.init_alpha(
                 num_envs,
-                config.pr_alpha_schedule,
-                pr_alpha=config.pr_alpha,
-                reward_min=config.pr_reward_min,
-                total_env_steps=config.total_env_steps,
+                config.teacher.pr_alpha_schedule,
+                pr_alpha=config.teacher.pr_alpha,
+                reward_min=config.teacher.pr_reward_min,
+                total_env_steps=config.schedule.total_env_steps,
             ),
             episode_r_env=jnp.zeros((num_envs,), jnp.float32),
             reward_sum=zero,
@@ -447,11 +303,11 @@ def make_train_parts(
             teacher_state.alpha,
             done,
             episode_r_env,
-            config.pr_alpha_schedule,
-            pr_alpha=config.pr_alpha,
-            reward_min=config.pr_reward_min,
+            config.teacher.pr_alpha_schedule,
+            pr_alpha=config.teacher.pr_alpha,
+            reward_min=config.teacher.pr_reward_min,
             env_steps=(state.iteration + 1).astype(jnp.float32) * num_envs,
-            total_env_steps=config.total_env_steps,
+            total_env_steps=config.schedule.total_env_steps,
         )
         new_state = teacher_state.replace(
             alpha=new_alpha,

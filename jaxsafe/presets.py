@@ -34,7 +34,7 @@ THESIS_STATE_HPARAMS = HyperparamsConfig(
     safety_threshold=0.05,
 )
 
-_THESIS_STATE = TrainConfig(
+_THESIS_STATE = TrainConfig.from_flat(
     algo="sac",
     network="thesis",
     feature_dim=1024,
@@ -61,8 +61,7 @@ _THESIS_STATE = TrainConfig(
 
 # Table 5.4 (FetchPushBarrier state): seeds [211755, 368011, 771143], 3 M steps, final
 # evaluation seed 837355 (SPEC C.5, F).
-BARRIER_STATE = dataclasses.replace(
-    _THESIS_STATE,
+BARRIER_STATE = _THESIS_STATE.replace(
     env="FetchPushBarrier",
     cost="reward",
     total_env_steps=3_000_000,
@@ -74,8 +73,7 @@ BARRIER_STATE = dataclasses.replace(
 
 def _teacher(env: str, steps: int, seeds: tuple[int, ...], cost: str = "none") -> TrainConfig:
     # SPEC C.5 Teachers row / E: eval every 25k x 5 episodes, Table 5.1 seed 582784.
-    return dataclasses.replace(
-        _THESIS_STATE,
+    return _THESIS_STATE.replace(
         env=env,
         cost=cost,
         total_env_steps=steps,
@@ -87,7 +85,7 @@ def _teacher(env: str, steps: int, seeds: tuple[int, ...], cost: str = "none") -
 
 
 # jaxsafe's own GPU settings (not thesis settings): many envs, large batches, few minutes.
-PUSH_FAST = TrainConfig(
+PUSH_FAST = TrainConfig.from_flat(
     env="FetchPush",
     network="modern",
     feature_dim=512,
@@ -114,8 +112,7 @@ PUSH_FAST = TrainConfig(
 # thesis seeds and final-evaluation seed. Measured on one H100 (README): no agent solved
 # the task after 2.16 M env steps (460 s); these agents sample 11x fewer transitions for
 # their updates than the thesis' did by 3 M steps.
-BARRIER_FAST = dataclasses.replace(
-    PUSH_FAST,
+BARRIER_FAST = PUSH_FAST.replace(
     env="FetchPushBarrier",
     feature_dim=256,
     hidden_dims=(256, 256),
@@ -129,8 +126,7 @@ BARRIER_FAST = dataclasses.replace(
 # and the thesis' gamma 0.99, for the thesis' 3 M steps. Measured on one H200 (README): at
 # 1.5 M env steps (about 16 minutes of training for 12 agents) every cost mode's return is
 # rising where BARRIER_FAST's were flat, but no agent solves the task yet.
-BARRIER_TABLE54 = dataclasses.replace(
-    BARRIER_FAST,
+BARRIER_TABLE54 = BARRIER_FAST.replace(
     num_envs=256,
     updates_per_iteration=32,
     replay_capacity=1_000_000,
@@ -142,7 +138,7 @@ BARRIER_TABLE54 = dataclasses.replace(
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
 # original arithmetic).
-REACH_PIXELS_DRQ = TrainConfig(
+REACH_PIXELS_DRQ = TrainConfig.from_flat(
     env="FetchReach",
     algo="drq",
     pixels=True,
@@ -175,8 +171,7 @@ REACH_PIXELS_DRQ = TrainConfig(
 # teacher from runs/teacher_{reach,push,barrier} (train it first with the preset of that
 # name and --out runs/teacher_...; --teacher PATH points elsewhere, --teacher None trains
 # the no-teacher row). Not yet measured.
-_THESIS_PIXEL = dataclasses.replace(
-    _THESIS_STATE,
+_THESIS_PIXEL = _THESIS_STATE.replace(
     algo="drq",
     pixels=True,
     pixel_robot=True,
@@ -194,8 +189,7 @@ _THESIS_PIXEL = dataclasses.replace(
 
 # Table 5.2: 3 seeds; --algo sac / sac_ae (add --hparams.autoencoder-lr 1e-5), --no-pixel-robot
 # and --teacher None give the other 11 of the 12 combinations. alpha 1 (SPEC H.8).
-REACH_PIXELS_STUDENT = dataclasses.replace(
-    _THESIS_PIXEL,
+REACH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     env="FetchReach",
     feature_dim=128,
     hidden_dims=(256, 256),
@@ -210,8 +204,7 @@ REACH_PIXELS_STUDENT = dataclasses.replace(
 
 # Table 5.3 "Adaptive alpha" (--pr-alpha-schedule constant --pr-alpha 0.5 / 1.0: the other
 # rows); lr left at the original's default 1e-5.
-PUSH_PIXELS_STUDENT = dataclasses.replace(
-    _THESIS_PIXEL,
+PUSH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     env="FetchPush",
     feature_dim=1024,
     hidden_dims=(512, 256, 128),
@@ -224,8 +217,7 @@ PUSH_PIXELS_STUDENT = dataclasses.replace(
 
 # Table 5.6: cost reward (or --cost safety_training), alpha 0.5 (or --pr-alpha 1.0), one run
 # per setting, the three barrier teachers (SPEC H.10).
-BARRIER_PIXELS_STUDENT = dataclasses.replace(
-    _THESIS_PIXEL,
+BARRIER_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     env="FetchPushBarrier",
     cost="reward",
     feature_dim=1024,
@@ -244,8 +236,8 @@ PRESETS: dict[str, TrainConfig] = {
     # actor; final.json reports both).
     "barrier_state": BARRIER_STATE,
     "barrier_state_reward": BARRIER_STATE,
-    "barrier_state_safety_training": dataclasses.replace(BARRIER_STATE, cost="safety_training"),
-    "barrier_state_safety_evaluation": dataclasses.replace(BARRIER_STATE, cost="safety_evaluation"),
+    "barrier_state_safety_training": BARRIER_STATE.replace(cost="safety_training"),
+    "barrier_state_safety_evaluation": BARRIER_STATE.replace(cost="safety_evaluation"),
     # GPU-minutes settings of jaxsafe (README "Results"): FetchPush state to 0.9 and DrQ +
     # robot on FetchReach pixels to 0.99, each with --target-success.
     "push_fast": PUSH_FAST,

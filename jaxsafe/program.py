@@ -39,30 +39,31 @@ from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.envs.pixels import PixelObsWrapper
 from jaxsafe.evaluation import make_evaluate
 from jaxsafe.teacher import EnsembleTeacher, TeacherModel
+from jaxsafe.train_state import TrainState
 
 
 def make_env(config: TrainConfig):
     """The single env of ``config``: a registry name or ``module:factory``.
 
-    With ``config.pixels`` the env is wrapped with :class:`jaxsafe.envs.pixels.
-    PixelObsWrapper` (pure-JAX renderer, ``config.frame_stack`` frames), unless its
+    With ``config.pixels.enabled`` the env is wrapped with :class:`jaxsafe.envs.pixels.
+    PixelObsWrapper` (pure-JAX renderer, ``config.pixels.frame_stack`` frames), unless its
     observation already has ``pixels`` (e.g. a test env).
 
     Raises:
         ValueError: unknown env (listing the registered ones) or bad option.
     """
-    options = config.env_option_dict
-    if ":" in config.env:
-        module_name, attr = config.env.split(":", 1)
+    options = config.env.option_dict
+    if ":" in config.env.name:
+        module_name, attr = config.env.name.split(":", 1)
         try:
             factory = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError) as error:
-            raise ValueError(f"cannot load env factory {config.env!r}: {error}") from error
+            raise ValueError(f"cannot load env factory {config.env.name!r}: {error}") from error
         env = factory(**options)
     else:
-        env = envs.make(config.env, **options)
-    if config.pixels and "pixels" not in loop.observation_spec(env, lambda obs: obs):
-        env = PixelObsWrapper(env, frame_stack=config.frame_stack)
+        env = envs.make(config.env.name, **options)
+    if config.pixels.enabled and "pixels" not in loop.observation_spec(env, lambda obs: obs):
+        env = PixelObsWrapper(env, frame_stack=config.pixels.frame_stack)
     return env
 
 
@@ -71,8 +72,8 @@ def make_train_parts(
 ) -> loop.TrainParts:
     """The pure functions of one agent's program (:func:`jaxsafe.loop.make_train_parts`).
 
-    Looks ``config.algo`` up in the registry, checks its cost modes and loads
-    ``config.teacher`` (:func:`load_teacher`) unless ``teacher`` is given.
+    Looks ``config.agent.algo`` up in the registry, checks its cost modes and loads
+    ``config.teacher.run`` (:func:`load_teacher`) unless ``teacher`` is given.
 
     Args:
         config: the run config.
@@ -80,26 +81,26 @@ def make_train_parts(
         agent: optional ``Agent`` instead of the registry's (tests).
         replay: optional ``Replay`` (default :func:`jaxsafe.loop.build_replay`).
         teacher: optional ``(TeacherModel, EnsembleTeacher)`` instead of loading
-            ``config.teacher``.
+            ``config.teacher.run``.
 
     Raises:
         ValueError: unknown algo, unsupported cost mode or bad teacher.
         FileNotFoundError: the teacher's run directory has no config or checkpoint.
     """
     spec = algo_spec(config)
-    if config.teacher is not None and teacher is None:
+    if config.teacher.run is not None and teacher is None:
         teacher = load_teacher(
-            config.teacher,
-            members=config.teacher_members or None,
-            env=config.env,
-            checkpoint=config.teacher_checkpoint,
+            config.teacher.run,
+            members=config.teacher.teacher_members or None,
+            env=config.env.name,
+            checkpoint=config.teacher.teacher_checkpoint,
         )
     return loop.make_train_parts(config, env, spec, agent=agent, replay=replay, teacher=teacher)
 
 
 def algo_spec(config: TrainConfig) -> AlgoSpec:
     """The registry entry of ``config`` after checking its cost modes. Raises ValueError."""
-    spec = registry.get_algo(config.algo, config.pixels)
+    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
     registry.check_cost_modes(config, spec)
     return spec
 
@@ -211,7 +212,7 @@ class RestoredRun(NamedTuple):
     """
 
     program: Program
-    state: loop.TrainState
+    state: TrainState
     step: int
 
     @property
@@ -302,14 +303,14 @@ def load_teacher(
     """
     restored = restore_run(run_dir, step=step)
     config = restored.config
-    if config.algo != "sac" or config.pixels:
+    if config.agent.algo != "sac" or config.pixels.enabled:
         raise ValueError(
             f"a teacher must be a state SAC run (algo 'sac' without pixels); {run_dir} has "
-            f"algo {config.algo!r}, pixels={config.pixels}"
+            f"algo {config.agent.algo!r}, pixels={config.pixels.enabled}"
         )
-    if env is not None and env != config.env:
+    if env is not None and env != config.env.name:
         raise ValueError(
-            f"teacher {run_dir} was trained on {config.env}, not on the student's env {env}"
+            f"teacher {run_dir} was trained on {config.env.name}, not on the student's env {env}"
         )
     num_runs = len(restored.runs)
     chosen = list(range(num_runs)) if members is None else [int(m) for m in members]
@@ -334,7 +335,7 @@ def load_teacher(
         num_members=len(chosen),
         obs_dim=agent.config.obs_dim,
         action_dim=agent.config.action_dim,
-        env=config.env,
+        env=config.env.name,
         source=run_dir,
     )
     return model, EnsembleTeacher(actor_params=actor_params)
@@ -357,7 +358,7 @@ def make_evaluator(
             env,
             parts.agent,
             num_episodes=episodes,
-            num_envs=config.num_eval_envs,
+            num_envs=config.evaluation.num_eval_envs,
             policy=policy,
             observation_fn=parts.observation_fn,
             prefix=prefix,
@@ -408,10 +409,10 @@ def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -
     Returns:
         The ``final.json`` dict (without the training's timings).
     """
-    key = jax.random.PRNGKey(config.eval_seed)
+    key = jax.random.PRNGKey(config.evaluation.eval_seed)
     keys = jnp.stack([key] * len(runs))
     per_run = sweep.per_run_metrics(
-        evaluator(config.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
+        evaluator(config.evaluation.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
     )
     selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
     if policy == "safety" and selector_runs:
@@ -419,7 +420,7 @@ def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -
         if len(selector_runs) < len(runs):
             index = np.asarray(selector_runs)
             agent_state, hparams = jax.tree.map(lambda x: x[index], (agent_state, hparams))
-        deterministic = evaluator(config.final_eval_episodes, "deterministic", "eval_deterministic")
+        deterministic = evaluator(config.evaluation.final_eval_episodes, "deterministic", "eval_deterministic")
         extra = sweep.per_run_metrics(
             deterministic(agent_state, hparams, keys[: len(selector_runs)])
         )
@@ -437,9 +438,9 @@ def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -
 
     final = {
         "status": "finished",
-        "episodes": config.final_eval_episodes,
+        "episodes": config.evaluation.final_eval_episodes,
         "policy": config.agent_cost_mode if config.sweep.cost and policy == "safety" else policy,
-        "eval_seed": config.eval_seed,
+        "eval_seed": config.evaluation.eval_seed,
         "mean": _mean_over(per_run),
         "runs": [
             {

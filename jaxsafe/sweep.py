@@ -35,7 +35,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
-from jaxsafe.loop import TrainState
+from jaxsafe.train_state import TrainState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +47,7 @@ class Run:
         seed: the run's seed.
         seed_index: index of the seed (0 .. seeds - 1).
         grid: the swept hyper-parameters of this run (empty without a sweep).
-        cost: the run's cost mode (``TrainConfig.cost``, or its entry of ``sweep.cost``).
+        cost: the run's cost mode (``TrainConfig.agent.cost``, or its entry of ``sweep.cost``).
         cost_swept: the cost mode is a sweep axis (``--sweep.cost``): the program's agent
             runs the ``per_run`` cost mode and ``name`` includes ``cost=<mode>``.
     """
@@ -85,7 +85,7 @@ def make_runs(config: TrainConfig) -> list[Run]:
     names = list(axes)
     grid = [dict(zip(names, values, strict=True)) for values in itertools.product(*axes.values())]
     swept = bool(config.sweep.cost)
-    costs = config.sweep.cost if swept else (config.cost,)
+    costs = config.sweep.cost if swept else (config.agent.cost,)
     runs = []
     for seed_index, seed in enumerate(config.run_seeds):
         for cost in costs:
@@ -115,7 +115,7 @@ def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
     cost_mode_hyperparams = spec.cost_mode_hyperparams
     if any(run.cost_swept for run in runs) and cost_mode_hyperparams is None:
         raise ValueError(
-            f"--sweep.cost {' '.join(config.sweep.cost)}: algo {config.algo!r} cannot train "
+            f"--sweep.cost {' '.join(config.sweep.cost)}: algo {config.agent.algo!r} cannot train "
             "several cost modes in one program (see jaxsafe.algos.registry.check_cost_modes)"
         )
     per_run = []

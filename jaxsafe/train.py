@@ -187,16 +187,16 @@ class _Trainer:
             config, program.env, program.parts, program.sweep.map_runs
         )
         self.periodic_eval = (
-            self.evaluator(config.eval_episodes, self.policy, "eval")
-            if config.eval_interval
+            self.evaluator(config.evaluation.eval_episodes, self.policy, "eval")
+            if config.evaluation.eval_interval
             else None
         )
         self.nonfinite = make_nonfinite_check()
         os.makedirs(out, exist_ok=True)
         self.checkpointer = Checkpointer(
             os.path.join(out, "checkpoints"),
-            max_to_keep=config.keep_checkpoints,
-            include_replay=config.checkpoint_replay,
+            max_to_keep=config.checkpoint.keep_checkpoints,
+            include_replay=config.checkpoint.checkpoint_replay,
         )
         self.writer: MetricsWriter | None = None
         self.bar: Progress | None = None
@@ -236,7 +236,7 @@ class _Trainer:
         self.writer = MetricsWriter(
             self.out, tensorboard=tensorboard, resume_step=env_steps if resume else None
         )
-        self.best_actors = BestActors(self.out) if self.config.save_best_actors else None
+        self.best_actors = BestActors(self.out) if self.config.checkpoint.save_best_actors else None
         if self.best_actors is not None and not resume:
             self.best_actors.clear()
         return state, resume
@@ -291,7 +291,7 @@ class _Trainer:
         self.compile_s = time.perf_counter() - compile_start
         config = self.config
         print(
-            f"compiled train_chunk for {len(self.runs)} run(s) x {config.num_envs} envs in "
+            f"compiled train_chunk for {len(self.runs)} run(s) x {config.env.num_envs} envs in "
             f"{self.compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)",
             file=sys.stderr,
         )
@@ -315,37 +315,37 @@ class _Trainer:
         Ctrl-C (then saves a checkpoint unless the state was lost mid-chunk)."""
         config, runs = self.config, self.runs
         env_steps = int(state.env_steps.value())
-        next_log = _next_multiple(env_steps, config.log_interval)
-        next_eval = _next_multiple(env_steps, config.eval_interval)
-        next_ckpt = _next_multiple(env_steps, config.checkpoint_interval)
+        next_log = _next_multiple(env_steps, config.schedule.log_interval)
+        next_eval = _next_multiple(env_steps, config.evaluation.eval_interval)
+        next_ckpt = _next_multiple(env_steps, config.checkpoint.checkpoint_interval)
         log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
         record: dict[str, Any] = {}
         reached: dict[str, Any] | None = None
         try:
-            while env_steps < config.total_env_steps:
+            while env_steps < config.schedule.total_env_steps:
                 state, metrics = train_chunk(state)
                 per_run = sweep.per_run_metrics(metrics)
                 env_steps = int(state.env_steps.value())
                 check_finite(per_run, state.agent, self.nonfinite, runs, env_steps)
                 check_replay(per_run, runs, env_steps)
-                done = env_steps >= config.total_env_steps
+                done = env_steps >= config.schedule.total_env_steps
                 if env_steps >= next_eval and self.periodic_eval is not None:
                     eval_start = time.perf_counter()
                     eval_metrics = self.evaluate(state, env_steps)
                     per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
                     reached = self._target_reached(eval_metrics, env_steps)
                     done = done or reached is not None
-                    next_eval = _next_multiple(env_steps, config.eval_interval)
+                    next_eval = _next_multiple(env_steps, config.evaluation.eval_interval)
                     eval_s += time.perf_counter() - eval_start
                 if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
                     now = time.perf_counter()
                     record = self._record(state, per_run, env_steps, log_steps, log_time, now, eval_s)
                     self.writer.write(record)
                     log_time, log_steps, eval_s = now, env_steps, 0.0
-                    next_log = _next_multiple(env_steps, config.log_interval)
+                    next_log = _next_multiple(env_steps, config.schedule.log_interval)
                 if env_steps >= next_ckpt:
                     self.save(env_steps, state)
-                    next_ckpt = _next_multiple(env_steps, config.checkpoint_interval)
+                    next_ckpt = _next_multiple(env_steps, config.checkpoint.checkpoint_interval)
                 if self.bar is not None:
                     success = np.mean([m["train/success_rate"] for m in per_run])
                     self.bar.update(env_steps, f"train success {success:.2f}")
@@ -354,7 +354,7 @@ class _Trainer:
                 if reached is not None:
                     return _Stop(state, env_steps, "target_success", reached)
                 elapsed = time.perf_counter() - self.start_time
-                if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
+                if config.schedule.max_train_seconds is not None and elapsed >= config.schedule.max_train_seconds:
                     return _Stop(state, env_steps, "max_train_seconds", None)
         except KeyboardInterrupt:
             if self.bar is not None:
@@ -373,7 +373,7 @@ class _Trainer:
         return _Stop(state, env_steps, "total_env_steps", None)
 
     def _target_reached(self, eval_metrics, env_steps: int) -> dict[str, Any] | None:
-        target = self.config.target_success
+        target = self.config.schedule.target_success
         success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
         if target is None or not reaches_target(success, target):
             return None
@@ -453,14 +453,14 @@ def run(
         The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
     """
     start_time = time.perf_counter()
-    if config.teacher is not None:  # config.json then finds it from any working directory
-        config = config.replace(teacher=os.path.abspath(config.teacher))
+    if config.teacher.run is not None:  # config.json then finds it from any working directory
+        config = config.replace(teacher=os.path.abspath(config.teacher.run))
     trainer = _Trainer(program_lib.build(config, devices=devices), out, start_time)
     try:
         state, _ = trainer.start(resume, tensorboard)
         train_chunk = trainer.compile(state)
         if progress:
-            trainer.bar = Progress(config.total_env_steps, start=int(state.env_steps.value()))
+            trainer.bar = Progress(config.schedule.total_env_steps, start=int(state.env_steps.value()))
         stop = trainer.train(state, train_chunk, on_chunk)
         if stop.reason == "interrupted":
             return {"status": "interrupted", "env_steps": stop.env_steps}

@@ -51,7 +51,7 @@ def program_check() -> dict:
     config = train.parse_args([*ARGS, "--total-env-steps", "96"]).config
     env = program_lib.make_env(config)
     runs = sweep.make_runs(config)
-    spec = registry.get_algo(config.algo, config.pixels)
+    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
     hparams = sweep.make_run_hyperparams(config, runs, spec)
     keys = sweep.run_keys(runs)
     results, layout = {}, {}

@@ -202,4 +202,4 @@ def tiny_train_config(**overrides):
         chunk_length=4,
         eval_interval=0,
     )
-    return TrainConfig(**(base | overrides))
+    return TrainConfig.from_flat(**(base | overrides))

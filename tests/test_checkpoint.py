@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 
 import jax
@@ -73,7 +72,7 @@ def test_other_config_gives_clear_error(program, tmp_path):
     state = program["sweep"].init(program["keys"], program["hparams"])
     checkpointer = Checkpointer(str(tmp_path / "ckpt"))
     checkpointer.save(0, state, {"config": to_dict(TINY)})
-    other = dataclasses.replace(TINY, hidden_dims=(32,))
+    other = TINY.replace(hidden_dims=(32,))
     parts = program_lib.make_train_parts(other, PointReach())
     target = sweep.make_sweep(parts.init, parts.train_chunk).abstract_state(
         program["keys"], program["hparams"]

@@ -18,7 +18,7 @@ from jaxsafe import program as program_lib
 from jaxsafe import sweep
 from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
-from jaxsafe.loop import EpisodeWindow, StepCounter
+from jaxsafe.train_state import EpisodeWindow, StepCounter
 from tests.probes import CountingEnv, PointReach, tiny_train_config
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -78,9 +78,9 @@ def test_reset_and_step_traced_once_across_two_chunks(single):
 
 def test_chunk_counters_and_schedule(single):
     state, (m1, m2) = single["state2"], single["metrics"]
-    assert int(state.iteration) == 2 * TINY.chunk_length
-    assert int(state.env_steps.value()) == 2 * TINY.chunk_length * TINY.num_envs
-    assert int(state.replay.size) == 2 * TINY.chunk_length * TINY.num_envs
+    assert int(state.iteration) == 2 * TINY.schedule.chunk_length
+    assert int(state.env_steps.value()) == 2 * TINY.schedule.chunk_length * TINY.env.num_envs
+    assert int(state.replay.size) == 2 * TINY.schedule.chunk_length * TINY.env.num_envs
     # init_steps=12, E=4: updates from iteration 3 on; round 3 is the burst of 12 updates,
     # round 4 the regular 2 -> chunk 1 has 14 updates, chunk 2 has 4 x 2.
     assert float(m1["train/updates"]) == 12 + 2
@@ -101,7 +101,7 @@ def test_scan_equals_python_loop(single):
     train_round = jax.jit(parts.train_round)
     state = single["state0"]
     updates = 0
-    for _ in range(TINY.chunk_length // TINY.update_every):
+    for _ in range(TINY.schedule.chunk_length // TINY.schedule.update_every):
         state, round_metrics = train_round(state)
         updates += int(round_metrics.updates)
     assert_trees_close(state, single["state1"])
@@ -125,8 +125,8 @@ def test_vmapped_seed_equals_single_run(single):
 
 def test_fractional_update_ratio():
     """update_every=2, 1 update per round = 0.5 updates per iteration; no burst."""
-    config = dataclasses.replace(
-        TINY, update_every=2, updates_per_iteration=1, chunk_length=8, init_burst=False, seeds=1
+    config = TINY.replace(
+        update_every=2, updates_per_iteration=1, chunk_length=8, init_burst=False, seeds=1
     )
     init, train_chunk = program_lib.make_train(config, PointReach())
     runs = sweep.make_runs(config)
@@ -135,12 +135,12 @@ def test_fractional_update_ratio():
     # Rounds end after 2, 4, 6, 8 iterations; learning starts at 12 env steps = 3 iterations.
     assert int(state.iteration) == 8 and float(metrics["train/updates"]) == 3
     with pytest.raises(ValueError, match="multiple of update_every"):
-        dataclasses.replace(config, chunk_length=7)
+        config.replace(chunk_length=7)
 
 
 def test_hyperparameter_grid_is_seed_major():
-    config = dataclasses.replace(
-        TINY, seeds=2, sweep=dataclasses.replace(TINY.sweep, critic_lr=(1e-4, 3e-4), gamma=(0.9,))
+    config = TINY.replace(
+        seeds=2, sweep=dataclasses.replace(TINY.sweep, critic_lr=(1e-4, 3e-4), gamma=(0.9,))
     )
     runs = sweep.make_runs(config)
     assert [(r.seed, r.grid["critic_lr"]) for r in runs] == [
@@ -185,7 +185,7 @@ def test_sac_learns_probe_env(tmp_path):
     """SAC on PointReach: >= 0.8 eval success in 4.8k steps (seeds 0-2 gave 1.0, 0.985, 0.96)."""
     from jaxsafe.train import run
 
-    config = TrainConfig(
+    config = TrainConfig.from_flat(
         env="tests.probes:PointReach",
         env_options=("cost_center=null",),
         network="modern",
@@ -219,6 +219,6 @@ def test_sac_learns_fetch_reach(tmp_path):
     """SAC on FetchReach state (the reach_fast default): >= 0.9 eval success, a few minutes on CPU."""
     from jaxsafe.train import run
 
-    config = TrainConfig(eval_interval=0, final_eval_episodes=200)
+    config = TrainConfig.from_flat(eval_interval=0, final_eval_episodes=200)
     final = run(config, str(tmp_path), tensorboard=False, progress=False)
     assert final["mean"]["eval/success_rate"] >= 0.9, final["mean"]

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxsafe import networks
+from jaxsafe import networks, pixel_networks
 
 
 @pytest.mark.parametrize("shape", [(31, 64), (64, 31), (3, 3, 9, 32), (2, 5, 7)])
@@ -33,8 +33,8 @@ def test_vmapped_orthogonal_equals_per_key():
 def test_bfloat16_cnn_keeps_float32_params_and_matches_float32():
     """Mixed precision changes the compute dtype only: same parameters, close features."""
     kwargs = dict(robot_dim=0, action_dim=4, feature_dim=16, hidden_dims=(32,))
-    f32 = networks.make_pixel_sac_networks((20, 20, 9), **kwargs)
-    bf16 = networks.make_pixel_sac_networks((20, 20, 9), cnn_dtype="bfloat16", **kwargs)
+    f32 = pixel_networks.make_pixel_sac_networks((20, 20, 9), **kwargs)
+    bf16 = pixel_networks.make_pixel_sac_networks((20, 20, 9), cnn_dtype="bfloat16", **kwargs)
     key = jax.random.PRNGKey(0)
     params = f32.encoder.init(key)
     params_bf16 = bf16.encoder.init(key)
@@ -53,13 +53,13 @@ def test_bfloat16_cnn_keeps_float32_params_and_matches_float32():
 
 def test_unknown_cnn_dtype_is_rejected():
     with pytest.raises(ValueError, match="cnn_dtype 'float16'.*float32"):
-        networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_dtype="float16")
+        pixel_networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_dtype="float16")
 
 
 def test_sliced_conv_equals_xla_convolution_with_gradients():
     """cnn_conv="slices" (the CPU default) computes the thesis CNN of cnn_conv="xla"."""
-    xla = networks.PixelEncoder(conv="xla")
-    sliced = networks.PixelEncoder(conv="slices")
+    xla = pixel_networks.PixelEncoder(conv="xla")
+    sliced = pixel_networks.PixelEncoder(conv="slices")
     pixels = jax.random.randint(jax.random.PRNGKey(1), (3, 84, 84, 9), 0, 256).astype(np.uint8)
     params = xla.init(jax.random.PRNGKey(0), pixels)
     same = sliced.init(jax.random.PRNGKey(0), pixels)
@@ -87,18 +87,18 @@ def test_sliced_conv_handles_strides_and_refuses_other_convolutions():
         expected = jax.lax.conv_general_dilated(
             x, kernel, strides, "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
         )
-        got = networks.sliced_conv(x, kernel, strides, "VALID")
+        got = pixel_networks.sliced_conv(x, kernel, strides, "VALID")
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="VALID padding"):
-        networks.sliced_conv(x, kernel, (1, 1), "SAME")
+        pixel_networks.sliced_conv(x, kernel, (1, 1), "SAME")
     with pytest.raises(ValueError, match="rhs_dilation=\\(2, 2\\)"):
-        networks.sliced_conv(x, kernel, (1, 1), "VALID", rhs_dilation=(2, 2))
+        pixel_networks.sliced_conv(x, kernel, (1, 1), "VALID", rhs_dilation=(2, 2))
 
 
 def test_cnn_conv_auto_picks_slices_on_cpu_and_names_are_checked():
-    assert networks.resolve_cnn_conv("auto") == (
+    assert pixel_networks.resolve_cnn_conv("auto") == (
         "slices" if jax.default_backend() == "cpu" else "xla"
     )
-    assert networks.resolve_cnn_conv("xla") == "xla"
+    assert pixel_networks.resolve_cnn_conv("xla") == "xla"
     with pytest.raises(ValueError, match="cnn_conv 'im2col'.*auto"):
-        networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_conv="im2col")
+        pixel_networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_conv="im2col")

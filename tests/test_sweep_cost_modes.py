@@ -7,7 +7,6 @@ env, replay, metrics) and its evaluation.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 
@@ -45,7 +44,7 @@ TINY = tiny_train_config(
         safety_threshold=1.0,
     ),
 )
-MIXED = dataclasses.replace(TINY, sweep=SweepConfig(cost=MODES))
+MIXED = TINY.replace(sweep=SweepConfig(cost=MODES))
 
 
 def assert_trees_close(a, b, rtol=1e-4, atol=1e-5):
@@ -88,8 +87,7 @@ def mixed():
 
 
 def test_run_table_is_seed_major_over_cost_modes_and_grid():
-    config = dataclasses.replace(
-        TINY,
+    config = TINY.replace(
         seeds=2,
         sweep=SweepConfig(cost=("reward", "lagrangian"), critic_lr=(1e-4, 3e-4)),
     )
@@ -104,7 +102,7 @@ def test_run_table_is_seed_major_over_cost_modes_and_grid():
     assert runs[5].setting == "cost=reward,critic_lr=0.0003"
     assert config.agent_cost_mode == "per_run"
     # Without --sweep.cost nothing changes: the program's cost mode, names without it.
-    plain = sweep.make_runs(dataclasses.replace(TINY, cost="safety_training"))
+    plain = sweep.make_runs(TINY.replace(cost="safety_training"))
     assert [(r.name, r.cost, r.cost_swept) for r in plain] == [("seed3", "safety_training", False)]
 
 
@@ -121,23 +119,23 @@ def test_run_hyperparams_follow_each_runs_cost_mode():
 
 def test_bad_combinations_give_clear_errors(tmp_path, capsys):
     with pytest.raises(ValueError, match="both set the cost mode"):
-        dataclasses.replace(MIXED, cost="reward")
+        MIXED.replace(cost="reward")
     with pytest.raises(ValueError, match=r"unknown cost mode\(s\) \['penalty'\]"):
         SweepConfig(cost=("reward", "penalty"))  # constructs; the TrainConfig checks
-        dataclasses.replace(TINY, sweep=SweepConfig(cost=("reward", "penalty")))
+        TINY.replace(sweep=SweepConfig(cost=("reward", "penalty")))
     with pytest.raises(ValueError, match="twice"):
-        dataclasses.replace(TINY, sweep=SweepConfig(cost=("reward", "reward")))
+        TINY.replace(sweep=SweepConfig(cost=("reward", "reward")))
     # A mode that fixes a swept hyper-parameter: the run would not have its named value.
-    clash = dataclasses.replace(
-        TINY, sweep=SweepConfig(cost=("safety_training", "lagrangian"), lagrange_lr=(1e-3, 1e-2))
+    clash = TINY.replace(
+        sweep=SweepConfig(cost=("safety_training", "lagrangian"), lagrange_lr=(1e-3, 1e-2))
     )
     with pytest.raises(ValueError, match="--sweep.lagrange-lr cannot be combined"):
         _hparams(clash)
     _hparams(
-        dataclasses.replace(clash, sweep=SweepConfig(cost=("lagrangian",), lagrange_lr=(1e-3,)))
+        clash.replace(sweep=SweepConfig(cost=("lagrangian",), lagrange_lr=(1e-3,)))
     )
     # The pixel agents train one cost mode per program.
-    pixel = dataclasses.replace(MIXED, pixels=True)
+    pixel = MIXED.replace(pixels=True)
     with pytest.raises(ValueError, match="cannot train several cost modes") as info:
         registry.check_cost_modes(pixel, registry.get_algo("sac", pixels=True))
     assert "safety_evaluation" in str(info.value)
@@ -157,13 +155,13 @@ def test_bad_combinations_give_clear_errors(tmp_path, capsys):
 
 def test_preset_cost_gives_way_to_sweep_cost():
     args = train.parse_args(["--preset", "barrier_state", "--sweep.cost", "reward", "lagrangian"])
-    assert args.config.cost == "none" and args.config.sweep.cost == ("reward", "lagrangian")
-    assert train.parse_args(["--preset", "barrier_state"]).config.cost == "reward"
+    assert args.config.agent.cost == "none" and args.config.sweep.cost == ("reward", "lagrangian")
+    assert train.parse_args(["--preset", "barrier_state"]).config.agent.cost == "reward"
 
 
 @pytest.mark.parametrize("mode", MODES)
 def test_mixed_program_run_equals_the_dedicated_program(mixed, mode):
-    config = dataclasses.replace(TINY, cost=mode)
+    config = TINY.replace(cost=mode)
     env = PointReach()
     parts = program_lib.make_train_parts(config, env)
     runs, hparams = _hparams(config)

@@ -327,8 +327,8 @@ def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
     assert train.main(args) == 0
     with open(os.path.join(out, "config.json")) as f:
         config = json.load(f)["config"]
-    assert config["teacher"] == os.path.abspath(teacher_run)
-    assert config["pr_alpha_schedule"] == "reward_based"
+    assert config["teacher"]["run"] == os.path.abspath(teacher_run)
+    assert config["teacher"]["pr_alpha_schedule"] == "reward_based"
     with open(os.path.join(out, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f]
     for name in ("train/teacher_reward", "train/teacher_confidence", "train/pr_alpha"):
@@ -353,7 +353,7 @@ def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
     from jaxsafe.config import HyperparamsConfig, TrainConfig
     from tests.pixel_probes import PixelPointReach
 
-    config = TrainConfig(
+    config = TrainConfig.from_flat(
         env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
         feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
         total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import typing
 
 import jax
 import numpy as np
@@ -45,7 +46,7 @@ def test_cli_writes_all_files_with_documented_keys(finished_run):
     with open(os.path.join(out, "config.json")) as f:
         config_json = json.load(f)
     config = from_dict(config_json["config"])
-    assert config.env == "tests.probes:PointReach" and config.seeds == 2
+    assert config.env.name == "tests.probes:PointReach" and config.seeds == 2
     assert [r["seed"] for r in config_json["runs"]] == [0, 1]
     assert len(config_json["hyperparams"]) == 2
 
@@ -113,7 +114,7 @@ def test_target_success_counts_float32_rounded_rates():
 
 def test_target_success_needs_evaluations():
     with pytest.raises(ValueError, match="eval_interval"):
-        TrainConfig(target_success=0.9, eval_interval=0)
+        TrainConfig.from_flat(target_success=0.9, eval_interval=0)
 
 
 def test_keyboard_interrupt_saves_a_checkpoint(tmp_path):
@@ -172,34 +173,37 @@ def test_presets_construct_and_parse():
 
     assert PRESETS["reach_fast"] == TrainConfig()
     barrier = PRESETS["barrier_state"]
-    assert (barrier.feature_dim, barrier.hidden_dims, barrier.batch_size) == (1024, (1024, 512, 256), 256)
-    assert (barrier.init_steps, barrier.total_env_steps, barrier.init_burst) == (10_000, 3_000_000, True)
+    assert (barrier.agent.feature_dim, barrier.agent.hidden_dims, barrier.schedule.batch_size) == (1024, (1024, 512, 256), 256)
+    assert (barrier.schedule.init_steps, barrier.schedule.total_env_steps, barrier.schedule.init_burst) == (10_000, 3_000_000, True)
     assert barrier.hparams.actor_lr == barrier.hparams.critic_lr == 1e-4
     assert (barrier.hparams.gamma, barrier.hparams.init_temperature) == (0.99, 0.5)
     assert (barrier.hparams.critic_tau, barrier.hparams.encoder_tau) == (0.01, 0.05)
     args = train.parse_args(["--preset", "barrier_state", "--cost", "safety_training", "--seeds", "1"])
-    assert args.config.cost == "safety_training" and args.config.env == "FetchPushBarrier"
-    assert args.config == dataclasses.replace(barrier, cost="safety_training", seeds=1)
+    assert args.config.agent.cost == "safety_training" and args.config.env.name == "FetchPushBarrier"
+    assert args.config == barrier.replace(cost="safety_training", seeds=1)
     for name in ["teacher_reach", "teacher_push", "teacher_barrier"]:
-        assert PRESETS[name].total_env_steps in (100_000, 2_000_000, 4_000_000)
-    assert PRESETS["teacher_barrier"].cost == "reward"
+        assert PRESETS[name].schedule.total_env_steps in (100_000, 2_000_000, 4_000_000)
+    assert PRESETS["teacher_barrier"].agent.cost == "reward"
     # The pixel students (SPEC C.5) read the teachers from where the README trains them.
     students = {name: PRESETS[f"{name}_pixels_student"] for name in ("reach", "push", "barrier")}
     for name, student in students.items():
-        assert student.teacher == f"runs/teacher_{name}" and student.algo == "drq"
-        assert (student.num_envs, student.batch_size, student.hparams.gamma) == (1, 256, 0.85)
+        assert student.teacher.run == f"runs/teacher_{name}" and student.agent.algo == "drq"
+        assert (student.env.num_envs, student.schedule.batch_size, student.hparams.gamma) == (1, 256, 0.85)
     assert students["reach"].hparams.actor_lr == 1e-4 and students["push"].hparams.actor_lr == 1e-5
-    assert students["push"].pr_alpha_schedule == "reward_based"
-    assert (students["barrier"].cost, students["barrier"].pr_alpha) == ("reward", 0.5)
+    assert students["push"].teacher.pr_alpha_schedule == "reward_based"
+    assert (students["barrier"].agent.cost, students["barrier"].teacher.pr_alpha) == ("reward", 0.5)
     none = train.parse_args(["--preset", "reach_pixels_student", "--teacher", "None"]).config
-    assert none.teacher is None and none.env == "FetchReach"
+    assert none.teacher.run is None and none.env.name == "FetchReach"
 
 
 def test_cost_modes_match_the_agent():
     from jaxsafe.algos import hyperparams as hp
-    from jaxsafe.config import COST_MODES, HyperparamsConfig, SweepConfig
+    from jaxsafe.config import AgentConfig, HyperparamsConfig, SweepConfig
 
-    assert COST_MODES == hp.RUN_COST_MODES and hp.COST_MODES == COST_MODES + (hp.PER_RUN,)
+    # --cost offers exactly the agent's run cost modes (one list, jaxsafe.algos.hyperparams).
+    cost_type = typing.get_type_hints(AgentConfig)["cost"]
+    assert typing.get_args(cost_type) == hp.RUN_COST_MODES
+    assert hp.COST_MODES == hp.RUN_COST_MODES + (hp.PER_RUN,)
     # The config mirrors the pixel agents' hyper-parameters: SAC's plus autoencoder_lr,
     # except those that per_run programs derive from each run's cost mode.
     sac_fields = [f.name for f in dataclasses.fields(hp.SACHyperparams)]

@@ -65,6 +65,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxsafe import networks as nets
+from jaxsafe import pixel_networks
 from jaxsafe.algos import drq, sac_ae, safety
 from jaxsafe.algos.common import (
     COST_CRITIC_METRICS,
@@ -99,9 +100,9 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
 
     Returns:
         A :class:`jaxsafe.algos.common.Agent` whose ``networks`` are
-        :class:`jaxsafe.networks.PixelSACNetworks` and ``losses`` :class:`PixelLosses`.
+        :class:`jaxsafe.pixel_networks.PixelSACNetworks` and ``losses`` :class:`PixelLosses`.
     """
-    networks = nets.make_pixel_sac_networks(
+    networks = pixel_networks.make_pixel_sac_networks(
         config.image_shape,
         config.robot_dim,
         config.action_dim,

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from jaxsafe import networks as nets
+from jaxsafe import pixel_networks
 from jaxsafe.algos import safety
 from jaxsafe.algos.common import ActorAux, Learner
 from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, PER_RUN, RUN_COST_MODES
@@ -42,7 +43,7 @@ class PixelSACConfig:
         cnn_layers: conv layers of the SharedCNN (4).
         cnn_filters: filters per conv layer (32).
         cnn_dtype: the CNN's compute dtype, ``"float32"`` (original) or ``"bfloat16"``.
-        cnn_conv: how the CNN convolves, one of ``networks.CNN_CONVS`` (``"auto"``: slices
+        cnn_conv: how the CNN convolves, one of ``pixel_networks.CNN_CONVS`` (``"auto"``: slices
             on the CPU, XLA's convolution elsewhere).
         cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
             ``per_run`` is state-agent only).
@@ -110,13 +111,13 @@ class PixelSACConfig:
             )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
-        if self.cnn_conv not in nets.CNN_CONVS:
+        if self.cnn_conv not in pixel_networks.CNN_CONVS:
             raise ValueError(
-                f"unknown cnn_conv {self.cnn_conv!r}; expected one of {nets.CNN_CONVS}"
+                f"unknown cnn_conv {self.cnn_conv!r}; expected one of {pixel_networks.CNN_CONVS}"
             )
-        if self.cnn_dtype not in nets.CNN_DTYPES:
+        if self.cnn_dtype not in pixel_networks.CNN_DTYPES:
             raise ValueError(
-                f"unknown cnn_dtype {self.cnn_dtype!r}; expected one of {nets.CNN_DTYPES}"
+                f"unknown cnn_dtype {self.cnn_dtype!r}; expected one of {pixel_networks.CNN_DTYPES}"
             )
         if self.augmentation not in AUGMENTATIONS:
             raise ValueError(
@@ -157,7 +158,7 @@ class PixelSACConfig:
             )
         if self.latent_penalty < 0:
             raise ValueError(f"latent_penalty must be >= 0, got {self.latent_penalty}")
-        nets.conv_output_hw(self.image_shape[:2], self.cnn_layers)  # raises if too small
+        pixel_networks.conv_output_hw(self.image_shape[:2], self.cnn_layers)  # raises if too small
 
     @classmethod
     def drq(cls, image_shape, action_dim, **fields) -> PixelSACConfig:

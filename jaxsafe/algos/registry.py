@@ -11,6 +11,9 @@ agent; the training loop (:mod:`jaxsafe.loop`) gets the spec from the program bu
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 from jaxsafe.algos import pixel_sac, sac
 from jaxsafe.algos.common import AlgoSpec, pixel_observation
 from jaxsafe.algos.hyperparams import (
@@ -19,60 +22,51 @@ from jaxsafe.algos.hyperparams import (
     default_hyperparams,
     pixel_default_hyperparams,
 )
+from jaxsafe.algos.pixel_types import PixelSACConfig
+from jaxsafe.algos.sac_types import SACConfig
 from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import flatten_obs
 
 
+def agent_fields(group, agent_config_cls) -> dict[str, Any]:
+    """The fields of a ``TrainConfig`` group that the agent config class also has.
+
+    The agent's options are declared twice by name: in the run config's group
+    (``config.agent``, ``config.pixels``: CLI flags and their help) and in the agent's own
+    static config (``SACConfig``, ``PixelSACConfig``); this hands the group down without
+    listing its fields, so a new option needs no change here.
+    """
+    names = {f.name for f in dataclasses.fields(agent_config_cls)}
+    return {k: v for k, v in dataclasses.asdict(group).items() if k in names}
+
+
 def _make_sac_agent(config: TrainConfig, obs_dim: int, action_dim: int):
     return sac.make_sac(
-        sac.SACConfig(
+        SACConfig(
             obs_dim=obs_dim,
             action_dim=action_dim,
-            network=config.network,
-            feature_dim=config.feature_dim,
-            hidden_dims=tuple(config.hidden_dims),
             cost_mode=config.agent_cost_mode,
-            entropy_in_cost_target=config.entropy_in_cost_target,
-            safety_eval_samples=config.safety_eval_samples,
-            actor_update_freq=config.actor_update_freq,
-            target_update_freq=config.target_update_freq,
-            use_teacher_reward=config.teacher is not None,
-            layer_norm=config.layer_norm,
-            obs_norm=config.obs_norm,
-            obs_norm_clip=config.obs_norm_clip,
-            obs_norm_eps=config.obs_norm_eps,
-            num_atoms=config.num_atoms,
-            v_min=config.v_min,
-            v_max=config.v_max,
+            use_teacher_reward=config.teacher.enabled,
+            **agent_fields(config.agent, SACConfig),
         )
     )
 
 
 def _pixel_sac_config(config: TrainConfig, obs_spec, action_dim: int, **algo_fields):
     robot_dim = 0
-    if config.pixel_robot:
+    if config.pixels.pixel_robot:
         if "robot" not in obs_spec:
             raise ValueError("--pixel-robot needs obs['robot'] from the env; pass --no-pixel-robot")
         robot_dim = int(obs_spec["robot"].shape[-1])
-    return pixel_sac.PixelSACConfig(
+    return PixelSACConfig(
         image_shape=tuple(obs_spec["pixels"].shape),
         action_dim=action_dim,
         robot_dim=robot_dim,
-        network=config.network,
-        feature_dim=config.feature_dim,
-        hidden_dims=tuple(config.hidden_dims),
-        robot_hidden_dims=tuple(config.robot_hidden_dims),
-        cnn_dtype=config.cnn_dtype,
-        cnn_conv=config.cnn_conv,
         cost_mode=config.agent_cost_mode,
-        entropy_in_cost_target=config.entropy_in_cost_target,
-        safety_eval_samples=config.safety_eval_samples,
-        actor_update_freq=config.actor_update_freq,
-        target_update_freq=config.target_update_freq,
-        use_teacher_reward=config.teacher is not None,
-        image_pad=config.image_pad,
-        latent_penalty=config.ae_latent_penalty,
-        reproduce_drq_robot_bug=config.reproduce_drq_robot_bug,
+        use_teacher_reward=config.teacher.enabled,
+        latent_penalty=config.pixels.ae_latent_penalty,
+        **agent_fields(config.agent, PixelSACConfig),
+        **agent_fields(config.pixels, PixelSACConfig),
         **algo_fields,
     )
 
@@ -88,8 +82,8 @@ def _make_drq_agent(config: TrainConfig, obs_spec, action_dim: int):
             obs_spec,
             action_dim,
             augmentation="crop",
-            target_augmentations=config.drq_target_augmentations,
-            q_augmentations=config.drq_q_augmentations,
+            target_augmentations=config.pixels.drq_target_augmentations,
+            q_augmentations=config.pixels.drq_q_augmentations,
         )
     )
 
@@ -150,7 +144,7 @@ def get_algo(name: str, pixels: bool = False) -> AlgoSpec:
 def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
     """Raises ValueError unless ``spec``'s agent supports the cost mode(s) of ``config``.
 
-    ``config.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
+    ``config.agent.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
     listed mode must be, and the agent must train several modes in one program
     (``spec.cost_mode_hyperparams``).
     """
@@ -158,7 +152,7 @@ def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
     if config.sweep.cost:
         if spec.cost_mode_hyperparams is None:
             raise ValueError(
-                f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.algo!r} "
+                f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.agent.algo!r} "
                 "cannot train several cost modes in one program; give one --cost per "
                 f"program (one of {list(spec.cost_modes)}), or use the state agent "
                 "(--algo sac without --pixels)"
@@ -166,11 +160,11 @@ def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
         unsupported = [mode for mode in config.sweep.cost if mode not in spec.cost_modes]
         if unsupported:
             raise ValueError(
-                f"{kind}algo {config.algo!r} does not support cost mode(s) {unsupported}; "
+                f"{kind}algo {config.agent.algo!r} does not support cost mode(s) {unsupported}; "
                 f"supported: {list(spec.cost_modes)}"
             )
-    if config.cost not in spec.cost_modes:
+    if config.agent.cost not in spec.cost_modes:
         raise ValueError(
-            f"{kind}algo {config.algo!r} does not support cost mode {config.cost!r}; "
+            f"{kind}algo {config.agent.algo!r} does not support cost mode {config.agent.cost!r}; "
             f"supported: {list(spec.cost_modes)}"
         )

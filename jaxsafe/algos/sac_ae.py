@@ -1,7 +1,7 @@
 """SAC-AE (SPEC C.2 "SAC-AE", H.7): pixel SAC plus a reconstruction loss on the critic encoder.
 
 The autoencoder is the **critic's** encoder (the shared CNN + the critic head's
-projection) followed by :class:`jaxsafe.networks.PixelDecoder`. After the SAC steps and
+projection) followed by :class:`jaxsafe.pixel_networks.PixelDecoder`. After the SAC steps and
 the target update of every ``autoencoder_update_freq``-th update it takes one step of a
 *separate* Adam (``autoencoder_lr``, 1e-5 in the thesis, betas 0.9/0.999) over the CNN,
 the critic projection and the decoder, on the *un-augmented* obs image (the robot
@@ -98,7 +98,7 @@ def make_autoencoder_loss(config, networks) -> Callable:
 
     ``MSE(decoder(projection(cnn(obs))), reconstruction_target(obs))``, plus
     ``config.latent_penalty * latent_l2`` when that is > 0; ``key`` draws the target
-    noise. ``networks``: the agent's ``jaxsafe.networks.PixelSACNetworks``.
+    noise. ``networks``: the agent's ``jaxsafe.pixel_networks.PixelSACNetworks``.
     """
 
     def autoencoder_loss(ae_params, pixels, key):

@@ -204,7 +204,7 @@ def test_cost_modes_under_seed_and_hparam_vmap(algo, cost_modes):
     hparams = jax.tree.map(lambda x: jnp.stack([x, 2 * x]), default_hyperparams())
     spec = registry.get_algo(algo, pixels=True)
     for cost in cost_modes:
-        config = TrainConfig(algo=algo, pixels=True, cost=cost, network="thesis", feature_dim=4,
+        config = TrainConfig.from_flat(algo=algo, pixels=True, cost=cost, network="thesis", feature_dim=4,
                              hidden_dims=(8,), robot_hidden_dims=(4,))
         agent = spec.make_agent(config, one_obs, A)
         assert agent.config.image_shape == image and agent.config.robot_dim == R
@@ -231,7 +231,7 @@ def test_registry_needs_pixels_for_pixel_agents():
         registry.get_algo("ppo", pixels=True)
     assert not registry.get_algo("sac").pixels and registry.get_algo("sac", pixels=True).pixels
     with pytest.raises(ValueError, match="pixel agents only"):
-        TrainConfig(hparams=HyperparamsConfig(autoencoder_lr=1e-4))
+        TrainConfig.from_flat(hparams=HyperparamsConfig(autoencoder_lr=1e-4))
 
 
 def test_cli_builds_the_pixel_env_agent_and_replay():
@@ -245,11 +245,11 @@ def test_cli_builds_the_pixel_env_agent_and_replay():
         "--feature-dim", "50", "--robot-hidden-dims", "32", "64", "--num-envs", "4",
         "--replay-capacity", "1000", "--batch-size", "32"])
     config = args.config
-    assert config.algo == "drq" and config.pixels and config.reproduce_drq_robot_bug
-    assert config.hparams.autoencoder_lr == 3e-5 and config.robot_hidden_dims == (32, 64)
+    assert config.agent.algo == "drq" and config.pixels.enabled and config.pixels.reproduce_drq_robot_bug
+    assert config.hparams.autoencoder_lr == 3e-5 and config.pixels.robot_hidden_dims == (32, 64)
     env = program_lib.make_env(config)
     assert type(env).__name__ == "PixelObsWrapper" and env.frame_stack == 3
-    spec = registry.get_algo(config.algo, config.pixels)
+    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
     agent_input = loop.observation_spec(env, spec.observation_fn)
     assert agent_input["pixels"].shape == (84, 84, 9) and agent_input["robot"].shape == (10,)
     agent = spec.make_agent(config, agent_input, env.action_size)
@@ -268,7 +268,7 @@ def test_drq_training_run_lowers_the_critic_loss_and_stores_raw_frames():
     """DrQ (K = M = 2, robot vector) on the pixel probe, 2 vmapped seeds, through the loop:
     the critic loss falls, the frame rings never overflow, and the buffer holds the env's
     un-augmented frames."""
-    config = TrainConfig(
+    config = TrainConfig.from_flat(
         env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
         feature_dim=16, hidden_dims=(32,), robot_hidden_dims=(16,), num_envs=8,
         total_env_steps=320, batch_size=32, replay_capacity=2000, updates_per_iteration=2,
@@ -296,8 +296,8 @@ def test_drq_training_run_lowers_the_critic_loss_and_stores_raw_frames():
     # The newest stored transitions: next_obs is the env's final_obs, bit for bit.
     replay = parts.replay
     run = sweep.select_run(state, 1)
-    last_row = (int(run.replay.insert_position) - 1) % (replay.capacity // config.num_envs)
-    stored = jit(replay.gather)(run.replay, last_row * config.num_envs + jnp.arange(config.num_envs))
+    last_row = (int(run.replay.insert_position) - 1) % (replay.capacity // config.env.num_envs)
+    stored = jit(replay.gather)(run.replay, last_row * config.env.num_envs + jnp.arange(config.env.num_envs))
     np.testing.assert_array_equal(np.asarray(stored.next_obs["pixels"]),
                                   np.asarray(run.env.final_obs["pixels"]))
     np.testing.assert_array_equal(np.asarray(stored.next_obs["robot"]),

@@ -1,0 +1,195 @@
+"""The checks of a run config (:func:`validate_flat`) and the parsing it needs.
+
+:class:`jaxsafe.config.TrainConfig` runs :func:`validate_flat` on its flat fields
+(``TrainConfig.to_flat()``) whenever one is made, so a bad value fails at once with a
+message that names it and what is allowed. Also here: :func:`parse_env_options` (the
+``--env-options`` syntax) and :func:`check_goal_replay_options` (shared with
+:mod:`jaxsafe.her`).
+"""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+from typing import Any, Literal, get_args
+
+from jaxsafe.algos.distributional import check_support
+from jaxsafe.algos.hyperparams import RUN_COST_MODES as COST_MODES
+from jaxsafe.normalization import check_options
+
+HerStrategy = Literal["none", "future", "final", "episode"]
+HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
+"""Hindsight replay strategies (``jaxsafe.her``): none (off); future, final, episode (where
+the relabelled goal comes from in the sample's episode)."""
+
+
+def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
+    """Raises ValueError for a bad hindsight strategy, relabel ratio or n-step length."""
+    if her not in HER_STRATEGIES:
+        raise ValueError(f"unknown her strategy {her!r}; choose one of {list(HER_STRATEGIES)}")
+    if isinstance(her_ratio, bool) or not isinstance(her_ratio, int | float):
+        raise ValueError(f"her_ratio must be a number in [0, 1], got {her_ratio!r}")
+    if not 0.0 <= her_ratio <= 1.0:
+        raise ValueError(f"her_ratio must be in [0, 1], got {her_ratio}")
+    if isinstance(n_step, bool) or not isinstance(n_step, int) or n_step < 1:
+        raise ValueError(f"n_step must be an int >= 1 (1: one-step targets), got {n_step!r}")
+
+
+def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
+    """``("a=1", "b=dense")`` -> ``{"a": 1, "b": "dense"}`` (values parsed as JSON)."""
+    parsed = {}
+    for item in options:
+        if "=" not in item:
+            raise ValueError(f"env option {item!r} is not of the form key=value")
+        key, value = item.split("=", 1)
+        try:
+            parsed[key] = json.loads(value)
+        except json.JSONDecodeError:
+            parsed[key] = value
+    return parsed
+
+
+def validate_flat(fields: dict[str, Any]) -> None:
+    """Eager checks of a run config with precise messages (STYLE 2). Raises ValueError.
+
+    Args:
+        fields: ``TrainConfig.to_flat()``: every field by its flat name (the CLI flag).
+    """
+    config = SimpleNamespace(**fields)
+    config.episode_replay = config.her != "none" or config.n_step > 1
+    if config.cost not in COST_MODES:
+        raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
+    if config.sweep.cost:
+        unknown = [mode for mode in config.sweep.cost if mode not in COST_MODES]
+        if unknown:
+            raise ValueError(
+                f"unknown cost mode(s) {unknown} in sweep.cost; choose from {list(COST_MODES)}"
+            )
+        if len(set(config.sweep.cost)) != len(config.sweep.cost):
+            raise ValueError(f"sweep.cost lists a cost mode twice: {list(config.sweep.cost)}")
+        if config.cost != "none":
+            raise ValueError(
+                f"cost={config.cost!r} and sweep.cost={list(config.sweep.cost)} both set the "
+                "cost mode; give the modes with --sweep.cost only (leave --cost at none)"
+            )
+    positive = [
+        "num_envs",
+        "total_env_steps",
+        "batch_size",
+        "replay_capacity",
+        "update_every",
+        "seeds",
+        "num_eval_envs",
+        "final_eval_episodes",
+        "eval_episodes",
+        "log_interval",
+        "keep_checkpoints",
+        "actor_update_freq",
+        "target_update_freq",
+        "safety_eval_samples",
+        "feature_dim",
+    ]
+    for name in positive:
+        if getattr(config, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+    for name in ["updates_per_iteration", "init_steps", "eval_interval", "checkpoint_interval"]:
+        if getattr(config, name) < 0:
+            raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
+    if config.target_success is not None:
+        if not 0.0 <= config.target_success <= 1.0:
+            raise ValueError(f"target_success must be in [0, 1], got {config.target_success}")
+        if config.eval_interval <= 0:
+            raise ValueError(
+                f"target_success={config.target_success} needs periodic evaluations; "
+                f"eval_interval is {config.eval_interval} (set it > 0)"
+            )
+    if config.max_train_seconds is not None and config.max_train_seconds <= 0:
+        raise ValueError(f"max_train_seconds must be > 0, got {config.max_train_seconds}")
+    if config.chunk_length is not None:
+        if config.chunk_length <= 0 or config.chunk_length % config.update_every:
+            raise ValueError(
+                f"chunk_length ({config.chunk_length}) must be a positive multiple of "
+                f"update_every ({config.update_every})"
+            )
+    if config.batch_size > config.replay_capacity:
+        raise ValueError(
+            f"batch_size ({config.batch_size}) exceeds replay_capacity ({config.replay_capacity})"
+        )
+    if not config.hidden_dims or any(h <= 0 for h in config.hidden_dims):
+        raise ValueError(f"hidden_dims must be positive widths, got {config.hidden_dims}")
+    for name in ["frame_stack", "drq_target_augmentations", "drq_q_augmentations"]:
+        if getattr(config, name) <= 0:
+            raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
+    if config.image_pad < 0 or config.ae_latent_penalty < 0:
+        raise ValueError(
+            f"image_pad ({config.image_pad}) and ae_latent_penalty ({config.ae_latent_penalty}) "
+            "must be >= 0"
+        )
+    if config.cnn_conv not in ("auto", "xla", "slices"):
+        raise ValueError(
+            f"unknown cnn_conv {config.cnn_conv!r}; expected 'auto', 'xla' or 'slices'"
+        )
+    if config.cnn_dtype not in ("float32", "bfloat16"):
+        raise ValueError(
+            f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
+        )
+    if not 0.0 <= config.pr_alpha <= 1.0:
+        raise ValueError(f"pr_alpha must be in [0, 1], got {config.pr_alpha}")
+    if config.pr_reward_min >= 0.0:
+        raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
+    if config.save_best_actors and config.eval_interval <= 0:
+        raise ValueError("save_best_actors needs periodic evaluations; set eval_interval > 0")
+    if config.teacher_members and config.teacher is None:
+        raise ValueError(
+            f"teacher_members={list(config.teacher_members)} needs --teacher (a run directory)"
+        )
+    if config.min_episode_length is not None and config.min_episode_length <= 0:
+        raise ValueError(f"min_episode_length must be > 0, got {config.min_episode_length}")
+    if config.pixel_robot and (not config.robot_hidden_dims or min(config.robot_hidden_dims) <= 0):
+        raise ValueError(
+            f"robot_hidden_dims must be positive widths, got {config.robot_hidden_dims}"
+        )
+    if not config.pixels and (
+        config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
+    ):
+        raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
+    check_goal_replay_options(config.her, config.her_ratio, config.n_step)
+    if config.her != "none" and config.teacher is not None:
+        raise ValueError(
+            f"her={config.her!r} with --teacher: the teacher reward is computed for the "
+            "episode's own goal and is not recomputed for a relabelled one; use --her none "
+            "with a teacher, or train without --teacher"
+        )
+    if config.pixels and config.episode_replay:
+        raise ValueError(
+            f"her={config.her!r} / n_step={config.n_step} apply to the state agents only "
+            "(a pixel agent's goal is drawn in its image); use --her none --n-step 1 with "
+            "--pixels"
+        )
+    _validate_recipe(config)
+    parse_env_options(config.env_options)
+
+
+def _validate_recipe(config) -> None:
+    """Checks of --layer-norm, --obs-norm and --num-atoms/--v-min/--v-max."""
+    for name in ("layer_norm", "obs_norm"):
+        if not isinstance(getattr(config, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
+    check_options(config.obs_norm_clip, config.obs_norm_eps)
+    check_support(config.num_atoms, config.v_min, config.v_max)
+    if config.pixels:
+        changed = [
+            flag
+            for flag, on in (
+                ("--no-layer-norm", not config.layer_norm),
+                ("--obs-norm", config.obs_norm),
+                (f"--num-atoms {config.num_atoms}", config.num_atoms != 0),
+            )
+            if on
+        ]
+        if changed:
+            raise ValueError(
+                f"{', '.join(changed)}: supported by the state agent only (--algo sac "
+                "without --pixels); the pixel agents keep LayerNorm, raw pixels and a "
+                "scalar critic (--layer-norm, no --obs-norm, --num-atoms 0)"
+            )
