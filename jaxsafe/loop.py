@@ -29,7 +29,9 @@ observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw e
 reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, and
 ``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
-agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D).
+agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D),
+and with hindsight replay or n-step returns (``config.episode_replay``) ``episode_step``,
+the env's step count at s_t, which :mod:`jaxsafe.her` samples by.
 Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same transitions; their
 buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
 sampling.

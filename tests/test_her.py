@@ -404,7 +404,7 @@ REACH_ARGS = ["--env", "FetchReach", "--env-options", "reward_type=sparse", "--n
 def test_sparse_fetch_reach_learns_with_her(tmp_path):
     """The default fast Reach setting (16 envs, 8 updates per iteration) with sparse
     reward: with HER it reaches >= 0.9 eval success in 4032 env steps, without it stays
-    far below (measured: 1.000 and 0.07 at this step on a 2-core CPU)."""
+    far below (measured with 1000 final episodes: 1.000 and 0.113)."""
     results = {}
     for name, extra in {"her": ["--her", "future"], "plain": []}.items():
         out = str(tmp_path / name)
