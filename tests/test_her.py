@@ -269,6 +269,33 @@ def test_n_step_discount_follows_each_runs_traced_gamma():
         replay.sample(state, jax.random.PRNGKey(1), 8)
 
 
+def test_sac_critic_targets_use_the_batch_discount():
+    """An n-step batch's ``discount`` d replaces gamma in both critic targets: one update
+    with d = 0.5 per sample equals one with hparams.gamma = 0.5 and no discount."""
+    from jaxsafe.algos import sac
+
+    agent = sac.make_sac(sac.SACConfig(obs_dim=8, action_dim=2, network="modern",
+                                       feature_dim=8, hidden_dims=(16,),
+                                       cost_mode="safety_training"))  # fmt: skip
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    batch = Transition(
+        obs=jax.random.normal(keys[0], (32, 8)), action=jnp.zeros((32, 2)),
+        reward=jax.random.normal(keys[1], (32,)), cost=jax.random.uniform(keys[2], (32,)),
+        teacher_reward=jnp.zeros((32,)), terminated=jnp.arange(32) % 4 == 0,
+        truncated=jnp.zeros((32,), bool), next_obs=jax.random.normal(keys[3], (32, 8)),
+    )  # fmt: skip
+    state = agent.init(jax.random.PRNGKey(0), sac.default_hyperparams())
+    key = jax.random.PRNGKey(5)
+    with_discount, metrics = agent.update(
+        state, batch._replace(discount=jnp.full((32,), 0.5)), sac.default_hyperparams(), key
+    )
+    with_gamma, expected = agent.update(state, batch, sac.default_hyperparams(gamma=0.5), key)
+    assert_trees_close(with_discount, with_gamma, rtol=0, atol=0)
+    _, other = agent.update(state, batch, sac.default_hyperparams(), key)
+    assert float(other["train/target_q_mean"]) != float(metrics["train/target_q_mean"])
+    np.testing.assert_array_equal(metrics["train/target_q_mean"], expected["train/target_q_mean"])
+
+
 HER_TINY = tiny_train_config(seeds=2, her="future", n_step=2)
 
 
