@@ -285,13 +285,13 @@ def test_sac_critic_targets_use_the_batch_discount():
         truncated=jnp.zeros((32,), bool), next_obs=jax.random.normal(keys[3], (32, 8)),
     )  # fmt: skip
     state = agent.init(jax.random.PRNGKey(0), sac.default_hyperparams())
-    key = jax.random.PRNGKey(5)
-    with_discount, metrics = agent.update(
+    key, update = jax.random.PRNGKey(5), jax.jit(agent.update)
+    with_discount, metrics = update(
         state, batch._replace(discount=jnp.full((32,), 0.5)), sac.default_hyperparams(), key
     )
-    with_gamma, expected = agent.update(state, batch, sac.default_hyperparams(gamma=0.5), key)
+    with_gamma, expected = update(state, batch, sac.default_hyperparams(gamma=0.5), key)
     assert_trees_close(with_discount, with_gamma, rtol=0, atol=0)
-    _, other = agent.update(state, batch, sac.default_hyperparams(), key)
+    _, other = update(state, batch, sac.default_hyperparams(), key)
     assert float(other["train/target_q_mean"]) != float(metrics["train/target_q_mean"])
     np.testing.assert_array_equal(metrics["train/target_q_mean"], expected["train/target_q_mean"])
 
