@@ -274,6 +274,18 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             update_step=jnp.zeros((), jnp.int32),
         )
 
+    def soft_targets(state: PixelAgentState, critic, cost_critic, hparams):
+        """Step 4: ``(critic_target, cost_critic_target)`` after the soft updates."""
+        critic_target = {
+            "encoder": soft_update(
+                hparams.encoder_tau, critic.params["encoder"], state.critic_target["encoder"]
+            ),
+            "head": polyak_update(
+                critic.params["head"], state.critic_target["head"], **target_taus(hparams)
+            ),
+        }
+        return apply_target_step(config, state, critic_target, cost_critic, hparams, use_cost_critic)
+
     def update(
         state: PixelAgentState, batch: Transition, hparams: PixelSACHyperparams, key: PRNGKey
     ) -> tuple[PixelAgentState, Metrics]:
@@ -378,17 +390,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             metrics=metrics,
         )
         # 4. Soft target updates: encoder and projections encoder_tau, Q heads critic_tau.
-        critic_target = {
-            "encoder": soft_update(
-                hparams.encoder_tau, critic.params["encoder"], state.critic_target["encoder"]
-            ),
-            "head": polyak_update(
-                critic.params["head"], state.critic_target["head"], **target_taus(hparams)
-            ),
-        }
-        critic_target, cost_critic_target = apply_target_step(
-            config, state, critic_target, cost_critic, hparams, use_cost_critic
-        )
+        critic_target, cost_critic_target = soft_targets(state, critic, cost_critic, hparams)
 
         # 5. SAC-AE: the critic encoder + decoder, own Adam, un-augmented obs.
         autoencoder = state.autoencoder
