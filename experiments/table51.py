@@ -22,7 +22,10 @@ import os
 import sys
 from typing import Any
 
-from experiments.table54 import load_json
+if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from experiments.rundirs import load_json  # noqa: E402
 
 # SPEC E, Table 5.1: per member (success, reward, cost or None).
 THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
