@@ -1,0 +1,153 @@
+"""experiments/pixel_tables.py and rundirs.py: Tables 5.2, 5.3, 5.6 from run directories."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from experiments import pixel_tables, rundirs
+from tests.table_runs import H100, PIXEL_STUDENT, write_run, write_teacher_evaluation
+
+
+def _student(**fields):
+    return PIXEL_STUDENT | fields
+
+
+def _row(printed: str, start: str) -> list[str]:
+    """The cells of the printed Markdown row that starts with ``start``."""
+    lines = [line for line in printed.splitlines() if line.startswith(start)]
+    assert len(lines) == 1, (start, lines)
+    return [cell.strip() for cell in lines[0].strip("|").split("|")]
+
+
+def test_table_5_2_rows_thesis_beside_ours_and_not_run(tmp_path, capsys):
+    teacher = write_run(str(tmp_path / "teacher_reach"), {"env": "FetchReach", "pixels": False},
+                        [(1.0, -0.5, 0.0)] * 3)  # fmt: skip
+    write_teacher_evaluation(teacher, [1.0, 0.99, 0.98])
+    write_run(
+        str(tmp_path / "drq_rt"),
+        _student(teacher=str(tmp_path / "elsewhere" / "teacher_reach")),  # copied: found beside
+        [(0.99, -0.7, 0.0), (1.0, -0.6, 0.0), (0.98, -0.8, 0.0)],
+        calls=((200.0, 50.0), (120.0, 10.0)),  # resumed once
+        final_wall_time_s=130.0,
+    )
+    write_run(str(tmp_path / "sac_n"), _student(algo="sac", pixel_robot=False),
+              [(0.4, -3.0, 0.0), (0.5, -2.0, 0.0), (0.6, -4.0, 0.0)], device=None)  # fmt: skip
+    write_run(
+        str(tmp_path / "drq_a05"), _student(teacher=teacher, pr_alpha=0.5), [(0.9, -1.0, 0.0)]
+    )
+    out = tmp_path / "t.json"
+    assert pixel_tables.main(["5.2", str(tmp_path), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "teacher_reach left out of Table 5.2: state observations" in captured.err
+
+    cells = _row(captured.out, "| drq | yes | yes |")
+    assert cells[3:6] == [
+        "0.990 (0.996)",
+        "-0.700 (-0.698)",
+        "0.990, 1.000, 0.980 (0.994, 0.996, 0.997)",
+    ]
+    assert cells[6] == "0.990 (1.000)"  # the teacher's best-actor evaluation, thesis Table 5.1
+    assert cells[7:10] == ["100,000", "330 s (60 s compile, 2 calls)", H100]
+    assert cells[10:] == ["finished", "drq_rt"]
+
+    cells = _row(captured.out, "| sac | no | no |")
+    assert cells[3:5] == ["0.500 (0.425)", "-3.000 (-3.360)"]
+    assert cells[6] == "–" and cells[9] == "unknown"  # no teacher; no device recorded
+
+    assert _row(captured.out, "| drq | no | no |")[3] == "not run (0.994)"
+    extra = _row(captured.out, "| drq | yes | yes, α = 0.5 |")
+    assert extra[3] == "0.900" and extra[10] == "finished; not in the thesis"
+
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 13 and sum(r["status"] == "not run" for r in rows) == 10
+    (drq,) = [r for r in rows if r["run"] and r["run"].endswith("drq_rt")]
+    assert drq["results"]["success"] == pytest.approx(0.99)
+    assert [s["seed"] for s in drq["results"]["per_seed"]] == [0, 1, 2]
+    assert drq["timing"] == {"env_steps": 100_000, "wall_clock_s": 330.0, "compile_s": 60.0,
+                             "calls": 2, "device": H100}  # fmt: skip
+    assert drq["teacher"]["source"] == "best actors"
+
+
+def test_table_5_3_labels_from_the_alpha_settings(tmp_path, capsys):
+    teacher = write_run(str(tmp_path / "teacher_push"), {"env": "FetchPush"}, [(0.9, -4.0, 0.0)])
+    push = _student(env="FetchPush", teacher=teacher)
+    write_run(str(tmp_path / "a"), push | {"pr_alpha_schedule": "reward_based"}, [(0.6, -8.0, 0.0)])
+    write_run(str(tmp_path / "b"), push | {"pr_alpha": 0.5}, [(0.5, -9.0, 0.0)])
+    write_run(str(tmp_path / "c"), push | {"teacher": None}, [(0.1, -17.0, 0.0)],
+              stop_reason="max_train_seconds")  # fmt: skip
+    write_run(str(tmp_path / "d"), push | {"pr_alpha_schedule": "reward_based",
+                                           "pr_reward_min": -15.0}, [(0.4, -9.0, 0.0)])  # fmt: skip
+    write_run(str(tmp_path / "e"), push | {"algo": "sac"}, [(0.0, -20.0, 0.0)])
+    runs = [str(tmp_path / name) for name in "abcde"]
+    assert pixel_tables.main(["5.3", *runs]) == 0
+    captured = capsys.readouterr()
+    assert "e left out of Table 5.3: algo 'sac' (Table 5.3 has 'drq')" in captured.err
+    adaptive = _row(captured.out, "| adaptive α |")
+    assert adaptive[1:3] == ["0.600 (0.617)", "-8.000 (-7.641)"]
+    assert adaptive[4] == "0.900 (0.901)"  # no evaluation.json: the teacher's final.json
+    assert _row(captured.out, "| α = 0.5 |")[1] == "0.500 (0.615)"
+    assert _row(captured.out, "| α = 1.0 |")[1] == "not run (0.403)"
+    assert _row(captured.out, "| no teacher |")[-2] == "stopped at the time budget"
+    assert _row(captured.out, "| adaptive α (R_min -15) |")[-2] == "finished; not in the thesis"
+
+
+def test_table_5_6_reward_includes_cost_and_unfinished_runs(tmp_path, capsys):
+    barrier = _student(env="FetchPushBarrier", teacher="/nowhere/teacher_barrier", seeds=1)
+    write_run(str(tmp_path / "r05"), barrier | {"cost": "reward", "pr_alpha": 0.5},
+              [(0.6, -20.0, 1.5)])  # fmt: skip
+    write_run(str(tmp_path / "s10"), barrier | {"cost": "safety_training"}, None)  # running
+    assert pixel_tables.main(["5.6", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    cells = _row(printed, "| Reward Based | α = 0.5 |")
+    assert cells[2:5] == ["0.600 (0.003)", "-21.500 (-45.532)", "1.500 (2.425)"]
+    assert cells[6] == "/nowhere/teacher_barrier not found"
+    cells = _row(printed, "| Safety Training | α = 1.0 |")
+    assert cells[2] == "– (0.001)"
+    assert cells[-2] == "no final.json; last periodic eval success 0.250 at 100,000 env steps"
+    assert _row(printed, "| Reward Based | α = 1.0 |")[2] == "not run (0.003)"
+
+
+def test_malformed_files_are_named(tmp_path, capsys):
+    run = write_run(str(tmp_path / "run"), _student(), [(1.0, -1.0, 0.0)])
+    final = os.path.join(run, "final.json")
+    with open(final) as f:
+        text = f.read()
+    with open(final, "w") as f:
+        f.write(text[: len(text) // 2])
+    assert pixel_tables.main(["5.2", run]) == 1
+    assert f"error: {final} is not valid JSON" in capsys.readouterr().err
+
+    os.remove(final)
+    with open(os.path.join(run, "metrics.jsonl"), "a") as f:
+        f.write('{"env_steps": 5\n')
+    assert pixel_tables.main(["5.2", run]) == 1
+    assert "metrics.jsonl line 3 is not valid JSON" in capsys.readouterr().err
+
+    with open(os.path.join(run, "config.json"), "w") as f:
+        json.dump({"runs": []}, f)
+    assert pixel_tables.main(["5.2", run]) == 1
+    assert "config.json has no 'config' entry" in capsys.readouterr().err
+
+    assert pixel_tables.main(["5.2", str(tmp_path / "missing")]) == 1
+    assert "missing is not a directory" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert pixel_tables.main(["5.2", str(empty)]) == 1
+    assert "holds no config.json" in capsys.readouterr().err
+
+
+def test_no_runs_prints_every_thesis_row_as_not_run(capsys):
+    assert pixel_tables.main(["5.6"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if "not run (" in line]
+    assert len(rows) == 4
+
+
+def test_timing_of_a_run_without_metrics(tmp_path):
+    run = write_run(str(tmp_path / "r"), _student(), [(1.0, -1.0, 0.0)], final_wall_time_s=99.0)
+    os.remove(os.path.join(run, "metrics.jsonl"))
+    timing = rundirs.timing(rundirs.read_run(run))
+    assert timing == {"env_steps": 100_000, "wall_clock_s": 99.0, "compile_s": 40.0, "calls": 1,
+                      "device": H100}  # fmt: skip
