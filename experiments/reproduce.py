@@ -311,9 +311,12 @@ def budgets(steps: list[Train], budget: float) -> dict[str, float]:
 
 
 def _evaluation_fresh(out: str, step: Evaluate) -> bool:
+    """The step's output exists and is not older than its run's final.json."""
     output = os.path.join(out, step.run, step.output)
     final = os.path.join(out, step.run, "final.json")
-    return os.path.exists(output) and os.path.getmtime(output) >= os.path.getmtime(final)
+    if not (os.path.exists(output) and os.path.exists(final)):
+        return False
+    return os.path.getmtime(output) >= os.path.getmtime(final)
 
 
 # --- printers -----------------------------------------------------------------------------
@@ -397,9 +400,19 @@ def _write_log(out: str, log: dict[str, Any]) -> None:
 
 
 def _execute(argv: list[str]) -> int:
+    """Runs ``argv`` with this interpreter; returns its exit status.
+
+    Ctrl-C reaches the child too (same process group): the trainer then saves a checkpoint
+    and exits with 130, which this waits for instead of killing it.
+    """
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
-    return subprocess.call([sys.executable, *argv[1:]], env=env)
+    process = subprocess.Popen([sys.executable, *argv[1:]], env=env)
+    while True:
+        try:
+            return process.wait()
+        except KeyboardInterrupt:
+            print("reproduce: interrupted; waiting for the program to exit", file=sys.stderr)
 
 
 def _select(steps: tuple[Step, ...], only: list[str] | None) -> tuple[Step, ...]:
@@ -449,11 +462,10 @@ def plan(args: argparse.Namespace) -> list[tuple[Step, str, list[str] | None]]:
             note = ("resume" if state == "resumable" else "train") + needs
             result.append((step, f"{note}, {seconds[step.out]:.0f} s", argv))
         else:
-            fresh = os.path.exists(os.path.join(args.out, step.run, "final.json")) and (
-                _evaluation_fresh(args.out, step)
-            )
-            note = f"{step.output} up to date: skipped" if fresh else f"after {step.run}"
-            result.append((step, note, None if fresh else evaluate_command(step, args.out)))
+            note = f"after {step.run}"
+            if _evaluation_fresh(args.out, step):
+                note = f"{step.output} up to date (runs again if {step.run} changes)"
+            result.append((step, note, evaluate_command(step, args.out)))
     return result
 
 
@@ -468,6 +480,10 @@ def _ready(step: Step, out: str) -> str | None:
         path = os.path.join(out, run)
         if not os.path.exists(os.path.join(path, "final.json")):
             return f"{path} has no final.json"
+        if "--best-actors" in shlex.split(step.flags) and not os.path.isdir(
+            os.path.join(path, "best_actors")
+        ):
+            return f"{path} has no best_actors/ yet (no periodic evaluation ran)"
         if isinstance(step, Train) and not rundirs.is_complete(rundirs.read_run(path)):
             print(
                 f"reproduce: note: {path} stopped at its time budget; {step.out} uses it as it is",
@@ -493,6 +509,9 @@ def run(args: argparse.Namespace) -> int:
         if argv is None:
             print(f"reproduce: {_name(step)}: {note}", file=sys.stderr)
             continue
+        if isinstance(step, Evaluate) and _evaluation_fresh(args.out, step):
+            print(f"reproduce: {_name(step)}: {step.output} up to date: skipped", file=sys.stderr)
+            continue
         missing = _ready(step, args.out)
         if missing is not None:
             print(f"reproduce: skipped {shlex.join(argv)}: {missing}", file=sys.stderr)
@@ -515,7 +534,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_table(args: argparse.Namespace) -> int:
-    steps = _select(PLANS[args.protocol][ALIASES.get(args.table, args.table)], args.only)
+    """The table from every run directory of its plan (``--only`` or not), then the
+    programs' lines."""
+    steps = PLANS[args.protocol][ALIASES.get(args.table, args.table)]
     module, argv = printer(args.table, args.out, steps, existing_only=True)
     if argv is None:
         print(f"Table {args.table}: no run has the files its printer reads yet")
@@ -532,7 +553,7 @@ def dry_run(args: argparse.Namespace) -> int:
         print(f"# {note}")
         if argv is not None:
             print(shlex.join(argv))
-    steps = _select(PLANS[args.protocol][ALIASES.get(args.table, args.table)], args.only)
+    steps = PLANS[args.protocol][ALIASES.get(args.table, args.table)]
     module, argv = printer(args.table, args.out, steps, existing_only=False)
     print("# then the table")
     print(shlex.join(["python", os.path.relpath(module.__file__), *argv]))

@@ -1,0 +1,235 @@
+"""experiments/reproduce.py: each table's commands, the budget split, skip/resume, the run."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+
+import pytest
+
+from experiments import pixel_tables, reproduce
+from jaxsafe import train
+from jaxsafe.config import to_dict
+from tests.table_runs import write_run, write_teacher_evaluation
+
+# table -> (training programs, evaluate steps) of both protocols
+COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1, 1), "5.6": (5, 1)}
+
+
+def _dry_run(capsys, *args: str) -> tuple[int, list[list[str]], str]:
+    rc = reproduce.main([*args, "--dry-run"])
+    captured = capsys.readouterr()
+    commands = [shlex.split(line) for line in captured.out.splitlines() if line[:1] not in "#"]
+    return rc, commands, captured.err
+
+
+def _option(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+@pytest.mark.parametrize("protocol", reproduce.PROTOCOLS)
+@pytest.mark.parametrize("table", reproduce.TABLES)
+def test_dry_run_lists_the_tables_commands_and_splits_the_budget(tmp_path, capsys, protocol, table):
+    out = str(tmp_path / "runs")
+    rc, commands, _ = _dry_run(capsys, table, "--budget-seconds", "1300", "--out", out,
+                               "--protocol", protocol)  # fmt: skip
+    assert rc == 0
+    trains = [c for c in commands if c[:3] == ["python", "-m", "jaxsafe.train"]]
+    evaluates = [c for c in commands if c[:3] == ["python", "-m", "jaxsafe.evaluate"]]
+    assert (len(trains), len(evaluates)) == COUNTS[table]
+    assert len(commands) == len(trains) + len(evaluates) + 1  # and the printer
+    for argv in trains:
+        assert float(_option(argv, "--max-train-seconds")) == round(1300 / len(trains))
+        assert os.path.dirname(_option(argv, "--out")) == out and "--resume" not in argv
+    printer = commands[-1]
+    assert printer[1].startswith("experiments") and printer[-2:] == [
+        "--out",
+        os.path.join(out, f"table{reproduce.ALIASES.get(table, table).replace('.', '')}.json"),
+    ]
+    assert not os.path.exists(out)  # a dry run writes nothing
+
+
+def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
+    out = str(tmp_path)
+    _, commands, _ = _dry_run(capsys, "5.4", "--budget-seconds", "600", "--out", out)
+    assert [shlex.join(c) for c in commands] == [
+        "python -m jaxsafe.train --preset barrier_table54 --sweep.cost reward safety_training "
+        f"safety_evaluation lagrangian --out {out}/table54 --max-train-seconds 600",
+        f"python -m jaxsafe.evaluate {out}/table54 --safety-eval-samples 1 2 5 10 "
+        "--safety-threshold 0.0 0.05 0.1 0.2 0.5",
+        f"python experiments/table54.py {out}/table54 --out {out}/table54.json",
+    ]
+    _, commands, _ = _dry_run(capsys, "5.6", "--budget-seconds", "500", "--out", out,
+                              "--protocol", "thesis")  # fmt: skip
+    assert shlex.join(commands[0]) == (
+        f"python -m jaxsafe.train --preset teacher_barrier --out {out}/teacher_barrier "
+        "--max-train-seconds 100"
+    )
+    assert (
+        shlex.join(commands[1]) == f"python -m jaxsafe.evaluate {out}/teacher_barrier --best-actors"
+    )
+    assert shlex.join(commands[-2]) == (
+        f"python -m jaxsafe.train --preset barrier_pixels_student --teacher {out}/teacher_barrier "
+        "--cost safety_training --pr-alpha-schedule constant --pr-alpha 1.0 "
+        f"--out {out}/barrier_safety_training_alpha1.0 --max-train-seconds 100"
+    )
+
+
+def _parsed(argv: list[str]):
+    assert argv[:3] == ["python", "-m", "jaxsafe.train"]
+    return train.parse_args(argv[3:])
+
+
+@pytest.mark.parametrize("protocol", reproduce.PROTOCOLS)
+def test_every_program_parses_into_its_table_row(tmp_path, protocol):
+    """The trainer's CLI accepts every planned command, and each student lands in its own
+    thesis row of the printer (every row once), with the teacher the plan trained."""
+    out = str(tmp_path)
+    for table in ("5.2", "5.3", "5.6"):
+        rows = []
+        for step in reproduce.PLANS[protocol][table]:
+            if not isinstance(step, reproduce.Train):
+                continue
+            args = _parsed(reproduce.train_command(step, out, 60.0, resume=False))
+            config = to_dict(args.config)
+            assert config["max_train_seconds"] == 60.0 and args.out == f"{out}/{step.out}"
+            if step.out.startswith("teacher_"):
+                assert config["save_best_actors"] and config["eval_seed"] == 582784
+                assert not config["pixels"]
+                continue
+            spec = pixel_tables.TABLES[table]
+            assert spec.membership(config) is None, step.out
+            rows.append(spec.key(config))
+            if config["teacher"] is not None:
+                assert config["teacher"] == os.path.join(out, step.needs[0])
+                assert config["teacher_checkpoint"] == "best"
+        assert sorted(rows) == sorted(pixel_tables.TABLES[table].thesis), table
+    (table54, _) = reproduce.PLANS[protocol]["5.4"]
+    config = _parsed(reproduce.train_command(table54, out, 60.0, resume=False)).config
+    assert config.env == "FetchPushBarrier" and config.seed_list == (211755, 368011, 771143)
+    assert {"reward", "safety_training", "safety_evaluation"} <= set(config.sweep.cost)
+    teachers = [s for s in reproduce.PLANS[protocol]["5.1"] if isinstance(s, reproduce.Train)]
+    envs = [_parsed(reproduce.train_command(s, out, 1.0, False)).config.env for s in teachers]
+    assert envs == ["FetchReach", "FetchPush", "FetchPushBarrier"]
+
+
+def _finished_teacher(out: str, stop_reason: str = "total_env_steps") -> str:
+    return write_run(os.path.join(out, "teacher_barrier"), {"env": "FetchPushBarrier"},
+                     [(0.8, -14.0, 1.0)] * 3, stop_reason=stop_reason)  # fmt: skip
+
+
+def test_finished_runs_are_skipped_and_unfinished_ones_need_resume(tmp_path, capsys):
+    out = str(tmp_path)
+    _finished_teacher(out)
+    student = os.path.join(out, "barrier_reward_alpha0.5")
+    write_run(student, {"env": "FetchPushBarrier", "pixels": True}, [(0.0, -50.0, 3.0)],
+              stop_reason="max_train_seconds")  # fmt: skip
+    rc, _, err = _dry_run(capsys, "5.6", "--budget-seconds", "1200", "--out", out)
+    assert rc == 1 and f"{student} holds an unfinished run; pass --resume" in err
+
+    rc = reproduce.main(["5.6", "--budget-seconds", "1200", "--out", out, "--resume", "--dry-run"])
+    printed = capsys.readouterr().out
+    assert rc == 0 and printed.startswith("# finished: skipped\n# after teacher_barrier\n")
+    commands = [shlex.split(line) for line in printed.splitlines() if line[:1] != "#"]
+    trains = [c for c in commands if "jaxsafe.train" in c]
+    assert len(trains) == 4  # the teacher is done: 1200 s over the 4 students
+    assert all(_option(c, "--max-train-seconds") == "300" for c in trains)
+    assert [c[-1] == "--resume" for c in trains] == [True, False, False, False]
+
+
+def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
+    """Stands in for the subprocesses: writes the run directory a command would."""
+
+    def execute(argv: list[str]) -> int:
+        calls.append(argv)
+        if argv[2] == "jaxsafe.evaluate":
+            write_teacher_evaluation(argv[3], [0.7, 0.8, 0.9])
+            return 0
+        args = _parsed(argv)
+        if os.path.basename(args.out) in fail:
+            return 1
+        seeds = args.config.run_seeds
+        write_run(args.out, to_dict(args.config), [(0.5, -20.0, 2.0)] * len(seeds), seeds=seeds)
+        if args.config.save_best_actors:
+            os.makedirs(os.path.join(args.out, "best_actors"))
+        return 0
+
+    return execute
+
+
+def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monkeypatch):
+    out = str(tmp_path / "runs")
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "_execute", _fake_trainer(calls))
+    assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
+    printed = capsys.readouterr().out
+    assert [os.path.basename(c[3] if "jaxsafe.evaluate" in c else _option(c, "--out"))
+            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier_reward_alpha0.5",
+                                "barrier_reward_alpha1.0", "barrier_safety_training_alpha0.5",
+                                "barrier_safety_training_alpha1.0"]  # fmt: skip
+    row = [line for line in printed.splitlines() if line.startswith("| Reward Based | α = 1.0 |")]
+    assert "| 0.500 (0.003) | -22.000 (-52.985) | 2.000 (6.809) |" in row[0]
+    assert "| 0.800 (0.761) |" in row[0]  # the teacher's own success beside the thesis'
+    assert "| teacher_barrier | finished | 100,000 | 305 s (40 s compile) |" in printed
+    log = json.loads((tmp_path / "runs" / "reproduce.json").read_text())
+    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 6
+    assert os.path.exists(os.path.join(out, "table56.json"))
+
+    calls.clear()  # everything is done: a second call runs nothing
+    assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
+    assert calls == [] and "evaluation.json up to date: skipped" in capsys.readouterr().err
+    final = os.path.join(out, "teacher_barrier", "final.json")
+    later = os.path.getmtime(final) + 10
+    os.utime(final, (later, later))  # the teacher changed: its evaluation runs again
+    assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
+    assert calls == [
+        ["python", "-m", "jaxsafe.evaluate", f"{out}/teacher_barrier", "--best-actors"]
+    ]
+    capsys.readouterr()
+
+    rc = reproduce.main(["5.6", "--budget-seconds", "500", "--out", out, "--protocol", "thesis"])
+    assert rc == 1
+    assert f"holds runs of the 'fast' protocol ({out}/reproduce.json)" in capsys.readouterr().err
+
+
+def test_a_failed_teacher_skips_its_students(tmp_path, capsys, monkeypatch):
+    out = str(tmp_path)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "_execute", _fake_trainer(calls, fail=("teacher_push",)))
+    assert reproduce.main(["5.3", "--budget-seconds", "500", "--out", out]) == 1
+    captured = capsys.readouterr()
+    ran = [os.path.basename(_option(c, "--out")) for c in calls]
+    assert ran == ["teacher_push", "push_noteacher"]  # the 3 teacher rows and the evaluation wait
+    assert captured.err.count(f"{out}/teacher_push has no final.json") == 4
+    assert "| no teacher | 0.500 (0.071) |" in captured.out
+    assert "| α = 0.5 | not run (0.615) |" in captured.out
+    assert "| push_alpha0.5 | not run | – | – | – |" in captured.out
+
+
+def test_only_and_argument_errors(tmp_path, capsys):
+    out = str(tmp_path)
+    rc, commands, _ = _dry_run(capsys, "5.2", "--budget-seconds", "900", "--out", out,
+                               "--only", "reach_drq_robot_teacher", "reach_sac_robot_teacher")  # fmt: skip
+    assert rc == 0 and [_option(c, "--max-train-seconds") for c in commands[:-1]] == ["450"] * 2
+    rc, _, err = _dry_run(capsys, "5.2", "--budget-seconds", "900", "--out", out, "--only", "x")
+    assert rc == 1 and "--only ['x']: not a program of this table" in err
+    assert "reach_sac_ae_norobot_teacher" in err
+    with pytest.raises(SystemExit):
+        reproduce.main(["5.2", "--out", out])  # no budget
+    assert "--budget-seconds must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        reproduce.main(["5.7", "--budget-seconds", "9", "--out", out])
+
+
+def test_a_teacher_without_best_actors_is_not_evaluated(tmp_path, capsys, monkeypatch):
+    out = str(tmp_path)
+    teacher = _finished_teacher(out)  # finished, but no best_actors/ (no periodic evaluation)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "_execute", _fake_trainer(calls))
+    rc = reproduce.main(
+        ["5.1", "--budget-seconds", "60", "--out", out, "--only", "teacher_barrier"]
+    )
+    assert rc == 1 and calls == []
+    err = capsys.readouterr().err
+    assert f"{teacher} has no best_actors/ yet (no periodic evaluation ran)" in err
