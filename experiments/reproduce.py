@@ -14,7 +14,8 @@ programs that still have to run, in proportion to their ``share`` (all 1 today),
 reaches each as ``--max-train-seconds``: the trainer stops at the first chunk boundary
 after it (compile included) and then runs its final evaluation, so a call takes longer than
 S by the final evaluations, the ``jaxsafe.evaluate`` steps and up to one chunk per program.
-``--only SUB ...`` runs a subset (to spread a table over several GPU jobs).
+``--only SUB ...`` runs a subset (to spread a table over several GPU jobs);
+``--train-flags '...'`` adds flags to every training command (e.g. ``--devices 0``).
 
 Run directories: a program whose final.json says it reached its end (``total_env_steps``
 or ``target_success``) is skipped; one that stopped at its budget, or has a config.json and
@@ -276,20 +277,14 @@ def _flags(step: Step, out: str) -> list[str]:
     return [flag.replace("{out}", out) for flag in shlex.split(step.flags)]
 
 
-def train_command(step: Train, out: str, seconds: float, resume: bool) -> list[str]:
-    """The argv of a training program (``python`` = this interpreter)."""
-    argv = [
-        "python",
-        "-m",
-        "jaxsafe.train",
-        "--preset",
-        step.preset,
-        *_flags(step, out),
-        "--out",
-        os.path.join(out, step.out),
-        "--max-train-seconds",
-        f"{seconds:.0f}",
-    ]
+def train_command(
+    step: Train, out: str, seconds: float, resume: bool, extra: str = ""
+) -> list[str]:
+    """The argv of a training program (``python`` = this interpreter); ``extra``: flags
+    appended (``--train-flags``)."""
+    argv = ["python", "-m", "jaxsafe.train", "--preset", step.preset, *_flags(step, out)]
+    argv += shlex.split(extra)
+    argv += ["--out", os.path.join(out, step.out), "--max-train-seconds", f"{seconds:.0f}"]
     return argv + (["--resume"] if resume else [])
 
 
@@ -348,29 +343,6 @@ def printer(table: str, out: str, steps: tuple[Step, ...], existing_only: bool):
     if existing_only:
         students = [p for p in students if os.path.exists(os.path.join(p, "config.json"))]
     return pixel_tables, [table, *students, *json_out]
-
-
-def programs_markdown(out: str, steps: tuple[Step, ...]) -> str:
-    """One line per training program: status, env steps, wall-clock, device."""
-    lines = [
-        "| Program | Status | Env steps per agent | Wall-clock | Device |",
-        "|---|---|---|---|---|",
-    ]
-    for step in steps:
-        if not isinstance(step, Train):
-            continue
-        path = os.path.join(out, step.out)
-        if not os.path.exists(os.path.join(path, "config.json")):
-            lines.append(f"| {step.out} | not run | – | – | – |")
-            continue
-        run = rundirs.read_run(path)
-        timing = rundirs.timing(run)
-        steps_text = "–" if timing["env_steps"] is None else f"{timing['env_steps']:,}"
-        lines.append(
-            f"| {step.out} | {rundirs.status(run)} | {steps_text} | "
-            f"{rundirs.format_seconds(timing)} | {timing['device']} |"
-        )
-    return "\n".join(lines)
 
 
 # --- running ------------------------------------------------------------------------------
@@ -457,7 +429,8 @@ def plan(args: argparse.Namespace) -> list[tuple[Step, str, list[str] | None]]:
             if state == "done":
                 result.append((step, "finished: skipped", None))
                 continue
-            argv = train_command(step, args.out, seconds[step.out], resume=state == "resumable")
+            resume = state == "resumable"
+            argv = train_command(step, args.out, seconds[step.out], resume, args.train_flags)
             needs = f" (after {', '.join(step.needs)})" if step.needs else ""
             note = ("resume" if state == "resumable" else "train") + needs
             result.append((step, f"{note}, {seconds[step.out]:.0f} s", argv))
@@ -544,7 +517,8 @@ def print_table(args: argparse.Namespace) -> int:
     else:
         rc = module.main(argv)
     print()
-    print(programs_markdown(args.out, steps))
+    trains = [(s.out, os.path.join(args.out, s.out)) for s in steps if isinstance(s, Train)]
+    print(rundirs.runs_markdown(trains))
     return rc
 
 
@@ -572,6 +546,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--protocol", choices=PROTOCOLS, default="fast")
     parser.add_argument("--resume", action="store_true", help="continue unfinished runs")
     parser.add_argument("--only", nargs="+", metavar="SUB", help="run only these programs")
+    parser.add_argument(
+        "--train-flags",
+        default="",
+        metavar="FLAGS",
+        help="flags added to every jaxsafe.train command, e.g. '--devices 0 --no-progress'",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print the commands only")
     parser.add_argument(
         "--print-only",

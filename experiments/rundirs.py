@@ -142,7 +142,7 @@ def status(run: RunDir) -> str:
     """``finished`` (complete), ``stopped at the time budget`` (resumable) or ``no
     final.json`` (running, interrupted or failed), with the last periodic evaluation."""
     if run.final is not None:
-        reason = run.final.get("stop_reason")
+        reason = run.final.get("stop_reason", "total_env_steps")
         if reason in FINISHED_STOPS:
             return "finished" + (" (target success)" if reason == "target_success" else "")
         if reason == "max_train_seconds":
@@ -159,8 +159,11 @@ def status(run: RunDir) -> str:
 
 
 def is_complete(run: RunDir) -> bool:
-    """True when final.json says training reached its end (not its time budget)."""
-    return run.final is not None and run.final.get("stop_reason") in FINISHED_STOPS
+    """True when final.json says training reached its end (not its time budget); a
+    final.json without ``stop_reason`` (older trainers, which had no budget) counts."""
+    if run.final is None:
+        return False
+    return run.final.get("stop_reason", "total_env_steps") in FINISHED_STOPS
 
 
 def timing(run: RunDir) -> dict[str, Any]:
@@ -169,7 +172,8 @@ def timing(run: RunDir) -> dict[str, Any]:
     ``env_steps`` is per agent: final.json's, else the last metrics record's. The
     wall-clock sums the calls of a resumed run (a call's last ``time/elapsed_s``; the last
     call's final.json ``wall_time_s``, which includes the final evaluation, when final.json
-    is of that call); ``compile_s`` sums each call's ``time/compile_s``.
+    is of that call; an earlier call's final evaluation is not counted, its final.json being
+    replaced); ``compile_s`` sums each call's ``time/compile_s``.
     """
     calls: list[dict[str, Any]] = []  # the last record of each call
     for record in run.metrics:
@@ -278,15 +282,20 @@ def teacher_success(run: RunDir) -> dict[str, Any] | None:
         if os.path.exists(evaluation):
             data = load_json(evaluation)
             if data.get("best_actors") and data.get("settings"):
-                mean = data["settings"][0]["mean"]
-                success = float(mean["eval/success_rate"])
+                success = _mean_success(data["settings"][0], evaluation)
                 return {"path": path, "success": success, "source": "best actors"}
         final = os.path.join(path, "final.json")
         if os.path.exists(final):
-            mean = _require(load_json(final), "mean", final)
-            success = float(mean["eval/success_rate"])
+            success = _mean_success(load_json(final), final)
             return {"path": path, "success": success, "source": "final.json"}
     return {"path": teacher, "success": None, "source": "not found"}
+
+
+def _mean_success(data: Any, path: str) -> float:
+    try:
+        return float(data["mean"]["eval/success_rate"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path} has no mean eval/success_rate ({error!r})") from error
 
 
 def format_seconds(timing_: dict[str, Any]) -> str:
@@ -298,3 +307,24 @@ def format_seconds(timing_: dict[str, Any]) -> str:
         text += f" ({timing_['compile_s']:.0f} s compile"
         text += f", {timing_['calls']} calls)" if timing_["calls"] > 1 else ")"
     return text
+
+
+def runs_markdown(named: list[tuple[str, str]]) -> str:
+    """One Markdown line per ``(name, run directory)``: status, env steps, wall-clock,
+    device; ``not run`` where the directory holds no config.json."""
+    lines = [
+        "| Program | Status | Env steps per agent | Wall-clock | Device |",
+        "|---|---|---|---|---|",
+    ]
+    for name, path in named:
+        if not os.path.exists(os.path.join(path, "config.json")):
+            lines.append(f"| {name} | not run | – | – | – |")
+            continue
+        run = read_run(path)
+        timing_ = timing(run)
+        steps = "–" if timing_["env_steps"] is None else f"{timing_['env_steps']:,}"
+        lines.append(
+            f"| {name} | {status(run)} | {steps} | {format_seconds(timing_)} | "
+            f"{timing_['device']} |"
+        )
+    return "\n".join(lines)

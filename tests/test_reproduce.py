@@ -233,3 +233,15 @@ def test_a_teacher_without_best_actors_is_not_evaluated(tmp_path, capsys, monkey
     assert rc == 1 and calls == []
     err = capsys.readouterr().err
     assert f"{teacher} has no best_actors/ yet (no periodic evaluation ran)" in err
+
+
+def test_train_flags_reach_every_training_command(tmp_path, capsys):
+    rc, commands, _ = _dry_run(capsys, "5.3", "--budget-seconds", "500", "--out", str(tmp_path),
+                               "--train-flags", "--devices 0 --no-progress")  # fmt: skip
+    trains = [c for c in commands if "jaxsafe.train" in c]
+    assert rc == 0 and len(trains) == 5
+    for argv in trains:
+        assert argv[argv.index("--devices") : argv.index("--devices") + 3] == [
+            "--devices", "0", "--no-progress"
+        ]  # fmt: skip
+        assert train.parse_args(argv[3:]).devices == 0
