@@ -66,6 +66,32 @@ def read_metrics(path: str) -> list[dict[str, Any]]:
     return records
 
 
+# Fields of a grouped config.json whose flag (flat) name is not their own name.
+GROUPED_NAMES = {
+    ("env", "name"): "env",
+    ("pixels", "enabled"): "pixels",
+    ("teacher", "run"): "teacher",
+}
+UNGROUPED = ("hparams", "sweep")  # objects that stay objects in either layout
+
+
+def flat_config(config: dict[str, Any]) -> dict[str, Any]:
+    """``config.json["config"]`` by flag name (``algo``, ``pixel_robot``, ``teacher`` ...).
+
+    The trainer writes it flat (``{"env": "FetchReach", "algo": "drq", ...}``) or, once
+    TrainConfig is grouped, by group (``{"env": {"name": "FetchReach", ...}, "agent":
+    {"algo": "drq", ...}, "pixels": {"enabled": true, ...}, ...}``); both read the same.
+    """
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        if isinstance(value, dict) and key not in UNGROUPED:
+            for name, field in value.items():
+                flat[GROUPED_NAMES.get((key, name), name)] = field
+        else:
+            flat[key] = value
+    return flat
+
+
 def _require(data: dict[str, Any], key: str, path: str) -> Any:
     if key not in data:
         raise ValueError(f"{path} has no {key!r} entry (not written by jaxsafe.train?)")
@@ -79,7 +105,7 @@ class RunDir:
     Attributes:
         path: the directory.
         info: all of ``config.json``.
-        config: ``config.json["config"]`` (the TrainConfig fields).
+        config: ``config.json["config"]`` by flag name (:func:`flat_config`).
         final: ``final.json`` or None (training not ended).
         metrics: the ``metrics.jsonl`` records, in file order.
     """
@@ -107,6 +133,9 @@ def read_run(path: str) -> RunDir:
         raise FileNotFoundError(f"{config_path} does not exist: {path} is not a jaxsafe run")
     info = load_json(config_path)
     config = _require(info, "config", config_path)
+    if not isinstance(config, dict):
+        raise ValueError(f"{config_path}: 'config' is not an object")
+    config = flat_config(config)
     final_path = os.path.join(path, "final.json")
     final = load_json(final_path) if os.path.exists(final_path) else None
     if final is not None:

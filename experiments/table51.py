@@ -25,7 +25,7 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from experiments.rundirs import load_json  # noqa: E402
+from experiments.rundirs import flat_config, load_json  # noqa: E402
 
 # SPEC E, Table 5.1: per member (success, reward, cost or None).
 THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
@@ -116,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tables = []
         for env, run in given:
-            trained_on = load_json(os.path.join(run, "config.json"))["config"]["env"]
+            config = flat_config(load_json(os.path.join(run, "config.json"))["config"])
+            trained_on = config["env"]
             if trained_on != env:
                 raise ValueError(f"{run} was trained on {trained_on}, not on {env}")
             tables.append(teacher_rows(env, load_json(os.path.join(run, args.evaluation))))

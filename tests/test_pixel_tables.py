@@ -151,3 +151,27 @@ def test_timing_of_a_run_without_metrics(tmp_path):
     timing = rundirs.timing(rundirs.read_run(run))
     assert timing == {"env_steps": 100_000, "wall_clock_s": 99.0, "compile_s": 40.0, "calls": 1,
                       "device": H100}  # fmt: skip
+
+
+def test_grouped_config_json_reads_like_a_flat_one(tmp_path, capsys):
+    """A config.json by group (env.name, agent.algo, pixels.enabled, teacher.run, ...)."""
+    flat = _student(algo="sac_ae", teacher="/t/teacher_reach")
+    grouped = {
+        "env": {"name": flat["env"], "num_envs": flat["num_envs"]},
+        "agent": {"algo": flat["algo"], "cost": flat["cost"]},
+        "pixels": {"enabled": True, "pixel_robot": False},
+        "teacher": {"run": flat["teacher"], "pr_alpha_schedule": "constant", "pr_alpha": 1.0},
+        "schedule": {"total_env_steps": 100_000},
+        "seeds": 3,
+        "hparams": {"actor_lr": 1e-4},
+        "sweep": {"cost": []},
+    }
+    assert rundirs.flat_config(grouped) | {"hparams": None} == {
+        "env": "FetchReach", "num_envs": 16, "algo": "sac_ae", "cost": "none", "pixels": True,
+        "pixel_robot": False, "teacher": "/t/teacher_reach", "pr_alpha_schedule": "constant",
+        "pr_alpha": 1.0, "total_env_steps": 100_000, "seeds": 3, "hparams": None,
+        "sweep": {"cost": []},
+    }  # fmt: skip
+    write_run(str(tmp_path / "g"), grouped, [(0.7, -2.0, 0.0)])
+    assert pixel_tables.main(["5.2", str(tmp_path / "g")]) == 0
+    assert _row(capsys.readouterr().out, "| sac_ae | no | yes |")[3] == "0.700 (0.657)"

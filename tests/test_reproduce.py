@@ -8,7 +8,7 @@ import shlex
 
 import pytest
 
-from experiments import pixel_tables, reproduce
+from experiments import pixel_tables, reproduce, rundirs
 from jaxsafe import train
 from jaxsafe.config import to_dict
 from tests.table_runs import write_run, write_teacher_evaluation
@@ -81,6 +81,15 @@ def _parsed(argv: list[str]):
     return train.parse_args(argv[3:])
 
 
+def _config(argv: list[str]) -> dict:
+    """The config a training command gives, by flag name, as its config.json holds it."""
+    return rundirs.flat_config(to_dict(_parsed(argv).config))
+
+
+def _seeds(config: dict) -> list[int]:
+    return config["seed_list"] or [config["seed"] + i for i in range(config["seeds"])]
+
+
 @pytest.mark.parametrize("protocol", reproduce.PROTOCOLS)
 def test_every_program_parses_into_its_table_row(tmp_path, protocol):
     """The trainer's CLI accepts every planned command, and each student lands in its own
@@ -91,9 +100,9 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
         for step in reproduce.PLANS[protocol][table]:
             if not isinstance(step, reproduce.Train):
                 continue
-            args = _parsed(reproduce.train_command(step, out, 60.0, resume=False))
-            config = to_dict(args.config)
-            assert config["max_train_seconds"] == 60.0 and args.out == f"{out}/{step.out}"
+            argv = reproduce.train_command(step, out, 60.0, resume=False)
+            config = _config(argv)
+            assert config["max_train_seconds"] == 60.0 and _parsed(argv).out == f"{out}/{step.out}"
             if step.out.startswith("teacher_"):
                 assert config["save_best_actors"] and config["eval_seed"] == 582784
                 assert not config["pixels"]
@@ -106,11 +115,11 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
                 assert config["teacher_checkpoint"] == "best"
         assert sorted(rows) == sorted(pixel_tables.TABLES[table].thesis), table
     (table54, _) = reproduce.PLANS[protocol]["5.4"]
-    config = _parsed(reproduce.train_command(table54, out, 60.0, resume=False)).config
-    assert config.env == "FetchPushBarrier" and config.seed_list == (211755, 368011, 771143)
-    assert {"reward", "safety_training", "safety_evaluation"} <= set(config.sweep.cost)
+    config = _config(reproduce.train_command(table54, out, 60.0, resume=False))
+    assert config["env"] == "FetchPushBarrier" and _seeds(config) == [211755, 368011, 771143]
+    assert {"reward", "safety_training", "safety_evaluation"} <= set(config["sweep"]["cost"])
     teachers = [s for s in reproduce.PLANS[protocol]["5.1"] if isinstance(s, reproduce.Train)]
-    envs = [_parsed(reproduce.train_command(s, out, 1.0, False)).config.env for s in teachers]
+    envs = [_config(reproduce.train_command(s, out, 1.0, False))["env"] for s in teachers]
     assert envs == ["FetchReach", "FetchPush", "FetchPushBarrier"]
 
 
@@ -146,13 +155,13 @@ def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
         if argv[2] == "jaxsafe.evaluate":
             write_teacher_evaluation(argv[3], [0.7, 0.8, 0.9])
             return 0
-        args = _parsed(argv)
-        if os.path.basename(args.out) in fail:
+        out, config = _parsed(argv).out, _config(argv)
+        if os.path.basename(out) in fail:
             return 1
-        seeds = args.config.run_seeds
-        write_run(args.out, to_dict(args.config), [(0.5, -20.0, 2.0)] * len(seeds), seeds=seeds)
-        if args.config.save_best_actors:
-            os.makedirs(os.path.join(args.out, "best_actors"))
+        seeds = _seeds(config)
+        write_run(out, config, [(0.5, -20.0, 2.0)] * len(seeds), seeds=tuple(seeds))
+        if config["save_best_actors"]:
+            os.makedirs(os.path.join(out, "best_actors"))
         return 0
 
     return execute
