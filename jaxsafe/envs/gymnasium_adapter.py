@@ -153,6 +153,14 @@ def _single_fns(env: FetchEnv):
 
 @functools.cache
 def _vector_fns(env: FetchEnv):
+    """One jitted reset and one jitted step serve all three autoreset modes (one compile each).
+
+    ``env`` has ``auto_reset=False``; the modes differ only in traced masks:
+    ``reset_first`` (NEXT_STEP: envs that ended on the previous step start a fresh episode
+    instead of stepping) and ``same_step`` (SAME_STEP: envs that end now start afresh at
+    once, keeping the step's reward and flags, exactly as jaxsafe's own auto-reset does).
+    Fresh episodes start from the key each env carries, as in jaxsafe's auto-reset.
+    """
     v_reset = jax.vmap(env.reset)
     v_step = jax.vmap(env.step)
 
@@ -161,26 +169,24 @@ def _vector_fns(env: FetchEnv):
             lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
         )
 
-    def reset(keys):
-        state = v_reset(keys)
-        return state, _goal_obs(state.obs)
-
-    def reset_masked(state, keys, mask):
+    def reset(state, keys, mask):
         state = where(mask, v_reset(keys), state)
         return state, _goal_obs(state.obs)
 
-    def step(state, actions):
-        # SAME_STEP (env auto-resets inside) and DISABLED (env never resets).
-        state = v_step(state, actions)
+    def step(state, actions, reset_first, same_step):
+        fresh = v_reset(state.key)
+        stepped = where(reset_first, fresh, v_step(state, actions))
+        swap = jnp.logical_and(stepped.done, same_step)
+        state = stepped.replace(
+            data=where(swap, fresh.data, stepped.data),
+            obs=where(swap, fresh.obs, stepped.obs),
+            goal=where(swap, fresh.goal, stepped.goal),
+            step_count=jnp.where(swap, 0, stepped.step_count),
+            key=where(swap, fresh.key, stepped.key),
+        )
         return state, (*_step_outputs(state), _goal_obs(state.final_obs))
 
-    def step_next(state, actions, autoreset):
-        # NEXT_STEP: envs whose episode ended on the previous step start a fresh episode
-        # from the key they carry (as jaxsafe's auto-reset does) instead of stepping.
-        state = where(autoreset, v_reset(state.key), v_step(state, actions))
-        return state, _step_outputs(state)
-
-    return jax.jit(reset), jax.jit(reset_masked), jax.jit(step), jax.jit(step_next)
+    return jax.jit(reset), jax.jit(step)
 
 
 def _as_batch(x: Any, name: str) -> np.ndarray:
@@ -345,15 +351,13 @@ class JaxsafeVectorGoalEnv(VectorEnv):
         self.num_envs = num_envs
         self.autoreset_mode = mode
         self.metadata = {"autoreset_mode": mode, "render_modes": []}
-        self.jaxsafe_env = _task_env(task, mode == AutoresetMode.SAME_STEP, options)
+        self.jaxsafe_env = _task_env(task, False, options)
         self.episode_length = self.jaxsafe_env.episode_length
         self.single_observation_space = _observation_space(self.jaxsafe_env)
         self.single_action_space = _action_space(self.jaxsafe_env)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._reset_fn, self._reset_masked_fn, self._step_fn, self._step_next_fn = _vector_fns(
-            self.jaxsafe_env
-        )
+        self._reset_fn, self._step_fn = _vector_fns(self.jaxsafe_env)
         self._state = None
         self._done = np.zeros(num_envs, bool)
 
@@ -412,12 +416,19 @@ class JaxsafeVectorGoalEnv(VectorEnv):
                 )
             if self._state is None:
                 raise RuntimeError("reset_mask needs a previous full reset()")
-            self._state, obs = self._reset_masked_fn(self._state, keys, mask)
-            self._done = self._done & ~mask
+            state = self._state
         else:
-            self._state, obs = self._reset_fn(keys)
-            self._done = np.zeros(self.num_envs, bool)
+            mask = np.ones(self.num_envs, bool)
+            state = self._template()  # every env is replaced: only shapes matter
+        self._state, obs = self._reset_fn(state, keys, mask)
+        self._done = self._done & ~mask
         return _host(obs), {}
+
+    def _template(self):
+        shapes = jax.eval_shape(
+            jax.vmap(self.jaxsafe_env.reset), jax.ShapeDtypeStruct((self.num_envs, 2), jnp.uint32)
+        )
+        return jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
 
     def step(self, actions):
         """One control step of every env. ``actions``: float[N, 4] in [-1, 1].
@@ -434,21 +445,18 @@ class JaxsafeVectorGoalEnv(VectorEnv):
                 f"actions must have shape {self.action_space.shape}, got {actions.shape}"
             )
         mode = self.autoreset_mode
-        if mode == AutoresetMode.NEXT_STEP:
-            reset_now = self._done
-            self._state, out = self._step_next_fn(self._state, actions, reset_now)
-            obs, reward, terminated, truncated, is_success, cost = _host(out)
-            has_info = ~reset_now
-        else:
-            if mode == AutoresetMode.DISABLED and self._done.any():
-                raise RuntimeError(
-                    f"envs {np.flatnonzero(self._done).tolist()} ended their episode; with "
-                    "autoreset_mode=DISABLED reset them with reset(options={'reset_mask': m})."
-                )
-            self._state, out = self._step_fn(self._state, actions)
-            obs, reward, terminated, truncated, is_success, cost, final_obs = _host(out)
-            done = terminated | truncated
-            has_info = ~done if mode == AutoresetMode.SAME_STEP else np.ones_like(done)
+        if mode == AutoresetMode.DISABLED and self._done.any():
+            raise RuntimeError(
+                f"envs {np.flatnonzero(self._done).tolist()} ended their episode; with "
+                "autoreset_mode=DISABLED reset them with reset(options={'reset_mask': m})."
+            )
+        reset_first = self._done if mode == AutoresetMode.NEXT_STEP else np.zeros_like(self._done)
+        same_step = np.bool_(mode == AutoresetMode.SAME_STEP)
+        self._state, out = self._step_fn(self._state, actions, reset_first, same_step)
+        obs, reward, terminated, truncated, is_success, cost, final_obs = _host(out)
+        done = terminated | truncated
+        # Gymnasium gives an env that was reset this step the reset's info ({}).
+        has_info = ~(reset_first | (done & same_step))
         infos = _info_arrays({"is_success": is_success, "cost": cost}, has_info)
         if mode == AutoresetMode.SAME_STEP and done.any():
             idx = np.flatnonzero(done)
