@@ -138,9 +138,12 @@ def test_seeding_reproduces_episodes_and_truncates_at_episode_length():
 
 
 # --------------------------------------------------------- equivalence with pure JAX
+STEPS = 2 * L + 1
+
+
 @functools.cache
-def pure_rollout(seed: int, steps: int):
-    """The pure-JAX env (auto-reset on) reset with PRNGKey(seed + i) and stepped."""
+def pure_rollout(seed: int = 5, steps: int = STEPS):
+    """The pure-JAX env (auto-reset on) reset with PRNGKey(seed + i) and stepped (one compile)."""
     venv = E.vmap_env(E.make("FetchReach", **VEC))
     step = jax.jit(venv.step)
     state = jax.jit(venv.reset)(GA.seed_keys(range(seed, seed + N)))
@@ -158,13 +161,12 @@ def assert_obs_equal(adapter_obs, jax_obs, index=slice(None)):
 
 
 def test_vector_same_step_equals_pure_jax():
-    steps = 2 * L + 1
-    first, states = pure_rollout(5, steps)
+    first, states = pure_rollout()
     envs = gym.make_vec("jaxsafe/FetchReach-v0", num_envs=N, autoreset_mode="SameStep", **VEC)
     assert envs.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
     obs, _ = envs.reset(seed=5)
     assert_obs_equal(obs, first)
-    for t, (a, s) in enumerate(zip(actions(steps, N), states, strict=True)):
+    for t, (a, s) in enumerate(zip(actions(STEPS, N), states, strict=True)):
         obs, reward, terminated, truncated, info = envs.step(a)
         assert_obs_equal(obs, s.obs)
         np.testing.assert_allclose(reward, s.reward, atol=1e-6)
@@ -183,13 +185,12 @@ def test_vector_same_step_equals_pure_jax():
 
 def test_vector_next_step_equals_pure_jax_one_step_later():
     # NEXT_STEP spends one extra step per episode on the reset (its action is ignored).
-    steps = 2 * L
-    first, states = pure_rollout(5, steps)
+    first, states = pure_rollout()
     envs = gym.make_vec("jaxsafe/FetchReach-v0", num_envs=N, **VEC)
     assert envs.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
     obs, _ = envs.reset(seed=5)
     assert_obs_equal(obs, first)
-    acts = actions(steps, N)
+    acts = actions(STEPS, N)
     for t, s in enumerate(states):
         obs, reward, _, truncated, info = envs.step(acts[t])
         assert_obs_equal(obs, s.final_obs)

@@ -1,0 +1,161 @@
+"""Env steps per second through the Gymnasium adapter against the pure-JAX path.
+
+Three ways to step the same task and batch size, each driven from Python one batched step
+at a time with the same pre-drawn numpy actions (so each pays the same host-to-device copy
+of the actions):
+
+- ``jax_step``: ``jax.jit(vmap(env.step))`` (auto-reset on), blocking on the new state: the
+  pure-JAX path without any device-to-host copy.
+- ``gym_vector``: ``JaxsafeVectorGoalEnv.step`` (``autoreset_mode`` NEXT_STEP), which adds
+  one ``jax.device_get`` of the step's outputs, the numpy copies and the info dict.
+- ``gym_single`` (num_envs 1 only): ``JaxsafeGoalEnv.step``, the unbatched env.
+
+With ``--scan`` the in-graph ``lax.scan`` rollout of ``env_throughput.py`` (random actions
+drawn on the device, no Python per step) is timed too, as the upper bound. The difference
+between ``gym_vector`` and ``jax_step`` per batched step is what crossing to numpy costs.
+Results go to JSON that names the device and records the machine's load.
+
+    python benchmarks/gymnasium_adapter_throughput.py \\
+        --json benchmarks/results/gymnasium_adapter_throughput_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import numpy as np
+from bench_utils import device_info, write_json
+
+import jaxsafe.envs as E
+from jaxsafe.envs import gymnasium_adapter as GA
+
+
+def _time(fn, steps: int, repeats: int) -> list[float]:
+    fn(min(steps, 5))  # warm-up (compiles)
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(steps)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> list[dict]:
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
+    rows = []
+
+    env = E.make(task)
+    step = jax.jit(jax.vmap(env.step))
+    state = jax.jit(jax.vmap(env.reset))(GA.seed_keys(range(num_envs)))
+
+    def run_jax(n):
+        nonlocal state
+        for t in range(n):
+            state = step(state, acts[t])
+        jax.block_until_ready(state)
+
+    rows.append(("jax_step", _time(run_jax, steps, repeats)))
+
+    envs = GA.JaxsafeVectorGoalEnv(task, num_envs=num_envs)
+    envs.reset(seed=0)
+
+    def run_vector(n):
+        for t in range(n):
+            envs.step(acts[t])
+
+    rows.append(("gym_vector", _time(run_vector, steps, repeats)))
+
+    if num_envs == 1:
+        single = GA.JaxsafeGoalEnv(task)
+        single.reset(seed=0)
+
+        def run_single(n):
+            for t in range(n):
+                _, _, terminated, truncated, _ = single.step(acts[t, 0])
+                if terminated or truncated:
+                    single.reset()
+
+        rows.append(("gym_single", _time(run_single, steps, repeats)))
+
+    if scan:
+
+        def rollout(s, key):
+            def body(s, k):
+                a = jax.random.uniform(k, (num_envs, 4), minval=-1.0, maxval=1.0)
+                return jax.vmap(env.step)(s, a), ()
+
+            return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
+
+        compiled = jax.jit(rollout)
+        keys = iter(jax.random.split(jax.random.PRNGKey(1), repeats + 1))
+
+        def run_scan(n):
+            nonlocal state
+            state = jax.block_until_ready(compiled(state, next(keys)))
+
+        rows.append(("jax_scan", _time(run_scan, steps, repeats)))
+
+    out = []
+    for path, times in rows:
+        median = sorted(times)[len(times) // 2]
+        out.append(
+            {
+                "env": task,
+                "path": path,
+                "num_envs": num_envs,
+                "steps_per_run": steps,
+                "median_run_s": median,
+                "ms_per_batched_step": 1e3 * median / steps,
+                "env_steps_per_s": num_envs * steps / median,
+            }
+        )
+    base = out[0]["ms_per_batched_step"]
+    for r in out:
+        r["ms_over_jax_step"] = r["ms_per_batched_step"] - base
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", nargs="+", default=["FetchReach", "FetchPush"], choices=list(E.ENVS))
+    ap.add_argument("--num-envs", nargs="+", type=int, default=[1, 16, 64])
+    ap.add_argument("--steps", type=int, default=40, help="batched steps per timed run")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--scan", action="store_true", help="also time the in-graph scan rollout")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    info = device_info()
+    load_before = os.getloadavg()[0]
+    print(f"device: {info['device_kind']} ({info['platform']}), load {load_before:.1f}", flush=True)
+    results = []
+    for task in args.envs:
+        for n in sorted(args.num_envs):
+            for r in bench(task, n, args.steps, args.repeats, args.scan):
+                results.append(r)
+                print(
+                    f"{task:<17} {r['path']:<10} envs {n:>5}: {r['env_steps_per_s']:>10,.0f} "
+                    f"env steps/s  {r['ms_per_batched_step']:8.2f} ms/step "
+                    f"({r['ms_over_jax_step']:+.2f} vs jax_step)",
+                    flush=True,
+                )
+    if args.json:
+        write_json(
+            args.json,
+            {
+                "benchmark": "gymnasium_adapter_throughput",
+                "unit": "env steps per second (1 env step = one 0.04 s control step)",
+                "device": info,
+                "loadavg_1min_before": load_before,
+                "loadavg_1min_after": os.getloadavg()[0],
+                "results": results,
+            },
+        )
+
+
+if __name__ == "__main__":
+    main()
