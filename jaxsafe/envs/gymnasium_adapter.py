@@ -174,16 +174,26 @@ def _vector_fns(env: FetchEnv):
         return state, _goal_obs(state.obs)
 
     def step(state, actions, reset_first, same_step):
-        fresh = v_reset(state.key)
-        stepped = where(reset_first, fresh, v_step(state, actions))
-        swap = jnp.logical_and(stepped.done, same_step)
-        state = stepped.replace(
-            data=where(swap, fresh.data, stepped.data),
-            obs=where(swap, fresh.obs, stepped.obs),
-            goal=where(swap, fresh.goal, stepped.goal),
-            step_count=jnp.where(swap, 0, stepped.step_count),
-            key=where(swap, fresh.key, stepped.key),
+        stepped = v_step(state, actions)
+        # Resets run only on the steps where some env needs one (a cond on the whole batch).
+        stepped = jax.lax.cond(
+            jnp.any(reset_first),
+            lambda: where(reset_first, v_reset(state.key), stepped),
+            lambda: stepped,
         )
+        swap = jnp.logical_and(stepped.done, same_step)
+
+        def swap_in_fresh():
+            fresh = v_reset(stepped.key)
+            return stepped.replace(
+                data=where(swap, fresh.data, stepped.data),
+                obs=where(swap, fresh.obs, stepped.obs),
+                goal=where(swap, fresh.goal, stepped.goal),
+                step_count=jnp.where(swap, 0, stepped.step_count),
+                key=where(swap, fresh.key, stepped.key),
+            )
+
+        state = jax.lax.cond(jnp.any(swap), swap_in_fresh, lambda: stepped)
         return state, (*_step_outputs(state), _goal_obs(state.final_obs))
 
     return jax.jit(reset), jax.jit(step)
