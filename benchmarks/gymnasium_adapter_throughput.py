@@ -13,7 +13,9 @@ of the actions):
 With ``--scan`` the in-graph ``lax.scan`` rollout of ``env_throughput.py`` (random actions
 drawn on the device, no Python per step) is timed too, as the upper bound. The difference
 between ``gym_vector`` and ``jax_step`` per batched step is what crossing to numpy costs.
-Results go to JSON that names the device and records the machine's load.
+The paths take turns within each timing round (median and best of ``--repeats``), so a
+change in the machine's load hits all of them alike. Results go to JSON that names the
+device and records the machine's load.
 
     python benchmarks/gymnasium_adapter_throughput.py \\
         --json benchmarks/results/gymnasium_adapter_throughput_cpu.json
@@ -33,20 +35,11 @@ import jaxsafe.envs as E
 from jaxsafe.envs import gymnasium_adapter as GA
 
 
-def _time(fn, steps: int, repeats: int) -> list[float]:
-    fn(min(steps, 5))  # warm-up (compiles)
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn(steps)
-        out.append(time.perf_counter() - t0)
-    return out
-
-
 def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> list[dict]:
+    """Times every path on one task and batch size; the paths take turns in each round."""
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (steps, num_envs, 4)).astype(np.float32)
-    rows = []
+    paths = {}
 
     env = E.make(task)
     step = jax.jit(jax.vmap(env.step))
@@ -58,7 +51,7 @@ def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> lis
             state = step(state, acts[t])
         jax.block_until_ready(state)
 
-    rows.append(("jax_step", _time(run_jax, steps, repeats)))
+    paths["jax_step"] = run_jax
 
     envs = GA.JaxsafeVectorGoalEnv(task, num_envs=num_envs)
     envs.reset(seed=0)
@@ -67,7 +60,7 @@ def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> lis
         for t in range(n):
             envs.step(acts[t])
 
-    rows.append(("gym_vector", _time(run_vector, steps, repeats)))
+    paths["gym_vector"] = run_vector
 
     if num_envs == 1:
         single = GA.JaxsafeGoalEnv(task)
@@ -79,7 +72,7 @@ def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> lis
                 if terminated or truncated:
                     single.reset()
 
-        rows.append(("gym_single", _time(run_single, steps, repeats)))
+        paths["gym_single"] = run_single
 
     if scan:
 
@@ -97,25 +90,40 @@ def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> lis
             nonlocal state
             state = jax.block_until_ready(compiled(state, next(keys)))
 
-        rows.append(("jax_scan", _time(run_scan, steps, repeats)))
+        paths["jax_scan"] = run_scan
+
+    for fn in paths.values():
+        fn(steps)  # warm-up: compiles, and for the scan the full length
+    times = {name: [] for name in paths}
+    for _ in range(repeats):  # interleaved, so load changes hit every path alike
+        for name, fn in paths.items():
+            t0 = time.perf_counter()
+            fn(steps)
+            times[name].append(time.perf_counter() - t0)
 
     out = []
-    for path, times in rows:
-        median = sorted(times)[len(times) // 2]
+    for name, ts in times.items():
+        median = sorted(ts)[len(ts) // 2]
         out.append(
             {
                 "env": task,
-                "path": path,
+                "path": name,
                 "num_envs": num_envs,
                 "steps_per_run": steps,
                 "median_run_s": median,
+                "best_run_s": min(ts),
                 "ms_per_batched_step": 1e3 * median / steps,
+                "ms_per_batched_step_best": 1e3 * min(ts) / steps,
                 "env_steps_per_s": num_envs * steps / median,
+                "env_steps_per_s_best": num_envs * steps / min(ts),
             }
         )
-    base = out[0]["ms_per_batched_step"]
+    base = out[0]
     for r in out:
-        r["ms_over_jax_step"] = r["ms_per_batched_step"] - base
+        r["ms_over_jax_step"] = r["ms_per_batched_step"] - base["ms_per_batched_step"]
+        r["ms_over_jax_step_best"] = (
+            r["ms_per_batched_step_best"] - base["ms_per_batched_step_best"]
+        )
     return out
 
 
@@ -123,8 +131,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", nargs="+", default=["FetchReach", "FetchPush"], choices=list(E.ENVS))
     ap.add_argument("--num-envs", nargs="+", type=int, default=[1, 16, 64])
-    ap.add_argument("--steps", type=int, default=40, help="batched steps per timed run")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=20, help="batched steps per timed run")
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--scan", action="store_true", help="also time the in-graph scan rollout")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -140,7 +148,8 @@ def main() -> None:
                 print(
                     f"{task:<17} {r['path']:<10} envs {n:>5}: {r['env_steps_per_s']:>10,.0f} "
                     f"env steps/s  {r['ms_per_batched_step']:8.2f} ms/step "
-                    f"({r['ms_over_jax_step']:+.2f} vs jax_step)",
+                    f"({r['ms_over_jax_step']:+.2f} vs jax_step; best "
+                    f"{r['ms_per_batched_step_best']:.2f}, {r['ms_over_jax_step_best']:+.2f})",
                     flush=True,
                 )
     if args.json:

@@ -111,20 +111,20 @@ def _action_space(env: FetchEnv) -> spaces.Box:
     return spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
 
 
-def _task_env(task: str, auto_reset: bool, options: dict) -> FetchEnv:
+def _task_env(task: str, options: dict) -> FetchEnv:
     if "auto_reset" in options:
         raise ValueError(
-            "auto_reset is set by the Gymnasium adapter (single env: off; vector env: from "
-            "autoreset_mode); do not pass it."
+            "auto_reset is set by the Gymnasium adapter (off: the adapter does the resets, "
+            "as autoreset_mode says); do not pass it."
         )
-    return _cached_env(task, auto_reset, tuple(sorted(options.items())))
+    return _cached_env(task, tuple(sorted(options.items())))
 
 
 @functools.cache
-def _cached_env(task: str, auto_reset: bool, options: tuple) -> FetchEnv:
+def _cached_env(task: str, options: tuple) -> FetchEnv:
     # One FetchEnv (and so one set of compiled functions) per configuration, shared by
     # every adapter instance: SyncVectorEnv of N single envs compiles once, not N times.
-    return make(task, auto_reset=auto_reset, **dict(options))
+    return make(task, auto_reset=False, **dict(options))
 
 
 def _step_outputs(state) -> tuple:
@@ -258,7 +258,7 @@ class JaxsafeGoalEnv(gym.Env):
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r} is not supported; use None.")
         self.task = task
-        self.jaxsafe_env = _task_env(task, False, options)
+        self.jaxsafe_env = _task_env(task, options)
         self.episode_length = self.jaxsafe_env.episode_length
         self.observation_space = _observation_space(self.jaxsafe_env)
         self.action_space = _action_space(self.jaxsafe_env)
@@ -298,7 +298,7 @@ class JaxsafeGoalEnv(gym.Env):
             )
         self._state, out = self._step_fn(self._state, action)
         obs, reward, terminated, truncated, is_success, cost = _host(out)
-        info = {"is_success": float(is_success), "cost": float(cost)}
+        info = dict(zip(STEP_INFO_KEYS, (float(is_success), float(cost)), strict=True))
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     def compute_reward(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
@@ -361,7 +361,7 @@ class JaxsafeVectorGoalEnv(VectorEnv):
         self.num_envs = num_envs
         self.autoreset_mode = mode
         self.metadata = {"autoreset_mode": mode, "render_modes": []}
-        self.jaxsafe_env = _task_env(task, False, options)
+        self.jaxsafe_env = _task_env(task, options)
         self.episode_length = self.jaxsafe_env.episode_length
         self.single_observation_space = _observation_space(self.jaxsafe_env)
         self.single_action_space = _action_space(self.jaxsafe_env)
@@ -467,14 +467,16 @@ class JaxsafeVectorGoalEnv(VectorEnv):
         done = terminated | truncated
         # Gymnasium gives an env that was reset this step the reset's info ({}).
         has_info = ~(reset_first | (done & same_step))
-        infos = _info_arrays({"is_success": is_success, "cost": cost}, has_info)
+        infos = _info_arrays(dict(zip(STEP_INFO_KEYS, (is_success, cost), strict=True)), has_info)
         if mode == AutoresetMode.SAME_STEP and done.any():
             idx = np.flatnonzero(done)
             final = np.full(self.num_envs, None, dtype=object)
             for i in idx:
                 final[i] = {k: v[i].copy() for k, v in final_obs.items()}
             infos["final_obs"], infos["_final_obs"] = final, done.copy()
-            infos["final_info"] = _info_arrays({"is_success": is_success, "cost": cost}, done)
+            infos["final_info"] = _info_arrays(
+                dict(zip(STEP_INFO_KEYS, (is_success, cost), strict=True)), done
+            )
             infos["_final_info"] = done.copy()
         self._done = terminated | truncated
         return obs, reward.astype(np.float64), terminated, truncated, infos
