@@ -197,6 +197,10 @@ def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monke
     ]
     capsys.readouterr()
 
+    assert reproduce.main(["5.6", "--out", out, "--print-only"]) == 0  # no budget needed
+    assert "| Reward Based | α = 0.5 | 0.500 (0.003) |" in capsys.readouterr().out
+    assert len(calls) == 1
+
     rc = reproduce.main(["5.6", "--budget-seconds", "500", "--out", out, "--protocol", "thesis"])
     assert rc == 1
     assert f"holds runs of the 'fast' protocol ({out}/reproduce.json)" in capsys.readouterr().err
