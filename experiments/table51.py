@@ -22,8 +22,10 @@ import os
 import sys
 from typing import Any
 
-from experiments.table54 import load_json
-from jaxsafe.config import from_dict
+if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from experiments.rundirs import flat_config, load_json  # noqa: E402
 
 # SPEC E, Table 5.1: per member (success, reward, cost or None).
 THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
@@ -114,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tables = []
         for env, run in given:
-            trained_on = from_dict(load_json(os.path.join(run, "config.json"))["config"]).env.name
+            config = flat_config(load_json(os.path.join(run, "config.json"))["config"])
+            trained_on = config["env"]
             if trained_on != env:
                 raise ValueError(f"{run} was trained on {trained_on}, not on {env}")
             tables.append(teacher_rows(env, load_json(os.path.join(run, args.evaluation))))
