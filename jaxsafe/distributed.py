@@ -231,7 +231,7 @@ def check_same(value: Any, what: str) -> None:
     differ = [p for p in range(len(digests)) if not np.array_equal(digests[p], digests[0])]
     if differ:
         raise ValueError(
-            f"the {what} of process(es) {differ} differs from process 0's: start every "
+            f"the {what} of process(es) {differ} differ from process 0's: start every "
             "process with the same flags"
         )
 

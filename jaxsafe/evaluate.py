@@ -20,6 +20,7 @@ setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from dataclasses import dataclass, field
@@ -89,6 +90,9 @@ def _validate(args: EvaluateArgs) -> None:
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
+    distributed.check_same(  # every process must evaluate the same
+        {k: v for k, v in dataclasses.asdict(args).items() if k != "distributed"}, "flags"
+    )
     overrides = {
         name: value
         for name, value in (

@@ -127,12 +127,12 @@ def free_device_memory(device: jax.Device | None = None) -> tuple[int | None, st
     CPU (or no stats): available host RAM (psutil, else ``sysconf``).
 
     Args:
-        device: the device (default ``jax.devices()[0]``).
+        device: the device (default: this process's first, ``jax.local_devices()[0]``).
 
     Returns:
         ``(free_bytes or None if unknown, description)``. NOT jittable.
     """
-    device = device if device is not None else jax.devices()[0]
+    device = device if device is not None else jax.local_devices()[0]
     stats = None
     try:
         stats = device.memory_stats()

@@ -226,7 +226,6 @@ class _Trainer:
         """The initial state (restored with ``resume`` if there is a checkpoint); writes
         ``config.json`` and opens the metrics writer. Returns ``(state, resumed)``."""
         program, checkpointer = self.program, self.checkpointer
-        distributed.check_same(self.config_dict, "config")
         if resume and checkpointer.latest_step() is not None:
             state = self._restore()
             print(
@@ -470,6 +469,13 @@ def run(
     start_time = time.perf_counter()
     if config.teacher.run is not None:  # config.json then finds it from any working directory
         config = config.replace(teacher=os.path.abspath(config.teacher.run))
+    # Processes started with other flags would build other programs and wait for each
+    # other forever: they stop here instead.
+    distributed.check_same(
+        {"config": to_dict(config), "out": out, "devices": devices,
+         "resume": resume},  # fmt: skip
+        "flags (config, --out, --devices, --resume)",
+    )
     trainer = _Trainer(program_lib.build(config, devices=devices), out, start_time)
     try:
         state, _ = trainer.start(resume, tensorboard)

@@ -100,6 +100,5 @@ def test_a_hung_process_is_stopped_by_the_heartbeat(result):
 def test_processes_with_different_flags_refuse_to_start(result):
     for pid, process in enumerate(result["mismatch"]):
         assert process["code"] == 1
-        assert f"error (process {pid} of 2): the config of process(es) [1] differs" in (
-            process["log"]
-        )
+        expected = f"error (process {pid} of 2): the flags (config, --out, --devices, --resume)"
+        assert expected + " of process(es) [1] differ from process 0's" in process["log"]
