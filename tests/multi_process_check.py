@@ -1,7 +1,8 @@
 """Runs the multi-process checks (``tests/test_multi_process.py``): 2 processes on localhost.
 
-``python -m tests.multi_process_check OUT_DIR`` trains the tiny CLI run (2 seeds) in
-several ways and writes ``OUT_DIR/result.json``; the test makes the assertions:
+``python -m tests.multi_process_check OUT_DIR`` trains a teacher (one process), then the
+tiny CLI run (2 seeds) with that ensemble teacher in several ways, and writes
+``OUT_DIR/result.json``; the test makes the assertions:
 
 - ``one``: one process, 96 env steps (the reference);
 - ``two``: 2 processes (CPU backend, gloo collectives, one CPU device each: one run per
@@ -39,7 +40,7 @@ from jaxsafe import train  # noqa: E402
 from tests.probes import TINY_CLI_ARGS  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ARGS = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-interval", "32"]
+BASE = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-interval", "32"]
 HEARTBEAT_S = 10
 
 
@@ -134,6 +135,7 @@ def summary(out: str) -> dict:
         "num_processes": final.get("num_processes"),
         "steps": [r["env_steps"] for r in records],
         "critic_loss": [r["per_run"]["loss/critic"] for r in records],
+        "teacher_reward": [r["per_run"]["train/teacher_reward"] for r in records],
         "params": jax.tree.map(np.asarray, jax.device_get(restored.state.agent)),
         "checkpoint_step": restored.step,
     }
@@ -154,9 +156,13 @@ def max_difference(a, b) -> float:
 def main(root: str) -> None:
     one, two, to_one = (os.path.join(root, n) for n in ("one", "two", "to_one"))
     result: dict = {}
-    result["one_code"] = train.main([*ARGS, "--out", one])
+    teacher = os.path.join(root, "teacher")
+    result["teacher_code"] = train.main([*BASE, "--out", teacher])
+    # Every process loads the whole teacher (program.load_teacher: a local restore).
+    args = [*BASE, "--teacher", teacher, "--pr-alpha-schedule", "reward_based"]
+    result["one_code"] = train.main([*args, "--out", one])
 
-    worker = [*ARGS, "--out", two, "--heartbeat-timeout-seconds", str(HEARTBEAT_S)]
+    worker = [*args, "--out", two, "--heartbeat-timeout-seconds", str(HEARTBEAT_S)]
     crash = launch(
         "tests.multi_process_worker", worker, root, "crash", env={"JAXSAFE_TEST_DIE_AT": "64"}
     )
@@ -166,15 +172,15 @@ def main(root: str) -> None:
     result["crash_files"] = sorted(os.listdir(os.path.join(two, "checkpoints", "64", "state")))
     shutil.copytree(two, to_one)
 
-    hang = [*ARGS, "--out", os.path.join(root, "hang"), "--total-env-steps", "64",
+    hang = [*args, "--out", os.path.join(root, "hang"), "--total-env-steps", "64",
             "--heartbeat-timeout-seconds", str(HEARTBEAT_S)]  # fmt: skip
     result["hang"] = launch(
         "tests.multi_process_worker", hang, root, "hang", hung=1,
         env={"JAXSAFE_TEST_DIE_AT": "32", "JAXSAFE_TEST_DIE_HOW": "stop"},
     )  # fmt: skip
 
-    result["resume"] = launch("jaxsafe.train", [*ARGS, "--out", two, "--resume"], root, "resume")
-    result["to_one_code"] = train.main([*ARGS, "--out", to_one, "--resume"])
+    result["resume"] = launch("jaxsafe.train", [*args, "--out", two, "--resume"], root, "resume")
+    result["to_one_code"] = train.main([*args, "--out", to_one, "--resume"])
     result["evaluate"] = launch("jaxsafe.evaluate", [two], root, "evaluate")
     evaluation = read(os.path.join(two, "evaluation.json"))
     result["evaluation"] = [[run[k] for k in KEYS] for run in evaluation["settings"][0]["runs"]]
@@ -183,7 +189,7 @@ def main(root: str) -> None:
 
     mismatch = os.path.join(root, "mismatch")
     result["mismatch"] = launch(
-        "jaxsafe.train", [*ARGS, "--out", mismatch], root, "mismatch",
+        "jaxsafe.train", [*args, "--out", mismatch], root, "mismatch",
         extra={1: ["--seed", "7"]},
     )  # fmt: skip
 

@@ -2,8 +2,9 @@
 
 :mod:`tests.multi_process_check` runs the jobs (one CPU device per process, one run per
 process) and writes their results; this file asserts on them: the same 2 runs as in one
-process, one run directory written by process 0, resume after a process died (with 2
-processes and with 1), the evaluation CLI, and bounded stops when a process dies or hangs.
+process (with an ensemble teacher), one run directory written by process 0, resume after
+a process died (with 2 processes and with 1), the evaluation CLI, and bounded stops when a
+process dies or hangs.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from tests.multi_process_check import HEARTBEAT_S
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-pytestmark = pytest.mark.slow  # about 4 minutes on 2 cores: process 1 never hits the cache
+pytestmark = pytest.mark.slow  # 6 to 12 min on a shared 2-core CPU (process 1 always compiles)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def result(tmp_path_factory):
 
 
 def test_two_processes_train_the_runs_of_one(result):
-    assert result["one_code"] == 0
+    assert result["teacher_code"] == 0 and result["one_code"] == 0
     assert [p["code"] for p in result["resume"]] == [0, 0]
     runs = result["runs"]
     one, two = runs["one"], runs["two"]
@@ -54,6 +55,9 @@ def test_two_processes_train_the_runs_of_one(result):
     assert one["steps"] == two["steps"] == [32, 64, 96]
     np.testing.assert_allclose(two["critic_loss"], one["critic_loss"], rtol=1e-4, atol=1e-6)
     assert np.asarray(one["critic_loss"]).shape == (3, 2)
+    # The ensemble teacher (loaded whole by every process) acts in both runs alike.
+    np.testing.assert_allclose(two["teacher_reward"], one["teacher_reward"], rtol=1e-5)
+    assert np.all(np.asarray(one["teacher_reward"]) != 0.0)
 
 
 def test_checkpoint_is_written_by_both_processes(result):
