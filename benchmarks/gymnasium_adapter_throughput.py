@@ -1,18 +1,22 @@
 """Env steps per second through the Gymnasium adapter against the pure-JAX path.
 
-Three ways to step the same task and batch size, each driven from Python one batched step
-at a time with the same pre-drawn numpy actions (so each pays the same host-to-device copy
-of the actions):
+Paths timed on the same task and batch size, each driven from Python one batched step at
+a time with the same pre-drawn numpy actions (so each pays the same host-to-device copy of
+the actions):
 
-- ``jax_step``: ``jax.jit(vmap(env.step))`` (auto-reset on), blocking on the new state: the
-  pure-JAX path without any device-to-host copy.
-- ``gym_vector``: ``JaxsafeVectorGoalEnv.step`` (``autoreset_mode`` NEXT_STEP), which adds
-  one ``jax.device_get`` of the step's outputs, the numpy copies and the info dict.
+- ``jax_step``: ``jax.jit(vmap(env.step))`` (auto-reset on, so a reset is computed on every
+  step), dispatched asynchronously and blocked on once per run: the pure-JAX path with no
+  device-to-host copy.
+- ``gym_vector``: ``JaxsafeVectorGoalEnv.step`` (``autoreset_mode`` NEXT_STEP): one
+  ``jax.device_get`` of the step's outputs per step (so every step waits for the device),
+  the numpy copies and the info dict; resets are computed only on steps that need one.
 - ``gym_single`` (num_envs 1 only): ``JaxsafeGoalEnv.step``, the unbatched env.
+- ``to_numpy``: the crossing alone, ``JaxsafeVectorGoalEnv``'s conversion of one step's
+  already computed device outputs (``jax.device_get``, numpy copies, info dict), in the
+  same per-step unit.
+- ``jax_scan`` (with ``--scan``): the in-graph ``lax.scan`` rollout of ``env_throughput.py``
+  (random actions drawn on the device, no Python per step), the upper bound.
 
-With ``--scan`` the in-graph ``lax.scan`` rollout of ``env_throughput.py`` (random actions
-drawn on the device, no Python per step) is timed too, as the upper bound. The difference
-between ``gym_vector`` and ``jax_step`` per batched step is what crossing to numpy costs.
 The paths take turns within each timing round (median and best of ``--repeats``), so a
 change in the machine's load hits all of them alike. Results go to JSON that names the
 device and records the machine's load.
@@ -100,6 +104,18 @@ def bench(task: str, num_envs: int, steps: int, repeats: int, scan: bool) -> lis
             t0 = time.perf_counter()
             fn(steps)
             times[name].append(time.perf_counter() - t0)
+
+    # The crossing alone: one step's ready device outputs to numpy and the info dict.
+    _, ready = jax.block_until_ready(
+        envs._step_fn(envs.state, acts[0], np.zeros(num_envs, bool), np.bool_(False))
+    )
+    reps = 50
+    times["to_numpy"] = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            envs._to_numpy(ready, np.zeros(num_envs, bool))
+        times["to_numpy"].append((time.perf_counter() - t0) * steps / reps)
 
     out = []
     for name, ts in times.items():

@@ -463,22 +463,28 @@ class JaxsafeVectorGoalEnv(VectorEnv):
         reset_first = self._done if mode == AutoresetMode.NEXT_STEP else np.zeros_like(self._done)
         same_step = np.bool_(mode == AutoresetMode.SAME_STEP)
         self._state, out = self._step_fn(self._state, actions, reset_first, same_step)
+        result = self._to_numpy(out, reset_first)
+        self._done = result[2] | result[3]
+        return result
+
+    def _to_numpy(self, out, reset_first: np.ndarray):
+        """The device outputs of one batched step as Gymnasium's vector step tuple.
+
+        The one device-to-host transfer of the step, then ``SyncVectorEnv``'s info layout.
+        """
         obs, reward, terminated, truncated, is_success, cost, final_obs = _host(out)
+        values = dict(zip(STEP_INFO_KEYS, (is_success, cost), strict=True))
         done = terminated | truncated
+        same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         # Gymnasium gives an env that was reset this step the reset's info ({}).
         has_info = ~(reset_first | (done & same_step))
-        infos = _info_arrays(dict(zip(STEP_INFO_KEYS, (is_success, cost), strict=True)), has_info)
-        if mode == AutoresetMode.SAME_STEP and done.any():
-            idx = np.flatnonzero(done)
+        infos = _info_arrays(values, has_info)
+        if same_step and done.any():
             final = np.full(self.num_envs, None, dtype=object)
-            for i in idx:
+            for i in np.flatnonzero(done):
                 final[i] = {k: v[i].copy() for k, v in final_obs.items()}
             infos["final_obs"], infos["_final_obs"] = final, done.copy()
-            infos["final_info"] = _info_arrays(
-                dict(zip(STEP_INFO_KEYS, (is_success, cost), strict=True)), done
-            )
-            infos["_final_info"] = done.copy()
-        self._done = terminated | truncated
+            infos["final_info"], infos["_final_info"] = _info_arrays(values, done), done.copy()
         return obs, reward.astype(np.float64), terminated, truncated, infos
 
     def compute_reward(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
