@@ -18,6 +18,10 @@ The ``"thesis"`` preset reproduces SPEC C.1 (the ``sac_state`` model):
 * the critic is a twin: one projection feeds two Q trunks on
   ``concat(features, action)``.
 
+``layer_norm=False`` (state SAC's ``--no-layer-norm``) removes every LayerNorm of the
+state networks (projection and trunks), and ``num_atoms = N > 0`` makes the twin critic
+output ``N`` logits per head (a categorical critic); the defaults are SPEC C.1.
+
 The ``"modern"`` preset keeps the architecture but uses PyTorch-default-like
 fan-in uniform init and a tanh-bounded ``log_std`` in ``[-5, 2]`` (DrQ style).
 It is not part of the thesis system.

@@ -127,6 +127,36 @@ def twin_target(projected: jax.Array, atoms: jax.Array) -> jax.Array:
     return jnp.where((values[0] < values[1])[:, None], projected[0], projected[1])
 
 
+def twin_target_distribution(
+    next_logits: jax.Array,
+    reward: jax.Array,
+    discount: jax.Array | float,
+    v_min: float,
+    v_max: float,
+    next_offset: jax.Array | float = 0.0,
+) -> jax.Array:
+    """The critic target: both target heads projected, per sample the smaller mean's.
+
+    Args:
+        next_logits: float32[2, B, N], the target heads' logits at ``(s', a')``.
+        reward, discount, v_min, v_max, next_offset: as :func:`categorical_projection`.
+
+    Returns:
+        float32[B, N], without gradient.
+    """
+    projected = jax.vmap(
+        lambda probs: categorical_projection(probs, reward, discount, v_min, v_max, next_offset)
+    )(jax.nn.softmax(next_logits, axis=-1))
+    atoms = support(v_min, v_max, next_logits.shape[-1])
+    return jax.lax.stop_gradient(twin_target(projected, atoms))
+
+
+def mean_value(logits: jax.Array, v_min: float, v_max: float) -> jax.Array:
+    """Expected value of ``softmax(logits)`` on the support: float32[..., N] -> [...]."""
+    atoms = support(v_min, v_max, logits.shape[-1])
+    return expected_value(jax.nn.softmax(logits, axis=-1), atoms)
+
+
 def twin_cross_entropy(logits: jax.Array, target: jax.Array) -> jax.Array:
     """``sum_heads mean_B (-sum_j target_j log softmax(logits)_j)``.
 
@@ -141,7 +171,9 @@ __all__ = [
     "categorical_projection",
     "check_support",
     "expected_value",
+    "mean_value",
     "support",
     "twin_cross_entropy",
     "twin_target",
+    "twin_target_distribution",
 ]

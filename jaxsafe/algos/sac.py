@@ -49,6 +49,15 @@ Cost modes (``COST_MODES``):
   that mode up to float rounding, because every mode splits the init and update
   keys the same way (``tests/algos/test_sac_per_run.py``).
 
+Options of the parallel off-policy recipe (static ``SACConfig`` fields; their defaults
+are the agent above): ``layer_norm=False`` drops the LayerNorms of the networks;
+``obs_norm`` feeds every network the observation normalised with running statistics
+(``AgentState.obs_norm``, :mod:`jaxsafe.normalization`), which the training loop updates
+from the collected observations through ``Agent.observe`` and which ``update`` (obs and
+next_obs alike), ``act`` and ``eval_act`` only read; ``num_atoms > 0`` makes the reward
+critic categorical (C51, :mod:`jaxsafe.algos.distributional`) while the cost critic stays
+scalar.
+
 Shapes use ``B`` batch, ``O`` observation dims, ``A`` action dims, ``N``
 safety-evaluation candidates and ``...`` any leading axes.
 """
@@ -701,17 +710,12 @@ def make_sac(config: SACConfig) -> Agent:
     cost_critic_apply = networks.cost_critic.apply
     use_cost_critic = config.use_cost_critic
     target_entropy = config.target_entropy
-    num_atoms = config.num_atoms
-
-    def atoms() -> jax.Array:
-        return distributional.support(config.v_min, config.v_max, num_atoms)
+    num_atoms, v_min, v_max = config.num_atoms, config.v_min, config.v_max
 
     def q_values(critic_params: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
         """``[2, ...]`` Q values of the reward critic (expected values if categorical)."""
         out = critic_apply(critic_params, obs, action)
-        if num_atoms == 0:
-            return out
-        return distributional.expected_value(jax.nn.softmax(out, axis=-1), atoms())
+        return out if num_atoms == 0 else distributional.mean_value(out, v_min, v_max)
 
     def normalize_obs(obs_norm, obs: jax.Array) -> jax.Array:
         """The network input: ``obs`` itself, or normalised with the running statistics."""
@@ -745,49 +749,24 @@ def make_sac(config: SACConfig) -> Agent:
         """
         next_action, next_log_prob = sample_action(actor_params, batch.next_obs, key)
         if num_atoms > 0:
-            return categorical_critic_loss(
-                critic_params,
-                critic_target_params,
-                batch,
-                reward,
-                gamma,
-                alpha,
-                next_action,
-                next_log_prob,
+            next_logits = critic_apply(critic_target_params, batch.next_obs, next_action)
+            discount = gamma * (1.0 - batch.terminated.astype(jnp.float32))  # [B]
+            target_probs = distributional.twin_target_distribution(
+                next_logits, reward, discount, v_min, v_max, -alpha * next_log_prob
             )
+            logits = critic_apply(critic_params, batch.obs, batch.action)
+            atoms = distributional.support(v_min, v_max, num_atoms)
+            aux = {
+                "q": distributional.mean_value(logits, v_min, v_max),
+                "target": distributional.expected_value(target_probs, atoms),
+            }
+            return distributional.twin_cross_entropy(logits, target_probs), aux
         next_q = jnp.min(critic_apply(critic_target_params, batch.next_obs, next_action), axis=0)
         not_done = 1.0 - batch.terminated.astype(jnp.float32)
         target = reward + gamma * not_done * (next_q - alpha * next_log_prob)
         target = jax.lax.stop_gradient(target)
         q = critic_apply(critic_params, batch.obs, batch.action)
         return safety.twin_mse(q, target), {"q": q, "target": target}
-
-    def categorical_critic_loss(
-        critic_params,
-        critic_target_params,
-        batch,
-        reward,
-        gamma,
-        alpha,
-        next_action,
-        next_log_prob,
-    ):
-        support = atoms()
-        discount = gamma * (1.0 - batch.terminated.astype(jnp.float32))  # [B]
-        next_probs = jax.nn.softmax(
-            critic_apply(critic_target_params, batch.next_obs, next_action), axis=-1
-        )  # [2, B, N]
-        projected = jax.vmap(
-            lambda probs: distributional.categorical_projection(
-                probs, reward, discount, config.v_min, config.v_max, -alpha * next_log_prob
-            )
-        )(next_probs)
-        target_probs = jax.lax.stop_gradient(distributional.twin_target(projected, support))
-        logits = critic_apply(critic_params, batch.obs, batch.action)
-        q = distributional.expected_value(jax.nn.softmax(logits, axis=-1), support)
-        target = distributional.expected_value(target_probs, support)
-        loss = distributional.twin_cross_entropy(logits, target_probs)
-        return loss, {"q": q, "target": target}
 
     def cost_critic_loss(cost_params, cost_target_params, actor_params, alpha, batch, gamma, key):
         """Twin cost-critic loss, target eq. 4.4 (SPEC C.3)."""
