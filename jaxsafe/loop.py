@@ -30,6 +30,9 @@ reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, 
 ``teacher_reward`` = 0, or with ``config.teacher`` the ensemble teacher's ``r_teacher``
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
 agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D).
+With ``--obs-norm`` (an agent with ``observe``) each iteration first merges its ``E``
+observations s_t into the agent's running statistics (random warm-up steps included),
+then acts; the buffer keeps the raw observations and the agent normalises what it reads.
 Pixel agents (``config.pixels``, :data:`PIXEL_ALGOS`) get the same transitions; their
 buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
 sampling.
