@@ -13,7 +13,7 @@ Measures, on the default JAX device:
   backend runs convolution gradients inside loops far slower than outside
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
 - with ``--cnn-conv xla slices``, both ways of convolving (``auto``, the default, is
-  ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.networks.sliced_conv``);
+  ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.pixel_networks.sliced_conv``);
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
   episodes): bytes per transition (computed, and measured from the device's memory
   stats), ``add`` and ``sample`` times inside a compiled ``lax.scan``.
@@ -45,7 +45,8 @@ if importlib.util.find_spec("mujoco") is None:
     _envs.__path__ = [os.path.join(os.path.dirname(jaxsafe.__file__), "envs")]
     sys.modules["jaxsafe.envs"] = _envs
 
-from jaxsafe.algos.pixel_sac import PixelSACConfig, default_hyperparams, make_pixel_sac
+from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
+from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
 from jaxsafe.networks import CNN_CONVS, resolve_cnn_conv
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.types import Transition

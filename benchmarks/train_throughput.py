@@ -41,8 +41,9 @@ import tyro
 from bench_utils import device_info, write_json
 
 from jaxsafe import loop, sweep
+from jaxsafe import program as program_lib
+from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
-from jaxsafe.train import make_env
 
 
 @dataclass(frozen=True)
@@ -96,24 +97,25 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
 def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None) -> dict:
     updates, every = update_schedule(ratio, num_envs)
     chunk_length = math.ceil(args.chunk_length / every) * every
-    config = TrainConfig(
+    config = TrainConfig.from_flat(
         env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
         hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
         replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
         init_steps=args.batch_size, init_burst=False, chunk_length=chunk_length,
         eval_interval=0, seeds=args.seeds, teacher=teacher,
     )
-    env = make_env(config)
+    env = program_lib.make_env(config)
     runs = sweep.make_runs(config)
     devices = sweep.devices_for_runs(args.devices, len(runs))
-    replay = loop.build_replay(config, env, num_buffers=len(runs) // len(devices))
-    parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
-    hparams = sweep.make_run_hyperparams(config, runs, loop.get_algo(config.algo).make_hyperparams)
-    state = jax.block_until_ready(program.init(sweep.run_keys(runs), hparams))
+    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
+    replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // len(devices))
+    parts = program_lib.make_train_parts(config, env, replay=replay)
+    swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
+    hparams = sweep.make_run_hyperparams(config, runs, spec)
+    state = jax.block_until_ready(swept.init(sweep.run_keys(runs), hparams))
 
     start = time.perf_counter()
-    compiled = program.train_chunk.lower(state).compile()
+    compiled = swept.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - start
 
     state, metrics = compiled(state)  # warm-up: past batch_size, updates running

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from jaxsafe import her, loop, sweep, train
+from jaxsafe import program as program_lib
+from jaxsafe.algos import registry
 from jaxsafe.checkpoint import Checkpointer
 from jaxsafe.config import TrainConfig
 from jaxsafe.types import Transition
@@ -272,7 +274,7 @@ def test_n_step_discount_follows_each_runs_traced_gamma():
 def test_sac_critic_targets_use_the_batch_discount():
     """An n-step batch's ``discount`` d replaces gamma in both critic targets: one update
     with d = 0.5 per sample equals one with hparams.gamma = 0.5 and no discount."""
-    from jaxsafe.algos import sac
+    from jaxsafe.algos import hyperparams, sac
 
     agent = sac.make_sac(sac.SACConfig(obs_dim=8, action_dim=2, network="modern",
                                        feature_dim=8, hidden_dims=(16,),
@@ -284,14 +286,14 @@ def test_sac_critic_targets_use_the_batch_discount():
         teacher_reward=jnp.zeros((32,)), terminated=jnp.arange(32) % 4 == 0,
         truncated=jnp.zeros((32,), bool), next_obs=jax.random.normal(keys[3], (32, 8)),
     )  # fmt: skip
-    state = agent.init(jax.random.PRNGKey(0), sac.default_hyperparams())
+    state = agent.init(jax.random.PRNGKey(0), hyperparams.default_hyperparams())
     key, update = jax.random.PRNGKey(5), jax.jit(agent.update)
     with_discount, metrics = update(
-        state, batch._replace(discount=jnp.full((32,), 0.5)), sac.default_hyperparams(), key
+        state, batch._replace(discount=jnp.full((32,), 0.5)), hyperparams.default_hyperparams(), key
     )
-    with_gamma, expected = update(state, batch, sac.default_hyperparams(gamma=0.5), key)
+    with_gamma, expected = update(state, batch, hyperparams.default_hyperparams(gamma=0.5), key)
     assert_trees_close(with_discount, with_gamma, rtol=0, atol=0)
-    _, other = update(state, batch, sac.default_hyperparams(), key)
+    _, other = update(state, batch, hyperparams.default_hyperparams(), key)
     assert float(other["train/target_q_mean"]) != float(metrics["train/target_q_mean"])
     np.testing.assert_array_equal(metrics["train/target_q_mean"], expected["train/target_q_mean"])
 
@@ -301,7 +303,7 @@ HER_TINY = tiny_train_config(seeds=2, her="future", n_step=2)
 
 def test_loop_stores_episode_steps_and_relabels_with_the_env_reward():
     env = PointReach()
-    parts = loop.make_train_parts(HER_TINY, env)
+    parts = program_lib.make_train_parts(HER_TINY, env)
     runs = sweep.make_runs(HER_TINY)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     state = program.init(sweep.run_keys(runs), _hparams(HER_TINY, runs))
@@ -334,7 +336,7 @@ def test_loop_stores_episode_steps_and_relabels_with_the_env_reward():
 
 
 def test_resume_with_her_equals_uninterrupted(tmp_path):
-    parts = loop.make_train_parts(HER_TINY, PointReach())
+    parts = program_lib.make_train_parts(HER_TINY, PointReach())
     runs = sweep.make_runs(HER_TINY)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
     keys, hparams = sweep.run_keys(runs), _hparams(HER_TINY, runs)
@@ -362,8 +364,9 @@ def test_cli_with_her_sweep_and_resume(tmp_path):
     assert train.main(args + ["--out", straight]) == 0
     with open(os.path.join(straight, "config.json")) as f:
         saved = json.load(f)
-    assert saved["config"]["her"] == "final" and saved["config"]["her_ratio"] == 0.5
-    assert saved["config"]["n_step"] == 3 and len(saved["runs"]) == 4  # 2 seeds x 2 gammas
+    replay = saved["config"]["replay"]
+    assert replay["her"] == "final" and replay["her_ratio"] == 0.5
+    assert replay["n_step"] == 3 and len(saved["runs"]) == 4  # 2 seeds x 2 gammas
     first = args + ["--out", resumed, "--total-env-steps", "64"]
     assert train.main(first) == 0
     assert train.main(args + ["--out", resumed, "--resume"]) == 0
@@ -389,7 +392,7 @@ def test_cli_with_her_sweep_and_resume(tmp_path):
 )
 def test_bad_options_are_refused_with_the_allowed_values(fields, message):
     with pytest.raises(ValueError) as error:
-        TrainConfig(**fields)
+        TrainConfig.from_flat(**fields)
     for text in message:
         assert text in str(error.value), str(error.value)
 
@@ -410,8 +413,8 @@ def test_env_without_compute_reward_is_refused():
 
     config = tiny_train_config(her="future")
     with pytest.raises(ValueError, match="env 'NoRewardFn' has none. Use --her none"):
-        loop.build_replay(config, NoRewardFn())
-    loop.build_replay(tiny_train_config(n_step=2), NoRewardFn())  # n-step needs no reward fn
+        loop.build_replay(config, NoRewardFn(), registry.get_algo("sac"))
+    loop.build_replay(tiny_train_config(n_step=2), NoRewardFn(), registry.get_algo("sac"))  # n-step needs no reward fn
 
 
 def test_cli_lists_the_strategies(tmp_path, capsys):

@@ -167,7 +167,58 @@ def twin_cross_entropy(logits: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.sum(jnp.mean(-jnp.sum(target[None] * log_probs, axis=-1), axis=-1))
 
 
+def categorical_critic_loss(
+    critic_apply,
+    critic_params,
+    critic_target_params,
+    batch,
+    reward: jax.Array,
+    gamma: jax.Array,
+    alpha: jax.Array,
+    next_action: jax.Array,
+    next_log_prob: jax.Array,
+    *,
+    v_min: float,
+    v_max: float,
+    num_atoms: int,
+):
+    """State SAC's twin categorical critic loss (SAC's ``critic_loss`` with ``num_atoms``).
+
+    The cross-entropy of both online heads to :func:`twin_target` of the projected
+    ``r + d (z - alpha log pi')``, ``d = gamma (1 - terminated)``.
+
+    Args:
+        critic_apply: ``(params, obs [B, O], action [B, A]) -> logits [2, B, N]``.
+        critic_params, critic_target_params: the online and target critic parameters.
+        batch: the (normalised) batch: ``obs``, ``action``, ``next_obs``, ``terminated``.
+        reward: float32[B], the training reward.
+        gamma: float32[] or float32[B] (an n-step batch's ``gamma^n``).
+        alpha: float32[], the temperature.
+        next_action, next_log_prob: ``a' ~ pi(.|s')`` [B, A] and ``log pi(a'|s')`` [B].
+
+    Returns:
+        ``(loss, {"q": expected values [2, B], "target": expected target [B]})``.
+    """
+    atoms = support(v_min, v_max, num_atoms)
+    discount = gamma * (1.0 - batch.terminated.astype(jnp.float32))  # [B]
+    next_probs = jax.nn.softmax(
+        critic_apply(critic_target_params, batch.next_obs, next_action), axis=-1
+    )  # [2, B, N]
+    projected = jax.vmap(
+        lambda probs: categorical_projection(
+            probs, reward, discount, v_min, v_max, -alpha * next_log_prob
+        )
+    )(next_probs)
+    target_probs = jax.lax.stop_gradient(twin_target(projected, atoms))
+    logits = critic_apply(critic_params, batch.obs, batch.action)
+    q = expected_value(jax.nn.softmax(logits, axis=-1), atoms)
+    target = expected_value(target_probs, atoms)
+    loss = twin_cross_entropy(logits, target_probs)
+    return loss, {"q": q, "target": target}
+
+
 __all__ = [
+    "categorical_critic_loss",
     "categorical_projection",
     "check_support",
     "expected_value",
