@@ -7,9 +7,9 @@ jaxsafe needs the project's venv. Both need ``pip install torch==2.13.0 stable-b
 One run per backend writes JSON; ``--plot`` draws every JSON given into one figure::
 
     .refvenv/bin/python experiments/sb3_her_compare.py --backend robotics --task FetchReach \\
-        --seeds 0 1 2 --timesteps 3000 --out runs/sb3_her/robotics_FetchReach.json
+        --seeds 0 1 --timesteps 8000 --out runs/sb3_her/robotics_FetchReach.json
     .venv/bin/python experiments/sb3_her_compare.py --backend jaxsafe --task FetchReach \\
-        --seeds 0 1 2 --timesteps 3000 --out runs/sb3_her/jaxsafe_FetchReach.json
+        --seeds 0 1 --timesteps 8000 --out runs/sb3_her/jaxsafe_FetchReach.json
     .venv/bin/python experiments/sb3_her_compare.py --plot runs/sb3_her/*_FetchReach.json \\
         --figure runs/sb3_her/FetchReach.png
 
@@ -29,18 +29,21 @@ import time
 
 import numpy as np
 
-# One place for the agent's settings, used unchanged on both backends (small networks and
-# early learning so that a CPU run stays short; gamma, tau, lr and HER follow rl-zoo's Fetch).
+# One place for the agent's settings, used unchanged on both backends: rl-baselines3-zoo's
+# SAC + HER settings for FetchReach (observation normalisation, one 64x64 critic).
 HPARAMS = {
     "learning_rate": 1e-3,
-    "buffer_size": 100_000,
-    "learning_starts": 500,
+    "buffer_size": 1_000_000,
+    "learning_starts": 1000,
     "batch_size": 256,
     "gamma": 0.95,
-    "tau": 0.05,
+    "tau": 0.005,
+    "ent_coef": "auto",
     "train_freq": 1,
     "gradient_steps": 1,
     "net_arch": [64, 64],
+    "n_critics": 1,
+    "normalize_obs": True,
     "n_sampled_goal": 4,
     "goal_selection_strategy": "future",
 }
@@ -63,14 +66,18 @@ def make_env(backend: str, task: str):
     )
 
 
-def evaluate(model, env, episodes: int) -> dict:
-    """Deterministic episodes; success and goal distance at the final step."""
+def evaluate(model, env, episodes: int, normalize) -> dict:
+    """Deterministic episodes; success and goal distance at the final step.
+
+    ``normalize``: the training ``VecNormalize`` (its running statistics, frozen here) or None.
+    """
     successes, distances = [], []
     for _ in range(episodes):
         obs, _ = env.reset()
         done = False
         while not done:
-            action, _ = model.predict(obs, deterministic=True)
+            policy_obs = obs if normalize is None else normalize.normalize_obs(obs)
+            action, _ = model.predict(policy_obs, deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
         successes.append(float(info["is_success"]))
@@ -82,13 +89,18 @@ def train(backend: str, task: str, seed: int, timesteps: int, eval_every: int, e
     import torch
     from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     torch.set_num_threads(1)
-    env = make_env(backend, task)
-    eval_env = make_env(backend, task)
-    env.reset(seed=seed)
-    eval_env.reset(seed=10_000 + seed)
     h = HPARAMS
+    env = DummyVecEnv([lambda: Monitor(make_env(backend, task))])
+    env.seed(seed)
+    normalize = None
+    if h["normalize_obs"]:
+        env = normalize = VecNormalize(env, norm_obs=True, norm_reward=False, gamma=h["gamma"])
+    eval_env = make_env(backend, task)
+    eval_env.reset(seed=10_000 + seed)
     model = SAC(
         "MultiInputPolicy",
         env,
@@ -98,6 +110,7 @@ def train(backend: str, task: str, seed: int, timesteps: int, eval_every: int, e
         batch_size=h["batch_size"],
         gamma=h["gamma"],
         tau=h["tau"],
+        ent_coef=h["ent_coef"],
         train_freq=h["train_freq"],
         gradient_steps=h["gradient_steps"],
         replay_buffer_class=HerReplayBuffer,
@@ -105,7 +118,7 @@ def train(backend: str, task: str, seed: int, timesteps: int, eval_every: int, e
             "n_sampled_goal": h["n_sampled_goal"],
             "goal_selection_strategy": h["goal_selection_strategy"],
         },
-        policy_kwargs={"net_arch": h["net_arch"]},
+        policy_kwargs={"net_arch": h["net_arch"], "n_critics": h["n_critics"]},
         seed=seed,
         device="cpu",
         verbose=0,
@@ -114,7 +127,7 @@ def train(backend: str, task: str, seed: int, timesteps: int, eval_every: int, e
     t0, c0 = time.perf_counter(), time.process_time()
 
     def record(step: int) -> None:
-        row = {"timesteps": step, **evaluate(model, eval_env, episodes)}
+        row = {"timesteps": step, **evaluate(model, eval_env, episodes, normalize)}
         buf = list(model.ep_success_buffer) if model.ep_success_buffer is not None else []
         row["train_success_rate"] = float(np.mean(buf)) if buf else None
         row["wall_s"] = time.perf_counter() - t0
@@ -175,9 +188,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backend", choices=["robotics", "jaxsafe"])
     ap.add_argument("--task", choices=sorted(ROBOTICS_IDS), default="FetchReach")
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    ap.add_argument("--timesteps", type=int, default=3000)
-    ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    ap.add_argument("--timesteps", type=int, default=8000)
+    ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--out", default=None, help="JSON file for the run")
     ap.add_argument("--plot", nargs="+", default=None, help="JSON files to draw")

@@ -218,9 +218,24 @@ def run_both(mode: str, steps: int, seed: int = 11):
 
 @pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
 def test_vector_env_matches_sync_vector_env_of_single_envs(mode):
-    _, _, pairs = run_both(mode, 3 * L + 2)
-    for ours, sync in pairs:
-        assert data_equivalence(ours, sync), (ours, sync)
+    ours, sync, pairs = run_both(mode, 3 * L + 2)
+    # A masked reset mid-episode puts env 1 out of step with the others, so later steps
+    # end some envs' episodes but not all (partial autoreset masks).
+    mask = np.array([False, True, False])
+    pairs.append(
+        (
+            ours.reset(seed=[None, 99, None], options={"reset_mask": mask}),
+            sync.reset(seed=[None, 99, None], options={"reset_mask": mask}),
+        )
+    )
+    partial = False
+    for a in actions(2 * L + 1, N, seed=2):
+        pairs.append((ours.step(a), sync.step(a)))
+        truncated = pairs[-1][0][3]
+        partial |= truncated.any() and not truncated.all()
+    assert partial
+    for a, b in pairs:
+        assert data_equivalence(a, b), (a, b)
 
 
 def test_disabled_mode_and_reset_mask_match_sync_vector_env():
