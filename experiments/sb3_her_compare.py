@@ -159,25 +159,32 @@ def versions(backend: str) -> dict:
 
 
 def plot(paths: list[str], figure: str) -> None:
+    """Eval success and final goal distance against env steps, one line per JSON."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for path in paths:
+    names = {"robotics": "gymnasium-robotics {}-v4", "jaxsafe": "jaxsafe/{}-v0 (adapter)"}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for k, path in enumerate(paths):
         with open(path) as f:
             run = json.load(f)
         steps = np.array([r["timesteps"] for r in run["runs"][0]["curve"]])
-        success = np.array([[r["success_rate"] for r in s["curve"]] for s in run["runs"]])
-        label = f"{run['backend']} {run['task']} ({len(run['runs'])} seeds)"
-        (line,) = ax.plot(steps, success.mean(0), label=label)
-        ax.fill_between(steps, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("eval success rate (mean, min-max over seeds)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title("SB3 SAC + HER, same hyper-parameters")
-    ax.legend()
+        label = f"{names[run['backend']].format(run['task'])}, {len(run['runs'])} seeds"
+        for ax, key in zip(axes, ("success_rate", "final_distance"), strict=True):
+            y = np.array([[r[key] for r in s["curve"]] for s in run["runs"]])
+            (line,) = ax.plot(
+                steps, y.mean(0), label=label, linestyle=("-", "--", ":")[k % 3], marker="o"
+            )
+            ax.fill_between(steps, y.min(0), y.max(0), color=line.get_color(), alpha=0.2)
+    axes[0].set_ylabel("eval success rate (mean; band: min-max over seeds)")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].set_ylabel("eval final goal distance, m")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.legend()
+    fig.suptitle("Stable-Baselines3 SAC + HER, same hyper-parameters on both")
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(figure)), exist_ok=True)
     fig.savefig(figure, dpi=120)
