@@ -37,6 +37,9 @@ for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episo
 agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D),
 and with hindsight replay or n-step returns (``config.replay.episode_replay``) ``episode_step``,
 the env's step count at s_t, which :mod:`jaxsafe.her` samples by.
+With ``--obs-norm`` (an agent with ``observe``) each iteration first merges its ``E``
+observations s_t into the agent's running statistics (random warm-up steps included),
+then acts; the buffer keeps the raw observations and the agent normalises what it reads.
 Pixel agents (``config.pixels.enabled``, ``registry.PIXEL_ALGOS``) get the same transitions; their
 buffer (:mod:`jaxsafe.pixel_replay`) stores each frame once and rebuilds the stacks when
 sampling.

@@ -52,6 +52,15 @@ Cost modes (:data:`jaxsafe.algos.hyperparams.COST_MODES`):
   that mode up to float rounding, because every mode splits the init and update
   keys the same way (``tests/algos/test_sac_per_run.py``).
 
+Options of the parallel off-policy recipe (static ``SACConfig`` fields; their defaults
+are the agent above): ``layer_norm=False`` drops the LayerNorms of the networks;
+``obs_norm`` feeds every network the observation normalised with running statistics
+(``AgentState.obs_norm``, :mod:`jaxsafe.normalization`), which the training loop updates
+from the collected observations through ``Agent.observe`` and which ``update`` (obs and
+next_obs alike), ``act`` and ``eval_act`` only read; ``num_atoms > 0`` makes the reward
+critic categorical (C51, :mod:`jaxsafe.algos.distributional`) while the cost critic stays
+scalar.
+
 Shapes use ``B`` batch, ``O`` observation dims, ``A`` action dims, ``N``
 safety-evaluation candidates and ``...`` any leading axes.
 """
@@ -112,17 +121,12 @@ def make_sac(config: SACConfig) -> Agent:
     cost_critic_apply = networks.cost_critic.apply
     use_cost_critic = config.use_cost_critic
     target_entropy = config.target_entropy
-    num_atoms = config.num_atoms
-
-    def atoms() -> jax.Array:
-        return distributional.support(config.v_min, config.v_max, num_atoms)
+    num_atoms, v_min, v_max = config.num_atoms, config.v_min, config.v_max
 
     def q_values(critic_params: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
         """``[2, ...]`` Q values of the reward critic (expected values if categorical)."""
         out = critic_apply(critic_params, obs, action)
-        if num_atoms == 0:
-            return out
-        return distributional.expected_value(jax.nn.softmax(out, axis=-1), atoms())
+        return out if num_atoms == 0 else distributional.mean_value(out, v_min, v_max)
 
     def normalize_obs(obs_norm, obs: jax.Array) -> jax.Array:
         """The network input: ``obs`` itself, or normalised with the running statistics."""
