@@ -236,6 +236,24 @@ def check_same(value: Any, what: str) -> None:
         )
 
 
+def preemption_requested(step: int) -> bool:
+    """Whether to save and stop now because a process got SIGTERM (one process: False).
+
+    With several processes JAX's preemption service catches SIGTERM (e.g. SLURM's time
+    limit or ``scancel``, sent to one process or all) and picks a step at which every
+    process sees True; ``step`` must count the same on all processes, by one per call
+    (``jax.experimental.multihost_utils.reached_preemption_sync_point``).
+    """
+    if jax.process_count() == 1:
+        return False
+    from jax.experimental import multihost_utils
+
+    try:
+        return bool(multihost_utils.reached_preemption_sync_point(step))
+    except RuntimeError:  # the preemption service is off (jax_enable_preemption_service)
+        return False
+
+
 def barrier(name: str) -> None:
     """All processes wait here for each other (one process: nothing)."""
     if jax.process_count() > 1:
@@ -271,10 +289,12 @@ def stop_on_error(error: BaseException) -> bool:
 
 
 def exit_status(code: int) -> int:
-    """A CLI's exit status; after an error with several processes, exits at once.
+    """A CLI's exit status; after an error (or a Ctrl-C) with several processes, exits
+    at once.
 
     JAX's normal shutdown would wait for every process at a barrier (up to
     ``--shutdown-timeout-seconds``), which a failed or stopped process never reaches.
+    Stops that all processes agreed on (:func:`preemption_requested`) return normally.
     """
     if code != 0 and jax.process_count() > 1:
         import os

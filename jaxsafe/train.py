@@ -35,6 +35,10 @@ Output directory (``--out``):
 
 Ctrl-C saves a checkpoint and exits with status 130 (resume with ``--resume``). A
 non-finite loss, metric or parameter stops the run with status 1 and a message naming it.
+
+Several processes (:mod:`jaxsafe.distributed`): process 0 writes these files (orbax the
+checkpoints from every process); SIGTERM to any process makes all of them save a
+checkpoint at the same chunk and exit with status 143; Ctrl-C saves none (status 130).
 """
 
 from __future__ import annotations
@@ -167,7 +171,7 @@ class _Stop(NamedTuple):
 
     state: Any
     env_steps: int
-    reason: str  # total_env_steps, target_success, max_train_seconds or interrupted
+    reason: str  # total_env_steps, target_success, max_train_seconds, interrupted, preempted
     reached: dict[str, Any] | None
 
 
@@ -329,6 +333,7 @@ class _Trainer:
         log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
         record: dict[str, Any] = {}
         reached: dict[str, Any] | None = None
+        chunks = 0  # counts alike on every process (the preemption sync point)
         try:
             while env_steps < config.schedule.total_env_steps:
                 state, metrics = train_chunk(state)
@@ -360,6 +365,16 @@ class _Trainer:
                     self.bar.update(env_steps, f"train success {success:.2f}")
                 if on_chunk is not None:
                     on_chunk(env_steps, state, record)
+                chunks += 1
+                if distributed.preemption_requested(chunks):
+                    if self.checkpointer.latest_step() != env_steps:
+                        self.save(env_steps, state)
+                    print(
+                        f"SIGTERM: every process stopped at env step {env_steps}; checkpoint "
+                        f"saved in {self.checkpointer.directory}; continue with --resume",
+                        file=sys.stderr,
+                    )
+                    return _Stop(state, env_steps, "preempted", None)
                 if reached is not None:
                     return _Stop(state, env_steps, "target_success", reached)
                 if config.schedule.max_train_seconds is not None:
@@ -371,7 +386,13 @@ class _Trainer:
             if self.bar is not None:
                 self.bar.close()
                 self.bar = None
-            if _state_deleted(state):
+            if jax.process_count() > 1:  # the others may be anywhere: no collective save
+                print(
+                    "\ninterrupted: with several processes Ctrl-C saves no checkpoint (the last "
+                    "one is kept); SIGTERM to any process saves one for all",
+                    file=sys.stderr,
+                )
+            elif _state_deleted(state):
                 print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
             else:
                 self.save(env_steps, state)
@@ -483,8 +504,8 @@ def run(
         if progress and distributed.is_primary():
             trainer.bar = Progress(config.schedule.total_env_steps, start=int(state.env_steps.value()))
         stop = trainer.train(state, train_chunk, on_chunk)
-        if stop.reason == "interrupted":
-            return {"status": "interrupted", "env_steps": stop.env_steps}
+        if stop.reason in ("interrupted", "preempted"):
+            return {"status": "interrupted", "env_steps": stop.env_steps, "reason": stop.reason}
         final = trainer.finish(stop)
     finally:
         trainer.close()
@@ -585,7 +606,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as error:  # several processes: this one stops now, naming the cause
         if not distributed.stop_on_error(error):
             raise
-    return 130 if result.get("status") == "interrupted" else 0
+    if result.get("status") != "interrupted":
+        return 0
+    # SIGTERM with several processes: all stopped together (143, as killed by SIGTERM).
+    return 143 if result["reason"] == "preempted" else distributed.exit_status(130)
 
 
 if __name__ == "__main__":

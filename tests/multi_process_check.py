@@ -11,6 +11,8 @@ tiny CLI run (2 seeds) with that ensemble teacher in several ways, and writes
   with 2 processes to 96;
 - ``hang``: 2 processes, where process 1 stops (``SIGSTOP``, a hung host) after 32 env
   steps: process 0 must be stopped by the heartbeat timeout;
+- ``term``: 2 processes, where process 1 gets SIGTERM after 64 env steps: both must save
+  a checkpoint at the same chunk and exit with status 143;
 - ``to_one``: a copy of the crashed directory resumed by a single process to 96 (orbax
   re-shards the 2-process checkpoint);
 - ``jaxsafe.evaluate`` with 2 processes on ``two``;
@@ -178,6 +180,19 @@ def main(root: str) -> None:
         "tests.multi_process_worker", hang, root, "hang", hung=1,
         env={"JAXSAFE_TEST_DIE_AT": "32", "JAXSAFE_TEST_DIE_HOW": "stop"},
     )  # fmt: skip
+
+    term = os.path.join(root, "term")
+    result["term"] = launch(
+        "tests.multi_process_worker", [*args, "--out", term, "--total-env-steps", "640", "--checkpoint-interval", "0"],
+        root, "term", env={"JAXSAFE_TEST_DIE_AT": "64", "JAXSAFE_TEST_DIE_HOW": "term"},
+    )  # fmt: skip
+    result["term_steps"] = sorted(int(s) for s in os.listdir(os.path.join(term, "checkpoints"))
+                                  if s.isdigit())  # fmt: skip
+    result["term_logged"] = [r["env_steps"] for r in read_metrics(term)]
+    result["term_final"] = os.path.exists(os.path.join(term, "final.json"))
+    result["term_files"] = sorted(
+        os.listdir(os.path.join(term, "checkpoints", str(result["term_steps"][-1]), "state"))
+    )
 
     result["resume"] = launch("jaxsafe.train", [*args, "--out", two, "--resume"], root, "resume")
     result["to_one_code"] = train.main([*args, "--out", to_one, "--resume"])

@@ -6,7 +6,8 @@ With ``JAXSAFE_TEST_DIE_AT=STEPS`` in its environment, the process whose id is
 steps, i.e. after that chunk's checkpoint is written: with ``JAXSAFE_TEST_DIE_HOW=exit``
 (default) it exits at once (``os._exit(9)``, as a killed or crashed host would: no
 cleanup), with ``stop`` it stops itself (``SIGSTOP``: a hung host, whose connections stay
-open and whose heartbeats end). Otherwise it is ``jaxsafe.train``.
+open and whose heartbeats end), with ``term`` it sends itself SIGTERM once (as SLURM's time
+limit would) and goes on. Otherwise it is ``jaxsafe.train``; the exit status is the CLI's.
 """
 
 from __future__ import annotations
@@ -29,16 +30,22 @@ def main(argv: list[str]) -> int:
     if args.compilation_cache:
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache))
 
+    sent = []
+
     def on_chunk(env_steps, state, record):
-        if die_at and env_steps >= die_at and jax.process_index() == die_process:
+        if die_at and env_steps >= die_at and jax.process_index() == die_process and not sent:
             print(f"process {die_process}: {how} at env step {env_steps}", file=sys.stderr)
             sys.stderr.flush()
+            if how == "term":
+                sent.append(env_steps)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
             if how == "stop":
                 os.kill(os.getpid(), signal.SIGSTOP)
             os._exit(9)
 
     try:
-        train.run(
+        result = train.run(
             args.config,
             args.out,
             resume=args.resume,
@@ -53,6 +60,8 @@ def main(argv: list[str]) -> int:
     except Exception as error:  # several processes: this one stops now, naming the cause
         if not distributed.stop_on_error(error):
             raise
+    if result.get("status") == "interrupted":
+        return 143 if result["reason"] == "preempted" else 130
     return 0
 
 

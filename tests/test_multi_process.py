@@ -101,6 +101,17 @@ def test_a_hung_process_is_stopped_by_the_heartbeat(result):
     assert "heartbeat" in survivor["log"]
 
 
+def test_sigterm_to_one_process_stops_all_with_a_checkpoint(result):
+    # JAX's preemption service: every process stops at the same chunk and saves.
+    assert [p["code"] for p in result["term"]] == [143, 143]
+    (step,) = result["term_steps"]  # no periodic checkpoints in this run: the stop's own
+    assert 64 < step < 640
+    assert "ocdbt.process_0" in result["term_files"] and "ocdbt.process_1" in result["term_files"]
+    assert result["term_logged"][-1] <= step and not result["term_final"]
+    for process in result["term"]:
+        assert f"SIGTERM: every process stopped at env step {step}" in process["log"]
+
+
 def test_processes_with_different_flags_refuse_to_start(result):
     for pid, process in enumerate(result["mismatch"]):
         assert process["code"] == 1
