@@ -485,7 +485,8 @@ def run(
             record)``; raising KeyboardInterrupt there acts like Ctrl-C.
 
     Returns:
-        The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
+        The contents of ``final.json``, or ``{"status": "interrupted" | "preempted",
+        "env_steps"}`` (Ctrl-C; SIGTERM with several processes).
     """
     start_time = time.perf_counter()
     if config.teacher.run is not None:  # config.json then finds it from any working directory
@@ -505,7 +506,7 @@ def run(
             trainer.bar = Progress(config.schedule.total_env_steps, start=int(state.env_steps.value()))
         stop = trainer.train(state, train_chunk, on_chunk)
         if stop.reason in ("interrupted", "preempted"):
-            return {"status": "interrupted", "env_steps": stop.env_steps, "reason": stop.reason}
+            return {"status": stop.reason, "env_steps": stop.env_steps}
         final = trainer.finish(stop)
     finally:
         trainer.close()
@@ -606,10 +607,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as error:  # several processes: this one stops now, naming the cause
         if not distributed.stop_on_error(error):
             raise
-    if result.get("status") != "interrupted":
-        return 0
-    # SIGTERM with several processes: all stopped together (143, as killed by SIGTERM).
-    return 143 if result["reason"] == "preempted" else distributed.exit_status(130)
+    if result.get("status") == "preempted":  # several processes, SIGTERM: all stopped alike
+        return 143
+    return distributed.exit_status(130) if result.get("status") == "interrupted" else 0
 
 
 if __name__ == "__main__":

@@ -60,9 +60,7 @@ def main(argv: list[str]) -> int:
     except Exception as error:  # several processes: this one stops now, naming the cause
         if not distributed.stop_on_error(error):
             raise
-    if result.get("status") == "interrupted":
-        return 143 if result["reason"] == "preempted" else 130
-    return 0
+    return {"preempted": 143, "interrupted": 130}.get(result.get("status"), 0)
 
 
 if __name__ == "__main__":
