@@ -17,11 +17,22 @@ Default: the buffer **is** included (``TrainConfig.checkpoint_replay=True``), so
 state run is bit-identical to an uninterrupted one; state buffers are small (FetchPush:
 ~85 MB per agent at 300k transitions). Pixel runs should turn it off (STYLE 6 prefers
 excluding buffers by default; jaxsafe deviates for exact resume of state runs).
+
+Crash safety: orbax writes a step into ``<step>.orbax-checkpoint-tmp-<time>/`` and renames
+it to ``<step>/`` only when every file is written, and lists only renamed steps, so a
+save cut short (kill -9, out of memory) is never picked. A step that still cannot be read
+(files truncated by a full disk or a copy cut short, or a directory that jaxsafe did not
+write) gives a :class:`CheckpointReadError` naming the step and the file; without an
+explicit ``step``, :meth:`Checkpointer.restore` then falls back to the newest readable
+older step and says so on stderr.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
+import sys
 from typing import Any
 
 import jax
@@ -29,9 +40,30 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxsafe import quiet
+from jaxsafe.logging import RunFileError, read_json, write_json
+
+quiet.silence_orbax_read_only()
+
 
 class CheckpointMismatchError(ValueError):
     """The checkpoint does not fit the current configuration."""
+
+
+class CheckpointReadError(ValueError):
+    """A checkpoint's files cannot be read (truncated, corrupt, or not written by jaxsafe)."""
+
+
+def _read_problem(error: BaseException) -> str:
+    """One line on why reading failed: the file tensorstore names, else the message."""
+    text = str(error)
+    files = re.findall(r'local file "([^"]+)"', text)
+    first = text.strip().splitlines()[0] if text.strip() else type(error).__name__
+    if len(first) > 160:
+        first = first[:157] + "..."
+    if files:
+        return f"file {files[-1]} cannot be read ({type(error).__name__})"
+    return f"{type(error).__name__}: {first}"
 
 
 def _is_empty(leaf) -> bool:
@@ -99,6 +131,8 @@ class Checkpointer:
     def __init__(self, directory: str, *, max_to_keep: int = 2, include_replay: bool = True):
         self.directory = os.path.abspath(directory)
         self.include_replay = include_replay
+        self.restored_step: int | None = None
+        self.unreadable_steps: list[int] = []
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
@@ -129,16 +163,46 @@ class Checkpointer:
         )
         self._manager.wait_until_finished()
 
+    def step_path(self, step: int) -> str:
+        """The directory of checkpoint ``step``."""
+        return os.path.join(self.directory, str(int(step)))
+
     def read_meta(self, step: int | None = None) -> dict[str, Any]:
-        """The JSON metadata of checkpoint ``step`` (default: latest)."""
+        """The JSON metadata of checkpoint ``step`` (default: latest).
+
+        Raises:
+            FileNotFoundError: no checkpoint (at ``step``).
+            CheckpointReadError: the metadata cannot be read or was not written by jaxsafe.
+        """
         step = self._resolve(step)
-        restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-        return dict(restored["meta"])
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+            )
+            meta = restored["meta"]
+        except Exception as error:  # orbax raises several types for damaged files
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}): metadata "
+                f"{_read_problem(error)}"
+            ) from error
+        if not isinstance(meta, dict) or "layout" not in meta:
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}) was not written by "
+                "jaxsafe (its meta item has no layout)"
+            )
+        return dict(meta)
 
     def _resolve(self, step: int | None) -> int:
-        step = self.latest_step() if step is None else step
+        available = self.all_steps()
         if step is None:
-            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+            if not available:
+                raise FileNotFoundError(f"no checkpoint in {self.directory}")
+            return max(available)
+        if int(step) not in available:
+            raise FileNotFoundError(
+                f"no checkpoint at step {step} in {self.directory}; "
+                f"available steps: {sorted(available) or 'none'}"
+            )
         return int(step)
 
     def restore(
@@ -151,9 +215,13 @@ class Checkpointer:
     ):
         """Restores into ``target`` (an abstract ``TrainState``, e.g. from ``eval_shape``).
 
+        Without ``step``, the newest checkpoint is read; if its files cannot be read, a
+        note naming it goes to stderr and the next older one is tried. The step read is
+        ``self.restored_step`` afterwards, the steps skipped ``self.unreadable_steps``.
+
         Args:
             target: pytree of ``jax.ShapeDtypeStruct`` with the current layout.
-            step: checkpoint step (default: latest).
+            step: checkpoint step (default: the newest readable one).
             config: the current config dict, used to explain a mismatch.
             skip_replay: do not read (or allocate) the replay buffer even if the
                 checkpoint has one (evaluation); ``state.replay`` is then None.
@@ -164,14 +232,45 @@ class Checkpointer:
 
         Raises:
             CheckpointMismatchError: the saved layout differs from ``target``'s.
-            FileNotFoundError: no checkpoint.
+            CheckpointReadError: no checkpoint (or not ``step``) can be read.
+            FileNotFoundError: no checkpoint (at ``step``).
         """
-        step = self._resolve(step)
+        candidates = (
+            [self._resolve(step)]
+            if step is not None
+            else sorted(self.all_steps(), reverse=True) or [self._resolve(None)]
+        )
+        problems: list[str] = []
+        self.unreadable_steps = []
+        for candidate in candidates:
+            try:
+                result = self._restore_step(target, candidate, config, skip_replay)
+            except CheckpointReadError as error:
+                problems.append(str(error))
+                self.unreadable_steps.append(candidate)
+                if step is None and candidate != candidates[-1]:
+                    print(f"warning: {error}; trying the next older checkpoint", file=sys.stderr)
+                continue
+            if problems:
+                print(
+                    f"warning: using checkpoint step {candidate}, the newest readable one "
+                    f"(skipped: {', '.join(map(str, self.unreadable_steps))})",
+                    file=sys.stderr,
+                )
+            self.restored_step = candidate
+            return result
+        if len(problems) == 1:
+            raise CheckpointReadError(problems[0])
+        raise CheckpointReadError(
+            f"no checkpoint in {self.directory} can be read:\n  " + "\n  ".join(problems)
+        )
+
+    def _restore_step(self, target, step: int, config: dict | None, skip_replay: bool):
         meta = self.read_meta(step)
         target = target if meta.get("include_replay", True) else target.replace(replay=None)
         problems = _diff_layouts(meta.get("layout", {}), layout(target))
         if problems:
-            message = [f"checkpoint {self.directory}/{step} does not match the current setup:"]
+            message = [f"checkpoint {self.step_path(step)} does not match the current setup:"]
             message += [f"  {p}" for p in problems]
             if config is not None and "config" in meta:
                 differences = _diff_configs(meta["config"], config)
@@ -179,15 +278,36 @@ class Checkpointer:
                     message.append("config fields that differ:")
                     message += [f"  {d}" for d in differences]
             raise CheckpointMismatchError("\n".join(message))
-        if skip_replay and target.replay is not None:
-            return self._restore_without_replay(step, target.replace(replay=None)), meta
-        restored = self._manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_drop_empty(target)), meta=ocp.args.JsonRestore()
-            ),
-        )
+        try:
+            if skip_replay and target.replay is not None:
+                return self._restore_without_replay(step, target.replace(replay=None)), meta
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(_drop_empty(target)),
+                    meta=ocp.args.JsonRestore(),
+                ),
+            )
+        except Exception as error:  # tensorstore/orbax: ValueError, OSError, ...
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}): {_read_problem(error)}"
+            ) from error
         return _fill_empty(restored["state"], target), dict(restored["meta"])
+
+    def set_aside(self, steps: list[int]) -> list[str]:
+        """Moves unreadable checkpoints to ``<directory>/unreadable/<step>`` (kept for a
+        look, out of the way of the steps a resumed run writes again). Returns the new
+        paths."""
+        moved = []
+        for step in steps:
+            target = os.path.join(self.directory, "unreadable", str(int(step)))
+            if os.path.exists(target):
+                shutil.rmtree(target)
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            os.replace(self.step_path(step), target)
+            moved.append(target)
+        self._manager.reload()
+        return moved
 
     def _restore_without_replay(self, step: int, target):
         """Partial restore of everything but the buffer (a fresh read-only manager: orbax
@@ -256,21 +376,25 @@ class BestActors:
 
     def clear(self) -> None:
         """Removes an earlier run's best actors (a fresh run starts without)."""
-        import shutil
-
         shutil.rmtree(self.directory, ignore_errors=True)
         self._params, self._meta = None, None
 
     def read_meta(self) -> dict[str, Any]:
-        """``{"score": [S], "env_steps": [S]}`` as saved."""
-        import json
+        """``{"score": [S], "env_steps": [S], "params": name}`` as saved.
 
+        Raises:
+            FileNotFoundError: no best actors.
+            RunFileError: ``meta.json`` is not valid JSON or lacks a field (naming it).
+        """
         if not self.exists():
             raise FileNotFoundError(
                 f"no best actors in {self.directory}; train with --save-best-actors"
             )
-        with open(self.meta_path) as f:
-            return json.load(f)
+        meta = read_json(self.meta_path)
+        missing = [k for k in ("score", "env_steps") if not isinstance(meta.get(k), list)]
+        if missing:
+            raise RunFileError(f"{self.meta_path} has no list {missing[0]!r}; it is damaged")
+        return {"params": "params", **meta}
 
     def restore(self, target, required=None):
         """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...]).
@@ -288,7 +412,11 @@ class BestActors:
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
         checkpointer = ocp.StandardCheckpointer()
         try:
-            params = checkpointer.restore(os.path.join(self.directory, "params"), abstract)
+            params = checkpointer.restore(os.path.join(self.directory, meta["params"]), abstract)
+        except Exception as error:  # orbax/tensorstore: ValueError, OSError, ...
+            raise CheckpointReadError(
+                f"best actors {self.directory}/{meta['params']}: {_read_problem(error)}"
+            ) from error
         finally:
             checkpointer.close()
         self._params = jax.tree.map(np.asarray, params)
@@ -303,8 +431,6 @@ class BestActors:
             scores: per run, the evaluation's score (higher is better).
             env_steps: the env step of the evaluation.
         """
-        import json
-
         if self._meta is None:
             if self.exists():
                 self.restore(actor_params, required=())  # a resumed run continues its best
@@ -334,13 +460,19 @@ class BestActors:
         for i in improved:
             self._meta["score"][i] = float(scores[i])
             self._meta["env_steps"][i] = int(env_steps)
+        # Crash safe: the params go to a new directory, then meta.json (written
+        # atomically) names it, then the older directories go.
+        name = f"params-{int(env_steps)}"
         os.makedirs(self.directory, exist_ok=True)
         checkpointer = ocp.StandardCheckpointer()
         try:
-            checkpointer.save(os.path.join(self.directory, "params"), self._params, force=True)
+            checkpointer.save(os.path.join(self.directory, name), self._params, force=True)
             checkpointer.wait_until_finished()
         finally:
             checkpointer.close()
-        with open(self.meta_path, "w") as f:
-            json.dump(self._meta, f, indent=1)
+        self._meta["params"] = name
+        write_json(self.meta_path, self._meta)
+        for entry in os.listdir(self.directory):
+            if entry.startswith("params") and entry != name:
+                shutil.rmtree(os.path.join(self.directory, entry), ignore_errors=True)
         return improved

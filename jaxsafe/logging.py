@@ -29,6 +29,64 @@ def summarize(per_run: list[dict[str, float]]) -> dict[str, Any]:
     return record
 
 
+class RunFileError(ValueError):
+    """A file of a run directory is not valid JSON (damaged or cut short) or lacks a field."""
+
+
+def _json_problem(path: str, error: ValueError, line: int | None = None) -> RunFileError:
+    where = f"{path} line {line}" if line is not None else path
+    if isinstance(error, json.JSONDecodeError):
+        what = f"{error.msg} at line {error.lineno} column {error.colno}"
+        if line is not None:
+            what = f"{error.msg} at column {error.colno}"
+    else:
+        what = str(error).splitlines()[0]
+    return RunFileError(f"{where} is not valid JSON ({what}); the file is damaged or cut short")
+
+
+def read_json(path: str) -> Any:
+    """The JSON value in ``path``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        RunFileError: not valid JSON, as one line naming the file and the position.
+    """
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise _json_problem(path, error) from None
+
+
+def read_jsonl(path: str, *, drop_cut_last: bool = False) -> list[dict[str, Any]]:
+    """The records of a JSON-lines file (empty lines skipped).
+
+    Args:
+        path: the file.
+        drop_cut_last: a last line without its newline that is not valid JSON (the
+            writer was killed while writing it) is left out instead of an error.
+
+    Raises:
+        RunFileError: a line is not a JSON object (naming the file and the line).
+    """
+    with open(path, encoding="utf-8", errors="replace") as f:
+        lines = f.readlines()
+    records = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as error:
+            if drop_cut_last and number == len(lines) and not line.endswith("\n"):
+                break
+            raise _json_problem(path, error, number) from None
+        if not isinstance(record, dict):
+            raise RunFileError(f"{path} line {number} is not a JSON object; the file is damaged")
+        records.append(record)
+    return records
+
+
 def _json_default(value):
     if isinstance(value, np.generic):
         return value.item()
@@ -57,14 +115,15 @@ class MetricsWriter:
         os.makedirs(out_dir, exist_ok=True)
         self.path = os.path.join(out_dir, "metrics.jsonl")
         if resume_step is not None and os.path.exists(self.path):
-            with open(self.path) as f:
-                kept = [
-                    line
-                    for line in f
-                    if line.strip() and json.loads(line).get("env_steps", 0) <= resume_step
-                ]
-            with open(self.path, "w") as f:
-                f.writelines(kept)
+            kept = [
+                r
+                for r in read_jsonl(self.path, drop_cut_last=True)
+                if r.get("env_steps", 0) <= resume_step
+            ]
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in kept)
+            os.replace(tmp, self.path)
         elif resume_step is None and os.path.exists(self.path):
             os.remove(self.path)
         self._file = open(self.path, "a")  # noqa: SIM115 - closed in close()
@@ -103,9 +162,22 @@ def _duration(seconds: float) -> str:
 
 
 class Progress:
-    """A one-line progress bar on stderr: env steps, env steps/s and ETA.
+    """Progress of a whole run on stderr: a line per phase and a training bar.
 
-    On a terminal the line is redrawn in place; otherwise one line is printed per update.
+    :meth:`phase` prints what runs now on a line of its own (compiling, a periodic
+    evaluation, the final evaluation) and :meth:`done` how long it took, so no stretch
+    of the run passes in silence. :meth:`update` draws the bar: env steps, the training
+    rate and the ETA. The rate counts training chunks only (the caller passes each chunk's
+    measured seconds), so compiling and evaluating do not distort it; the ETA is the
+    remaining steps at that rate plus ``pending_seconds``, the caller's estimate of the
+    periodic evaluations still to come. On a terminal the bar is redrawn in place;
+    otherwise one line is printed per update.
+
+    Args:
+        total: env steps of the whole run.
+        start: env steps already done (a resumed run).
+        stream: where to write (default: stderr).
+        width: characters of the bar.
     """
 
     def __init__(self, total: int, start: int = 0, stream=None, width: int = 30):
@@ -115,29 +187,86 @@ class Progress:
         self.width = width
         self.start_time = time.perf_counter()
         self.interactive = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._steps = int(start)
+        self._train_steps = 0
+        self._train_seconds = 0.0
+        self._open_line = False
+        self._phase_start: float | None = None
+        self._last_update = self.start_time
 
-    def update(self, steps: int, extra: str = "") -> None:
-        elapsed = time.perf_counter() - self.start_time
-        rate = (steps - self.start_steps) / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - steps) / rate if rate > 0 else float("inf")
+    @property
+    def rate(self) -> float:
+        """Env steps per second of training chunks so far (0 before the first)."""
+        return self._train_steps / self._train_seconds if self._train_seconds > 0 else 0.0
+
+    def _end_line(self) -> None:
+        if self._open_line:
+            self.stream.write("\n")
+            self._open_line = False
+
+    def phase(self, text: str) -> None:
+        """Prints ``text ...`` on its own line (e.g. ``compiling the training program``)."""
+        self._end_line()
+        self.stream.write(f"{text} ...\n")
+        self.stream.flush()
+        self._phase_start = time.perf_counter()
+
+    def done(self, text: str = "done") -> float:
+        """Prints ``text in X s`` for the last :meth:`phase`; returns its seconds."""
+        seconds = time.perf_counter() - (self._phase_start or time.perf_counter())
+        self._end_line()
+        self.stream.write(f"  {text} in {seconds:.1f} s\n")
+        self.stream.flush()
+        self._phase_start = None
+        return seconds
+
+    def update(
+        self,
+        steps: int,
+        extra: str = "",
+        *,
+        chunk_seconds: float | None = None,
+        pending_seconds: float = 0.0,
+    ) -> None:
+        """Redraws the bar at ``steps``.
+
+        Args:
+            steps: env steps done.
+            extra: text after the numbers (e.g. the training success rate).
+            chunk_seconds: measured seconds of the training since the last update
+                (None: the wall-clock time since then).
+            pending_seconds: estimated seconds of work still to come besides training.
+        """
+        now = time.perf_counter()
+        if chunk_seconds is None:
+            chunk_seconds = now - self._last_update
+        self._last_update = now
+        self._train_steps += int(steps) - self._steps
+        self._train_seconds += max(float(chunk_seconds), 0.0)
+        self._steps = int(steps)
+        rate = self.rate
+        remaining = max(self.total - steps, 0)
+        eta = remaining / rate + pending_seconds if rate > 0 else float("inf")
+        if remaining == 0:
+            eta = pending_seconds
         filled = int(self.width * min(steps / self.total, 1.0))
         bar = "#" * filled + "-" * (self.width - filled)
         line = (
             f"[{bar}] {steps:,}/{self.total:,} env steps | {rate:,.0f} steps/s | "
-            f"elapsed {_duration(elapsed)} | ETA {_duration(eta)}"
+            f"elapsed {_duration(now - self.start_time)} | ETA {_duration(eta)}"
         )
         if extra:
             line += f" | {extra}"
         if self.interactive:
             self.stream.write("\r\033[K" + line)
+            self._open_line = True
         else:
             self.stream.write(line + "\n")
         self.stream.flush()
 
     def close(self) -> None:
-        if self.interactive:
-            self.stream.write("\n")
-            self.stream.flush()
+        self._end_line()
+        self.stream.flush()
 
 
 def write_json(path: str, data: dict[str, Any]) -> None:

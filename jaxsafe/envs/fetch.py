@@ -35,9 +35,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from jaxsafe import quiet
 from jaxsafe.envs.base import EnvState, EpisodeStats, Obs
+
+mjx = quiet.import_mjx()
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets")
 CONTROL_DT = 0.04  # seconds per env step (SPEC A.1: 20 x 0.002)

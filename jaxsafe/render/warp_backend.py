@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from jaxsafe import quiet
 from jaxsafe.render import camera as camera_lib
 from jaxsafe.render.raycast import sky_color
 
@@ -54,6 +55,7 @@ INSTALL_HINT = (
 def warp_available() -> bool:
     """Whether MJX found ``warp-lang`` (``mujoco.mjx`` tries to import it on its import)."""
     try:
+        quiet.import_mjx()
         import mujoco.mjx.warp as mjxw
     except ImportError:
         return False
@@ -149,7 +151,7 @@ def make_warp_renderer(
         ImportError: ``warp-lang`` is missing (with the ``pip install`` line).
     """
     _require_warp()
-    from mujoco import mjx
+    mjx = quiet.import_mjx()
 
     m_render, mapping = build_render_model(spec, cam, width, height)
     cam_id = m_render.camera(CAMERA_NAME).id
