@@ -62,7 +62,9 @@ def _read_problem(error: BaseException) -> str:
     if len(first) > 160:
         first = first[:157] + "..."
     if files:
-        return f"file {files[-1]} cannot be read ({type(error).__name__})"
+        code = re.match(r"([A-Z_]{4,}):", text.strip())  # tensorstore's status, e.g. DATA_LOSS
+        kind = code.group(1) if code else type(error).__name__
+        return f"file {files[-1]} cannot be read (truncated or damaged: {kind})"
     return f"{type(error).__name__}: {first}"
 
 

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 
+import flax.struct
 import jax
+import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from jaxsafe import loop, sweep
-from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError
+from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError, CheckpointReadError
 from jaxsafe.config import to_dict
 from tests.probes import PointReach
 from tests.test_loop import TINY, _hparams, assert_trees_close
@@ -94,3 +98,104 @@ def test_checkpoint_without_replay(program, tmp_path):
     restored, _ = checkpointer.restore(target)
     assert restored.replay is None
     assert_trees_close(restored.agent, state.agent, rtol=0, atol=0)
+
+
+# --- crash safety: half-written and damaged steps (a small stand-in state) ---
+
+
+@flax.struct.dataclass
+class _Small:
+    weights: jax.Array
+    replay: jax.Array | None = None
+
+
+def _small(value: float) -> _Small:
+    return _Small(weights=jnp.full((64,), value), replay=jnp.arange(8.0) + value)
+
+
+_SMALL_TARGET = jax.eval_shape(lambda: _small(0.0))
+
+
+def _saved(tmp_path, steps=(32, 64)) -> Checkpointer:
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"), max_to_keep=5)
+    for step in steps:
+        checkpointer.save(step, _small(float(step)), {"host": {"evals": step}})
+    return checkpointer
+
+
+def _truncate_state_files(step_dir: str) -> None:
+    for root, _, files in os.walk(os.path.join(step_dir, "state")):
+        if os.path.basename(root) == "d":  # the array data files of orbax's OCDBT store
+            for name in files:
+                path = os.path.join(root, name)
+                with open(path, "r+b") as f:
+                    f.truncate(os.path.getsize(path) // 2)
+
+
+def test_a_save_cut_short_is_never_picked(tmp_path):
+    # orbax writes into <step>.orbax-checkpoint-tmp-<time> and renames when complete: a
+    # kill -9 during the save of step 96 leaves such a directory, which is not a step.
+    checkpointer = _saved(tmp_path)
+    checkpointer.close()
+    partial = tmp_path / "ckpt" / "96.orbax-checkpoint-tmp-1765800000"
+    shutil.copytree(tmp_path / "ckpt" / "64", partial)
+    shutil.rmtree(partial / "state" / "d")
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"), max_to_keep=5)
+    assert checkpointer.all_steps() == [32, 64] and checkpointer.latest_step() == 64
+    state, meta = checkpointer.restore(_SMALL_TARGET)
+    assert checkpointer.restored_step == 64 and meta["host"] == {"evals": 64}
+    np.testing.assert_array_equal(state.weights, np.full((64,), 64.0))
+
+
+def test_truncated_newest_step_falls_back_to_the_previous_one(tmp_path, capsys):
+    checkpointer = _saved(tmp_path)
+    _truncate_state_files(checkpointer.step_path(64))
+    state, meta = checkpointer.restore(_SMALL_TARGET)
+    assert checkpointer.restored_step == 32 and checkpointer.unreadable_steps == [64]
+    assert meta["host"] == {"evals": 32}
+    np.testing.assert_array_equal(state.weights, np.full((64,), 32.0))
+    err = capsys.readouterr().err
+    assert f"checkpoint step 64 ({checkpointer.step_path(64)})" in err, err
+    assert os.path.join(checkpointer.step_path(64), "state", "d") in err, err  # the file
+    assert "using checkpoint step 32, the newest readable one (skipped: 64)" in err, err
+    # Asked for by name, the damaged step is an error naming it (no silent fallback).
+    with pytest.raises(CheckpointReadError, match=r"checkpoint step 64 \(.*/ckpt/64\): file "):
+        checkpointer.restore(_SMALL_TARGET, 64)
+    # A resumed run moves it aside and writes step 64 again.
+    moved = checkpointer.set_aside([64])
+    assert moved == [os.path.join(checkpointer.directory, "unreadable", "64")]
+    assert checkpointer.all_steps() == [32]
+    checkpointer.save(64, _small(64.0), {})
+    assert checkpointer.all_steps() == [32, 64]
+    np.testing.assert_array_equal(checkpointer.restore(_SMALL_TARGET)[0].weights, 64.0)
+
+
+def test_damaged_metadata_and_foreign_checkpoints_are_named(tmp_path):
+    checkpointer = _saved(tmp_path, steps=(32,))
+    meta_file = os.path.join(checkpointer.step_path(32), "meta", "metadata")
+    with open(meta_file, "r+b") as f:
+        f.truncate(10)
+    with pytest.raises(CheckpointReadError) as error:
+        checkpointer.restore(_SMALL_TARGET)
+    assert str(error.value).startswith(f"checkpoint step 32 ({checkpointer.step_path(32)}): metadata")
+    # A step directory of another orbax program: its meta item is no jaxsafe metadata.
+    foreign = ocp.CheckpointManager(str(tmp_path / "foreign"), item_names=("state", "meta"))
+    foreign.save(7, args=ocp.args.Composite(state=ocp.args.StandardSave({"w": jnp.ones(3)}),
+                                            meta=ocp.args.JsonSave({"note": "not jaxsafe"})))
+    foreign.wait_until_finished()
+    foreign.close()
+    with pytest.raises(CheckpointReadError, match=r"step 7 .* was not written by jaxsafe"):
+        Checkpointer(str(tmp_path / "foreign")).restore(_SMALL_TARGET)
+
+
+def test_no_readable_checkpoint_lists_every_step(tmp_path):
+    checkpointer = _saved(tmp_path)
+    for step in (32, 64):
+        _truncate_state_files(checkpointer.step_path(step))
+    with pytest.raises(CheckpointReadError) as error:
+        checkpointer.restore(_SMALL_TARGET)
+    message = str(error.value)
+    assert message.startswith(f"no checkpoint in {checkpointer.directory} can be read:")
+    assert "checkpoint step 64" in message and "checkpoint step 32" in message
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint at step 48 .* \[32, 64\]"):
+        checkpointer.restore(_SMALL_TARGET, 48)
