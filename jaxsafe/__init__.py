@@ -7,7 +7,9 @@ Public entry points (imported lazily, so ``import jaxsafe`` stays cheap):
 - ``jaxsafe.TrainConfig``: the static run configuration (:mod:`jaxsafe.config`);
 - ``jaxsafe.make_sac``: the SAC agent with safety critics (:mod:`jaxsafe.algos.sac`);
 - ``jaxsafe.make_pixel_sac`` / ``make_drq`` / ``make_sac_ae``: the pixel agents
-  (:mod:`jaxsafe.algos.pixel_sac`).
+  (:mod:`jaxsafe.algos.pixel_sac`);
+- ``jaxsafe.load_policy(run_dir)``: a trained run as a pure ``act(obs) -> action``
+  (:mod:`jaxsafe.policy`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ _EXPORTS = {
     "make_pixel_sac": ("jaxsafe.algos.pixel_sac", "make_pixel_sac"),
     "make_drq": ("jaxsafe.algos.drq", "make_drq"),
     "make_sac_ae": ("jaxsafe.algos.sac_ae", "make_sac_ae"),
+    "load_policy": ("jaxsafe.policy", "load_policy"),
 }
 
 

@@ -184,8 +184,7 @@ class Checkpointer:
             meta = restored["meta"]
         except Exception as error:  # orbax raises several types for damaged files
             raise CheckpointReadError(
-                f"checkpoint step {step} ({self.step_path(step)}): metadata "
-                f"{_read_problem(error)}"
+                f"checkpoint step {step} ({self.step_path(step)}): metadata {_read_problem(error)}"
             ) from error
         if not isinstance(meta, dict) or "layout" not in meta:
             raise CheckpointReadError(

@@ -9,6 +9,7 @@ once per combination of the safety-evaluation settings given:
     python -m jaxsafe.evaluate runs/table54 --safety-eval-samples 1 2 5 10 \\
         --safety-threshold 0.0 0.05 0.1 0.2 0.5                   # Table 5.5's (n, delta) grid
     python -m jaxsafe.evaluate runs/teacher_push --best-actors   # Table 5.1: best_model actors
+    python -m jaxsafe.evaluate runs/default --video eval.mp4     # a video instead of numbers
 
 ``--safety-eval-samples`` (n, static: one compiled evaluation per value) and
 ``--safety-threshold`` (delta, traced: set for every run) change the selector of the
@@ -16,6 +17,11 @@ once per combination of the safety-evaluation settings given:
 not change across the grid. ``--policy deterministic`` evaluates every run with tanh(mu).
 The replay buffer is not read. Writes ``RUN/evaluation.json`` (or ``--out``): one entry per
 setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_cost_mode``.
+
+``--video PATH`` writes a video of ``--video-episodes`` evaluation episodes of run
+``--video-run`` instead (its policy as in the evaluation, the eval seed's episodes,
+MuJoCo's CPU renderer: the whole table at 480 x 480, real time; mp4, or gif without
+``imageio-ffmpeg``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import tyro
 
 from jaxsafe import loop, sweep
@@ -68,6 +75,13 @@ class EvaluateArgs:
     They are in RUN/best_actors (trained with --save-best-actors);
     Table 5.1 evaluates the teachers so. The critics (used only by
     the safety-evaluation selector) stay the checkpoint's."""
+    video: str | None = None
+    """Write a video of evaluation episodes to this path (.mp4 or .gif) instead of
+    evaluating; rendered with MuJoCo's CPU renderer (Fetch tasks)."""
+    video_episodes: int = 1
+    """Episodes in the video (played one after the other)."""
+    video_run: int = 0
+    """Which run of the program (index in config.json's run table) the video shows."""
 
 
 def _validate(args: EvaluateArgs) -> None:
@@ -75,6 +89,8 @@ def _validate(args: EvaluateArgs) -> None:
         value = getattr(args, name)
         if value is not None and value <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    if args.video_episodes <= 0:
+        raise ValueError(f"--video-episodes must be > 0, got {args.video_episodes}")
     bad = [n for n in args.safety_eval_samples if n < 1]
     if bad:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
@@ -239,6 +255,32 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     }
 
 
+def write_run_video(args: EvaluateArgs) -> str:
+    """Plays ``args.video_episodes`` episodes of run ``args.video_run`` and writes the
+    video to ``args.video``; returns the path written (host)."""
+    from jaxsafe.policy import load_policy, play_episodes, without_auto_reset
+    from jaxsafe.render.video import episode_frames, write_video
+
+    _validate(args)
+    policy = load_policy(
+        args.run, run=args.video_run, step=args.step, best_actor=args.best_actors,
+        policy=args.policy,
+    )  # fmt: skip
+    env = make_env(without_auto_reset(policy.config))
+    scene = env
+    while not hasattr(scene, "mj_model") and hasattr(scene, "env"):
+        scene = scene.env  # e.g. the pixel wrapper around a Fetch task
+    if not hasattr(scene, "mj_model"):
+        raise ValueError(
+            f"env {policy.config.env!r} has no MuJoCo model (mj_model) to render; "
+            "--video needs a Fetch task"
+        )
+    seed = policy.config.eval_seed if args.eval_seed is None else args.eval_seed
+    states = play_episodes(env, policy.act, jax.random.PRNGKey(seed), args.video_episodes)
+    frames = [episode_frames(scene, states, env_index=i) for i in range(args.video_episodes)]
+    return write_video(args.video, np.concatenate(frames), fps=1.0 / scene.dt)
+
+
 def _summary(result: dict[str, Any]) -> str:
     lines = [f"{result['run']} at env step {result['env_steps']}:"]
     lines.append(f"{'n':>3} {'delta':>7}  {'group':<22} {'success':>8} {'return':>9} {'cost':>8}")
@@ -259,6 +301,13 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     args = tyro.cli(EvaluateArgs, args=argv)
     try:
+        if args.video is not None:
+            path = write_run_video(args)
+            print(
+                f"wrote {path} ({args.video_episodes} episode(s) of run {args.video_run})",
+                file=sys.stderr,
+            )
+            return 0
         result = evaluate_run(args)
     except (ValueError, CheckpointMismatchError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -95,3 +95,83 @@ def test_bad_input_is_named(tmp_path, capsys, trained):
     assert evaluate.main([out, "--step", "12345"]) == 1
     err = capsys.readouterr().err
     assert "no checkpoint at step 12345" in err and "available steps: [96]" in err
+
+
+def test_load_policy_replays_the_final_evaluation(trained):
+    # make_evaluate plays batch b from fold_in(PRNGKey(eval_seed), b) with the same key
+    # splits as play_episodes, so the loaded policies reproduce final.json exactly: the
+    # selector for safety_evaluation runs, tanh(mu) for reward runs.
+    import jax.numpy as jnp
+
+    import jaxsafe
+    from jaxsafe.policy import play_episodes
+
+    out, final = trained
+    for expected in final["runs"]:
+        policy = jaxsafe.load_policy(out, run=expected["name"])
+        assert policy.run.index == expected["index"] and policy.step == 96
+        assert policy.policy == expected["policy"]
+        key = jax.random.PRNGKey(final["eval_seed"])
+        success = returns = costs = 0.0
+        for batch in range(2):  # 8 final-evaluation episodes, 4 at a time
+            states = play_episodes(policy.env, jax.jit(policy.act), jax.random.fold_in(key, batch), 4)
+            success += float(jnp.sum(states.is_success[-1].astype(jnp.float32)))
+            returns += float(jnp.sum(jnp.sum(states.reward[1:], axis=0)))
+            costs += float(jnp.sum(jnp.sum(states.cost[1:], axis=0)))
+        assert success / 8 == pytest.approx(expected["eval/success_rate"], abs=1e-6)
+        assert returns / 8 == pytest.approx(expected["eval/episode_return"], rel=1e-5)
+        assert costs / 8 == pytest.approx(expected["eval/episode_cost"], rel=1e-5, abs=1e-6)
+    obs = policy.env.reset(jax.random.PRNGKey(1)).obs
+    action = policy.act(obs)
+    assert action.shape == (4,) and bool(jnp.all(jnp.abs(action) <= 1.0))
+    assert jnp.array_equal(jax.jit(policy.act)(obs), action)
+    with pytest.raises(ValueError, match=r"run 9 does not exist; the program has runs 0..3"):
+        jaxsafe.load_policy(out, run=9)
+
+
+def test_video_needs_a_mujoco_scene(trained, tmp_path, capsys):
+    out, _ = trained
+    assert evaluate.main([out, "--video", str(tmp_path / "v.mp4")]) == 1
+    assert "has no MuJoCo model (mj_model) to render; --video needs a Fetch task" in (
+        capsys.readouterr().err)
+    assert evaluate.main([out, "--video", str(tmp_path / "v.mp4"), "--video-episodes", "0"]) == 1
+    assert "--video-episodes must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_video_of_a_fetch_run(tmp_path, capsys):
+    # A FetchReach run directory with the untrained state as its checkpoint (training is
+    # not what is tested here): config.json + checkpoints/0.
+    import imageio_ffmpeg
+    import numpy as np
+
+    from jaxsafe import loop, sweep
+    from jaxsafe.checkpoint import Checkpointer
+    from jaxsafe.config import TrainConfig, to_dict
+    from jaxsafe.logging import write_json
+
+    config = TrainConfig(env="FetchReach", feature_dim=8, hidden_dims=(16,), num_envs=1,
+                         replay_capacity=64, batch_size=4, init_steps=2, log_interval=4,
+                         total_env_steps=4, eval_interval=0, env_options=("episode_length=10",))
+    env = train.make_env(config)
+    runs = sweep.make_runs(config)
+    spec = loop.get_algo(config.algo, config.pixels)
+    parts = loop.make_train_parts(config, env, replay=loop.build_replay(config, env))
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    hparams = sweep.make_run_hyperparams(config, runs, spec.make_hyperparams,
+                                         spec.cost_mode_hyperparams)
+    state = program.init(sweep.run_keys(runs), hparams)
+    out = str(tmp_path)
+    write_json(os.path.join(out, "config.json"), {"config": to_dict(config)})
+    Checkpointer(os.path.join(out, "checkpoints")).save(0, state, {"config": to_dict(config)})
+
+    video = str(tmp_path / "eval.mp4")
+    assert evaluate.main([out, "--video", video, "--video-episodes", "2"]) == 0
+    assert f"wrote {video} (2 episode(s) of run 0)" in capsys.readouterr().err
+    frames, seconds = imageio_ffmpeg.count_frames_and_secs(video)
+    assert (frames, seconds) == (2 * 11, pytest.approx(22 / 25))  # reset + 10 steps each, 25 fps
+    reader = imageio_ffmpeg.read_frames(video)
+    size = next(reader)["size"]
+    frame = np.frombuffer(next(reader), np.uint8).reshape(size[1], size[0], 3)
+    reader.close()
+    assert size == (480, 480) and frame.std() > 10  # a rendered scene, not a blank image
