@@ -217,3 +217,16 @@ def test_module_entry_point_help():
     for flag in ["--env", "--algo", "--cost", "--num-envs", "--total-env-steps", "--seeds",
                  "--out", "--preset", "--resume", "--sweep.critic-lr", "--hparams.gamma"]:
         assert flag in result.stdout, flag
+
+
+def test_tensorboard_reads_the_event_files(finished_run):
+    # What `tensorboard --logdir` shows (the `tensorboard` extra installs it).
+    accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    events = accumulator.EventAccumulator(os.path.join(finished_run, "tb"))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    assert "train/success_rate" in tags and "runs/1/train/success_rate" in tags
+    assert [e.step for e in events.Scalars("train/success_rate")] == [32, 64, 96]
+    assert [e.step for e in events.Scalars("eval/success_rate")] == [64]
+    means = [r["train/success_rate"] for r in _records(finished_run)]
+    assert [e.value for e in events.Scalars("train/success_rate")] == pytest.approx(means)
