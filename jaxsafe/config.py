@@ -1,4 +1,4 @@
-"""Run configuration: the static/traced split (STYLE 4.3, 6).
+"""Run configuration: the static/traced split (STYLE 3, 6).
 
 - :class:`TrainConfig` is **static**: shapes, loop lengths, intervals, network sizes,
   booleans that change the graph. It is frozen and hashable; ``make_train`` closes over
@@ -23,7 +23,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 CostMode = Literal["none", "reward", "safety_training", "safety_evaluation", "lagrangian"]
 COST_MODES: tuple[str, ...] = (
@@ -37,6 +37,23 @@ COST_MODES: tuple[str, ...] = (
 ``none`` ignores cost; ``reward`` trains on r - c (SPEC C.3 CostWrapper); ``safety_training``
 adds the cost critic to the actor loss; ``safety_evaluation`` trains the cost critic and
 selects low-cost actions at evaluation; ``lagrangian`` learns a Lagrange multiplier."""
+
+HerStrategy = Literal["none", "future", "final", "episode"]
+HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
+"""Hindsight replay strategies (``jaxsafe.her``): none (off); future, final, episode (where
+the relabelled goal comes from in the sample's episode)."""
+
+
+def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
+    """Raises ValueError for a bad hindsight strategy, relabel ratio or n-step length."""
+    if her not in HER_STRATEGIES:
+        raise ValueError(f"unknown her strategy {her!r}; choose one of {list(HER_STRATEGIES)}")
+    if isinstance(her_ratio, bool) or not isinstance(her_ratio, int | float):
+        raise ValueError(f"her_ratio must be a number in [0, 1], got {her_ratio!r}")
+    if not 0.0 <= her_ratio <= 1.0:
+        raise ValueError(f"her_ratio must be in [0, 1], got {her_ratio}")
+    if isinstance(n_step, bool) or not isinstance(n_step, int) or n_step < 1:
+        raise ValueError(f"n_step must be an int >= 1 (1: one-step targets), got {n_step!r}")
 
 
 @dataclass(frozen=True)
@@ -164,6 +181,28 @@ class TrainConfig:
     """Update the actor every n gradient steps."""
     target_update_freq: int = 1
     """Polyak-update the targets every n gradient steps."""
+    layer_norm: bool = True
+    """LayerNorm between each hidden Linear and its ReLU in the state agent's actor and
+    critics, projection layer included (the thesis' networks, SPEC C.1, have them; so has
+    FastSAC's critic). --no-layer-norm: plain MLPs (state SAC only)."""
+    obs_norm: bool = False
+    """Normalise the state agent's flat observation with a running mean and variance
+    (jaxsafe.normalization), updated from every collected observation; the statistics
+    live in the agent state, so checkpoints, evaluation and a teacher built from the run
+    use them. State SAC only."""
+    obs_norm_clip: float = 5.0
+    """Bound of a normalised observation value, in standard deviations (--obs-norm)."""
+    obs_norm_eps: float = 0.01
+    """Smallest standard deviation the normaliser divides by (--obs-norm)."""
+    num_atoms: int = 0
+    """0: scalar reward critic. N >= 2: a categorical (C51) reward critic on N atoms
+    spread evenly over [v_min, v_max] (FastTD3 uses 101); the cost critic stays scalar.
+    State SAC only."""
+    v_min: float = -50.0
+    """Lowest atom of the categorical critic's support (--num-atoms > 0); returns below
+    it are clipped to it. Not sweepable (static)."""
+    v_max: float = 50.0
+    """Highest atom of the categorical critic's support (--num-atoms > 0)."""
 
     teacher: str | None = None
     """Preference Reward (SPEC D): a finished state-SAC run of the same env.
@@ -239,6 +278,20 @@ class TrainConfig:
     init_burst: bool = False
     """Run ``init_steps`` gradient updates at once when ``init_steps`` is reached
     (SPEC C.2, the original loop) instead of the regular round."""
+    her: HerStrategy = "none"
+    """Hindsight experience replay (state SAC): relabel --her-ratio of every sampled batch
+    with an achieved goal of the same episode. future: of a uniformly drawn step from this
+    one to the episode's newest stored step; final: of that newest stored step; episode: of
+    any stored step of the episode; none: off. The reward is recomputed with the env's
+    compute_reward for the new goal, the cost is kept. Not with --teacher (its reward is
+    not recomputed) nor --pixels (the goal is in the image)."""
+    her_ratio: float = 0.8
+    """Share of each batch whose goal --her relabels (exactly round(ratio * batch_size)
+    samples; 0.8 is the original HER's k = 4)."""
+    n_step: int = 1
+    """n-step returns: discounted sums of up to N consecutive stored steps of the same
+    episode, bootstrapped with gamma^n from the last one's next observation (a truncation
+    bootstraps, a termination does not). 1: one-step targets. State SAC only."""
 
     chunk_length: int | None = None
     """Iterations per compiled chunk (the host logs/evaluates/checkpoints between
@@ -301,6 +354,12 @@ class TrainConfig:
         return math.ceil(iterations / self.update_every) * self.update_every
 
     @property
+    def episode_replay(self) -> bool:
+        """The replay stores ``episode_step`` and samples with :mod:`jaxsafe.her`
+        (hindsight replay or n-step returns)."""
+        return self.her != "none" or self.n_step > 1
+
+    @property
     def agent_cost_mode(self) -> str:
         """The agent's static cost mode: ``cost``, or ``per_run`` when ``sweep.cost`` lists
         modes (``jaxsafe.algos.sac.PER_RUN``: each run's mode is traced)."""
@@ -342,7 +401,7 @@ def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
 
 
 def validate(config: TrainConfig) -> None:
-    """Eager checks with precise messages (STYLE 4.2). Raises ValueError."""
+    """Eager checks with precise messages (STYLE 2). Raises ValueError."""
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
     if config.sweep.cost:
@@ -439,7 +498,49 @@ def validate(config: TrainConfig) -> None:
         config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
     ):
         raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
+    check_goal_replay_options(config.her, config.her_ratio, config.n_step)
+    if config.her != "none" and config.teacher is not None:
+        raise ValueError(
+            f"her={config.her!r} with --teacher: the teacher reward is computed for the "
+            "episode's own goal and is not recomputed for a relabelled one; use --her none "
+            "with a teacher, or train without --teacher"
+        )
+    if config.pixels and config.episode_replay:
+        raise ValueError(
+            f"her={config.her!r} / n_step={config.n_step} apply to the state agents only "
+            "(a pixel agent's goal is drawn in its image); use --her none --n-step 1 with "
+            "--pixels"
+        )
+    _validate_recipe(config)
     parse_env_options(config.env_options)
+
+
+def _validate_recipe(config: TrainConfig) -> None:
+    """Checks of --layer-norm, --obs-norm and --num-atoms/--v-min/--v-max."""
+    from jaxsafe.algos.distributional import check_support
+    from jaxsafe.normalization import check_options
+
+    for name in ("layer_norm", "obs_norm"):
+        if not isinstance(getattr(config, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
+    check_options(config.obs_norm_clip, config.obs_norm_eps)
+    check_support(config.num_atoms, config.v_min, config.v_max)
+    if config.pixels:
+        changed = [
+            flag
+            for flag, on in (
+                ("--no-layer-norm", not config.layer_norm),
+                ("--obs-norm", config.obs_norm),
+                (f"--num-atoms {config.num_atoms}", config.num_atoms != 0),
+            )
+            if on
+        ]
+        if changed:
+            raise ValueError(
+                f"{', '.join(changed)}: supported by the state agent only (--algo sac "
+                "without --pixels); the pixel agents keep LayerNorm, raw pixels and a "
+                "scalar critic (--layer-norm, no --obs-norm, --num-atoms 0)"
+            )
 
 
 def to_dict(config: TrainConfig) -> dict[str, Any]:
