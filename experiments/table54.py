@@ -21,6 +21,8 @@ import os
 import sys
 from typing import Any
 
+from jaxsafe.logging import RunFileError, read_json
+
 # SPEC G, Table 5.4: (success, reward, cost), 3 agents each, 1000 episodes.
 THESIS_TABLE_5_4: dict[str, tuple[float, float, float]] = {
     "Reward Based": (0.675, -16.466, 3.115),
@@ -61,8 +63,7 @@ ROWS: dict[str, tuple[str, str, str]] = {
 def load_json(path: str) -> dict[str, Any]:
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} does not exist (is the run finished?)")
-    with open(path) as f:
-        return json.load(f)
+    return read_json(path)
 
 
 def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -161,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             for name in sorted(os.listdir(run))
             if name.startswith("evaluation") and name.endswith(".json")
         ]
-    except (FileNotFoundError, json.JSONDecodeError) as error:
+    except (FileNotFoundError, RunFileError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     rows54 = table_5_4(finals)

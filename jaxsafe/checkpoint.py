@@ -128,9 +128,17 @@ class Checkpointer:
         directory: checkpoint root (created if missing).
         max_to_keep: checkpoints kept (oldest deleted first).
         include_replay: save the replay buffer with the state.
+        read_only: only read (evaluation): the directory is not created.
     """
 
-    def __init__(self, directory: str, *, max_to_keep: int = 2, include_replay: bool = True):
+    def __init__(
+        self,
+        directory: str,
+        *,
+        max_to_keep: int = 2,
+        include_replay: bool = True,
+        read_only: bool = False,
+    ):
         self.directory = os.path.abspath(directory)
         self.include_replay = include_replay
         self.restored_step: int | None = None
@@ -138,7 +146,10 @@ class Checkpointer:
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False
+                max_to_keep=max_to_keep,
+                create=not read_only,
+                read_only=read_only,
+                enable_async_checkpointing=False,
             ),
             item_names=("state", "meta"),
         )

@@ -142,6 +142,7 @@ def restore_run(
     Raises:
         FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
             message lists the steps there are).
+        CheckpointReadError: no checkpoint (or not ``step``) can be read.
         CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
     """
     trained = load_run_config(run_dir)
@@ -157,23 +158,16 @@ def restore_run(
     replay = loop.build_replay(config, env, num_buffers=len(runs), check_memory=False)
     parts = loop.make_train_parts(config, env, replay=replay)
     program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
-    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
     try:
-        available = checkpointer.all_steps()
-        if not available:
-            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
-        if step is not None and step not in available:
-            raise FileNotFoundError(
-                f"no checkpoint at step {step} in {checkpointer.directory}; "
-                f"available steps: {sorted(available)}"
-            )
+        # Without --step: the newest readable checkpoint (a damaged newer one is named).
         state, _ = checkpointer.restore(
             program.abstract_state(keys, hparams),
             step,
             config=to_dict(trained),
             skip_replay=True,
         )
-        step = checkpointer.latest_step() if step is None else step
+        step = checkpointer.restored_step
     finally:
         checkpointer.close()
     return RestoredRun(

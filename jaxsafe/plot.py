@@ -17,7 +17,6 @@ drawing.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from jaxsafe.logging import RunFileError, read_json, read_jsonl
 from jaxsafe.sweep import setting_of
 
 DEFAULT_METRICS = ("eval/success_rate", "eval/episode_cost", "train/episode_return")
@@ -51,11 +51,10 @@ def _read_run(path: str) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     for required in (config_path, metrics_path):
         if not os.path.exists(required):
             raise FileNotFoundError(f"{required} does not exist (is {path!r} a training run?)")
-    with open(config_path) as f:
-        runs = json.load(f)["runs"]
-    with open(metrics_path) as f:
-        records = [json.loads(line) for line in f if line.strip()]
-    return runs, records
+    config = read_json(config_path)
+    if not isinstance(config, dict) or "runs" not in config:
+        raise RunFileError(f"{config_path} has no 'runs' table; it is not a jaxsafe run's")
+    return config["runs"], read_jsonl(metrics_path)
 
 
 # Means over the last 100 training episodes: undefined (logged as 0) before the first one.
@@ -175,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(PlotArgs, args=argv)
     try:
         out = plot(args)
-    except (FileNotFoundError, KeyError, ImportError) as error:
+    except (FileNotFoundError, KeyError, ImportError, RunFileError) as error:
         message = error.args[0] if isinstance(error, KeyError) else error
         print(f"error: {message}", file=sys.stderr)
         return 1

@@ -14,8 +14,9 @@ Use from a notebook or script::
 ``jax.vmap`` it for a batch) and returns the action the run's final evaluation would
 take: ``tanh(mu)``, or for ``safety_evaluation`` runs the safety-evaluation selector,
 which samples candidates from ``key`` (default ``PRNGKey(0)``). The observation goes
-through the run's own ``observation_fn`` (the flat state vector, or the pixel stack);
-jaxsafe's agents keep no observation normaliser, so there is none to apply.
+through the run's own ``observation_fn`` (the flat state vector, or the pixel stack) and,
+for a run trained with ``--obs-norm``, the agent's normaliser: its running statistics
+are part of ``policy.agent_state`` (``obs_norm``), frozen at the checkpoint's values.
 ``policy.apply(agent_state, obs, key)`` is the same with the parameters as an argument.
 :func:`play_episodes` plays whole episodes with it.
 """
@@ -92,6 +93,7 @@ def load_policy(
     Raises:
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
+    from jaxsafe.algos.sac import policy_params, with_policy_params
     from jaxsafe.checkpoint import BestActors
     from jaxsafe.evaluate import restore_run
 
@@ -100,9 +102,9 @@ def load_policy(
     restored = restore_run(run_dir, step=step)
     chosen = _pick_run(restored.runs, run)
     agent = restored.state.agent
-    if best_actor:
-        params = BestActors(run_dir).restore(agent.actor.params, required=[chosen.index])
-        agent = agent.replace(actor=agent.actor.replace(params=params))
+    if best_actor:  # the actor (and with --obs-norm its statistics) of the best evaluation
+        best = BestActors(run_dir).restore(policy_params(agent), required=[chosen.index])
+        agent = with_policy_params(agent, best)
     agent_state, hparams = jax.tree.map(
         lambda x: jnp.asarray(x)[chosen.index], (agent, restored.state.hparams)
     )

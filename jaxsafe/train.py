@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import json
 import os
 import sys
 import time
@@ -58,7 +57,7 @@ from jaxsafe.algos.sac import policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.evaluation import default_policy, make_evaluate
-from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
+from jaxsafe.logging import MetricsWriter, Progress, RunFileError, read_json, summarize, write_json
 
 
 class NonFiniteError(RuntimeError):
@@ -594,8 +593,13 @@ def load_run_config(out: str) -> TrainConfig:
         raise FileNotFoundError(
             f"{path} not found: pass the --out directory of a jaxsafe.train run"
         )
-    with open(path) as f:
-        return from_dict(json.load(f)["config"])
+    data = read_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
+        raise RunFileError(f"{path} has no 'config' object; it is not a jaxsafe run's")
+    try:
+        return from_dict(data["config"])
+    except (TypeError, ValueError) as error:
+        raise RunFileError(f"{path}: {error}") from None
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
