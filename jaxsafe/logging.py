@@ -193,6 +193,7 @@ class Progress:
         self._open_line = False
         self._phase_start: float | None = None
         self._last_update = self.start_time
+        self._pending = 0.0
 
     @property
     def rate(self) -> float:
@@ -220,6 +221,11 @@ class Progress:
         self._phase_start = None
         return seconds
 
+    def status(self, text: str) -> None:
+        """Redraws the bar at the current step with ``text`` (e.g. ``periodic evaluation
+        ...``) in place of the extra text; the rate is unchanged."""
+        self._draw(text, self._pending)
+
     def update(
         self,
         steps: int,
@@ -244,7 +250,12 @@ class Progress:
         self._train_steps += int(steps) - self._steps
         self._train_seconds += max(float(chunk_seconds), 0.0)
         self._steps = int(steps)
-        rate = self.rate
+        self._pending = pending_seconds
+        self._draw(extra, pending_seconds)
+
+    def _draw(self, extra: str, pending_seconds: float) -> None:
+        now = time.perf_counter()
+        steps, rate = self._steps, self.rate
         remaining = max(self.total - steps, 0)
         eta = remaining / rate + pending_seconds if rate > 0 else float("inf")
         if remaining == 0:

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -151,6 +152,9 @@ def test_progress_rate_counts_training_chunks_only():
     seconds = bar.done("compiled")
     bar.update(100, chunk_seconds=1.0)
     bar.update(300, chunk_seconds=1.0, pending_seconds=5.0)  # 200 steps/s over 2 s of chunks
+    time.sleep(0.05)  # e.g. a periodic evaluation: not training time
+    bar.status("periodic evaluation ...")
+    bar.update(400, chunk_seconds=1.0)
     bar.phase("final evaluation (8 episodes per run)")
     bar.close()
     lines = stream.getvalue().splitlines()
@@ -158,4 +162,7 @@ def test_progress_rate_counts_training_chunks_only():
     assert lines[1] == f"  compiled in {seconds:.1f} s"
     assert "300/1,000 env steps | 150 steps/s" in lines[3]
     assert lines[3].split("ETA ")[1] == "0:00:09"  # 700 / 150 + 5
-    assert lines[4] == "final evaluation (8 episodes per run) ..."
+    assert "300/1,000 env steps | 150 steps/s" in lines[4]
+    assert lines[4].endswith("ETA 0:00:09 | periodic evaluation ...")
+    assert "400/1,000 env steps | 133 steps/s" in lines[5]  # 400 / 3 s of chunks
+    assert lines[6] == "final evaluation (8 episodes per run) ..."
