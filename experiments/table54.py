@@ -21,7 +21,10 @@ import os
 import sys
 from typing import Any
 
-from jaxsafe.logging import RunFileError, read_json
+if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from experiments.rundirs import load_json  # noqa: E402
 
 # SPEC G, Table 5.4: (success, reward, cost), 3 agents each, 1000 episodes.
 THESIS_TABLE_5_4: dict[str, tuple[float, float, float]] = {
@@ -58,12 +61,6 @@ ROWS: dict[str, tuple[str, str, str]] = {
     "Safety Training": ("safety_training", "eval", ""),
     "Lagrangian (not in the thesis)": ("lagrangian", "eval", ""),
 }
-
-
-def load_json(path: str) -> dict[str, Any]:
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} does not exist (is the run finished?)")
-    return read_json(path)
 
 
 def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -162,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
             for name in sorted(os.listdir(run))
             if name.startswith("evaluation") and name.endswith(".json")
         ]
-    except (FileNotFoundError, RunFileError) as error:
+    except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     rows54 = table_5_4(finals)
