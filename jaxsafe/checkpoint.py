@@ -33,6 +33,7 @@ import os
 import re
 import shutil
 import sys
+import time
 from typing import Any
 
 import jax
@@ -488,3 +489,42 @@ class BestActors:
             if entry.startswith("params") and entry != name:
                 shutil.rmtree(os.path.join(self.directory, entry), ignore_errors=True)
         return improved
+
+
+class SaveSchedule:
+    """When the training loop writes a checkpoint (host bookkeeping, between chunks).
+
+    A checkpoint is due after a chunk that reached a multiple of ``interval`` env steps,
+    that ran a periodic evaluation (with ``at_eval``), or when ``minutes`` of wall-clock
+    time have passed since the last checkpoint (or the start).
+
+    Args:
+        env_steps: the env steps at the start (0, or a resumed run's step).
+        interval: env steps between checkpoints (0: none by steps).
+        at_eval: a checkpoint after every periodic evaluation.
+        minutes: wall-clock minutes between checkpoints (0: none by time).
+        clock: seconds now (monotonic), for tests.
+    """
+
+    def __init__(
+        self, env_steps: int, *, interval: int, at_eval: bool, minutes: float, clock=None
+    ):
+        self.interval, self.at_eval, self.seconds = interval, at_eval, 60.0 * minutes
+        self._clock = clock or time.monotonic
+        self.saved(env_steps)
+
+    def _next_multiple(self, env_steps: int) -> float:
+        if self.interval <= 0:
+            return float("inf")
+        return (env_steps // self.interval + 1) * self.interval
+
+    def due(self, env_steps: int, evaluated: bool) -> bool:
+        """Whether the chunk that reached ``env_steps`` (and ran a periodic evaluation
+        if ``evaluated``) should be followed by a checkpoint."""
+        by_time = self.seconds > 0 and self._clock() >= self._last + self.seconds
+        return env_steps >= self._next_step or (evaluated and self.at_eval) or by_time
+
+    def saved(self, env_steps: int) -> None:
+        """Notes a checkpoint at ``env_steps`` (now)."""
+        self._next_step = self._next_multiple(env_steps)
+        self._last = self._clock()

@@ -314,7 +314,13 @@ class TrainConfig:
     """Stop training once this much wall-clock has passed (checked between chunks; compile
     included), then run the final evaluation. None: no limit."""
     checkpoint_interval: int = 0
-    """Env steps between checkpoints; 0: only at the end and on Ctrl-C."""
+    """Env steps between checkpoints besides those below; 0: none by env steps."""
+    checkpoint_at_eval: bool = True
+    """A checkpoint after every periodic evaluation (a crash loses at most the steps
+    since the last one)."""
+    checkpoint_minutes: float = 5.0
+    """Minutes of wall-clock time between checkpoints (checked after each chunk);
+    0: none by time. Checkpoints are also written at the end and on Ctrl-C/SIGTERM."""
     checkpoint_replay: bool = True
     """Include the replay buffer in checkpoints (exact resume). Turn off for large
     (pixel) buffers; a resumed run then refills an empty buffer before updating."""
@@ -437,8 +443,14 @@ def validate(config: TrainConfig) -> None:
     for name in positive:
         if getattr(config, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
-    for name in ["updates_per_iteration", "init_steps", "eval_interval", "checkpoint_interval"]:
-        if getattr(config, name) < 0:
+    for name in [
+        "updates_per_iteration",
+        "init_steps",
+        "eval_interval",
+        "checkpoint_interval",
+        "checkpoint_minutes",
+    ]:
+        if not getattr(config, name) >= 0:  # also NaN
             raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
     if config.target_success is not None:
         if not 0.0 <= config.target_success <= 1.0:

@@ -31,8 +31,18 @@ Output directory (``--out``):
   with ``--sweep.cost`` also ``by_cost_mode`` (the mean over each mode's runs), with a
   hyper-parameter grid ``by_setting`` (the mean over each setting's seeds).
 
-Ctrl-C saves a checkpoint and exits with status 130 (resume with ``--resume``). A
-non-finite loss, metric or parameter stops the run with status 1 and a message naming it.
+Run directories are never mixed: a new run into an ``--out`` that holds a run is refused
+(``--resume`` continues it, ``--overwrite`` deletes it first), and ``--resume`` of a
+directory without a run is an error. Checkpoints are written after every periodic
+evaluation, every ``--checkpoint-minutes`` (5) of wall-clock time, every
+``--checkpoint-interval`` env steps (if set) and at the end; each is labelled with the env
+step of the state it holds. Ctrl-C (SIGINT) or SIGTERM lets the current chunk finish with
+its records and evaluation, saves a checkpoint and exits with status 130 / 143; a second
+signal stops at once, keeping the last checkpoint. ``--resume`` then continues from the
+newest readable checkpoint and writes the same ``metrics.jsonl`` records and
+``final.json`` as an uninterrupted run (timings aside; bit-identical while the replay
+buffer is in the checkpoint). A non-finite loss, metric or parameter stops the run with
+status 1 and a message naming it.
 """
 
 from __future__ import annotations
@@ -52,12 +62,13 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from jaxsafe import loop, sweep
+from jaxsafe import loop, rundir, sweep
 from jaxsafe.algos.sac import policy_params
-from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
+from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError, SaveSchedule
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.evaluation import default_policy, make_evaluate
 from jaxsafe.logging import MetricsWriter, Progress, RunFileError, read_json, summarize, write_json
+from jaxsafe.signals import StopRequests
 
 
 class NonFiniteError(RuntimeError):
@@ -79,7 +90,12 @@ class Args:
     """Start from a preset of experiments/presets.py (reach_fast, barrier_state, ...);
     other flags override its fields."""
     resume: bool = False
-    """Continue from the last checkpoint in --out; its config.json gives the defaults."""
+    """Continue the run in --out from its newest readable checkpoint; its config.json
+    gives the defaults. An error if --out holds no run."""
+    overwrite: bool = False
+    """Delete the run in --out (its config.json, metrics.jsonl, final.json, checkpoints/,
+    tb/, best_actors/) before training; without it a new run into a directory that holds
+    one is refused."""
     tensorboard: bool = True
     """Write TensorBoard event files."""
     progress: bool = True
@@ -214,6 +230,7 @@ def run(
     out: str,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     tensorboard: bool = True,
     progress: bool = True,
     devices: int = 1,
@@ -221,21 +238,30 @@ def run(
 ) -> dict[str, Any]:
     """Trains all runs of ``config`` and writes the output directory (host function).
 
+    Usable from a notebook or script as well: ``jaxsafe.train.run(config, "runs/x")``
+    with a :class:`jaxsafe.config.TrainConfig` returns what ``final.json`` holds.
+
     Args:
         config: the run configuration.
-        out: output directory.
-        resume: restore the last checkpoint in ``out/checkpoints``.
+        out: output directory; a new run is refused if it holds one (see ``overwrite``).
+        resume: continue the run in ``out`` from its newest readable checkpoint.
+        overwrite: remove the run in ``out`` first (:func:`jaxsafe.rundir.prepare`).
         tensorboard: write TensorBoard events.
-        progress: progress line on stderr.
+        progress: progress bar on stderr (the lines naming each phase are printed anyway).
         devices: local devices to split the runs over (0: all); the run count must be a
             multiple. Results do not depend on it.
         on_chunk: test hook called after every chunk as ``on_chunk(env_steps, state,
-            record)``; raising KeyboardInterrupt there acts like Ctrl-C.
+            record)``; raising KeyboardInterrupt there acts like a second Ctrl-C.
 
     Returns:
-        The contents of ``final.json`` (or ``{"status": "interrupted", ...}``).
+        The contents of ``final.json``, or ``{"status": "interrupted", "env_steps",
+        "exit_status"}`` after Ctrl-C/SIGTERM (exit status 130/143).
+
+    Raises:
+        RunDirError: ``out`` does not fit ``resume``/``overwrite``.
     """
     start_time = time.perf_counter()
+    rundir.prepare(out, resume=resume, overwrite=overwrite)  # before anything is built
     if config.teacher is not None:  # config.json then finds it from any working directory
         config = dataclasses.replace(config, teacher=os.path.abspath(config.teacher))
     spec = loop.get_algo(config.algo, config.pixels)
@@ -244,6 +270,8 @@ def run(
     runs = sweep.make_runs(config)
     num_runs = len(runs)
     device_list = sweep.devices_for_runs(devices, num_runs)
+    print(f"building the program of {num_runs} run(s) of {config.env} ({config.algo}) ...",
+          file=sys.stderr, flush=True)  # fmt: skip
 
     # Each device holds the buffers of its own runs.
     replay = loop.build_replay(config, env, num_buffers=num_runs // len(device_list))
@@ -270,9 +298,11 @@ def run(
     )
     config_dict = to_dict(config)
     host: dict[str, Any] = {"evals": 0}
-    if resume and checkpointer.latest_step() is not None:
+    if resume and checkpointer.all_steps():
         target = program.abstract_state(keys, hparams)
-        state, meta = checkpointer.restore(target, config=config_dict)
+        state, meta = checkpointer.restore(target, config=config_dict)  # newest readable
+        for path in checkpointer.set_aside(checkpointer.unreadable_steps):
+            print(f"note: moved the unreadable checkpoint to {path}", file=sys.stderr)
         if state.replay is None:  # checkpoint without buffer: start from an empty one
             # Made on the devices of its runs (not all on the first one).
             empty = program.map_runs(lambda _: replay.init())(jnp.arange(num_runs))
@@ -293,14 +323,18 @@ def run(
                 file=sys.stderr,
             )
         state = program.place(state.replace(hparams=hparams))
-        print(
-            f"resumed from {checkpointer.directory}/{checkpointer.latest_step()}", file=sys.stderr
-        )
+        print(f"resumed from {checkpointer.step_path(checkpointer.restored_step)}", file=sys.stderr)
     else:
         if resume:
-            print(f"no checkpoint in {checkpointer.directory}; starting fresh", file=sys.stderr)
+            print(
+                f"note: {checkpointer.directory} holds no checkpoint yet (the run stopped "
+                "before its first); starting it again from env step 0 with its config.json",
+                file=sys.stderr,
+            )
         resume = False
         state = program.init(keys, hparams)
+    if os.path.exists(os.path.join(out, "final.json")):  # it describes an earlier end
+        os.remove(os.path.join(out, "final.json"))
     env_steps = int(state.env_steps.value())
 
     resolved = sweep.per_run_metrics(
@@ -328,111 +362,147 @@ def run(
     if best_actors is not None and not resume:
         best_actors.clear()
 
-    def save(env_steps: int, state) -> None:
-        checkpointer.save(
-            env_steps, state, {"config": config_dict, "host": host, "runs": [r.name for r in runs]}
-        )
+    def save(state) -> int:
+        """A checkpoint of ``state``, labelled with the env step it holds (once per step)."""
+        step = int(state.env_steps.value())
+        if step not in checkpointer.all_steps():
+            meta = {"config": config_dict, "host": host, "runs": [r.name for r in runs]}
+            checkpointer.save(step, state, meta)
+        schedule.saved(step)
+        return step
 
     def next_multiple(value: int, interval: int) -> int | float:
         return (value // interval + 1) * interval if interval > 0 else float("inf")
 
+    def say(text: str) -> None:  # a phase line, also without the bar
+        (bar.phase if bar is not None else lambda t: print(f"{t} ...", file=sys.stderr))(text)
+
+    bar = Progress(config.total_env_steps, start=env_steps) if progress else None
+    say(
+        f"compiling the training program ({num_runs} run(s) x {config.num_envs} envs, "
+        f"{config.env_steps_per_chunk} env steps per chunk)"
+    )
     compile_start = time.perf_counter()
     train_chunk = program.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - compile_start
-    print(
-        f"compiled train_chunk for {num_runs} run(s) x {config.num_envs} envs in "
-        f"{compile_s:.1f} s ({config.env_steps_per_chunk} env steps per chunk)",
-        file=sys.stderr,
-    )
+    print(f"  compiled in {compile_s:.1f} s", file=sys.stderr)
 
-    bar = Progress(config.total_env_steps, start=env_steps) if progress else None
+    schedule = SaveSchedule(
+        env_steps,
+        interval=config.checkpoint_interval,
+        at_eval=config.checkpoint_at_eval,
+        minutes=config.checkpoint_minutes,
+    )
     next_log = next_multiple(env_steps, config.log_interval)
     next_eval = next_multiple(env_steps, config.eval_interval)
-    next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
     log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
+    last_eval_s = 0.0  # the latest periodic evaluation's seconds (for the ETA)
+    completed = env_steps  # the env step whose records, evaluation and checks are done
     record: dict[str, Any] = {}
     stop_reason = "total_env_steps"
     reached: dict[str, Any] | None = None
+    stop = StopRequests()
     try:
-        while env_steps < config.total_env_steps:
-            state, metrics = train_chunk(state)
-            per_run = sweep.per_run_metrics(metrics)
-            env_steps = int(state.env_steps.value())
-            check_finite(per_run, state.agent, nonfinite, runs, env_steps)
-            check_replay(per_run, runs, env_steps)
-            done = env_steps >= config.total_env_steps
-            if env_steps >= next_eval and periodic_eval is not None:
-                eval_start = time.perf_counter()
-                eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, host["evals"] + 1)
-                eval_metrics = sweep.per_run_metrics(
-                    periodic_eval(state.agent, state.hparams, eval_keys)
-                )
-                host["evals"] += 1
-                if best_actors is not None:
-                    best_actors.update(
-                        policy_params(state.agent), eval_scores(eval_metrics, runs), env_steps
+        with stop:
+            while env_steps < config.total_env_steps:
+                chunk_start = time.perf_counter()
+                state, metrics = train_chunk(state)
+                per_run = sweep.per_run_metrics(metrics)  # waits for the chunk
+                env_steps = int(state.env_steps.value())
+                chunk_s = time.perf_counter() - chunk_start
+                check_finite(per_run, state.agent, nonfinite, runs, env_steps)
+                check_replay(per_run, runs, env_steps)
+                done = env_steps >= config.total_env_steps
+                evaluated = env_steps >= next_eval and periodic_eval is not None
+                if evaluated:
+                    if bar is not None:
+                        bar.status(f"periodic evaluation at env step {env_steps:,} ...")
+                    eval_start = time.perf_counter()
+                    eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(
+                        keys, host["evals"] + 1
                     )
-                per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
-                success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
-                if config.target_success is not None and reaches_target(
-                    success, config.target_success
-                ):
-                    reached = {
-                        "target_success": config.target_success,
-                        "eval_success_rate": success,
-                        "env_steps": env_steps,
-                        "seconds": time.perf_counter() - start_time,
+                    eval_metrics = sweep.per_run_metrics(
+                        periodic_eval(state.agent, state.hparams, eval_keys)
+                    )
+                    host["evals"] += 1
+                    if best_actors is not None:
+                        best_actors.update(
+                            policy_params(state.agent), eval_scores(eval_metrics, runs), env_steps
+                        )
+                    per_run = [a | b for a, b in zip(per_run, eval_metrics, strict=True)]
+                    success = float(np.mean([m["eval/success_rate"] for m in eval_metrics]))
+                    if config.target_success is not None and reaches_target(
+                        success, config.target_success
+                    ):
+                        reached = {
+                            "target_success": config.target_success,
+                            "eval_success_rate": success,
+                            "env_steps": env_steps,
+                            "seconds": time.perf_counter() - start_time,
+                        }
+                        done = True
+                    next_eval = next_multiple(env_steps, config.eval_interval)
+                    last_eval_s = time.perf_counter() - eval_start
+                    eval_s += last_eval_s
+                if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
+                    now = time.perf_counter()
+                    # Training throughput: evaluation time is left out.
+                    rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
+                    record = {"env_steps": env_steps, "iteration": int(state.iteration)}
+                    record |= summarize(per_run)
+                    record |= {
+                        "env_steps_per_s": rate,
+                        "total_env_steps_per_s": rate * num_runs,
+                        "time/elapsed_s": now - start_time,
+                        "time/compile_s": compile_s,
+                        "time/eval_s": eval_s,
                     }
-                    done = True
-                next_eval = next_multiple(env_steps, config.eval_interval)
-                eval_s += time.perf_counter() - eval_start
-            if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
-                now = time.perf_counter()
-                # Training throughput: evaluation time is left out.
-                rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
-                record = {"env_steps": env_steps, "iteration": int(state.iteration)}
-                record |= summarize(per_run)
-                record |= {
-                    "env_steps_per_s": rate,
-                    "total_env_steps_per_s": rate * num_runs,
-                    "time/elapsed_s": now - start_time,
-                    "time/compile_s": compile_s,
-                    "time/eval_s": eval_s,
-                }
-                writer.write(record)
-                log_time, log_steps, eval_s = now, env_steps, 0.0
-                next_log = next_multiple(env_steps, config.log_interval)
-            if env_steps >= next_ckpt:
-                save(env_steps, state)
-                next_ckpt = next_multiple(env_steps, config.checkpoint_interval)
-            if bar is not None:
-                success = np.mean([m["train/success_rate"] for m in per_run])
-                bar.update(env_steps, f"train success {success:.2f}")
-            if on_chunk is not None:
-                on_chunk(env_steps, state, record)
-            if reached is not None:
-                stop_reason = "target_success"
-                break
-            elapsed = time.perf_counter() - start_time
-            if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
-                stop_reason = "max_train_seconds"
-                break
-    except KeyboardInterrupt:
+                    writer.write(record)
+                    log_time, log_steps, eval_s = now, env_steps, 0.0
+                    next_log = next_multiple(env_steps, config.log_interval)
+                if schedule.due(env_steps, evaluated):
+                    save(state)
+                completed = env_steps
+                if bar is not None:
+                    success = np.mean([m["train/success_rate"] for m in per_run])
+                    evals_left = _evals_between(env_steps, config)
+                    bar.update(
+                        env_steps,
+                        f"train success {success:.2f}",
+                        chunk_seconds=chunk_s,
+                        pending_seconds=evals_left * last_eval_s,
+                    )
+                if on_chunk is not None:
+                    on_chunk(env_steps, state, record)
+                if reached is not None:
+                    stop_reason = "target_success"
+                    break
+                elapsed = time.perf_counter() - start_time
+                if config.max_train_seconds is not None and elapsed >= config.max_train_seconds:
+                    stop_reason = "max_train_seconds"
+                    break
+                if stop.requested:  # Ctrl-C / SIGTERM: this chunk is complete, so stop here
+                    break
+    except KeyboardInterrupt:  # a second signal (or a test hook): stop at once
         if bar is not None:
             bar.close()
-        if _state_deleted(state):
-            print("\ninterrupted during a chunk; the last checkpoint is kept", file=sys.stderr)
-        else:
-            save(env_steps, state)
+        if not _state_deleted(state) and int(state.env_steps.value()) == completed:
+            step = save(state)
             print(
-                f"\ninterrupted: checkpoint saved at env step {env_steps} in "
+                f"\ninterrupted: checkpoint saved at env step {step} in "
                 f"{checkpointer.directory}; continue with --resume",
+                file=sys.stderr,
+            )
+        else:  # mid-chunk: the state is gone or its records are not written
+            step = checkpointer.latest_step()
+            print(
+                f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
         writer.close()
         checkpointer.close()
-        return {"status": "interrupted", "env_steps": env_steps}
-    except (NonFiniteError, ReplayOverflowError):
+        return {"status": "interrupted", "env_steps": step, "exit_status": 130}
+    except BaseException:  # NonFiniteError, ReplayOverflowError, ...: close, then raise
         if bar is not None:
             bar.close()
         writer.close()
@@ -440,11 +510,31 @@ def run(
         raise
     if bar is not None:
         bar.close()
-    if checkpointer.latest_step() != env_steps:
-        save(env_steps, state)
     writer.close()
+    if stop.requested:
+        step = save(state)
+        checkpointer.close()
+        print(
+            f"stopped by {stop.name}: checkpoint saved at env step {step} in "
+            f"{checkpointer.directory}; continue with --resume",
+            file=sys.stderr,
+        )
+        return {"status": "interrupted", "env_steps": step, "exit_status": stop.exit_status}
+    save(state)  # the last state (unless a checkpoint holds it already)
 
-    final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
+    say(f"final evaluation ({config.final_eval_episodes} episodes per run, {num_runs} run(s))")
+    eval_start = time.perf_counter()
+    try:
+        final = final_evaluation(config, env, parts, state, runs, policy, evaluator)
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted during the final evaluation; the checkpoint at env step "
+            f"{env_steps} is kept and --resume runs the final evaluation again",
+            file=sys.stderr,
+        )
+        checkpointer.close()
+        return {"status": "interrupted", "env_steps": env_steps, "exit_status": 130}
+    print(f"  done in {time.perf_counter() - eval_start:.1f} s", file=sys.stderr)
     final |= {
         "stop_reason": stop_reason,
         "target_reached": reached,
@@ -458,6 +548,13 @@ def run(
     checkpointer.close()
     print(_final_summary(final), file=sys.stderr)
     return final
+
+
+def _evals_between(env_steps: int, config: TrainConfig) -> int:
+    """Periodic evaluations still to come after ``env_steps`` (for the ETA)."""
+    if config.eval_interval <= 0:
+        return 0
+    return config.total_env_steps // config.eval_interval - env_steps // config.eval_interval
 
 
 def _mean_over(per_run: list[dict[str, float]]) -> dict[str, float]:
@@ -610,7 +707,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     pre.add_argument("--out", default=Args.out)
     pre.add_argument("--resume", action="store_true")
     known, _ = pre.parse_known_args(argv)
-    if known.resume and os.path.exists(os.path.join(known.out, "config.json")):
+    if known.resume:
+        rundir.check_resume(known.out)  # a typo in --out is an error, not a new run
         config = load_run_config(known.out)
     elif known.preset is not None:
         config = _presets().get_preset(known.preset)
@@ -633,8 +731,9 @@ def _flag_given(argv: list[str], flag: str) -> bool:
     return any(arg == flag or arg.startswith(flag + "=") for arg in argv)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns the exit status."""
+def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int:
+    """CLI entry point; returns the exit status: 0 finished, 1 an error (one line naming
+    what is wrong), 130 after Ctrl-C, 143 after SIGTERM. ``on_chunk``: see :func:`run`."""
     try:
         args = parse_args(argv)
         if args.compilation_cache:
@@ -645,9 +744,11 @@ def main(argv: list[str] | None = None) -> int:
             args.config,
             args.out,
             resume=args.resume,
+            overwrite=args.overwrite,
             tensorboard=args.tensorboard,
             progress=args.progress,
             devices=args.devices,
+            on_chunk=on_chunk,
         )
     except (
         ValueError,
@@ -658,7 +759,12 @@ def main(argv: list[str] | None = None) -> int:
     ) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    return 130 if result.get("status") == "interrupted" else 0
+    except KeyboardInterrupt:  # Ctrl-C before or after the chunk loop: nothing to save
+        print("\ninterrupted (outside the training loop; no new checkpoint)", file=sys.stderr)
+        return 130
+    if result.get("status") == "interrupted":
+        return int(result.get("exit_status", 130))
+    return 0
 
 
 if __name__ == "__main__":
