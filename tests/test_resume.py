@@ -16,12 +16,16 @@ import time
 
 import pytest
 
+from jaxsafe import train
 from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": REPO}
-# 96 env steps: records at 32, 64, 96; a periodic evaluation (and its checkpoint) at 64.
-ARGS = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-minutes", "0"]
+# 2,048 env steps in chunks of 64, each logged; a periodic evaluation (and a checkpoint)
+# every 256; no checkpoints by wall-clock time (their steps would depend on the machine).
+ARGS = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-minutes", "0",
+        "--total-env-steps", "2048", "--log-interval", "64", "--eval-interval", "256"]
+STEPS = list(range(64, 2049, 64))
 # Fields that measure time, not what was trained.
 TIMING = ("env_steps_per_s", "total_env_steps_per_s", "time/elapsed_s", "time/compile_s",
           "time/eval_s", "wall_time_s", "compile_s", "seconds")
@@ -61,52 +65,54 @@ def straight(tmp_path_factory):
     result = _train([*ARGS, "--out", out])
     assert result.returncode == 0, result.stderr
     records, final = _outputs(out)
-    assert [r["env_steps"] for r in records] == [32, 64, 96]
-    assert "eval/success_rate" in records[1]
+    assert [r["env_steps"] for r in records] == STEPS
+    assert [r["env_steps"] for r in records if "eval/success_rate" in r] == STEPS[3::4]
     return out, records, final
 
 
-@pytest.mark.parametrize("name, step, status", [("SIGINT", 32, 130), ("SIGTERM", 64, 143)])
-def test_signal_then_resume_equals_uninterrupted(straight, tmp_path, name, step, status):
-    _, records, final = straight
-    out = str(tmp_path)
-    stopped = _train([*ARGS, "--out", out], probe=(name, step))
-    assert stopped.returncode == status, stopped.stderr
-    assert f"{name}: stopping after the current chunk with a checkpoint" in stopped.stderr
-    assert (f"stopped by {name}: checkpoint saved at env step {step} in "
-            f"{os.path.join(out, 'checkpoints')}; continue with --resume") in stopped.stderr
-    assert not os.path.exists(os.path.join(out, "final.json"))
-    assert _steps(out)[-1] == step
+def _resume(out, probe=None) -> subprocess.CompletedProcess:
+    return _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS], probe=probe)
+
+
+def _logged_steps(out) -> list[int]:
     with open(os.path.join(out, "metrics.jsonl")) as f:
-        assert [json.loads(line)["env_steps"] for line in f][-1] == step
-    resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"resumed from {os.path.join(out, 'checkpoints', str(step))}" in resumed.stderr
-    assert _outputs(out) == (records, final)
+        return [json.loads(line)["env_steps"] for line in f]
 
 
-def test_kill_9_after_the_first_evaluation_resumes_from_it(straight, tmp_path):
-    # The periodic evaluation at 64 writes a checkpoint; a kill -9 after the chunk that
-    # reaches 80 (no checkpoint there) loses only the steps after 64.
+def test_sigint_sigterm_and_kill_9_then_resume_equal_uninterrupted(straight, tmp_path):
+    # One run stopped three times, each stop sent by the OS right after a chunk: SIGINT
+    # between evaluations (128), SIGTERM after the evaluation at 256 (whose checkpoint is
+    # the stop's), kill -9 after 320 (no checkpoint there: the resume goes back to 256).
     _, records, final = straight
     out = str(tmp_path)
-    args = [*ARGS, "--log-interval", "16", "--out", out]
-    killed = _train(args, probe=("SIGKILL", 80))
+    checkpoints = os.path.join(out, "checkpoints")
+    for command, name, step, status in [
+        ([*ARGS, "--out", out], "SIGINT", 128, 130),
+        (None, "SIGTERM", 256, 143),
+    ]:
+        stopped = _train(command, probe=(name, step)) if command else _resume(out, (name, step))
+        assert stopped.returncode == status, stopped.stderr
+        assert f"{name}: stopping after the current chunk with a checkpoint" in stopped.stderr
+        assert (f"stopped by {name}: checkpoint saved at env step {step} in {checkpoints}; "
+                "continue with --resume") in stopped.stderr
+        assert _steps(out)[-1] == step and _logged_steps(out)[-1] == step
+        assert not os.path.exists(os.path.join(out, "final.json"))
+    killed = _resume(out, ("SIGKILL", 320))
+    assert "resumed from " + os.path.join(checkpoints, "256") in killed.stderr
     assert killed.returncode == -signal.SIGKILL, killed.stderr
-    assert _steps(out) == [64]
-    resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
+    assert _steps(out)[-1] == 256 and _logged_steps(out) == STEPS[:5]
+    resumed = _resume(out)
     assert resumed.returncode == 0, resumed.stderr
-    assert f"resumed from {os.path.join(out, 'checkpoints', '64')}" in resumed.stderr
-    straight16 = str(tmp_path / "straight16")
-    assert _train([*ARGS, "--log-interval", "16", "--out", straight16]).returncode == 0
-    assert _outputs(out) == _outputs(straight16)
+    assert "resumed from " + os.path.join(checkpoints, "256") in resumed.stderr
+    assert _outputs(out) == (records, final)
 
 
 def test_truncated_newest_checkpoint_falls_back_on_resume(straight, tmp_path):
     out = str(tmp_path / "run")
     shutil.copytree(straight[0], out)
-    assert _steps(out) == [64, 96]
-    for root, _, files in os.walk(os.path.join(out, "checkpoints", "96", "state")):
+    assert _steps(out) == [1792, 2048]
+    newest = os.path.join(out, "checkpoints", "2048")
+    for root, _, files in os.walk(os.path.join(newest, "state")):
         if os.path.basename(root) == "d":
             for name in files:
                 path = os.path.join(root, name)
@@ -114,52 +120,50 @@ def test_truncated_newest_checkpoint_falls_back_on_resume(straight, tmp_path):
                     f.truncate(os.path.getsize(path) // 2)
     resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
     assert resumed.returncode == 0, resumed.stderr
-    step96 = os.path.join(out, "checkpoints", "96")
-    assert f"warning: checkpoint step 96 ({step96}): file {step96}/state/d/" in resumed.stderr
-    assert "using checkpoint step 64, the newest readable one (skipped: 96)" in resumed.stderr
-    assert f"moved the unreadable checkpoint to {os.path.join(out, 'checkpoints', 'unreadable', '96')}" in resumed.stderr
-    assert _outputs(out) == (straight[1], straight[2])  # 64 -> 96 trained again, identically
-    assert _steps(out) == [64, 96]
+    assert f"warning: checkpoint step 2048 ({newest}): file {newest}/state/d/" in resumed.stderr
+    assert "using checkpoint step 1792, the newest readable one (skipped: 2048)" in resumed.stderr
+    aside = os.path.join(out, "checkpoints", "unreadable", "2048")
+    assert f"note: moved the unreadable checkpoint to {aside}" in resumed.stderr
+    assert _outputs(out) == (straight[1], straight[2])  # 1792 -> 2048 trained again, identically
+    assert _steps(out) == [1792, 2048]
 
 
-def test_external_sigterm_mid_run_then_resume(tmp_path):
-    # A signal from outside at whatever moment it lands (here: once the first record is
-    # written, in the middle of a longer run).
-    args = [*ARGS, "--total-env-steps", "4096", "--eval-interval", "512", "--log-interval", "64"]
-    straight = str(tmp_path / "straight")
-    assert _train([*args, "--out", straight]).returncode == 0
-    out = str(tmp_path / "stopped")
-    process = subprocess.Popen([sys.executable, "-m", "jaxsafe.train", *args, "--out", out],
+def test_external_sigterm_mid_run_then_resume(straight, tmp_path):
+    # A signal from outside at whatever moment it lands: here once the first record is
+    # written, while the chunks go on.
+    out = str(tmp_path)
+    process = subprocess.Popen([sys.executable, "-m", "jaxsafe.train", *ARGS, "--out", out],
                                cwd=REPO, env=ENV, stderr=subprocess.PIPE, text=True)
     metrics = os.path.join(out, "metrics.jsonl")
     deadline = time.monotonic() + 600
     while not (os.path.exists(metrics) and os.path.getsize(metrics)) and process.poll() is None:
         assert time.monotonic() < deadline
-        time.sleep(0.01)
+        time.sleep(0.005)
     process.send_signal(signal.SIGTERM)
     _, err = process.communicate(timeout=600)
     assert process.returncode == 143, err
     step = _steps(out)[-1]
-    assert 0 < step < 4096, err
+    assert 0 < step < 2048, err
     resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
     assert resumed.returncode == 0, resumed.stderr
-    assert _outputs(out) == _outputs(straight)
+    assert _outputs(out) == (straight[1], straight[2])
 
 
-def test_run_directories_are_never_mixed(straight, tmp_path):
+def test_run_directories_are_never_mixed(straight, tmp_path, capsys):
     out = str(tmp_path / "run")
     shutil.copytree(straight[0], out)
-    refused = _train([*ARGS, "--out", out, "--total-env-steps", "64"])
-    assert refused.returncode == 1
+    tiny = [*TINY_CLI_ARGS, "--no-tensorboard", "--out", out]  # 96 steps, evaluated at 64
+    assert train.main(tiny) == 1
     assert (f"error: {out} already holds a run (config.json, metrics.jsonl, final.json, "
-            "checkpoints); continue it with --resume, replace it with --overwrite") in refused.stderr
-    replaced = _train([*ARGS, "--out", out, "--total-env-steps", "64", "--overwrite"])
-    assert replaced.returncode == 0, replaced.stderr
-    assert _steps(out) == [64]  # no step 96 of the old run
-    with open(os.path.join(out, "final.json")) as f:
-        assert json.load(f)["env_steps"] == 64
+            "checkpoints); continue it with --resume, replace it with --overwrite (deletes "
+            "its files), or give another --out") in capsys.readouterr().err
+    assert _steps(out) == [1792, 2048]
+    assert train.main([*tiny, "--overwrite"]) == 0
+    assert _steps(out) == [64, 96]  # nothing of the old run is left
+    records, final = _outputs(out)
+    assert [r["env_steps"] for r in records] == [32, 64, 96] and final["env_steps"] == 96
     typo = str(tmp_path / "tpyo")
-    missing = _train(["--out", typo, "--resume", "--no-progress"])
-    assert missing.returncode == 1
-    assert f"error: --resume: {typo} does not exist" in missing.stderr
+    assert train.main(["--out", typo, "--resume", "--no-progress"]) == 1
+    assert (f"error: --resume: {typo} does not exist; give the --out of the run to continue"
+            in capsys.readouterr().err)
     assert not os.path.exists(typo)
