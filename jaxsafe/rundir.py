@@ -36,8 +36,16 @@ class RunDirError(ValueError):
 
 
 def run_files(out: str) -> list[str]:
-    """The entries of :data:`RUN_MARKERS` present in ``out``."""
-    return [name for name in RUN_MARKERS if os.path.exists(os.path.join(out, name))]
+    """The entries of :data:`RUN_MARKERS` present in ``out`` (an empty ``checkpoints/``,
+    left by a run that stopped before writing anything, does not count)."""
+    found = []
+    for name in RUN_MARKERS:
+        path = os.path.join(out, name)
+        if os.path.isdir(path) and not os.listdir(path):
+            continue
+        if os.path.exists(path):
+            found.append(name)
+    return found
 
 
 def holds_run(out: str) -> bool:

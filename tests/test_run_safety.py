@@ -33,8 +33,8 @@ def _fake_run(out) -> None:
 def test_new_run_into_a_run_directory_is_refused(tmp_path):
     out = str(tmp_path / "run")
     assert rundir.prepare(out, resume=False, overwrite=False) == []  # missing: fine
-    os.makedirs(out)
-    assert rundir.prepare(out, resume=False, overwrite=False) == []  # empty: fine
+    os.makedirs(os.path.join(out, "checkpoints"))
+    assert rundir.prepare(out, resume=False, overwrite=False) == []  # nothing written: fine
     _fake_run(out)
     with pytest.raises(rundir.RunDirError) as error:
         rundir.prepare(out, resume=False, overwrite=False)

@@ -123,7 +123,7 @@ def test_keyboard_interrupt_saves_a_checkpoint(tmp_path):
         raise KeyboardInterrupt
 
     result = train.run(args.config, args.out, tensorboard=False, progress=False, on_chunk=interrupt)
-    assert result == {"status": "interrupted", "env_steps": 32}
+    assert result == {"status": "interrupted", "env_steps": 32, "exit_status": 130}
     assert os.path.isdir(os.path.join(str(tmp_path), "checkpoints", "32"))
     assert not os.path.exists(os.path.join(str(tmp_path), "final.json"))
 
