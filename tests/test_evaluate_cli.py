@@ -94,7 +94,8 @@ def test_bad_input_is_named(tmp_path, capsys, trained):
     assert "--episodes must be > 0" in capsys.readouterr().err
     assert evaluate.main([out, "--step", "12345"]) == 1
     err = capsys.readouterr().err
-    assert "no checkpoint at step 12345" in err and "available steps: [96]" in err
+    # Checkpoints of the evaluation at 64 and of the end.
+    assert "no checkpoint at step 12345" in err and "available steps: [64, 96]" in err
 
 
 def test_load_policy_replays_the_final_evaluation(trained):
