@@ -8,6 +8,7 @@ gets the mean under the key and run ``i`` under ``runs/<i>/<key>``.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -168,19 +169,22 @@ class Progress:
     evaluation, the final evaluation) and :meth:`done` how long it took, so no stretch
     of the run passes in silence. :meth:`update` draws the bar: env steps, the training
     rate and the ETA. The rate counts training chunks only (the caller passes each chunk's
-    measured seconds), so compiling and evaluating do not distort it; the ETA is the
-    remaining steps at that rate plus ``pending_seconds``, the caller's estimate of the
-    periodic evaluations still to come. On a terminal the bar is redrawn in place;
-    otherwise one line is printed per update.
+    measured seconds) over the last ``window`` updates, so compiling and evaluating do
+    not distort it; the ETA is the remaining steps at that rate plus ``pending_seconds``,
+    the caller's estimate of the periodic evaluations still to come. On a terminal the
+    bar is redrawn in place; otherwise one line is printed per update.
 
     Args:
         total: env steps of the whole run.
         start: env steps already done (a resumed run).
         stream: where to write (default: stderr).
         width: characters of the bar.
+        window: training updates the rate is measured over.
     """
 
-    def __init__(self, total: int, start: int = 0, stream=None, width: int = 30):
+    def __init__(
+        self, total: int, start: int = 0, stream=None, width: int = 30, window: int = 20
+    ):
         self.total = max(int(total), 1)
         self.start_steps = int(start)
         self.stream = stream if stream is not None else sys.stderr
@@ -188,8 +192,7 @@ class Progress:
         self.start_time = time.perf_counter()
         self.interactive = hasattr(self.stream, "isatty") and self.stream.isatty()
         self._steps = int(start)
-        self._train_steps = 0
-        self._train_seconds = 0.0
+        self._chunks: collections.deque[tuple[int, float]] = collections.deque(maxlen=window)
         self._open_line = False
         self._phase_start: float | None = None
         self._last_update = self.start_time
@@ -197,8 +200,12 @@ class Progress:
 
     @property
     def rate(self) -> float:
-        """Env steps per second of training chunks so far (0 before the first)."""
-        return self._train_steps / self._train_seconds if self._train_seconds > 0 else 0.0
+        """Env steps per second of the last ``window`` training updates (0 before the
+        first): recent chunks only, so a slow first chunk or a change of pace (e.g. the
+        end of the random warm-up steps) does not linger in the ETA."""
+        steps = sum(n for n, _ in self._chunks)
+        seconds = sum(t for _, t in self._chunks)
+        return steps / seconds if seconds > 0 else 0.0
 
     def _end_line(self) -> None:
         if self._open_line:
@@ -247,8 +254,7 @@ class Progress:
         if chunk_seconds is None:
             chunk_seconds = now - self._last_update
         self._last_update = now
-        self._train_steps += int(steps) - self._steps
-        self._train_seconds += max(float(chunk_seconds), 0.0)
+        self._chunks.append((int(steps) - self._steps, max(float(chunk_seconds), 0.0)))
         self._steps = int(steps)
         self._pending = pending_seconds
         self._draw(extra, pending_seconds)

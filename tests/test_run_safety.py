@@ -165,4 +165,8 @@ def test_progress_rate_counts_training_chunks_only():
     assert "300/1,000 env steps | 150 steps/s" in lines[4]
     assert lines[4].endswith("ETA 0:00:09 | periodic evaluation ...")
     assert "400/1,000 env steps | 133 steps/s" in lines[5]  # 400 / 3 s of chunks
+    recent = Progress(10_000, stream=io.StringIO(), window=2)
+    for steps, seconds in [(100, 10.0), (200, 1.0), (300, 1.0)]:  # a slow first chunk
+        recent.update(steps, chunk_seconds=seconds)
+    assert recent.rate == 100.0  # the last two chunks only
     assert lines[6] == "final evaluation (8 episodes per run) ..."
