@@ -98,30 +98,47 @@ def test_bad_input_is_named(tmp_path, capsys, trained):
     assert "no checkpoint at step 12345" in err and "available steps: [64, 96]" in err
 
 
-def test_load_policy_replays_the_final_evaluation(trained):
-    # make_evaluate plays batch b from fold_in(PRNGKey(eval_seed), b) with the same key
-    # splits as play_episodes, so the loaded policies reproduce final.json exactly: the
-    # selector for safety_evaluation runs, tanh(mu) for reward runs.
+def assert_policies_replay_final_evaluation(out: str, final: dict) -> None:
+    """Every run loaded with ``jaxsafe.load_policy`` plays the final evaluation again.
+
+    make_evaluate plays batch b from fold_in(PRNGKey(eval_seed), b) with the same key
+    splits as play_episodes, so the loaded policies give final.json's numbers: the
+    selector for safety_evaluation runs, tanh(mu) otherwise, with the run's observation
+    statistics under --obs-norm.
+    """
     import jax.numpy as jnp
 
     import jaxsafe
     from jaxsafe.policy import play_episodes
 
-    out, final = trained
     for expected in final["runs"]:
         policy = jaxsafe.load_policy(out, run=expected["name"])
-        assert policy.run.index == expected["index"] and policy.step == 96
+        assert policy.run.index == expected["index"] and policy.step == final["env_steps"]
         assert policy.policy == expected["policy"]
         key = jax.random.PRNGKey(final["eval_seed"])
+        batch_size = policy.config.num_eval_envs
+        assert final["episodes"] % batch_size == 0  # (no partial batch to mask here)
         success = returns = costs = 0.0
-        for batch in range(2):  # 8 final-evaluation episodes, 4 at a time
-            states = play_episodes(policy.env, jax.jit(policy.act), jax.random.fold_in(key, batch), 4)
+        act = jax.jit(policy.act)
+        for batch in range(final["episodes"] // batch_size):
+            states = play_episodes(policy.env, act, jax.random.fold_in(key, batch), batch_size)
             success += float(jnp.sum(states.is_success[-1].astype(jnp.float32)))
             returns += float(jnp.sum(jnp.sum(states.reward[1:], axis=0)))
             costs += float(jnp.sum(jnp.sum(states.cost[1:], axis=0)))
-        assert success / 8 == pytest.approx(expected["eval/success_rate"], abs=1e-6)
-        assert returns / 8 == pytest.approx(expected["eval/episode_return"], rel=1e-5)
-        assert costs / 8 == pytest.approx(expected["eval/episode_cost"], rel=1e-5, abs=1e-6)
+        episodes = final["episodes"]
+        assert success / episodes == pytest.approx(expected["eval/success_rate"], abs=1e-6)
+        assert returns / episodes == pytest.approx(expected["eval/episode_return"], rel=1e-5)
+        assert costs / episodes == pytest.approx(expected["eval/episode_cost"], rel=1e-5, abs=1e-6)
+
+
+def test_load_policy_replays_the_final_evaluation(trained):
+    import jax.numpy as jnp
+
+    import jaxsafe
+
+    out, final = trained
+    assert_policies_replay_final_evaluation(out, final)
+    policy = jaxsafe.load_policy(out, run=3)
     obs = policy.env.reset(jax.random.PRNGKey(1)).obs
     action = policy.act(obs)
     assert action.shape == (4,) and bool(jnp.all(jnp.abs(action) <= 1.0))

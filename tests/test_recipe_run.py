@@ -125,3 +125,18 @@ def test_best_actors_and_the_teacher_keep_the_statistics(recipe_run):
             np.testing.assert_allclose(
                 actions[i], agent.act(agent_i, obs, key, True), rtol=1e-6, atol=1e-7
             )
+
+
+def test_load_policy_applies_the_observation_statistics(recipe_run):
+    # The loaded policy normalises with the run's statistics (else its actions, and so
+    # the replayed final evaluation, would differ); its best actor carries its own.
+    import jaxsafe
+    from tests.test_evaluate_cli import assert_policies_replay_final_evaluation
+
+    run, final = recipe_run
+    assert_policies_replay_final_evaluation(run, final)
+    policy = jaxsafe.load_policy(run)
+    assert policy.agent_state.obs_norm is not None and int(policy.agent_state.obs_norm.count) == 96
+    best = jaxsafe.load_policy(run, best_actor=True)
+    step = BestActors(run).read_meta()["env_steps"][0]
+    assert int(best.agent_state.obs_norm.count) == step
