@@ -22,7 +22,9 @@ Output directory (``--out``):
   ``train/episode_return``, ``train/episode_cost``, ``train/success_rate`` (last 100
   episodes), the agent's ``loss/*`` and ``train/*`` update metrics, ``train/updates``,
   ``env_steps_per_s`` (per agent, training only) and ``total_env_steps_per_s`` (all runs),
-  ``time/elapsed_s``, ``time/compile_s``, ``time/eval_s``; at eval intervals also ``eval/success_rate``,
+  ``time/elapsed_s``, ``time/compile_s``, ``time/eval_s``, ``time/checkpoint_s`` (seconds
+  spent on evaluations and checkpoints since the last record, left out of the rates);
+  at eval intervals also ``eval/success_rate``,
   ``eval/episode_return``, ``eval/episode_cost``. Values are means over runs; with
   several runs ``per_run`` holds ``{key: [value per run]}``;
 - ``tb/``: TensorBoard events of the same scalars;
@@ -395,7 +397,7 @@ def run(
     )
     next_log = next_multiple(env_steps, config.log_interval)
     next_eval = next_multiple(env_steps, config.eval_interval)
-    log_time, log_steps, eval_s = time.perf_counter(), env_steps, 0.0
+    log_time, log_steps, eval_s, checkpoint_s = time.perf_counter(), env_steps, 0.0, 0.0
     last_eval_s = 0.0  # the latest periodic evaluation's seconds (for the ETA)
     completed = env_steps  # the env step whose records, evaluation and checks are done
     record: dict[str, Any] = {}
@@ -446,8 +448,9 @@ def run(
                     eval_s += last_eval_s
                 if env_steps >= next_log or done or "eval/success_rate" in per_run[0]:
                     now = time.perf_counter()
-                    # Training throughput: evaluation time is left out.
-                    rate = (env_steps - log_steps) / max(now - log_time - eval_s, 1e-9)
+                    # Training throughput: evaluation and checkpoint time are left out.
+                    busy = eval_s + checkpoint_s
+                    rate = (env_steps - log_steps) / max(now - log_time - busy, 1e-9)
                     record = {"env_steps": env_steps, "iteration": int(state.iteration)}
                     record |= summarize(per_run)
                     record |= {
@@ -456,12 +459,15 @@ def run(
                         "time/elapsed_s": now - start_time,
                         "time/compile_s": compile_s,
                         "time/eval_s": eval_s,
+                        "time/checkpoint_s": checkpoint_s,
                     }
                     writer.write(record)
-                    log_time, log_steps, eval_s = now, env_steps, 0.0
+                    log_time, log_steps, eval_s, checkpoint_s = now, env_steps, 0.0, 0.0
                     next_log = next_multiple(env_steps, config.log_interval)
                 if schedule.due(env_steps, evaluated):
+                    save_start = time.perf_counter()
                     save(state)
+                    checkpoint_s += time.perf_counter() - save_start
                 completed = env_steps
                 if bar is not None:
                     success = np.mean([m["train/success_rate"] for m in per_run])
