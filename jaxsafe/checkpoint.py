@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jaxsafe import quiet
+from jaxsafe import distributed, quiet
 from jaxsafe.logging import RunFileError, read_json, write_json
 
 quiet.silence_orbax_read_only()
@@ -84,6 +84,19 @@ def _fill_empty(restored, target):
     stored = iter(jax.tree.leaves(restored))
     filled = [jnp.zeros(t.shape, t.dtype) if _is_empty(t) else next(stored) for t in leaves]
     return jax.tree.unflatten(treedef, filled)
+
+
+def _placed(target):
+    """``target`` with this process's first device for leaves that name no sharding (a
+    checkpoint saved by several processes names theirs, which orbax would refuse)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def place(leaf):
+        if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
+            return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device)
+        return leaf
+
+    return jax.tree.map(place, target)
 
 
 def layout(tree: Any) -> dict[str, list]:
@@ -298,7 +311,7 @@ class Checkpointer:
             restored = self._manager.restore(
                 step,
                 args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(_drop_empty(target)),
+                    state=ocp.args.StandardRestore(_placed(_drop_empty(target))),
                     meta=ocp.args.JsonRestore(),
                 ),
             )
@@ -312,21 +325,23 @@ class Checkpointer:
         """Moves unreadable checkpoints to ``<directory>/unreadable/<step>`` (kept for a
         look, out of the way of the steps a resumed run writes again). Returns the new
         paths."""
-        moved = []
-        for step in steps:
-            target = os.path.join(self.directory, "unreadable", str(int(step)))
-            if os.path.exists(target):
-                shutil.rmtree(target)
-            os.makedirs(os.path.dirname(target), exist_ok=True)
-            os.replace(self.step_path(step), target)
-            moved.append(target)
+        moved = [os.path.join(self.directory, "unreadable", str(int(step))) for step in steps]
+        if not moved:
+            return []
+        if distributed.is_primary():  # every process calls it; process 0 moves the files
+            for step, target in zip(steps, moved, strict=True):
+                if os.path.exists(target):
+                    shutil.rmtree(target)
+                os.makedirs(os.path.dirname(target), exist_ok=True)
+                os.replace(self.step_path(step), target)
+        distributed.barrier("jaxsafe_unreadable_checkpoints_moved")
         self._manager.reload()
         return moved
 
     def _restore_without_replay(self, step: int, target):
         """Partial restore of everything but the buffer (a fresh read-only manager: orbax
         picks the item handler from the first call's arguments)."""
-        default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         item = _drop_empty(target)
         restore_args = jax.tree.map(
             lambda leaf: ocp.ArrayRestoreArgs(
@@ -389,8 +404,12 @@ class BestActors:
         return os.path.exists(self.meta_path)
 
     def clear(self) -> None:
-        """Removes an earlier run's best actors (a fresh run starts without)."""
-        shutil.rmtree(self.directory, ignore_errors=True)
+        """Removes an earlier run's best actors (a fresh run starts without).
+
+        Every process calls it (process 0 removes the files, the others wait for it)."""
+        if distributed.is_primary():
+            shutil.rmtree(self.directory, ignore_errors=True)
+        distributed.barrier("jaxsafe_best_actors_cleared")
         self._params, self._meta = None, None
 
     def read_meta(self) -> dict[str, Any]:
@@ -423,7 +442,10 @@ class BestActors:
         never = [i for i in runs if meta["score"][i] is None]
         if never:
             raise ValueError(f"runs {never} in {self.directory} have no evaluated best actor yet")
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+            target,
+        )
         checkpointer = ocp.StandardCheckpointer()
         try:
             params = checkpointer.restore(os.path.join(self.directory, meta["params"]), abstract)
@@ -433,7 +455,7 @@ class BestActors:
             ) from error
         finally:
             checkpointer.close()
-        self._params = jax.tree.map(np.asarray, params)
+        self._params = distributed.to_host(params)
         self._meta = meta
         return params
 
@@ -460,7 +482,7 @@ class BestActors:
         ]
         if not improved:
             return []
-        current = jax.tree.map(lambda x: np.asarray(jax.device_get(x)), actor_params)
+        current = distributed.to_host(actor_params)
         if self._params is None:
             self._params = current
         else:
@@ -478,17 +500,18 @@ class BestActors:
         # atomically) names it, then the older directories go.
         name = f"params-{int(env_steps)}"
         os.makedirs(self.directory, exist_ok=True)
-        checkpointer = ocp.StandardCheckpointer()
+        checkpointer = ocp.StandardCheckpointer()  # every process calls it; process 0 writes
         try:
             checkpointer.save(os.path.join(self.directory, name), self._params, force=True)
             checkpointer.wait_until_finished()
         finally:
             checkpointer.close()
         self._meta["params"] = name
-        write_json(self.meta_path, self._meta)
-        for entry in os.listdir(self.directory):
-            if entry.startswith("params") and entry != name:
-                shutil.rmtree(os.path.join(self.directory, entry), ignore_errors=True)
+        if distributed.is_primary():
+            write_json(self.meta_path, self._meta)
+            for entry in os.listdir(self.directory):
+                if entry.startswith("params") and entry != name:
+                    shutil.rmtree(os.path.join(self.directory, entry), ignore_errors=True)
         return improved
 
 

@@ -2,7 +2,7 @@
 
 Loads ``RUN/config.json`` and a checkpoint of ``RUN/checkpoints`` (the latest unless
 ``--step``), and evaluates every run of it with the final-evaluation code of
-:mod:`jaxsafe.train` (SPEC F: success at the final step, one eval seed for all runs),
+:mod:`jaxsafe.program` (SPEC F: success at the final step, one eval seed for all runs),
 once per combination of the safety-evaluation settings given:
 
     python -m jaxsafe.evaluate runs/table54                        # as at the end of training
@@ -29,21 +29,21 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-from dataclasses import dataclass
-from typing import Annotated, Any, Literal, NamedTuple
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from jaxsafe import loop, sweep
-from jaxsafe.algos.sac import policy_params, with_policy_params
-from jaxsafe.checkpoint import BestActors, Checkpointer, CheckpointMismatchError
-from jaxsafe.config import TrainConfig, to_dict
+from jaxsafe import distributed
+from jaxsafe import program as program_lib
+from jaxsafe.algos.common import policy_params, with_policy_params
+from jaxsafe.checkpoint import BestActors, CheckpointMismatchError
+from jaxsafe.distributed import DistributedArgs
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
-from jaxsafe.train import final_evaluation, load_run_config, make_env, make_evaluator
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class EvaluateArgs:
     run: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN")]
     """The training run's output directory (its --out: config.json, checkpoints/)."""
     step: int | None = None
-    """Checkpoint to load (env steps); default: the latest."""
+    """Checkpoint to load (env steps); default: the newest readable one."""
     episodes: int | None = None
     """Episodes per run and setting; default: the run's --final-eval-episodes."""
     num_eval_envs: int | None = None
@@ -70,7 +70,8 @@ class EvaluateArgs:
     out: str | None = None
     """Output JSON; default: RUN/evaluation.json."""
     devices: int = 1
-    """Local devices (GPUs) to split the runs over (0: all); need not be the training's."""
+    """Local devices (GPUs) to split the runs over (0: all; per process with several
+    processes); need not be the training's."""
     best_actors: bool = False
     """Act with each run's actor of its best periodic evaluation.
     They are in RUN/best_actors (trained with --save-best-actors);
@@ -83,6 +84,11 @@ class EvaluateArgs:
     """Episodes in the video (played one after the other)."""
     video_run: int = 0
     """Which run of the program (index in config.json's run table) the video shows."""
+    distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
+        default_factory=DistributedArgs
+    )
+    """Several processes (hosts) in one program (jaxsafe.distributed); need not be the
+    training's."""
 
 
 def _validate(args: EvaluateArgs) -> None:
@@ -97,87 +103,12 @@ def _validate(args: EvaluateArgs) -> None:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
 
 
-class RestoredRun(NamedTuple):
-    """A finished training run rebuilt from its ``config.json`` and a checkpoint.
-
-    Attributes:
-        config: the run's config (with the ``overrides`` applied).
-        env: the single-env task.
-        runs: the program's run table (seeds x settings).
-        parts: the training program's pure functions (``parts.agent``: the agent).
-        program: the vmapped (and device-split) program of all runs.
-        replay: the replay functions (the buffer itself is not read).
-        state: the restored ``TrainState`` with ``replay=None``; leaves carry the run axis.
-        step: the checkpoint step (env steps).
-        num_devices: the devices the runs are split over.
-    """
-
-    config: TrainConfig
-    env: Any
-    runs: list[sweep.Run]
-    parts: loop.TrainParts
-    program: sweep.Sweep
-    replay: Any
-    state: loop.TrainState
-    step: int
-    num_devices: int
-
-
-def restore_run(
-    run_dir: str,
-    *,
-    step: int | None = None,
-    devices: int = 1,
-    overrides: dict[str, Any] | None = None,
-) -> RestoredRun:
-    """Rebuilds the program of ``run_dir`` and restores a checkpoint without the buffer.
-
-    Args:
-        run_dir: the run's ``--out``.
-        step: checkpoint step (default: the latest).
-        devices: local devices to split the runs over (0: all).
-        overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
-            layout must stay the checkpoint's).
-
-    Raises:
-        FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
-            message lists the steps there are).
-        CheckpointReadError: no checkpoint (or not ``step``) can be read.
-        CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
-    """
-    trained = load_run_config(run_dir)
-    config = dataclasses.replace(trained, **(overrides or {}))
-    runs = sweep.make_runs(config)
-    env = make_env(config)
-    spec = loop.get_algo(config.algo, config.pixels)
-    keys = sweep.run_keys(runs)
-    hparams = sweep.make_run_hyperparams(
-        config, runs, spec.make_hyperparams, spec.cost_mode_hyperparams
-    )
-    device_list = sweep.devices_for_runs(devices, len(runs))
-    replay = loop.build_replay(config, env, num_buffers=len(runs), check_memory=False)
-    parts = loop.make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
-    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
-    try:
-        # Without --step: the newest readable checkpoint (a damaged newer one is named).
-        state, _ = checkpointer.restore(
-            program.abstract_state(keys, hparams),
-            step,
-            config=to_dict(trained),
-            skip_replay=True,
-        )
-        step = checkpointer.restored_step
-    finally:
-        checkpointer.close()
-    return RestoredRun(
-        config, env, runs, parts, program, replay, state, int(step), len(device_list)
-    )
-
-
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
+    distributed.check_same(  # every process must evaluate the same
+        {k: v for k, v in dataclasses.asdict(args).items() if k != "distributed"}, "flags"
+    )
     overrides = {
         name: value
         for name, value in (
@@ -187,9 +118,11 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         )
         if value is not None
     }
-    restored = restore_run(args.run, step=args.step, devices=args.devices, overrides=overrides)
-    base, env, runs, parts = restored.config, restored.env, restored.runs, restored.parts
-    program, replay, state = restored.program, restored.replay, restored.state
+    restored = program_lib.restore_run(
+        args.run, step=args.step, devices=args.devices, overrides=overrides
+    )
+    base, runs, state = restored.config, restored.runs, restored.state
+    env, parts, program = restored.program.env, restored.parts, restored.program.sweep
     best_meta = None
     if args.best_actors:
         store = BestActors(args.run)
@@ -203,25 +136,25 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
             "--safety-eval-samples/--safety-threshold change nothing",
             file=sys.stderr,
         )
-    samples = args.safety_eval_samples or (base.safety_eval_samples,)
+    samples = args.safety_eval_samples or (base.agent.safety_eval_samples,)
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
     env_steps = int(state.env_steps.value())
 
     settings = []
     for n in samples:
-        config = dataclasses.replace(base, safety_eval_samples=int(n))
+        config = base.replace(safety_eval_samples=int(n))
         # Same parameters; only the (static) selector differs.
         parts_n = (
             parts
-            if n == base.safety_eval_samples
-            else loop.make_train_parts(config, env, replay=replay)
+            if n == base.agent.safety_eval_samples
+            else program_lib.make_train_parts(config, env, replay=restored.program.replay)
         )
         if args.policy == "deterministic":
             policy = "deterministic"
         else:
             policy = default_policy(config.agent_cost_mode)
-        evaluator = make_evaluator(config, env, parts_n, program.map_runs)
+        evaluator = program_lib.make_evaluator(config, env, parts_n, program.map_runs)
         for delta in thresholds:
             run_state = state
             if delta is not None:
@@ -229,7 +162,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
                 run_state = program.place(
                     state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
                 )
-            final = final_evaluation(config, env, parts_n, run_state, runs, policy, evaluator)
+            final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator)
             final.pop("status", None)
             settings.append(
                 {
@@ -245,14 +178,15 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "env_steps": env_steps,
         "policy_option": args.policy,
         "device": jax.devices()[0].device_kind,
-        "num_devices": restored.num_devices,
+        "num_devices": restored.program.num_devices,
+        **distributed.describe(),
         "settings": settings,
     }
 
 
 def write_run_video(args: EvaluateArgs) -> str:
     """Plays ``args.video_episodes`` episodes of run ``args.video_run`` and writes the
-    video to ``args.video``; returns the path written (host)."""
+    video to ``args.video``; returns the path written (host, one process)."""
     from jaxsafe.policy import load_policy, play_episodes, without_auto_reset
     from jaxsafe.render.video import episode_frames, write_video
 
@@ -261,16 +195,16 @@ def write_run_video(args: EvaluateArgs) -> str:
         args.run, run=args.video_run, step=args.step, best_actor=args.best_actors,
         policy=args.policy,
     )  # fmt: skip
-    env = make_env(without_auto_reset(policy.config))
+    env = program_lib.make_env(without_auto_reset(policy.config))
     scene = env
     while not hasattr(scene, "mj_model") and hasattr(scene, "env"):
         scene = scene.env  # e.g. the pixel wrapper around a Fetch task
     if not hasattr(scene, "mj_model"):
         raise ValueError(
-            f"env {policy.config.env!r} has no MuJoCo model (mj_model) to render; "
+            f"env {policy.config.env.name!r} has no MuJoCo model (mj_model) to render; "
             "--video needs a Fetch task"
         )
-    seed = policy.config.eval_seed if args.eval_seed is None else args.eval_seed
+    seed = policy.config.evaluation.eval_seed if args.eval_seed is None else args.eval_seed
     states = play_episodes(env, policy.act, jax.random.PRNGKey(seed), args.video_episodes)
     frames = [episode_frames(scene, states, env_index=i) for i in range(args.video_episodes)]
     return write_video(args.video, np.concatenate(frames), fps=1.0 / scene.dt)
@@ -296,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     args = tyro.cli(EvaluateArgs, args=argv)
     try:
+        distributed.initialize(args.distributed)  # before JAX starts its backend
         if args.video is not None:
             path = write_run_video(args)
             print(
@@ -305,8 +240,13 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         result = evaluate_run(args)
     except (ValueError, CheckpointMismatchError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        print(distributed.error_message(error), file=sys.stderr)
+        return distributed.exit_status(1)
+    except Exception as error:  # several processes: this one stops now, naming the cause
+        if not distributed.stop_on_error(error):
+            raise
+    if not distributed.is_primary():  # every process has the result; process 0 writes it
+        return 0
     out = args.out or os.path.join(args.run, "evaluation.json")
     write_json(out, result)
     print(_summary(result), file=sys.stderr)

@@ -23,7 +23,6 @@ are part of ``policy.agent_state`` (``obs_norm``), frozen at the checkpoint's va
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -93,9 +92,9 @@ def load_policy(
     Raises:
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
-    from jaxsafe.algos.sac import policy_params, with_policy_params
+    from jaxsafe.algos.common import policy_params, with_policy_params
     from jaxsafe.checkpoint import BestActors
-    from jaxsafe.evaluate import restore_run
+    from jaxsafe.program import restore_run
 
     if policy not in ("default", "deterministic"):
         raise ValueError(f"unknown policy {policy!r}; choose 'default' or 'deterministic'")
@@ -124,7 +123,7 @@ def load_policy(
         return apply(agent_state, obs, jax.random.PRNGKey(0) if key is None else key)
 
     return LoadedPolicy(
-        act, apply, agent_state, hparams, restored.env, restored.config, chosen,
+        act, apply, agent_state, hparams, restored.program.env, restored.config, chosen,
         restored.step, name,
     )  # fmt: skip
 
@@ -165,4 +164,4 @@ def play_episodes(env, act: Callable, key: jax.Array, num_episodes: int = 1):
 
 def without_auto_reset(config):
     """``config`` with the env option ``auto_reset=false`` (for whole-episode videos)."""
-    return dataclasses.replace(config, env_options=(*config.env_options, "auto_reset=false"))
+    return config.replace(env_options=(*config.env.env_options, "auto_reset=false"))

@@ -73,13 +73,15 @@ def check_resume(out: str) -> str:
     return config
 
 
-def prepare(out: str, *, resume: bool, overwrite: bool) -> list[str]:
+def prepare(out: str, *, resume: bool, overwrite: bool, remove: bool = True) -> list[str]:
     """Checks (and for ``overwrite`` empties) ``out`` before a run; returns what it removed.
 
     Args:
         out: the run's output directory.
         resume: the run continues the one in ``out``.
         overwrite: a new run replaces the one in ``out``.
+        remove: remove the old run's files (False: check only; the other processes of a
+            multi-process run, whose process 0 removes them).
 
     Raises:
         RunDirError: both flags; ``out`` is a file; a new run into a directory that holds
@@ -103,6 +105,8 @@ def prepare(out: str, *, resume: bool, overwrite: bool) -> list[str]:
             "replace it with --overwrite (deletes its files), or give another --out"
         )
     removed = []
+    if not remove:
+        return removed
     for name in RUN_FILES + tuple(f"{n}.tmp" for n in RUN_FILES):  # .tmp: write_json's
         path = os.path.join(out, name)
         if os.path.isdir(path) and not os.path.islink(path):

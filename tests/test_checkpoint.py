@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 
@@ -13,7 +12,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from jaxsafe import loop, sweep
+from jaxsafe import program as program_lib
+from jaxsafe import sweep
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError, CheckpointReadError
 from jaxsafe.config import to_dict
 from tests.probes import PointReach
@@ -24,7 +24,7 @@ jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_tes
 
 @pytest.fixture(scope="module")
 def program():
-    parts = loop.make_train_parts(TINY, PointReach())
+    parts = program_lib.make_train_parts(TINY, PointReach())
     runs = sweep.make_runs(TINY)
     return dict(
         parts=parts,
@@ -76,8 +76,8 @@ def test_other_config_gives_clear_error(program, tmp_path):
     state = program["sweep"].init(program["keys"], program["hparams"])
     checkpointer = Checkpointer(str(tmp_path / "ckpt"))
     checkpointer.save(0, state, {"config": to_dict(TINY)})
-    other = dataclasses.replace(TINY, hidden_dims=(32,))
-    parts = loop.make_train_parts(other, PointReach())
+    other = TINY.replace(hidden_dims=(32,))
+    parts = program_lib.make_train_parts(other, PointReach())
     target = sweep.make_sweep(parts.init, parts.train_chunk).abstract_state(
         program["keys"], program["hparams"]
     )

@@ -163,22 +163,18 @@ def test_video_of_a_fetch_run(tmp_path, capsys):
     import imageio_ffmpeg
     import numpy as np
 
-    from jaxsafe import loop, sweep
+    from jaxsafe import program as program_lib
     from jaxsafe.checkpoint import Checkpointer
     from jaxsafe.config import TrainConfig, to_dict
     from jaxsafe.logging import write_json
 
-    config = TrainConfig(env="FetchReach", feature_dim=8, hidden_dims=(16,), num_envs=1,
-                         replay_capacity=64, batch_size=4, init_steps=2, log_interval=4,
-                         total_env_steps=4, eval_interval=0, env_options=("episode_length=10",))
-    env = train.make_env(config)
-    runs = sweep.make_runs(config)
-    spec = loop.get_algo(config.algo, config.pixels)
-    parts = loop.make_train_parts(config, env, replay=loop.build_replay(config, env))
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
-    hparams = sweep.make_run_hyperparams(config, runs, spec.make_hyperparams,
-                                         spec.cost_mode_hyperparams)
-    state = program.init(sweep.run_keys(runs), hparams)
+    config = TrainConfig.from_flat(
+        env="FetchReach", feature_dim=8, hidden_dims=(16,), num_envs=1, replay_capacity=64,
+        batch_size=4, init_steps=2, log_interval=4, total_env_steps=4, eval_interval=0,
+        env_options=("episode_length=10",),
+    )  # fmt: skip
+    program = program_lib.build(config)
+    state = program.sweep.init(program.keys, program.hparams)
     out = str(tmp_path)
     write_json(os.path.join(out, "config.json"), {"config": to_dict(config)})
     Checkpointer(os.path.join(out, "checkpoints")).save(0, state, {"config": to_dict(config)})

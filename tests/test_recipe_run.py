@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from jaxsafe import evaluate, normalization, sweep, teacher, train
-from jaxsafe.algos.sac import policy_params, with_policy_params
+from jaxsafe import program as program_lib
+from jaxsafe.algos.common import policy_params, with_policy_params
 from jaxsafe.checkpoint import BestActors, Checkpointer
 from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
@@ -36,7 +37,7 @@ def recipe_run(tmp_path_factory):
 
 def _full_state(run):
     """The last checkpoint with its replay buffer."""
-    restored = evaluate.restore_run(run)
+    restored = program_lib.restore_run(run)
     checkpointer = Checkpointer(os.path.join(run, "checkpoints"))
     try:
         abstract = restored.program.abstract_state(
@@ -51,7 +52,7 @@ def _full_state(run):
 def test_statistics_are_those_of_every_collected_observation(recipe_run):
     run, final = recipe_run
     restored, state = _full_state(run)
-    assert restored.config.obs_norm and restored.config.num_atoms == 5
+    assert restored.config.agent.obs_norm and restored.config.agent.num_atoms == 5
     stats = state.agent.obs_norm
     obs = np.asarray(state.replay.data.obs, np.float64)  # [S, C, O]: raw observations
     for s in range(len(restored.runs)):
@@ -78,7 +79,7 @@ def test_reevaluation_uses_the_saved_statistics(recipe_run):
             k: v for k, v in first.items() if k.startswith("eval")
         }
     # Those statistics matter: with fresh ones the same actor acts differently.
-    restored = evaluate.restore_run(run)
+    restored = program_lib.restore_run(run)
     agent = restored.parts.agent
     agent_0 = jax.tree.map(lambda leaf: leaf[0], restored.state.agent)
     fresh = agent_0.replace(obs_norm=normalization.init_stats(agent.config.obs_dim))
@@ -104,7 +105,7 @@ def test_resume_with_statistics_equals_the_uninterrupted_run(recipe_run, tmp_pat
 
 def test_best_actors_and_the_teacher_keep_the_statistics(recipe_run):
     run, _ = recipe_run
-    restored = evaluate.restore_run(run)
+    restored = program_lib.restore_run(run)
     agent = restored.parts.agent
     store = BestActors(run)
     best = store.restore(policy_params(restored.state.agent))
@@ -114,7 +115,7 @@ def test_best_actors_and_the_teacher_keep_the_statistics(recipe_run):
     obs = jax.random.normal(jax.random.PRNGKey(3), (agent.config.obs_dim,))
     key = jax.random.PRNGKey(0)
     for checkpoint, source in (("latest", restored.state.agent), ("best", None)):
-        model, ensemble = teacher.load_teacher(
+        model, ensemble = program_lib.load_teacher(
             run, env="tests.probes:PointReach", checkpoint=checkpoint
         )
         if source is None:

@@ -5,21 +5,15 @@ Numpy references reuse the float64 networks of ``tests/algos/test_sac.py``.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxsafe import normalization
-from jaxsafe.algos.sac import (
-    SACConfig,
-    default_hyperparams,
-    make_sac,
-    policy_params,
-    with_policy_params,
-)
+from jaxsafe.algos.common import policy_params, with_policy_params
+from jaxsafe.algos.hyperparams import default_hyperparams
+from jaxsafe.algos.sac import SACConfig, make_sac
 from jaxsafe.config import TrainConfig
 from tests.algos.test_sac import (
     TINY,
@@ -254,7 +248,7 @@ def test_bad_values_are_refused_with_the_allowed_ones(fields, message):
     with pytest.raises(ValueError, match=message):
         SACConfig(**TINY, **fields)
     with pytest.raises(ValueError, match=message):
-        TrainConfig(**fields)
+        TrainConfig.from_flat(**fields)
 
 
 def test_flags_and_their_refusals():
@@ -263,14 +257,19 @@ def test_flags_and_their_refusals():
     config = parse_args(
         ["--no-layer-norm", "--obs-norm", "--num-atoms", "51", "--v-min", "-20", "--v-max", "0"]
     ).config
-    assert (config.layer_norm, config.obs_norm, config.num_atoms) == (False, True, 51)
-    assert (config.v_min, config.v_max) == (-20.0, 0.0)
+    agent = config.agent
+    assert (agent.layer_norm, agent.obs_norm, agent.num_atoms) == (False, True, 51)
+    assert (agent.v_min, agent.v_max) == (-20.0, 0.0)
     default = TrainConfig()
-    assert (default.layer_norm, default.obs_norm, default.num_atoms) == (True, False, 0)
+    assert (default.agent.layer_norm, default.agent.obs_norm, default.agent.num_atoms) == (
+        True,
+        False,
+        0,
+    )
     for fields, flag in (
         ({"obs_norm": True}, "--obs-norm"),
         ({"num_atoms": 51}, "--num-atoms 51"),
         ({"layer_norm": False}, "--no-layer-norm"),
     ):
         with pytest.raises(ValueError, match=f"{flag}: supported by the state agent only"):
-            dataclasses.replace(default, pixels=True, algo="drq", **fields)
+            default.replace(pixels=True, algo="drq", **fields)
