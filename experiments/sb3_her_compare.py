@@ -7,15 +7,17 @@ jaxsafe needs the project's venv. Both need ``pip install torch==2.13.0 stable-b
 One run per backend writes JSON; ``--plot`` draws every JSON given into one figure::
 
     .refvenv/bin/python experiments/sb3_her_compare.py --backend robotics --task FetchReach \\
-        --seeds 0 1 --timesteps 8000 --out runs/sb3_her/robotics_FetchReach.json
+        --seeds 0 1 --timesteps 8000 --eval-episodes 10 --out runs/sb3_her/robotics_FetchReach.json
     .venv/bin/python experiments/sb3_her_compare.py --backend jaxsafe --task FetchReach \\
-        --seeds 0 1 --timesteps 8000 --out runs/sb3_her/jaxsafe_FetchReach.json
+        --seeds 0 1 --timesteps 8000 --eval-episodes 10 --out runs/sb3_her/jaxsafe_FetchReach.json
     .venv/bin/python experiments/sb3_her_compare.py --plot runs/sb3_her/*_FetchReach.json \\
         --figure runs/sb3_her/FetchReach.png
 
 Both tasks are made alike: sparse reward, 50 steps per episode (gymnasium-robotics' v4
 defaults; jaxsafe's Push default is 100 steps, so it is set to 50 here). Success is the
 ``is_success`` of the final step of deterministic evaluation episodes, on a separate env.
+The same seed gives both backends the same network initialisation and the same warm-up
+actions, so runs of one seed are coupled across backends (only the tasks differ).
 """
 
 from __future__ import annotations
@@ -198,7 +200,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--timesteps", type=int, default=8000)
     ap.add_argument("--eval-every", type=int, default=1000)
-    ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--out", default=None, help="JSON file for the run")
     ap.add_argument("--plot", nargs="+", default=None, help="JSON files to draw")
     ap.add_argument("--figure", default="runs/sb3_her/success.png")
