@@ -196,11 +196,9 @@ class AgentConfig:
     State SAC only."""
 
     v_min: float = -50.0
-    """Lowest atom of the categorical critic's support (--num-atoms > 0); target values
-    outside [v_min, v_max] are clipped to it. Pick it to cover the discounted soft
-    returns: on FetchReach (dense, gamma 0.95) -10..10 with 51 atoms learned as fast as
-    the scalar critic, the default -50..50 with 101 atoms slower
-    (benchmarks/results/recipe_reach_cpu). Static (not sweepable)."""
+    """Lowest atom of the categorical critic's support (--num-atoms > 0); targets outside
+    [v_min, v_max] are clipped. Cover the discounted soft returns (measured in
+    benchmarks/results/recipe_reach_cpu). Static."""
 
     v_max: float = 50.0
     """Highest atom of the categorical critic's support (--num-atoms > 0)."""
