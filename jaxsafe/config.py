@@ -196,9 +196,8 @@ class AgentConfig:
     State SAC only."""
 
     v_min: float = -50.0
-    """Lowest atom of the categorical critic's support (--num-atoms > 0); targets outside
-    [v_min, v_max] are clipped. Cover the discounted soft returns (measured in
-    benchmarks/results/recipe_reach_cpu). Static."""
+    """Lowest atom of the C51 support (--num-atoms > 0); targets outside are clipped: cover
+    the discounted soft returns (benchmarks/results/recipe_reach_cpu). Static."""
 
     v_max: float = 50.0
     """Highest atom of the categorical critic's support (--num-atoms > 0)."""
