@@ -17,11 +17,23 @@ Default: the buffer **is** included (``TrainConfig.checkpoint_replay=True``), so
 state run is bit-identical to an uninterrupted one; state buffers are small (FetchPush:
 ~85 MB per agent at 300k transitions). Pixel runs should turn it off (STYLE 6 prefers
 excluding buffers by default; jaxsafe deviates for exact resume of state runs).
+
+Crash safety: orbax writes a step into ``<step>.orbax-checkpoint-tmp-<time>/`` and renames
+it to ``<step>/`` only when every file is written, and lists only renamed steps, so a
+save cut short (kill -9, out of memory) is never picked. A step that still cannot be read
+(files truncated by a full disk or a copy cut short, or a directory that jaxsafe did not
+write) gives a :class:`CheckpointReadError` naming the step and the file; without an
+explicit ``step``, :meth:`Checkpointer.restore` then falls back to the newest readable
+older step and says so on stderr.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
+import sys
+import time
 from typing import Any
 
 import jax
@@ -29,11 +41,32 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jaxsafe import distributed
+from jaxsafe import distributed, quiet
+from jaxsafe.logging import RunFileError, read_json, write_json
+
+quiet.silence_orbax_read_only()
 
 
 class CheckpointMismatchError(ValueError):
     """The checkpoint does not fit the current configuration."""
+
+
+class CheckpointReadError(ValueError):
+    """A checkpoint's files cannot be read (truncated, corrupt, or not written by jaxsafe)."""
+
+
+def _read_problem(error: BaseException) -> str:
+    """One line on why reading failed: the file tensorstore names, else the message."""
+    text = str(error)
+    files = re.findall(r'local file "([^"]+)"', text)
+    first = text.strip().splitlines()[0] if text.strip() else type(error).__name__
+    if len(first) > 160:
+        first = first[:157] + "..."
+    if files:
+        code = re.match(r"([A-Z_]{4,}):", text.strip())  # tensorstore's status, e.g. DATA_LOSS
+        kind = code.group(1) if code else type(error).__name__
+        return f"file {files[-1]} cannot be read (truncated or damaged: {kind})"
+    return f"{type(error).__name__}: {first}"
 
 
 def _is_empty(leaf) -> bool:
@@ -109,15 +142,29 @@ class Checkpointer:
         directory: checkpoint root (created if missing).
         max_to_keep: checkpoints kept (oldest deleted first).
         include_replay: save the replay buffer with the state.
+        read_only: only read (evaluation): the directory is not created.
     """
 
-    def __init__(self, directory: str, *, max_to_keep: int = 2, include_replay: bool = True):
+    def __init__(
+        self,
+        directory: str,
+        *,
+        max_to_keep: int = 2,
+        include_replay: bool = True,
+        read_only: bool = False,
+    ):
         self.directory = os.path.abspath(directory)
         self.include_replay = include_replay
+        self.restored_step: int | None = None
+        self.unreadable_steps: list[int] = []
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False
+                max_to_keep=None if read_only else max_to_keep,  # (orbax warns otherwise)
+                save_interval_steps=0 if read_only else 1,
+                create=not read_only,
+                read_only=read_only,
+                enable_async_checkpointing=False,
             ),
             item_names=("state", "meta"),
         )
@@ -144,16 +191,45 @@ class Checkpointer:
         )
         self._manager.wait_until_finished()
 
+    def step_path(self, step: int) -> str:
+        """The directory of checkpoint ``step``."""
+        return os.path.join(self.directory, str(int(step)))
+
     def read_meta(self, step: int | None = None) -> dict[str, Any]:
-        """The JSON metadata of checkpoint ``step`` (default: latest)."""
+        """The JSON metadata of checkpoint ``step`` (default: latest).
+
+        Raises:
+            FileNotFoundError: no checkpoint (at ``step``).
+            CheckpointReadError: the metadata cannot be read or was not written by jaxsafe.
+        """
         step = self._resolve(step)
-        restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-        return dict(restored["meta"])
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())
+            )
+            meta = restored["meta"]
+        except Exception as error:  # orbax raises several types for damaged files
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}): metadata {_read_problem(error)}"
+            ) from error
+        if not isinstance(meta, dict) or "layout" not in meta:
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}) was not written by "
+                "jaxsafe (its meta item has no layout)"
+            )
+        return dict(meta)
 
     def _resolve(self, step: int | None) -> int:
-        step = self.latest_step() if step is None else step
+        available = self.all_steps()
         if step is None:
-            raise FileNotFoundError(f"no checkpoint in {self.directory}")
+            if not available:
+                raise FileNotFoundError(f"no checkpoint in {self.directory}")
+            return max(available)
+        if int(step) not in available:
+            raise FileNotFoundError(
+                f"no checkpoint at step {step} in {self.directory}; "
+                f"available steps: {sorted(available) or 'none'}"
+            )
         return int(step)
 
     def restore(
@@ -166,9 +242,13 @@ class Checkpointer:
     ):
         """Restores into ``target`` (an abstract ``TrainState``, e.g. from ``eval_shape``).
 
+        Without ``step``, the newest checkpoint is read; if its files cannot be read, a
+        note naming it goes to stderr and the next older one is tried. The step read is
+        ``self.restored_step`` afterwards, the steps skipped ``self.unreadable_steps``.
+
         Args:
             target: pytree of ``jax.ShapeDtypeStruct`` with the current layout.
-            step: checkpoint step (default: latest).
+            step: checkpoint step (default: the newest readable one).
             config: the current config dict, used to explain a mismatch.
             skip_replay: do not read (or allocate) the replay buffer even if the
                 checkpoint has one (evaluation); ``state.replay`` is then None.
@@ -179,14 +259,45 @@ class Checkpointer:
 
         Raises:
             CheckpointMismatchError: the saved layout differs from ``target``'s.
-            FileNotFoundError: no checkpoint.
+            CheckpointReadError: no checkpoint (or not ``step``) can be read.
+            FileNotFoundError: no checkpoint (at ``step``).
         """
-        step = self._resolve(step)
+        candidates = (
+            [self._resolve(step)]
+            if step is not None
+            else sorted(self.all_steps(), reverse=True) or [self._resolve(None)]
+        )
+        problems: list[str] = []
+        self.unreadable_steps = []
+        for candidate in candidates:
+            try:
+                result = self._restore_step(target, candidate, config, skip_replay)
+            except CheckpointReadError as error:
+                problems.append(str(error))
+                self.unreadable_steps.append(candidate)
+                if step is None and candidate != candidates[-1]:
+                    print(f"warning: {error}; trying the next older checkpoint", file=sys.stderr)
+                continue
+            if problems:
+                print(
+                    f"warning: using checkpoint step {candidate}, the newest readable one "
+                    f"(skipped: {', '.join(map(str, self.unreadable_steps))})",
+                    file=sys.stderr,
+                )
+            self.restored_step = candidate
+            return result
+        if len(problems) == 1:
+            raise CheckpointReadError(problems[0])
+        raise CheckpointReadError(
+            f"no checkpoint in {self.directory} can be read:\n  " + "\n  ".join(problems)
+        )
+
+    def _restore_step(self, target, step: int, config: dict | None, skip_replay: bool):
         meta = self.read_meta(step)
         target = target if meta.get("include_replay", True) else target.replace(replay=None)
         problems = _diff_layouts(meta.get("layout", {}), layout(target))
         if problems:
-            message = [f"checkpoint {self.directory}/{step} does not match the current setup:"]
+            message = [f"checkpoint {self.step_path(step)} does not match the current setup:"]
             message += [f"  {p}" for p in problems]
             if config is not None and "config" in meta:
                 differences = _diff_configs(meta["config"], config)
@@ -194,16 +305,38 @@ class Checkpointer:
                     message.append("config fields that differ:")
                     message += [f"  {d}" for d in differences]
             raise CheckpointMismatchError("\n".join(message))
-        if skip_replay and target.replay is not None:
-            return self._restore_without_replay(step, target.replace(replay=None)), meta
-        restored = self._manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(_placed(_drop_empty(target))),
-                meta=ocp.args.JsonRestore(),
-            ),
-        )
+        try:
+            if skip_replay and target.replay is not None:
+                return self._restore_without_replay(step, target.replace(replay=None)), meta
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(_placed(_drop_empty(target))),
+                    meta=ocp.args.JsonRestore(),
+                ),
+            )
+        except Exception as error:  # tensorstore/orbax: ValueError, OSError, ...
+            raise CheckpointReadError(
+                f"checkpoint step {step} ({self.step_path(step)}): {_read_problem(error)}"
+            ) from error
         return _fill_empty(restored["state"], target), dict(restored["meta"])
+
+    def set_aside(self, steps: list[int]) -> list[str]:
+        """Moves unreadable checkpoints to ``<directory>/unreadable/<step>`` (kept for a
+        look, out of the way of the steps a resumed run writes again). Returns the new
+        paths."""
+        moved = [os.path.join(self.directory, "unreadable", str(int(step))) for step in steps]
+        if not moved:
+            return []
+        if distributed.is_primary():  # every process calls it; process 0 moves the files
+            for step, target in zip(steps, moved, strict=True):
+                if os.path.exists(target):
+                    shutil.rmtree(target)
+                os.makedirs(os.path.dirname(target), exist_ok=True)
+                os.replace(self.step_path(step), target)
+        distributed.barrier("jaxsafe_unreadable_checkpoints_moved")
+        self._manager.reload()
+        return moved
 
     def _restore_without_replay(self, step: int, target):
         """Partial restore of everything but the buffer (a fresh read-only manager: orbax
@@ -274,23 +407,27 @@ class BestActors:
         """Removes an earlier run's best actors (a fresh run starts without).
 
         Every process calls it (process 0 removes the files, the others wait for it)."""
-        import shutil
-
         if distributed.is_primary():
             shutil.rmtree(self.directory, ignore_errors=True)
         distributed.barrier("jaxsafe_best_actors_cleared")
         self._params, self._meta = None, None
 
     def read_meta(self) -> dict[str, Any]:
-        """``{"score": [S], "env_steps": [S]}`` as saved."""
-        import json
+        """``{"score": [S], "env_steps": [S], "params": name}`` as saved.
 
+        Raises:
+            FileNotFoundError: no best actors.
+            RunFileError: ``meta.json`` is not valid JSON or lacks a field (naming it).
+        """
         if not self.exists():
             raise FileNotFoundError(
                 f"no best actors in {self.directory}; train with --save-best-actors"
             )
-        with open(self.meta_path) as f:
-            return json.load(f)
+        meta = read_json(self.meta_path)
+        missing = [k for k in ("score", "env_steps") if not isinstance(meta.get(k), list)]
+        if missing:
+            raise RunFileError(f"{self.meta_path} has no list {missing[0]!r}; it is damaged")
+        return {"params": "params", **meta}
 
     def restore(self, target, required=None):
         """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...]).
@@ -311,7 +448,11 @@ class BestActors:
         )
         checkpointer = ocp.StandardCheckpointer()
         try:
-            params = checkpointer.restore(os.path.join(self.directory, "params"), abstract)
+            params = checkpointer.restore(os.path.join(self.directory, meta["params"]), abstract)
+        except Exception as error:  # orbax/tensorstore: ValueError, OSError, ...
+            raise CheckpointReadError(
+                f"best actors {self.directory}/{meta['params']}: {_read_problem(error)}"
+            ) from error
         finally:
             checkpointer.close()
         self._params = distributed.to_host(params)
@@ -326,8 +467,6 @@ class BestActors:
             scores: per run, the evaluation's score (higher is better).
             env_steps: the env step of the evaluation.
         """
-        import json
-
         if self._meta is None:
             if self.exists():
                 self.restore(actor_params, required=())  # a resumed run continues its best
@@ -357,14 +496,59 @@ class BestActors:
         for i in improved:
             self._meta["score"][i] = float(scores[i])
             self._meta["env_steps"][i] = int(env_steps)
+        # Crash safe: the params go to a new directory, then meta.json (written
+        # atomically) names it, then the older directories go.
+        name = f"params-{int(env_steps)}"
         os.makedirs(self.directory, exist_ok=True)
         checkpointer = ocp.StandardCheckpointer()  # every process calls it; process 0 writes
         try:
-            checkpointer.save(os.path.join(self.directory, "params"), self._params, force=True)
+            checkpointer.save(os.path.join(self.directory, name), self._params, force=True)
             checkpointer.wait_until_finished()
         finally:
             checkpointer.close()
+        self._meta["params"] = name
         if distributed.is_primary():
-            with open(self.meta_path, "w") as f:
-                json.dump(self._meta, f, indent=1)
+            write_json(self.meta_path, self._meta)
+            for entry in os.listdir(self.directory):
+                if entry.startswith("params") and entry != name:
+                    shutil.rmtree(os.path.join(self.directory, entry), ignore_errors=True)
         return improved
+
+
+class SaveSchedule:
+    """When the training loop writes a checkpoint (host bookkeeping, between chunks).
+
+    A checkpoint is due after a chunk that reached a multiple of ``interval`` env steps,
+    that ran a periodic evaluation (with ``at_eval``), or when ``minutes`` of wall-clock
+    time have passed since the last checkpoint (or the start).
+
+    Args:
+        env_steps: the env steps at the start (0, or a resumed run's step).
+        interval: env steps between checkpoints (0: none by steps).
+        at_eval: a checkpoint after every periodic evaluation.
+        minutes: wall-clock minutes between checkpoints (0: none by time).
+        clock: seconds now (monotonic), for tests.
+    """
+
+    def __init__(
+        self, env_steps: int, *, interval: int, at_eval: bool, minutes: float, clock=None
+    ):
+        self.interval, self.at_eval, self.seconds = interval, at_eval, 60.0 * minutes
+        self._clock = clock or time.monotonic
+        self.saved(env_steps)
+
+    def _next_multiple(self, env_steps: int) -> float:
+        if self.interval <= 0:
+            return float("inf")
+        return (env_steps // self.interval + 1) * self.interval
+
+    def due(self, env_steps: int, evaluated: bool) -> bool:
+        """Whether the chunk that reached ``env_steps`` (and ran a periodic evaluation
+        if ``evaluated``) should be followed by a checkpoint."""
+        by_time = self.seconds > 0 and self._clock() >= self._last + self.seconds
+        return env_steps >= self._next_step or (evaluated and self.at_eval) or by_time
+
+    def saved(self, env_steps: int) -> None:
+        """Notes a checkpoint at ``env_steps`` (now)."""
+        self._next_step = self._next_multiple(env_steps)
+        self._last = self._clock()

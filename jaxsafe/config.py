@@ -196,8 +196,8 @@ class AgentConfig:
     State SAC only."""
 
     v_min: float = -50.0
-    """Lowest atom of the categorical critic's support (--num-atoms > 0); returns below
-    it are clipped to it. Not sweepable (static)."""
+    """Lowest atom of the C51 support (--num-atoms > 0); targets outside are clipped: cover
+    the discounted soft returns (benchmarks/results/recipe_reach_cpu). Static."""
 
     v_max: float = 50.0
     """Highest atom of the categorical critic's support (--num-atoms > 0)."""
@@ -396,20 +396,20 @@ class CheckpointConfig:
     """Checkpoints and the best actors kept on disk."""
 
     checkpoint_interval: int = 0
-    """Env steps between checkpoints; 0: only at the end and on Ctrl-C."""
-
+    """Env steps between checkpoints; 0: none by steps (also: the two below, the end)."""
+    checkpoint_at_eval: bool = True
+    """A checkpoint after every periodic evaluation."""
+    checkpoint_minutes: float = 5.0
+    """Wall-clock minutes between checkpoints (checked after each chunk); 0: none."""
     checkpoint_replay: bool = True
-    """Include the replay buffer in checkpoints (exact resume). Turn off for large
-    (pixel) buffers; a resumed run then refills an empty buffer before updating."""
-
+    """Include the replay buffer in checkpoints (exact resume). Turn off for large (pixel)
+    buffers; a resumed run then refills an empty buffer before updating."""
     keep_checkpoints: int = 2
     """How many checkpoints to keep."""
-
     save_best_actors: bool = False
-    """Keep each run's actor of its best periodic evaluation.
-    Written to out/best_actors/; the score is the return, minus the cost
-    for cost mode reward. It is the original's best_model, which the
-    thesis' teachers are (--teacher-checkpoint best)."""
+    """Keep each run's actor of its best periodic evaluation in out/best_actors/ (score:
+    the return, minus the cost for cost mode reward): the original's best_model, which
+    the thesis' teachers are (--teacher-checkpoint best)."""
 
 
 @dataclass(frozen=True)

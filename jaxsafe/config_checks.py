@@ -92,8 +92,14 @@ def validate_flat(fields: dict[str, Any]) -> None:
     for name in positive:
         if getattr(config, name) <= 0:
             raise ValueError(f"{name} must be > 0, got {getattr(config, name)}")
-    for name in ["updates_per_iteration", "init_steps", "eval_interval", "checkpoint_interval"]:
-        if getattr(config, name) < 0:
+    for name in [
+        "updates_per_iteration",
+        "init_steps",
+        "eval_interval",
+        "checkpoint_interval",
+        "checkpoint_minutes",
+    ]:
+        if not getattr(config, name) >= 0:  # also NaN
             raise ValueError(f"{name} must be >= 0, got {getattr(config, name)}")
     if config.target_success is not None:
         if not 0.0 <= config.target_success <= 1.0:

@@ -236,24 +236,6 @@ def check_same(value: Any, what: str) -> None:
         )
 
 
-def preemption_requested(step: int) -> bool:
-    """Whether to save and stop now because a process got SIGTERM (one process: False).
-
-    With several processes JAX's preemption service catches SIGTERM (e.g. SLURM's time
-    limit or ``scancel``, sent to one process or all) and picks a step at which every
-    process sees True; ``step`` must count the same on all processes, by one per call
-    (``jax.experimental.multihost_utils.reached_preemption_sync_point``).
-    """
-    if jax.process_count() == 1:
-        return False
-    from jax.experimental import multihost_utils
-
-    try:
-        return bool(multihost_utils.reached_preemption_sync_point(step))
-    except RuntimeError:  # the preemption service is off (jax_enable_preemption_service)
-        return False
-
-
 def barrier(name: str) -> None:
     """All processes wait here for each other (one process: nothing)."""
     if jax.process_count() > 1:
@@ -294,7 +276,8 @@ def exit_status(code: int) -> int:
 
     JAX's normal shutdown would wait for every process at a barrier (up to
     ``--shutdown-timeout-seconds``), which a failed or stopped process never reaches.
-    Stops that all processes agreed on (:func:`preemption_requested`) return normally.
+    Stops that all processes agreed on (a signal seen by :func:`any_process` after a
+    chunk) return their status normally instead.
     """
     if code != 0 and jax.process_count() > 1:
         import os

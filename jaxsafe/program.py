@@ -22,7 +22,6 @@ boundary; the host logs, evaluates and checkpoints between chunks, :mod:`jaxsafe
 from __future__ import annotations
 
 import importlib
-import json
 import os
 from collections.abc import Callable, Sequence
 from typing import Any, Literal, NamedTuple
@@ -38,6 +37,7 @@ from jaxsafe.checkpoint import BestActors, Checkpointer
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.envs.pixels import PixelObsWrapper
 from jaxsafe.evaluation import make_evaluate
+from jaxsafe.logging import RunFileError, read_json
 from jaxsafe.teacher import EnsembleTeacher, TeacherModel
 from jaxsafe.train_state import TrainState
 
@@ -196,14 +196,24 @@ def build(
 
 
 def load_run_config(out: str) -> TrainConfig:
-    """The ``TrainConfig`` a run wrote to ``out/config.json``. Raises FileNotFoundError."""
+    """The ``TrainConfig`` a run wrote to ``out/config.json``.
+
+    Raises:
+        FileNotFoundError: no config.json.
+        RunFileError: config.json is damaged (one line naming the file and the problem).
+    """
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(
             f"{path} not found: pass the --out directory of a jaxsafe.train run"
         )
-    with open(path) as f:
-        return from_dict(json.load(f)["config"])
+    data = read_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
+        raise RunFileError(f"{path} has no 'config' object; it is not a jaxsafe run's")
+    try:
+        return from_dict(data["config"])
+    except (TypeError, ValueError) as error:
+        raise RunFileError(f"{path}: {error}") from None
 
 
 class RestoredRun(NamedTuple):
@@ -244,7 +254,7 @@ def restore_run(
 
     Args:
         run_dir: the run's ``--out``.
-        step: checkpoint step (default: the latest).
+        step: checkpoint step (default: the newest readable one).
         devices: local devices to split the runs over (0: all).
         overrides: ``TrainConfig`` fields to replace (evaluation settings only; the
             layout must stay the checkpoint's).
@@ -254,27 +264,21 @@ def restore_run(
         FileNotFoundError: no config.json, no checkpoint, or none at ``step`` (the
             message lists the steps there are).
         CheckpointMismatchError: the checkpoint does not fit the rebuilt program.
+        CheckpointReadError: no checkpoint (or not ``step``) can be read.
     """
     trained = load_run_config(run_dir)
     config = trained.replace(**(overrides or {}))
     program = build(config, devices=devices, check_memory=False, local=local)
-    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"), read_only=True)
     try:
-        available = checkpointer.all_steps()
-        if not available:
-            raise FileNotFoundError(f"no checkpoint in {checkpointer.directory}")
-        if step is not None and step not in available:
-            raise FileNotFoundError(
-                f"no checkpoint at step {step} in {checkpointer.directory}; "
-                f"available steps: {sorted(available)}"
-            )
+        # Without ``step``: the newest readable checkpoint (a damaged newer one is named).
         state, _ = checkpointer.restore(
             program.sweep.abstract_state(program.keys, program.hparams),
             step,
             config=to_dict(trained),
             skip_replay=True,
         )
-        step = checkpointer.latest_step() if step is None else step
+        step = checkpointer.restored_step
     finally:
         checkpointer.close()
     return RestoredRun(program, state, int(step))

@@ -12,7 +12,7 @@ tiny CLI run (2 seeds) with that ensemble teacher in several ways, and writes
 - ``hang``: 2 processes, where process 1 stops (``SIGSTOP``, a hung host) after 32 env
   steps: process 0 must be stopped by the heartbeat timeout;
 - ``term``: 2 processes, where process 1 gets SIGTERM after 64 env steps: both must save
-  a checkpoint at the same chunk and exit with status 143;
+  a checkpoint of the same chunk and exit with status 143;
 - ``to_one``: a copy of the crashed directory resumed by a single process to 96 (orbax
   re-shards the 2-process checkpoint);
 - ``jaxsafe.evaluate`` with 2 processes on ``two``;

@@ -60,7 +60,10 @@ def main(argv: list[str]) -> int:
     except Exception as error:  # several processes: this one stops now, naming the cause
         if not distributed.stop_on_error(error):
             raise
-    return {"preempted": 143, "interrupted": 130}.get(result.get("status"), 0)
+    if result.get("status") == "interrupted":
+        code = int(result["exit_status"])
+        return code if result.get("agreed") else distributed.exit_status(code)
+    return 0
 
 
 if __name__ == "__main__":

@@ -102,14 +102,15 @@ def test_a_hung_process_is_stopped_by_the_heartbeat(result):
 
 
 def test_sigterm_to_one_process_stops_all_with_a_checkpoint(result):
-    # JAX's preemption service: every process stops at the same chunk and saves.
+    # The stop request is agreed after the chunk: every process saves the same state.
     assert [p["code"] for p in result["term"]] == [143, 143]
-    (step,) = result["term_steps"]  # no periodic checkpoints in this run: the stop's own
-    assert 64 < step < 640
+    step = result["term_steps"][-1]
+    assert 64 <= step < 640
     assert "ocdbt.process_0" in result["term_files"] and "ocdbt.process_1" in result["term_files"]
-    assert result["term_logged"][-1] <= step and not result["term_final"]
-    for process in result["term"]:
-        assert f"SIGTERM: every process stopped at env step {step}" in process["log"]
+    assert result["term_logged"][-1] == step and not result["term_final"]
+    survivor, signalled = (p["log"] for p in result["term"])
+    assert f"stopped by SIGTERM: checkpoint saved at env step {step}" in signalled
+    assert f"stopped by another process: checkpoint saved at env step {step}" in survivor
 
 
 def test_processes_with_different_flags_refuse_to_start(result):

@@ -124,7 +124,7 @@ def test_keyboard_interrupt_saves_a_checkpoint(tmp_path):
         raise KeyboardInterrupt
 
     result = train.run(args.config, args.out, tensorboard=False, progress=False, on_chunk=interrupt)
-    assert result == {"status": "interrupted", "env_steps": 32}
+    assert result == {"status": "interrupted", "env_steps": 32, "exit_status": 130}
     assert os.path.isdir(os.path.join(str(tmp_path), "checkpoints", "32"))
     assert not os.path.exists(os.path.join(str(tmp_path), "final.json"))
 
@@ -221,3 +221,16 @@ def test_module_entry_point_help():
     for flag in ["--env", "--algo", "--cost", "--num-envs", "--total-env-steps", "--seeds",
                  "--out", "--preset", "--resume", "--sweep.critic-lr", "--hparams.gamma"]:
         assert flag in result.stdout, flag
+
+
+def test_tensorboard_reads_the_event_files(finished_run):
+    # What `tensorboard --logdir` shows (the `tensorboard` extra installs it).
+    accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    events = accumulator.EventAccumulator(os.path.join(finished_run, "tb"))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    assert "train/success_rate" in tags and "runs/1/train/success_rate" in tags
+    assert [e.step for e in events.Scalars("train/success_rate")] == [32, 64, 96]
+    assert [e.step for e in events.Scalars("eval/success_rate")] == [64]
+    means = [r["train/success_rate"] for r in _records(finished_run)]
+    assert [e.value for e in events.Scalars("train/success_rate")] == pytest.approx(means)
