@@ -11,7 +11,10 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 
+
+@pytest.mark.slow
 def test_batched_thesis_init_does_not_deadlock():
     # jax 0.10's CPU runtime deadlocks (2 cores) when two batched LAPACK QRs run at once,
     # which a vmapped init of thesis-size SAC networks used to do. Run in a subprocess so
@@ -36,6 +39,7 @@ def test_batched_thesis_init_does_not_deadlock():
     assert result.stdout.strip().endswith("ok")
 
 
+@pytest.mark.slow
 def test_many_fetch_push_envs_step_on_cpu():
     # Regression for the same jax 0.10 CPU deadlock in MJX's solver: 1,024 batched
     # FetchPush envs used to hang on 2 cores. jaxsafe sets the XLA flag on import.

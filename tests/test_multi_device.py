@@ -32,6 +32,7 @@ def result(tmp_path_factory):
         return json.load(f)
 
 
+@pytest.mark.slow
 def test_split_program_equals_one_device_program(result):
     assert result["devices"] == 2
     program = result["program"]

@@ -30,6 +30,7 @@ def test_vmapped_orthogonal_equals_per_key():
         np.testing.assert_allclose(batched[i], init(key, (40, 24)), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_bfloat16_cnn_keeps_float32_params_and_matches_float32():
     """Mixed precision changes the compute dtype only: same parameters, close features."""
     kwargs = dict(robot_dim=0, action_dim=4, feature_dim=16, hidden_dims=(32,))
@@ -56,6 +57,7 @@ def test_unknown_cnn_dtype_is_rejected():
         pixel_networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_dtype="float16")
 
 
+@pytest.mark.slow
 def test_sliced_conv_equals_xla_convolution_with_gradients():
     """cnn_conv="slices" (the CPU default) computes the thesis CNN of cnn_conv="xla"."""
     xla = pixel_networks.PixelEncoder(conv="xla")

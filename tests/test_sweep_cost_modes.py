@@ -159,6 +159,7 @@ def test_preset_cost_gives_way_to_sweep_cost():
     assert train.parse_args(["--preset", "barrier_state"]).config.agent.cost == "reward"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 def test_mixed_program_run_equals_the_dedicated_program(mixed, mode):
     config = TINY.replace(cost=mode)
@@ -212,6 +213,7 @@ TINY_ARGS = [
 CLI_MODES = ["reward", "safety_training", "safety_evaluation", "lagrangian"]
 
 
+@pytest.mark.slow
 def test_cli_trains_the_cost_modes_in_one_program_and_groups_final_json(tmp_path):
     out = str(tmp_path)
     assert train.main(TINY_ARGS + ["--sweep.cost", *CLI_MODES, "--out", out]) == 0

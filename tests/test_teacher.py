@@ -227,6 +227,7 @@ def _student(teacher_run, **overrides):
     return tiny_train_config(**(base | overrides))
 
 
+@pytest.mark.slow
 def test_stored_teacher_reward_is_the_teachers_for_the_next_state(teacher_run):
     from tests.probes import PointReach
 

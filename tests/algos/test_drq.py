@@ -264,6 +264,7 @@ def test_cli_builds_the_pixel_env_agent_and_replay():
         train.check_replay([{"train/replay_frame_overflow": 1.0}], runs, 10)
 
 
+@pytest.mark.slow
 def test_drq_training_run_lowers_the_critic_loss_and_stores_raw_frames():
     """DrQ (K = M = 2, robot vector) on the pixel probe, 2 vmapped seeds, through the loop:
     the critic loss falls, the frame rings never overflow, and the buffer holds the env's

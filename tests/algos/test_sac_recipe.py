@@ -172,6 +172,7 @@ def test_categorical_agent_learns_the_mean_of_a_one_step_return(c51):
 # --- observation normalisation ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_obs_norm_update_and_act_equal_the_plain_agent_on_normalised_observations():
     cfg = dict(TINY, cost_mode="safety_evaluation")
     normed = make_sac(SACConfig(**cfg, obs_norm=True, obs_norm_clip=2.0))

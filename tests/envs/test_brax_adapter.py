@@ -2,10 +2,12 @@
 
 import jax
 import numpy as np
+import pytest
 
 from jaxsafe.envs.brax_adapter import install_brax_jax_compat, make_brax_env
 
 
+@pytest.mark.slow
 def test_adapter_interface_and_brax_sac_runs():
     install_brax_jax_compat()
     from brax.training.agents.sac import train as brax_sac

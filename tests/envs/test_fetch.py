@@ -70,6 +70,7 @@ def test_default_episode_lengths():
 
 
 # ----------------------------------------------------------------------------- shapes, determinism
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(OBS_SIZES))
 def test_shapes_under_jit_and_vmap(name):
     env, reset, step = env_and_fns(name)
@@ -104,6 +105,7 @@ def test_same_key_same_state_different_keys_differ(name):
     assert not np.allclose(a.goal[0], a.goal[1])
 
 
+@pytest.mark.slow
 def test_vmapped_env_equals_single_env():
     env, reset, step = env_and_fns("FetchPush")
     k = keys(N, seed=5)
@@ -119,6 +121,7 @@ def test_vmapped_env_equals_single_env():
         )
 
 
+@pytest.mark.slow
 def test_reset_and_step_traced_once_per_shape():
     env = E.make("FetchReach")
     counts = {"reset": 0, "step": 0}
@@ -257,6 +260,7 @@ def test_barrier_y_sampler_matches_the_original_rejection_loop():
     assert np.all(np.abs(by - g_y) >= 0.1 - 1e-6)
 
 
+@pytest.mark.slow
 def test_auto_reset_resamples_the_whole_episode():
     env, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
     state = reset(keys(N, seed=4))

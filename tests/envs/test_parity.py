@@ -233,6 +233,7 @@ def test_observation_sizes(env_name, pre, size):
     assert shapes["desired_goal"] == (3,)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_name,pre", [("FetchReach", "reach"), ("FetchPush", "push")])
 def test_initial_grip_position(env_name, pre):
     """Reset grip site within 2 mm of the reference (measured 0.04 / 0.08 mm)."""

@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxsafe.envs as E
 
@@ -42,6 +43,7 @@ def start(object_offset, barrier_pos=BARRIER_FAR):
     return state.replace(data=state.data.replace(mocap_pos=mocap))
 
 
+@pytest.mark.slow
 def test_resting_object_does_not_drift():
     _, rollout = barrier_env()
     _, (grip, obj, _) = rollout(start([0.0, -0.1]), pad(jnp.zeros((ROLLOUT, 4))))
@@ -84,6 +86,7 @@ def test_gripper_does_not_pass_through_the_table():
     assert bottom.min() > 0.40 - 0.015
 
 
+@pytest.mark.slow
 def test_long_random_rollouts_stay_finite_and_on_the_table():
     env = E.make("FetchPushBarrier")
     n, steps = 16, 120

@@ -41,6 +41,7 @@ def rollout(name: str):
     return run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name, floor",
     # Measured on a 2-core CPU: 32/32, 32/32 and 29/32 (the barrier pusher has no
