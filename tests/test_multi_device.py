@@ -51,6 +51,7 @@ def test_split_program_equals_one_device_program(result):
     np.testing.assert_allclose(layout["map_subset"], 2 * words[[0, 1, 3]])
 
 
+@pytest.mark.slow
 def test_cli_on_two_devices_with_resume_matches_one_device(result):
     cli = result["cli"]
     assert cli["codes"] == [0, 0, 0, 0, 0, 0]

@@ -79,6 +79,7 @@ def _logged_steps(out) -> list[int]:
         return [json.loads(line)["env_steps"] for line in f]
 
 
+@pytest.mark.slow
 def test_sigint_sigterm_and_kill_9_then_resume_equal_uninterrupted(straight, tmp_path):
     # One run stopped three times, each stop sent by the OS right after a chunk: SIGINT
     # between evaluations (128), SIGTERM after the evaluation at 256 (whose checkpoint is
@@ -128,6 +129,7 @@ def test_truncated_newest_checkpoint_falls_back_on_resume(straight, tmp_path):
     assert _steps(out) == [1792, 2048]
 
 
+@pytest.mark.slow
 def test_external_sigterm_mid_run_then_resume(straight, tmp_path):
     # A signal from outside at whatever moment it lands: here once the first record is
     # written, while the chunks go on.

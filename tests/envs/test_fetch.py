@@ -286,6 +286,7 @@ def test_auto_reset_resamples_the_whole_episode():
     np.testing.assert_allclose(nxt.episode.return_, nxt.reward, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_episode_return_is_the_sum_of_rewards():
     _, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
     state = reset(keys(N, seed=9))
@@ -330,6 +331,7 @@ def _check_reward_success_cost(state):
     assert np.all((np.asarray(state.cost) >= 0) & (np.asarray(state.cost) <= 1))
 
 
+@pytest.mark.slow
 def test_sparse_reward_and_physical_cost_option():
     env, reset, step = env_and_fns("FetchPushBarrier", **SHORT_OPTIONS)
     state = step(reset(keys(N, seed=2)), jnp.zeros((N, 4)))

@@ -51,6 +51,7 @@ def test_resting_object_does_not_drift():
     assert np.abs(np.asarray(grip) - np.asarray(grip[0])).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_pushing_moves_the_object():
     _, rollout = barrier_env()
     _, (_, obj, _) = rollout(

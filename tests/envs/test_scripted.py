@@ -56,6 +56,7 @@ def test_scripted_policy_solves_the_task(name, floor):
     assert np.all(np.asarray(successes)[-5:].astype(bool)[:, final.astype(bool)])
 
 
+@pytest.mark.slow
 def test_a_random_policy_does_not_solve_push():
     """The floor above means something: random actions rarely push the object there."""
     state, _ = rollout("FetchPush")(jax.random.PRNGKey(0), True)
