@@ -116,7 +116,7 @@ def assert_policies_replay_final_evaluation(out: str, final: dict) -> None:
         assert policy.run.index == expected["index"] and policy.step == final["env_steps"]
         assert policy.policy == expected["policy"]
         key = jax.random.PRNGKey(final["eval_seed"])
-        batch_size = policy.config.num_eval_envs
+        batch_size = policy.config.evaluation.num_eval_envs
         assert final["episodes"] % batch_size == 0  # (no partial batch to mask here)
         success = returns = costs = 0.0
         act = jax.jit(policy.act)

@@ -40,7 +40,7 @@ def _full_state(run):
     restored = program_lib.restore_run(run)
     checkpointer = Checkpointer(os.path.join(run, "checkpoints"))
     try:
-        abstract = restored.program.abstract_state(
+        abstract = restored.program.sweep.abstract_state(
             sweep.run_keys(restored.runs), restored.state.hparams
         )
         state, _ = checkpointer.restore(abstract)
