@@ -170,3 +170,24 @@ def test_progress_rate_counts_training_chunks_only():
         recent.update(steps, chunk_seconds=seconds)
     assert recent.rate == 100.0  # the last two chunks only
     assert lines[6] == "final evaluation (8 episodes per run) ..."
+
+
+def test_save_schedule_by_evaluation_steps_and_minutes():
+    from jaxsafe.checkpoint import SaveSchedule
+
+    now = [0.0]
+    schedule = SaveSchedule(0, interval=100, at_eval=True, minutes=1.0, clock=lambda: now[0])
+    assert not schedule.due(64, evaluated=False)
+    assert schedule.due(64, evaluated=True)  # after a periodic evaluation
+    assert schedule.due(128, evaluated=False)  # passed a multiple of the interval
+    schedule.saved(128)
+    assert not schedule.due(192, evaluated=False)
+    now[0] = 59.0
+    assert not schedule.due(192, evaluated=False)
+    now[0] = 60.0
+    assert schedule.due(192, evaluated=False)  # a minute since the last checkpoint
+    schedule.saved(192)
+    assert not schedule.due(199, evaluated=False) and schedule.due(200, evaluated=False)
+    off = SaveSchedule(300, interval=0, at_eval=False, minutes=0.0, clock=lambda: now[0])
+    now[0] = 1e9
+    assert not off.due(10**9, evaluated=True)  # every kind turned off
