@@ -1,4 +1,4 @@
-"""Reading ``jaxsafe.train`` run directories for the table printers (files only, no jaxsafe).
+"""Reading ``jaxsafe.train`` run directories for the table printers (files only; no JAX work).
 
 A run directory holds ``config.json`` (the config under ``config``, the device kind under
 ``device``), ``metrics.jsonl`` (one record per log interval, ``time/elapsed_s`` counted
@@ -13,10 +13,12 @@ a file that is not the JSON the trainer writes raises ValueError.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from typing import Any
+
+from jaxsafe.config import FLAT_FIELDS
+from jaxsafe.logging import read_json, read_jsonl
 
 FINISHED_STOPS = ("total_env_steps", "target_success")
 """``final.json`` stop reasons after which a run is complete (``max_train_seconds``: the
@@ -24,7 +26,7 @@ run stopped at its time budget and continues with ``--resume``)."""
 
 
 def load_json(path: str) -> dict[str, Any]:
-    """The JSON object in ``path``.
+    """The JSON object in ``path`` (:func:`jaxsafe.logging.read_json`, which names the file).
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
@@ -32,12 +34,7 @@ def load_json(path: str) -> dict[str, Any]:
     """
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} does not exist (is the run finished?)")
-    with open(path) as f:
-        text = f.read()
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON ({error})") from error
+    value = read_json(path)
     if not isinstance(value, dict):
         raise ValueError(f"{path} holds a JSON {type(value).__name__}, not an object")
     return value
@@ -51,27 +48,15 @@ def read_metrics(path: str) -> list[dict[str, Any]]:
     """
     if not os.path.exists(path):
         return []
-    records = []
-    with open(path) as f:
-        for number, line in enumerate(f, start=1):
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as error:
-                raise ValueError(f"{path} line {number} is not valid JSON ({error})") from error
-            if not isinstance(record, dict) or "env_steps" not in record:
-                raise ValueError(f"{path} line {number} is not a metrics record (no env_steps)")
-            records.append(record)
+    records = read_jsonl(path)
+    for number, record in enumerate(records, start=1):
+        if "env_steps" not in record:
+            raise ValueError(f"{path} record {number} is not a metrics record (no env_steps)")
     return records
 
 
-# Fields of a grouped config.json whose flag (flat) name is not their own name.
-GROUPED_NAMES = {
-    ("env", "name"): "env",
-    ("pixels", "enabled"): "pixels",
-    ("teacher", "run"): "teacher",
-}
+# Grouped config.json field -> its flag (flat) name, from the one table in jaxsafe.config.
+GROUPED_NAMES = {pair: flat for flat, pair in FLAT_FIELDS.items() if pair[0] is not None}
 UNGROUPED = ("hparams", "sweep")  # objects that stay objects in either layout
 
 
