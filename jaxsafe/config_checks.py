@@ -159,6 +159,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
         config.hparams.autoencoder_lr is not None or config.sweep.autoencoder_lr
     ):
         raise ValueError("autoencoder_lr applies to the pixel agents only (pass --pixels)")
+    _validate_init_policy(config)
     check_goal_replay_options(config.her, config.her_ratio, config.n_step)
     if config.her != "none" and config.teacher is not None:
         raise ValueError(
@@ -174,6 +175,24 @@ def validate_flat(fields: dict[str, Any]) -> None:
         )
     _validate_recipe(config)
     parse_env_options(config.env_options)
+
+
+INIT_POLICIES = ("random", "scripted")
+"""Actions of the warm-up steps (``--init-policy``)."""
+
+
+def _validate_init_policy(config) -> None:
+    if config.init_policy not in INIT_POLICIES:
+        raise ValueError(
+            f"unknown init_policy {config.init_policy!r}; choose one of {list(INIT_POLICIES)}"
+        )
+    if not config.init_noise >= 0:  # also NaN
+        raise ValueError(f"init_noise must be >= 0, got {config.init_noise}")
+    if config.init_policy == "scripted" and config.pixels:
+        raise ValueError(
+            "init_policy='scripted' acts on the state observation; it is for state agents "
+            "(without --pixels) only"
+        )
 
 
 def _validate_recipe(config) -> None:

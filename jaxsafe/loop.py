@@ -181,6 +181,29 @@ class TrainParts(NamedTuple):
     observation_fn: Callable[[Any], Any]
 
 
+def _warmup_policy(config: TrainConfig, env) -> Callable[[PRNGKey, Any], jax.Array]:
+    """``(key, raw obs[E]) -> actions[E, A]`` of the first ``init_steps`` env steps.
+
+    ``random``: uniform in [-1, 1]. ``scripted`` (``--init-policy``, a diagnostic): the
+    env's scripted policy plus N(0, init_noise^2) noise, clipped to [-1, 1].
+    """
+    num_envs, action_size = config.env.num_envs, env.action_size
+    if config.schedule.init_policy == "random":
+        return lambda key, obs: jax.random.uniform(
+            key, (num_envs, action_size), jnp.float32, -1, 1
+        )
+    from jaxsafe.envs.scripted import scripted_policy
+
+    policy = jax.vmap(scripted_policy(env))
+    noise = config.schedule.init_noise
+
+    def scripted(key, obs):
+        action = policy(obs) + noise * jax.random.normal(key, (num_envs, action_size))
+        return jnp.clip(action, -1.0, 1.0).astype(jnp.float32)
+
+    return scripted
+
+
 def make_train_parts(
     config: TrainConfig, env, spec: AlgoSpec, *, agent=None, replay=None, teacher=None
 ) -> TrainParts:
@@ -224,7 +247,6 @@ def make_train_parts(
     teacher_model, teacher_ensemble = teacher if config.teacher.run is not None else (None, None)
 
     num_envs = config.env.num_envs
-    action_size = env.action_size
     update_every = config.schedule.update_every
     updates_per_round = config.schedule.updates_per_iteration
     burst_updates = config.schedule.init_steps if config.schedule.init_burst else 0
@@ -244,6 +266,7 @@ def make_train_parts(
 
     reset_envs = jax.vmap(env.reset)
     step_envs = jax.vmap(env.step)
+    warmup_actions = _warmup_policy(config, env)
     observe = getattr(agent, "observe", None)  # running obs statistics (--obs-norm)
 
     def init(key: PRNGKey, hparams) -> TrainState:
@@ -336,7 +359,7 @@ def make_train_parts(
         agent_state = state.agent if observe is None else observe(state.agent, obs)
         action = jax.lax.cond(
             state.iteration < random_iterations,
-            lambda: jax.random.uniform(key_action, (num_envs, action_size), jnp.float32, -1, 1),
+            lambda: warmup_actions(key_action, state.env.obs),
             lambda: policy_actions(agent_state, obs, key_action).astype(jnp.float32),
         )
         action = jnp.clip(action, -1.0, 1.0)

@@ -222,3 +222,47 @@ def test_sac_learns_fetch_reach(tmp_path):
     config = TrainConfig.from_flat(eval_interval=0, final_eval_episodes=200)
     final = run(config, str(tmp_path), tensorboard=False, progress=False)
     assert final["mean"]["eval/success_rate"] >= 0.9, final["mean"]
+
+
+def test_scripted_warmup_stores_the_scripted_actions():
+    """--init-policy scripted --init-noise 0: every warm-up action is the scripted one for
+    the stored observation; after init_steps the actor acts (actions differ)."""
+    from jaxsafe.envs.scripted import reach_action
+
+    config = TrainConfig.from_flat(
+        env="FetchReach",
+        feature_dim=8,
+        hidden_dims=(16,),
+        num_envs=2,
+        batch_size=4,
+        replay_capacity=64,
+        updates_per_iteration=1,
+        init_steps=8,
+        chunk_length=8,
+        total_env_steps=32,
+        eval_interval=0,
+        init_policy="scripted",
+        init_noise=0.0,
+    )
+    env = program_lib.make_env(config)
+    init, train_chunk = program_lib.make_train(config, env)
+    hparams = jax.tree.map(lambda x: x[0], _hparams(config, sweep.make_runs(config)))
+    state = jax.jit(init)(jax.random.PRNGKey(0), hparams)
+    state, _ = jax.jit(train_chunk)(state)
+    state, _ = jax.jit(train_chunk)(state)
+    data = state.replay.data
+    # FetchReach state input: observation (10) ++ achieved goal (3) ++ desired goal (3)
+    stored = data.action[:16]
+    obs = {"observation": data.obs[:16, :10], "desired_goal": data.obs[:16, 13:]}
+    expected = jax.vmap(reach_action)(obs)
+    np.testing.assert_allclose(np.asarray(stored[:8]), np.asarray(expected[:8]), atol=1e-5)
+    assert not np.allclose(np.asarray(stored[8:]), np.asarray(expected[8:]), atol=1e-3)
+
+
+def test_init_policy_rejects_bad_values():
+    with pytest.raises(ValueError, match="unknown init_policy 'expert'.*random.*scripted"):
+        TINY.replace(init_policy="expert")
+    with pytest.raises(ValueError, match="init_noise must be >= 0"):
+        TINY.replace(init_noise=-0.1)
+    with pytest.raises(ValueError, match="no scripted policy for env"):
+        program_lib.make_train(TINY.replace(init_policy="scripted"), PointReach())
