@@ -299,84 +299,88 @@ def make_sac(config: SACConfig) -> Agent:
         gamma = hparams.gamma if batch.discount is None else batch.discount.astype(jnp.float32)
 
         # 1. Cost critic.
-        cost_critic = state.cost_critic
-        if use_cost_critic:
-            cost_critic = apply_critic_step(
-                cost_critic_tx,
-                cost_critic,
-                cost_critic_loss,
+        with jax.named_scope("cost_critic_update"):
+            cost_critic = state.cost_critic
+            if use_cost_critic:
+                cost_critic = apply_critic_step(
+                    cost_critic_tx,
+                    cost_critic,
+                    cost_critic_loss,
+                    (
+                        state.cost_critic_target,
+                        state.actor.params,
+                        alpha,
+                        batch,
+                        gamma,
+                        key_cost_critic,
+                    ),
+                    hparams.critic_lr,
+                    metric_names=COST_CRITIC_METRICS,
+                    metrics=metrics,
+                )
+                metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
+
+        # 2. Reward critic.
+        with jax.named_scope("critic_update"):
+            reward = training_reward(config, batch, hparams)
+            critic = apply_critic_step(
+                critic_tx,
+                state.critic,
+                critic_loss,
                 (
-                    state.cost_critic_target,
+                    state.critic_target,
                     state.actor.params,
                     alpha,
                     batch,
+                    reward,
                     gamma,
-                    key_cost_critic,
+                    key_critic,
                 ),
                 hparams.critic_lr,
-                metric_names=COST_CRITIC_METRICS,
+                metric_names=REWARD_CRITIC_METRICS,
                 metrics=metrics,
             )
-            metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
-
-        # 2. Reward critic.
-        reward = training_reward(config, batch, hparams)
-        critic = apply_critic_step(
-            critic_tx,
-            state.critic,
-            critic_loss,
-            (
-                state.critic_target,
-                state.actor.params,
-                alpha,
-                batch,
-                reward,
-                gamma,
-                key_critic,
-            ),
-            hparams.critic_lr,
-            metric_names=REWARD_CRITIC_METRICS,
-            metrics=metrics,
-        )
-        metrics["train/reward_mean"] = jnp.mean(reward)
+            metrics["train/reward_mean"] = jnp.mean(reward)
 
         # 3. Actor, temperature (and Lagrange multiplier).
-        multiplier = (
-            state.lagrange.multiplier if state.lagrange is not None else jnp.zeros((), jnp.float32)
-        )
-        (loss, actor_aux), grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor.params,
-            critic.params,
-            cost_critic.params if cost_critic is not None else None,
-            alpha,
-            jax.lax.stop_gradient(multiplier),
-            batch.obs,
-            key_actor,
-        )
-        actor, log_alpha, lagrange = apply_actor_step(
-            config,
-            state,
-            actor_tx=actor_tx,
-            alpha_tx=alpha_tx,
-            alpha_loss=alpha_loss,
-            grads=grads,
-            loss=loss,
-            actor_aux=actor_aux,
-            alpha=alpha,
-            hparams=hparams,
-            use_cost_critic=use_cost_critic,
-            metrics=metrics,
-        )
+        with jax.named_scope("actor_update"):
+            multiplier = (
+                state.lagrange.multiplier if state.lagrange is not None else jnp.zeros((), jnp.float32)
+            )
+            (loss, actor_aux), grads = jax.value_and_grad(actor_loss, has_aux=True)(
+                state.actor.params,
+                critic.params,
+                cost_critic.params if cost_critic is not None else None,
+                alpha,
+                jax.lax.stop_gradient(multiplier),
+                batch.obs,
+                key_actor,
+            )
+            actor, log_alpha, lagrange = apply_actor_step(
+                config,
+                state,
+                actor_tx=actor_tx,
+                alpha_tx=alpha_tx,
+                alpha_loss=alpha_loss,
+                grads=grads,
+                loss=loss,
+                actor_aux=actor_aux,
+                alpha=alpha,
+                hparams=hparams,
+                use_cost_critic=use_cost_critic,
+                metrics=metrics,
+            )
 
         # 4. Soft target updates.
-        critic_target, cost_critic_target = apply_target_step(
-            config,
-            state,
-            polyak_update(critic.params, state.critic_target, **target_taus(hparams)),
-            cost_critic,
-            hparams,
-            use_cost_critic,
-        )
+        with jax.named_scope("target_update"):
+            critic_target, cost_critic_target = apply_target_step(
+                config,
+                state,
+                polyak_update(critic.params, state.critic_target, **target_taus(hparams)),
+                cost_critic,
+                hparams,
+                use_cost_critic,
+            )
 
         new_state = AgentState(
             actor=actor,
