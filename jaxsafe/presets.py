@@ -13,12 +13,19 @@ never stops, as in the original).
 
 ``reach_fast`` is jaxsafe's own quick FetchReach setting (the ``TrainConfig``
 defaults): 32 envs, small "modern" networks, higher learning rates.
+
+``python -m jaxsafe.presets NAME [--base BASE]`` prints every field in which preset NAME
+differs from BASE (default: the thesis preset of the same kind, :func:`thesis_base`), the
+traced hyper-parameters resolved to the agent's defaults where a preset leaves them unset.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from typing import Any
 
+from jaxsafe.algos.hyperparams import PIXEL_DEFAULTS, STATE_DEFAULTS
 from jaxsafe.config import HyperparamsConfig, TrainConfig
 
 THESIS_STATE_HPARAMS = HyperparamsConfig(
@@ -263,3 +270,57 @@ def get_preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; available: {sorted(PRESETS)}")
     return PRESETS[name]
+
+
+_IGNORED = ("hparams", "sweep")
+
+
+def _resolved(config: TrainConfig) -> dict[str, Any]:
+    """Flat fields plus ``hparams.*`` with the agent's defaults filled in."""
+    flat = {k: v for k, v in config.to_flat().items() if k not in _IGNORED}
+    defaults = PIXEL_DEFAULTS if config.pixels.enabled else STATE_DEFAULTS
+    hparams = defaults | config.hparams.overrides()
+    return flat | {f"hparams.{k}": v for k, v in hparams.items() if k in defaults}
+
+
+def thesis_base(name: str) -> str:
+    """The thesis preset a preset is compared with: the pixel student, teacher or state
+    preset of its env (``barrier_state`` for every state preset, whose only differences
+    from the Reach and Push thesis runs are env, cost, steps and seeds)."""
+    config = get_preset(name)
+    if config.pixels.enabled:
+        return {"FetchReach": "reach_pixels_student", "FetchPush": "push_pixels_student"}.get(
+            config.env.name, "barrier_pixels_student"
+        )
+    return "barrier_state"
+
+
+def differences(name: str, base: str | None = None) -> dict[str, tuple[Any, Any]]:
+    """``{field: (value in base, value in preset)}`` for every field that differs.
+
+    Raises:
+        ValueError: an unknown preset name (listing the presets).
+    """
+    base = thesis_base(name) if base is None else base
+    ours, theirs = _resolved(get_preset(name)), _resolved(get_preset(base))
+    return {k: (theirs.get(k), v) for k, v in ours.items() if theirs.get(k) != v}
+
+
+def main(argv: list[str] | None = None) -> dict[str, tuple[Any, Any]]:
+    parser = argparse.ArgumentParser(
+        prog="python -m jaxsafe.presets", description="What a preset changes, field by field."
+    )
+    parser.add_argument("name", choices=sorted(PRESETS), metavar="NAME", help="a preset")
+    parser.add_argument("--base", choices=sorted(PRESETS), default=None, help="compare with")
+    args = parser.parse_args(argv)
+    base = thesis_base(args.name) if args.base is None else args.base
+    diff = differences(args.name, base)
+    print(f"{args.name} vs {base}: {len(diff)} field(s) differ")
+    print(f"| field | {base} | {args.name} |\n|---|---|---|")
+    for field_name, (theirs, ours) in diff.items():
+        print(f"| `{field_name}` | {theirs} | {ours} |")
+    return diff
+
+
+if __name__ == "__main__":
+    main()

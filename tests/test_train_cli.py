@@ -234,3 +234,20 @@ def test_tensorboard_reads_the_event_files(finished_run):
     assert [e.step for e in events.Scalars("eval/success_rate")] == [64]
     means = [r["train/success_rate"] for r in _records(finished_run)]
     assert [e.value for e in events.Scalars("train/success_rate")] == pytest.approx(means)
+
+
+def test_preset_differences_name_every_changed_field(capsys):
+    from jaxsafe import presets
+
+    diff = presets.differences("barrier_table54")
+    assert diff["batch_size"] == (256, 1024)
+    assert diff["num_envs"] == (1, 256)
+    assert diff["hparams.init_temperature"] == (0.5, 0.1)
+    assert "hparams.gamma" not in diff  # both 0.99
+    assert "env" not in diff and "seed_list" not in diff
+    assert presets.differences("barrier_state") == {}
+    presets.main(["push_fast", "--base", "barrier_fast"])
+    out = capsys.readouterr().out
+    assert "push_fast vs barrier_fast" in out and "| `env` | FetchPushBarrier | FetchPush |" in out
+    with pytest.raises(ValueError, match="unknown preset 'nope'"):
+        presets.differences("nope")
