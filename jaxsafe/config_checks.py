@@ -10,6 +10,7 @@ message that names it and what is allowed. Also here: :func:`parse_env_options` 
 from __future__ import annotations
 
 import json
+import math
 from types import SimpleNamespace
 from typing import Any, Literal, get_args
 
@@ -202,6 +203,8 @@ def _validate_recipe(config) -> None:
             raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
     check_options(config.obs_norm_clip, config.obs_norm_eps)
     check_support(config.num_atoms, config.v_min, config.v_max)
+    if config.target_entropy is not None and not math.isfinite(config.target_entropy):
+        raise ValueError(f"target_entropy must be a finite number, got {config.target_entropy}")
     if config.pixels:
         changed = [
             flag
@@ -209,6 +212,7 @@ def _validate_recipe(config) -> None:
                 ("--no-layer-norm", not config.layer_norm),
                 ("--obs-norm", config.obs_norm),
                 (f"--num-atoms {config.num_atoms}", config.num_atoms != 0),
+                (f"--target-entropy {config.target_entropy}", config.target_entropy is not None),
             )
             if on
         ]

@@ -104,6 +104,11 @@ class AgentConfig:
     v_max: float = 50.0
     """Highest atom of the categorical critic's support (--num-atoms > 0)."""
 
+    target_entropy: float | None = None
+    """Entropy target of the temperature (alpha) loss. None: -|A| = -4 (SPEC C.2). A
+    higher target (e.g. -2 or 0) keeps alpha, and so exploration, from collapsing. State
+    SAC only."""
+
 
 
 @dataclass(frozen=True)

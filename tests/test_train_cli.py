@@ -251,3 +251,16 @@ def test_preset_differences_name_every_changed_field(capsys):
     assert "push_fast vs barrier_fast" in out and "| `env` | FetchPushBarrier | FetchPush |" in out
     with pytest.raises(ValueError, match="unknown preset 'nope'"):
         presets.differences("nope")
+
+
+def test_target_entropy_reaches_the_agent_and_is_checked():
+    from jaxsafe.algos import registry
+
+    config = TrainConfig.from_flat(target_entropy=-2.0)
+    sac_config = registry.agent_fields(config.agent, registry.SACConfig)
+    assert sac_config["target_entropy"] == -2.0
+    assert registry.SACConfig(obs_dim=3, action_dim=4).target_entropy == -4.0
+    with pytest.raises(ValueError, match="target_entropy must be a finite number, got nan"):
+        TrainConfig.from_flat(target_entropy=float("nan"))
+    with pytest.raises(ValueError, match="--target-entropy -2.0: supported by the state agent"):
+        TrainConfig.from_flat(target_entropy=-2.0, pixels=True, algo="drq")

@@ -7,6 +7,7 @@ functions, exposed for tests).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -60,6 +61,8 @@ class SACConfig:
             (:mod:`jaxsafe.algos.distributional`). The cost critic stays scalar.
         v_min: lowest atom of the support (``num_atoms > 0``).
         v_max: highest atom of the support (``num_atoms > 0``).
+        target_entropy: the temperature's entropy target; None: ``-action_dim`` (SPEC
+            C.2). The field holds the resolved value after construction.
     """
 
     obs_dim: int
@@ -81,9 +84,14 @@ class SACConfig:
     num_atoms: int = 0
     v_min: float = -50.0
     v_max: float = 50.0
+    target_entropy: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
+        if self.target_entropy is None:  # -|A| (SPEC C.2)
+            object.__setattr__(self, "target_entropy", -float(self.action_dim))
+        elif not math.isfinite(self.target_entropy):
+            raise ValueError(f"target_entropy must be a finite number, got {self.target_entropy}")
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
         if self.cost_mode == PER_RUN and self.lagrange_normalize:
@@ -127,10 +135,6 @@ class SACConfig:
         """Whether the agent state carries a Lagrange multiplier."""
         return self.cost_mode in LAGRANGE_MODES
 
-    @property
-    def target_entropy(self) -> float:
-        """``-|A|`` (SPEC C.2)."""
-        return -float(self.action_dim)
 
 
 @struct.dataclass
