@@ -1,0 +1,150 @@
+"""Ablation of the off-policy recipe: the full recipe, then each ingredient removed in turn.
+
+Every variant is one ``python -m jaxsafe.train`` run with the same base flags, budget and
+machine; the full recipe's flags are the base plus one flag group per ingredient, and a
+variant replaces one group by its "off" value. The table gives each variant's time and
+env steps to ``--target`` (periodic evaluation, ``--target-success``), its final success
+and wall-clock, read from the run directories; the curves go to one figure with
+``jaxsafe.plot``.
+
+Example (one GPU, FetchPush)::
+
+    python experiments/ablation.py --out runs/ablation_push --budget-seconds 300 \\
+        --base "--preset push_fast" --target 0.9
+
+``--only full her`` runs some variants; ``--dry-run`` prints the commands; ``--print-only``
+prints the table of what exists. A stopped variant is continued with ``--resume``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+from typing import Any
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if REPO_ROOT not in sys.path:
+    sys.path.insert(0, REPO_ROOT)
+
+from experiments import rundirs  # noqa: E402
+
+INGREDIENTS: dict[str, tuple[list[str], list[str]]] = {
+    "her": (["--her", "future"], ["--her", "none"]),
+    "n_step": (["--n-step", "3"], ["--n-step", "1"]),
+    "layer_norm": (["--layer-norm"], ["--no-layer-norm"]),
+    "obs_norm": (["--obs-norm"], ["--no-obs-norm"]),
+    "c51": (["--num-atoms", "101", "--v-min", "-50", "--v-max", "0"], ["--num-atoms", "0"]),
+    "big_batch": (["--batch-size", "2048"], ["--batch-size", "256"]),
+}
+"""Ingredient -> (flags of the full recipe, flags with the ingredient removed)."""
+
+
+def variants(only: list[str] | None = None) -> dict[str, list[str]]:
+    """``{variant: recipe flags}``: ``full`` and ``no_<ingredient>`` for each ingredient.
+
+    Raises:
+        ValueError: an ``only`` name that is no variant (the message lists them).
+    """
+    table = {"full": [f for on, _ in INGREDIENTS.values() for f in on]}
+    for name in INGREDIENTS:
+        table[f"no_{name}"] = [
+            f for other, (on, off) in INGREDIENTS.items() for f in (off if other == name else on)
+        ]
+    if only:
+        unknown = [v for v in only if v not in table]
+        if unknown:
+            raise ValueError(f"unknown variant(s) {unknown}; choose from {list(table)}")
+        table = {k: v for k, v in table.items() if k in only}
+    return table
+
+
+def command(base: str, flags: list[str], out: str, seconds: float, target: float) -> list[str]:
+    """The train command of one variant (``--resume`` added when its run exists)."""
+    argv = [sys.executable, "-m", "jaxsafe.train", *shlex.split(base), *flags]
+    argv += ["--target-success", str(target), "--max-train-seconds", str(seconds), "--out", out]
+    if os.path.exists(os.path.join(out, "config.json")):
+        argv.append("--resume")
+    return argv
+
+
+def row(name: str, path: str) -> dict[str, Any]:
+    """One table row from a variant's run directory (``status`` missing if none)."""
+    if not os.path.exists(os.path.join(path, "config.json")):
+        return {"variant": name, "status": "missing"}
+    run = rundirs.read_run(path)
+    timing = rundirs.timing(run)
+    final = run.final or {}
+    reached = final.get("target_reached") or {}
+    return {
+        "variant": name,
+        "status": rundirs.status(run),
+        "seconds_to_target": reached.get("seconds"),
+        "env_steps_to_target": reached.get("env_steps"),
+        "final_success": (final.get("mean") or {}).get("eval/success_rate"),
+        "env_steps": timing["env_steps"],
+        "wall_clock_s": timing["wall_clock_s"],
+        "device": timing["device"],
+    }
+
+
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def table(rows: list[dict[str, Any]], target: float) -> str:
+    lines = [
+        f"| variant | s to {target} | env steps to {target} | final success | env steps | "
+        "wall-clock s | device |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["status"] == "missing":
+            lines.append(f"| {r['variant']} | missing | | | | | |")
+            continue
+        lines.append(
+            f"| {r['variant']} | {_fmt(r['seconds_to_target'], '.0f')} | "
+            f"{_fmt(r['env_steps_to_target'], ',')} | {_fmt(r['final_success'], '.3f')} | "
+            f"{_fmt(r['env_steps'], ',')} | {_fmt(r['wall_clock_s'], '.0f')} | {r['device']} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="directory of the variants' run directories")
+    ap.add_argument("--base", default="--preset push_fast", help="flags every variant shares")
+    ap.add_argument("--budget-seconds", type=float, default=300.0, help="per variant")
+    ap.add_argument("--target", type=float, default=0.9, help="--target-success")
+    ap.add_argument("--only", nargs="+", default=None, help="variants to run")
+    ap.add_argument("--dry-run", action="store_true", help="print the commands only")
+    ap.add_argument("--print-only", action="store_true", help="print the table only")
+    args = ap.parse_args(argv)
+    plan = variants(args.only)
+    if not args.print_only:
+        for name, flags in plan.items():
+            cmd = command(
+                args.base, flags, os.path.join(args.out, name), args.budget_seconds, args.target
+            )
+            print("$", shlex.join(cmd[1:]), flush=True)
+            if not args.dry_run:
+                env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+                    filter(None, [REPO_ROOT, os.environ.get("PYTHONPATH")])))  # fmt: skip
+                status = subprocess.call(cmd, env=env)
+                if status not in (0,):
+                    print(f"ablation: {name} exited with {status}", file=sys.stderr)
+        if args.dry_run:
+            return 0
+    rows = [row(name, os.path.join(args.out, name)) for name in plan]
+    print(table(rows, args.target))
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "ablation.json"), "w") as f:
+        json.dump({"base": args.base, "target": args.target, "rows": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

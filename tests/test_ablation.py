@@ -1,0 +1,55 @@
+"""experiments/ablation.py: the variants' flags and the table read from run directories."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from experiments import ablation
+from tests.table_runs import write_run
+
+
+def test_each_variant_removes_exactly_one_ingredient():
+    table = ablation.variants()
+    assert list(table) == ["full"] + [f"no_{name}" for name in ablation.INGREDIENTS]
+    full = table["full"]
+    assert full[:2] == ["--her", "future"] and "--obs-norm" in full
+    for name, (on, off) in ablation.INGREDIENTS.items():
+        flags = table[f"no_{name}"]
+        assert len(flags) == len(full) - len(on) + len(off)
+        joined, joined_off = " ".join(flags), " ".join(off)
+        assert joined_off in joined and " ".join(on) not in joined
+        for other, (other_on, _) in ablation.INGREDIENTS.items():
+            if other != name:
+                assert " ".join(other_on) in joined
+    with pytest.raises(ValueError, match=r"unknown variant\(s\) \['no_magic'\]"):
+        ablation.variants(["full", "no_magic"])
+
+
+def test_command_resumes_an_existing_run(tmp_path):
+    out = str(tmp_path / "full")
+    argv = ablation.command("--preset push_fast", ["--her", "future"], out, 120.0, 0.9)
+    assert argv[1:5] == ["-m", "jaxsafe.train", "--preset", "push_fast"]
+    assert argv[-6:] == ["--target-success", "0.9", "--max-train-seconds", "120.0", "--out", out]
+    write_run(out, {"env": "FetchPush", "cost": "none"}, [(0.9, -5.0, 0.0)])
+    assert ablation.command("", [], out, 1.0, 0.9)[-1] == "--resume"
+
+
+def test_table_reads_time_to_target_and_final_success(tmp_path, capsys):
+    out = tmp_path / "abl"
+    path = write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.95, -4.0, 0.0)],
+                     stop_reason="target_success", env_steps=500_000)  # fmt: skip
+    final_path = os.path.join(path, "final.json")
+    with open(final_path) as f:
+        final = json.load(f)
+    final["target_reached"] = {"target_success": 0.9, "env_steps": 450_000, "seconds": 41.5}
+    with open(final_path, "w") as f:
+        json.dump(final, f)
+    assert ablation.main(["--out", str(out), "--only", "full", "no_her", "--print-only"]) == 0
+    printed = capsys.readouterr().out
+    assert "| full | 42 | 450,000 | 0.950 | 500,000 |" in printed
+    assert "| no_her | missing |" in printed
+    rows = json.loads((out / "ablation.json").read_text())["rows"]
+    assert rows[0]["seconds_to_target"] == 41.5 and rows[1]["status"] == "missing"
