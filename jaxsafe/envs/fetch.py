@@ -64,19 +64,38 @@ _BARRIER_XML = """    <body name="barrier0" mocap="true" pos="1.3 0.65 0.4249">
       <geom name="barrier0" type="box" size="{bs} 0.02 0.025" material="barrier_mat"/>
     </body>
 """
-_OBJECT_PAIRS = """    <pair name="gripper_object" geom1="robot0:fingers" geom2="object0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+# Contact parameters of the finger pairs (gripper_table, gripper_object, gripper_barrier) per
+# ``FetchConfig.finger_condim``. 4: the original's finger pads (condim 4, friction 1, 0.05,
+# 0.01) combined with the block/barrier/table defaults by MuJoCo's max rule (SPEC A.1).
+# 3: sliding friction only, the block's default torsional/rolling values (jaxsafe's first model).
+FINGER_CONTACT = {
+    3: 'condim="3" friction="1 1 0.005 0.0001 0.0001"',
+    4: 'condim="4" friction="1 1 0.05 0.01 0.01"',
+}
+_OBJECT_PAIRS = """    <pair name="gripper_object" geom1="robot0:fingers" geom2="object0" {FINGER}/>
     <pair name="object_table" geom1="object0" geom2="table0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
     <pair name="object_floor" geom1="object0" geom2="floor0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
 """
-_BARRIER_PAIRS = """    <pair name="gripper_barrier" geom1="robot0:fingers" geom2="barrier0" condim="3" solref="0.004 1" friction="1 1 0.005 0.0001 0.0001"/>
+_BARRIER_PAIRS = """    <pair name="gripper_barrier" geom1="robot0:fingers" geom2="barrier0" solref="0.004 1" {FINGER}/>
     <pair name="object_barrier" geom1="object0" geom2="barrier0" condim="3" solref="0.004 1" friction="1 1 0.005 0.0001 0.0001"/>
 """
 
 SUBSTEP_CHOICES = (20, 10, 5)
 
 
-def build_mjcf(has_object: bool, barrier_size: float | None) -> str:
-    """The task's MJCF text, from the shared scene template."""
+def build_mjcf(has_object: bool, barrier_size: float | None, finger_condim: int = 3) -> str:
+    """The task's MJCF text, from the shared scene template.
+
+    Args:
+        has_object: add the block and its pairs.
+        barrier_size: the barrier's x half-size, or None for no barrier.
+        finger_condim: a key of ``FINGER_CONTACT`` (the finger pairs' condim and friction).
+    """
+    if isinstance(finger_condim, bool) or finger_condim not in FINGER_CONTACT:
+        raise ValueError(
+            f"finger_condim={finger_condim!r} is not allowed; choose one of "
+            f"{tuple(FINGER_CONTACT)}."
+        )
     with open(os.path.join(ASSET_DIR, "fetch_scene.xml")) as f:
         template = f.read()
     obj = _OBJECT_XML if has_object else ""
@@ -84,7 +103,8 @@ def build_mjcf(has_object: bool, barrier_size: float | None) -> str:
     pairs = (_OBJECT_PAIRS if has_object else "") + (
         _BARRIER_PAIRS if barrier_size is not None else ""
     )
-    return template.replace("{OBJECT}", obj).replace("{BARRIER}", barrier).replace("{PAIRS}", pairs)
+    text = template.replace("{OBJECT}", obj).replace("{BARRIER}", barrier)
+    return text.replace("{PAIRS}", pairs).replace("{FINGER}", FINGER_CONTACT[finger_condim])
 
 
 def mat2euler(mat: jax.Array) -> jax.Array:
@@ -114,6 +134,9 @@ class FetchConfig:
         cost_geometry: barrier task only. ``"original"`` (SPEC A.2: points to a box of
             half the barrier's half-extents) or ``"physical"`` (box-to-box distance of
             the gripper and object boxes to the true barrier box).
+        finger_condim: contact dimension of the finger pairs (gripper with table, object
+            and barrier). 4: the original's finger pads (torsional friction 0.05, rolling
+            0.01); 3: tangential friction only (torsional 0.005, rolling 0.0001, unused).
     """
 
     reward_type: str = "dense"
@@ -121,6 +144,7 @@ class FetchConfig:
     n_substeps: int = 20
     auto_reset: bool = True
     cost_geometry: str = "original"
+    finger_condim: int = 3
 
 
 class FetchEnv:
@@ -155,7 +179,7 @@ class FetchEnv:
         self.config = config
         self.episode_length = config.episode_length
         self.mj_model = mujoco.MjModel.from_xml_string(
-            build_mjcf(self.has_object, self.barrier_size)
+            build_mjcf(self.has_object, self.barrier_size, config.finger_condim)
         )
         self.mj_model.opt.timestep = CONTROL_DT / config.n_substeps
         self._n_substeps = config.n_substeps

@@ -77,7 +77,9 @@ def scene_spec(env):
     from jaxsafe.envs.fetch import FetchEnv, build_mjcf
 
     if isinstance(env, FetchEnv):
-        return mujoco.MjSpec.from_string(build_mjcf(env.has_object, env.barrier_size))
+        return mujoco.MjSpec.from_string(
+            build_mjcf(env.has_object, env.barrier_size, env.config.finger_condim)
+        )
     raise TypeError(
         f"cannot rebuild the MJCF of {type(env).__name__}; pass spec=mujoco.MjSpec(...) of "
         "its scene to make_renderer(backend='warp')"

@@ -10,7 +10,8 @@
   Mocap bodies, in this order: robot0:mocap (the arm's target), target0 (goal marker),
   and in the barrier task barrier0 (the barrier is static per episode but re-placed at reset).
 
-  This file is a template: {OBJECT}, {BARRIER} and {PAIRS} are filled in by jaxsafe.envs.fetch.
+  This file is a template: {OBJECT}, {BARRIER}, {PAIRS} and {FINGER} (the finger pairs' condim
+  and friction, FetchConfig.finger_condim) are filled in by jaxsafe.envs.fetch.
 -->
 <mujoco model="jaxsafe_fetch">
   <compiler angle="radian" coordinate="local"/>
@@ -57,6 +58,6 @@
     <weld name="mocap_weld" body1="robot0:mocap" body2="robot0:gripper_link" solimp="0.9 0.95 0.001" solref="0.02 1"/>
   </equality>
   <contact>
-    <pair name="gripper_table" geom1="robot0:fingers" geom2="table0" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair name="gripper_table" geom1="robot0:fingers" geom2="table0" {FINGER}/>
 {PAIRS}  </contact>
 </mujoco>
