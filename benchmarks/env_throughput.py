@@ -12,11 +12,13 @@ machine and prints the ratio.
 
     python benchmarks/env_throughput.py --json runs/env_throughput_cpu.json
     python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --steps 100
+    python benchmarks/env_throughput.py --envs FetchPushBarrier --finger-condim 3 4
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import subprocess
@@ -33,8 +35,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
 
 
-def bench(name: str, num_envs: int, steps: int, repeats: int, n_substeps: int) -> dict:
-    env = E.make(name, n_substeps=n_substeps)
+def bench(
+    name: str, num_envs: int, steps: int, repeats: int, n_substeps: int, finger_condim: int = 3
+) -> dict:
+    env = E.make(name, n_substeps=n_substeps, finger_condim=finger_condim)
 
     def rollout(state, key):
         def body(s, k):
@@ -65,6 +69,7 @@ def bench(name: str, num_envs: int, steps: int, repeats: int, n_substeps: int) -
         "env": name,
         "num_envs": num_envs,
         "n_substeps": n_substeps,
+        "finger_condim": finger_condim,
         "steps_per_run": steps,
         "compile_s": compile_s,
         "median_run_s": median,
@@ -99,6 +104,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--n-substeps", nargs="+", type=int, default=[20])
     ap.add_argument(
+        "--finger-condim",
+        nargs="+",
+        type=int,
+        default=[E.FetchConfig.finger_condim],
+        help="finger contact condim(s) to time (FetchConfig.finger_condim: 3 or 4)",
+    )
+    ap.add_argument(
         "--max-seconds",
         type=float,
         default=60.0,
@@ -113,20 +125,26 @@ def main() -> None:
     print(f"device: {info['device_kind']} ({info['platform']}), jax {info['jax']}", flush=True)
     results = []
     for name in args.envs:
-        for n_substeps in args.n_substeps:
+        for n_substeps, condim in itertools.product(args.n_substeps, args.finger_condim):
             for num_envs in sorted(args.num_envs):
                 try:
-                    r = bench(name, num_envs, args.steps, args.repeats, n_substeps)
+                    r = bench(name, num_envs, args.steps, args.repeats, n_substeps, condim)
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
                     print(f"{name} num_envs={num_envs}: failed ({msg})", flush=True)
                     results.append(
-                        {"env": name, "num_envs": num_envs, "n_substeps": n_substeps, "error": msg}
+                        {
+                            "env": name,
+                            "num_envs": num_envs,
+                            "n_substeps": n_substeps,
+                            "finger_condim": condim,
+                            "error": msg,
+                        }
                     )
                     break
                 results.append(r)
                 print(
-                    f"{name:<17} substeps {n_substeps:>2} envs {num_envs:>6}: "
+                    f"{name:<17} substeps {n_substeps:>2} condim {condim} envs {num_envs:>6}: "
                     f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
                     f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB",
                     flush=True,
@@ -141,7 +159,10 @@ def main() -> None:
             ours = [
                 r
                 for r in results
-                if r.get("env") == ref["env"] and "error" not in r and r["n_substeps"] == 20
+                if r.get("env") == ref["env"]
+                and "error" not in r
+                and r["n_substeps"] == 20
+                and r["finger_condim"] == E.FetchConfig.finger_condim
             ]
             if not ours:
                 continue
@@ -163,17 +184,16 @@ def main() -> None:
 
     print()
     print(
-        f"{'env':<17} {'substeps':>8} {'num_envs':>8} {'env steps/s':>13} {'compile s':>9} "
-        f"{'peak MiB':>9}"
+        f"{'env':<17} {'substeps':>8} {'condim':>6} {'num_envs':>8} {'env steps/s':>13} "
+        f"{'compile s':>9} {'peak MiB':>9}"
     )
     for r in results:
+        head = f"{r['env']:<17} {r['n_substeps']:>8} {r['finger_condim']:>6} {r['num_envs']:>8}"
         if "error" in r:
-            print(
-                f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8}  failed: {r['error'][:40]}"
-            )
+            print(f"{head}  failed: {r['error'][:40]}")
         else:
             print(
-                f"{r['env']:<17} {r['n_substeps']:>8} {r['num_envs']:>8} "
+                f"{head} "
                 f"{r['env_steps_per_s']:>13,.0f} {r['compile_s']:>9.1f} "
                 f"{r['peak_memory_bytes'] / 2**20:>9.0f}"
             )

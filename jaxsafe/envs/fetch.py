@@ -24,6 +24,10 @@ Deliberate differences from the original (all documented in the README):
   its 10-step settling (SPEC A.1 table) rather than simulated from the arm's rest pose.
 - The barrier is a mocap body with its size in the XML (SPEC H.12), not a ``geom_size``
   overwritten at reset.
+- The finger contacts are condim 3 (no torsional friction) by default, where the original's
+  finger pads are condim 4; ``finger_condim=4`` restores that. A pinned block slides along
+  the barrier the same way under both (experiments/contact_condim.py), and condim 3 steps
+  faster (fewer constraint rows).
 """
 
 from __future__ import annotations
@@ -66,8 +70,9 @@ _BARRIER_XML = """    <body name="barrier0" mocap="true" pos="1.3 0.65 0.4249">
 """
 # Contact parameters of the finger pairs (gripper_table, gripper_object, gripper_barrier) per
 # ``FetchConfig.finger_condim``. 4: the original's finger pads (condim 4, friction 1, 0.05,
-# 0.01) combined with the block/barrier/table defaults by MuJoCo's max rule (SPEC A.1).
-# 3: sliding friction only, the block's default torsional/rolling values (jaxsafe's first model).
+# 0.01) combined with the block/barrier/table defaults by MuJoCo's rule (max condim,
+# elementwise max friction; SPEC A.1). 3: tangential friction only, with the block's
+# default torsional/rolling values, which condim 3 does not use.
 FINGER_CONTACT = {
     3: 'condim="3" friction="1 1 0.005 0.0001 0.0001"',
     4: 'condim="4" friction="1 1 0.05 0.01 0.01"',
@@ -83,7 +88,7 @@ _BARRIER_PAIRS = """    <pair name="gripper_barrier" geom1="robot0:fingers" geom
 SUBSTEP_CHOICES = (20, 10, 5)
 
 
-def build_mjcf(has_object: bool, barrier_size: float | None, finger_condim: int = 3) -> str:
+def build_mjcf(has_object: bool, barrier_size: float | None, finger_condim: int) -> str:
     """The task's MJCF text, from the shared scene template.
 
     Args:
@@ -135,8 +140,9 @@ class FetchConfig:
             half the barrier's half-extents) or ``"physical"`` (box-to-box distance of
             the gripper and object boxes to the true barrier box).
         finger_condim: contact dimension of the finger pairs (gripper with table, object
-            and barrier). 4: the original's finger pads (torsional friction 0.05, rolling
-            0.01); 3: tangential friction only (torsional 0.005, rolling 0.0001, unused).
+            and barrier). 3 (default): tangential friction only. 4: the original's finger
+            pads, which add torsional friction 0.05 (their rolling friction 0.01 would
+            need condim 6; it is unused here as in the original).
     """
 
     reward_type: str = "dense"

@@ -52,6 +52,8 @@ def test_unknown_option_lists_allowed():
         ({"reward_type": "shaped"}, "reward_type='shaped'"),
         ({"n_substeps": 7}, r"n_substeps=7 .*\(20, 10, 5\)"),
         ({"episode_length": 0}, "episode_length=0"),
+        ({"finger_condim": 6}, r"finger_condim=6 is not allowed; choose one of \(3, 4\)"),
+        ({"finger_condim": True}, r"finger_condim=True is not allowed"),
     ],
 )
 def test_bad_option_values_are_named(options, message):
@@ -62,6 +64,44 @@ def test_bad_option_values_are_named(options, message):
 def test_cost_geometry_only_for_barrier():
     with pytest.raises(ValueError, match="cost_geometry only applies"):
         E.make("FetchPush", cost_geometry="physical")
+
+
+FINGER_PAIRS = ("gripper_table", "gripper_object", "gripper_barrier")
+
+
+@pytest.mark.parametrize(
+    "condim, friction", [(3, [1, 1, 0.005, 1e-4, 1e-4]), (4, [1, 1, 0.05, 0.01, 0.01])]
+)
+def test_finger_condim_sets_the_finger_pairs(condim, friction):
+    """finger_condim reaches the MuJoCo and MJX models' finger pairs and no other pair."""
+    import mujoco
+
+    env = E.make("FetchPushBarrier", finger_condim=condim)
+    m = env.mj_model
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_PAIR, i) for i in range(m.npair)]
+    assert sorted(names) == sorted(
+        [*FINGER_PAIRS, "object_table", "object_floor", "object_barrier"]
+    )
+    mjx_dim = np.asarray(env.mjx_model.pair_dim)
+    mjx_friction = np.asarray(env.mjx_model.pair_friction)
+    for i, name in enumerate(names):
+        want_dim, want_friction = (
+            (condim, friction) if name in FINGER_PAIRS else (3, [1, 1, 0.005, 1e-4, 1e-4])
+        )
+        assert m.pair_dim[i] == mjx_dim[i] == want_dim, name
+        np.testing.assert_allclose(m.pair_friction[i], want_friction, rtol=1e-6, err_msg=name)
+        np.testing.assert_allclose(mjx_friction[i], want_friction, rtol=1e-6, err_msg=name)
+
+
+def test_finger_condim_env_option_reaches_the_env():
+    """``--env-options finger_condim=4`` builds the env with condim-4 finger pairs."""
+    from jaxsafe import program, train
+
+    config = train.parse_args(["--env", "FetchPush", "--env-options", "finger_condim=4"]).config
+    env = program.make_env(config)
+    assert env.config.finger_condim == 4
+    assert env.mj_model.pair("gripper_object").dim == 4
+    assert E.make("FetchPush").config.finger_condim == 3  # the default
 
 
 def test_default_episode_lengths():
