@@ -127,16 +127,29 @@ def test_modules_stay_readable():
 
 
 def test_flat_config_json_of_earlier_versions_loads():
-    """The recorded runs' config.json files are flat (before the groups): each loads, and
-    every value lands in the field of the same flat name."""
+    """The recorded runs' config.json files: the flat ones (before the groups) load with
+    every value in the field of the same flat name; the grouped ones load with every value
+    in its group's field."""
     from jaxsafe.config import from_dict, to_dict
 
     paths = sorted(glob.glob(str(REPO / "benchmarks" / "results" / "**" / "config.json"), recursive=True))
-    assert paths
+    flat_paths = []
     for path in paths:
         with open(path) as f:
+            data = json.load(f)["config"]
+        if isinstance(data["env"], str):
+            flat_paths.append(path)
+            continue
+        saved = to_dict(from_dict(data))  # grouped: this version or a later-extended one
+        for group, fields in data.items():
+            if isinstance(fields, dict):
+                assert {k: saved[group][k] for k in fields} == fields, (path, group)
+            else:
+                assert saved[group] == fields, (path, group)
+    assert len(flat_paths) >= 10, flat_paths  # the runs recorded before the groups
+    for path in flat_paths:
+        with open(path) as f:
             flat = json.load(f)["config"]
-        assert isinstance(flat["env"], str)  # really the flat format
         config = from_dict(flat)
         values = config.to_flat()
         for key, value in flat.items():
