@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import shlex
-import subprocess
 import sys
 from typing import Any
 
@@ -131,10 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print("$", shlex.join(cmd[1:]), flush=True)
             if not args.dry_run:
-                env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-                    filter(None, [REPO_ROOT, os.environ.get("PYTHONPATH")])))  # fmt: skip
-                status = subprocess.call(cmd, env=env)
-                if status not in (0,):
+                status = rundirs.execute(cmd, "ablation")
+                if status != 0:
                     print(f"ablation: {name} exited with {status}", file=sys.stderr)
         if args.dry_run:
             return 0

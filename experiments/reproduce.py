@@ -76,7 +76,6 @@ import json
 import os
 import re
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -372,19 +371,8 @@ def _write_log(out: str, log: dict[str, Any]) -> None:
 
 
 def _execute(argv: list[str]) -> int:
-    """Runs ``argv`` with this interpreter; returns its exit status.
-
-    Ctrl-C reaches the child too (same process group): the trainer then saves a checkpoint
-    and exits with 130, which this waits for instead of killing it.
-    """
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
-    process = subprocess.Popen([sys.executable, *argv[1:]], env=env)
-    while True:
-        try:
-            return process.wait()
-        except KeyboardInterrupt:
-            print("reproduce: interrupted; waiting for the program to exit", file=sys.stderr)
+    """Runs one program of the table (:func:`experiments.rundirs.execute`)."""
+    return rundirs.execute(argv, "reproduce")
 
 
 def _select(steps: tuple[Step, ...], only: list[str] | None) -> tuple[Step, ...]:

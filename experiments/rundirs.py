@@ -14,11 +14,15 @@ a file that is not the JSON the trainer writes raises ValueError.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from dataclasses import dataclass
 from typing import Any
 
 from jaxsafe.config import FLAT_FIELDS
 from jaxsafe.logging import read_json, read_jsonl
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 FINISHED_STOPS = ("total_env_steps", "target_success")
 """``final.json`` stop reasons after which a run is complete (``max_train_seconds``: the
@@ -342,3 +346,20 @@ def runs_markdown(named: list[tuple[str, str]]) -> str:
             f"{timing_['device']} |"
         )
     return "\n".join(lines)
+
+
+def execute(argv: list[str], name: str = "experiments") -> int:
+    """Runs ``argv`` (its ``argv[0]`` replaced by this interpreter) with the repository on
+    ``PYTHONPATH``; returns its exit status.
+
+    Ctrl-C reaches the child too (same process group): the trainer then saves a checkpoint
+    and exits with 130, which this waits for instead of killing it.
+    """
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
+    process = subprocess.Popen([sys.executable, *argv[1:]], env=env)
+    while True:
+        try:
+            return process.wait()
+        except KeyboardInterrupt:
+            print(f"{name}: interrupted; waiting for the program to exit", file=sys.stderr)

@@ -10,13 +10,17 @@ message that names it and what is allowed. Also here: :func:`parse_env_options` 
 from __future__ import annotations
 
 import json
-import math
 from types import SimpleNamespace
 from typing import Any, Literal, get_args
 
 from jaxsafe.algos.distributional import check_support
 from jaxsafe.algos.hyperparams import RUN_COST_MODES as COST_MODES
+from jaxsafe.algos.sac_types import check_target_entropy
 from jaxsafe.normalization import check_options
+
+InitPolicy = Literal["random", "scripted"]
+INIT_POLICIES: tuple[str, ...] = get_args(InitPolicy)
+"""Actions of the warm-up steps (``--init-policy``)."""
 
 HerStrategy = Literal["none", "future", "final", "episode"]
 HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
@@ -178,8 +182,6 @@ def validate_flat(fields: dict[str, Any]) -> None:
     parse_env_options(config.env_options)
 
 
-INIT_POLICIES = ("random", "scripted")
-"""Actions of the warm-up steps (``--init-policy``)."""
 
 
 def _validate_init_policy(config) -> None:
@@ -203,8 +205,7 @@ def _validate_recipe(config) -> None:
             raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
     check_options(config.obs_norm_clip, config.obs_norm_eps)
     check_support(config.num_atoms, config.v_min, config.v_max)
-    if config.target_entropy is not None and not math.isfinite(config.target_entropy):
-        raise ValueError(f"target_entropy must be a finite number, got {config.target_entropy}")
+    check_target_entropy(config.target_entropy)
     if config.pixels:
         changed = [
             flag

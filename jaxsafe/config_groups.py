@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from jaxsafe.algos.hyperparams import CostMode
-from jaxsafe.config_checks import HerStrategy, parse_env_options
+from jaxsafe.config_checks import HerStrategy, InitPolicy, parse_env_options
 
 
 @dataclass(frozen=True)
@@ -255,7 +255,7 @@ class ScheduleConfig:
     """Env steps (per agent) with uniform random actions before the actor acts; no
     update runs before this many env steps and before ``batch_size`` transitions."""
 
-    init_policy: Literal["random", "scripted"] = "random"
+    init_policy: InitPolicy = "random"
     """Actions of the first ``init_steps`` env steps: ``random`` (uniform in [-1, 1]) or
     ``scripted``: the env's hand-written policy (``jaxsafe.envs.scripted``) plus Gaussian
     noise of std ``--init-noise``, clipped. A diagnostic of whether discovery is what stops

@@ -439,3 +439,12 @@ class AlgoSpec(NamedTuple):
     cost_modes: tuple[str, ...]
     pixels: bool = False
     cost_mode_hyperparams: Callable[[str], dict[str, float]] | None = None
+
+
+def check_positive_ints(config, *names: str) -> None:
+    """Raises ValueError naming the first of ``config``'s fields ``names`` that is not an
+    int >= 1 (bools refused)."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{type(config).__name__}.{name} must be an int >= 1, got {value!r}")

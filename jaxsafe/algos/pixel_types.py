@@ -19,7 +19,7 @@ from flax import struct
 from jaxsafe import networks as nets
 from jaxsafe import pixel_networks
 from jaxsafe.algos import safety
-from jaxsafe.algos.common import ActorAux, Learner
+from jaxsafe.algos.common import ActorAux, Learner, check_positive_ints
 from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, PER_RUN, RUN_COST_MODES
 from jaxsafe.algos.sac_ae import AutoencoderState
 from jaxsafe.types import Params
@@ -123,7 +123,8 @@ class PixelSACConfig:
             raise ValueError(
                 f"unknown augmentation {self.augmentation!r}; expected one of {AUGMENTATIONS}"
             )
-        for name in (
+        check_positive_ints(
+            self,
             "action_dim",
             "feature_dim",
             "cnn_layers",
@@ -134,10 +135,7 @@ class PixelSACConfig:
             "target_augmentations",
             "q_augmentations",
             "autoencoder_update_freq",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"PixelSACConfig.{name} must be an int >= 1, got {value!r}")
+        )
         for name in ("robot_dim", "image_pad"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:

@@ -19,7 +19,7 @@ from flax import struct
 from jaxsafe import networks as nets
 from jaxsafe import normalization
 from jaxsafe.algos import distributional, safety
-from jaxsafe.algos.common import ActorAux, Learner
+from jaxsafe.algos.common import ActorAux, Learner, check_positive_ints
 from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, COST_MODES, LAGRANGE_MODES, PER_RUN
 from jaxsafe.types import Params
 
@@ -90,8 +90,7 @@ class SACConfig:
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
         if self.target_entropy is None:  # -|A| (SPEC C.2)
             object.__setattr__(self, "target_entropy", -float(self.action_dim))
-        elif not math.isfinite(self.target_entropy):
-            raise ValueError(f"target_entropy must be a finite number, got {self.target_entropy}")
+        check_target_entropy(self.target_entropy)
         if self.cost_mode not in COST_MODES:
             raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
         if self.cost_mode == PER_RUN and self.lagrange_normalize:
@@ -102,17 +101,15 @@ class SACConfig:
             )
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
-        for name in (
+        check_positive_ints(
+            self,
             "obs_dim",
             "action_dim",
             "feature_dim",
             "safety_eval_samples",
             "actor_update_freq",
             "target_update_freq",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"SACConfig.{name} must be an int >= 1, got {value!r}")
+        )
         if not self.hidden_dims or any(h < 1 for h in self.hidden_dims):
             raise ValueError(
                 f"SACConfig.hidden_dims must be non-empty positive ints, got {self.hidden_dims}"
@@ -135,6 +132,12 @@ class SACConfig:
         """Whether the agent state carries a Lagrange multiplier."""
         return self.cost_mode in LAGRANGE_MODES
 
+
+
+def check_target_entropy(value: float | None) -> None:
+    """None (the default -|A|) or a finite number. Raises ValueError naming the value."""
+    if value is not None and not math.isfinite(value):
+        raise ValueError(f"target_entropy must be a finite number, got {value}")
 
 
 @struct.dataclass
