@@ -36,9 +36,20 @@ REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
 
 
 def bench(
-    name: str, num_envs: int, steps: int, repeats: int, n_substeps: int, finger_condim: int = 3
+    name: str,
+    num_envs: int,
+    steps: int,
+    repeats: int,
+    n_substeps: int,
+    finger_condim: int = 3,
+    solver_iterations: int = 4,
 ) -> dict:
-    env = E.make(name, n_substeps=n_substeps, finger_condim=finger_condim)
+    env = E.make(
+        name,
+        n_substeps=n_substeps,
+        finger_condim=finger_condim,
+        solver_iterations=solver_iterations,
+    )
 
     def rollout(state, key):
         def body(s, k):
@@ -70,6 +81,7 @@ def bench(
         "num_envs": num_envs,
         "n_substeps": n_substeps,
         "finger_condim": finger_condim,
+        "solver_iterations": solver_iterations,
         "steps_per_run": steps,
         "compile_s": compile_s,
         "median_run_s": median,
@@ -111,6 +123,13 @@ def main() -> None:
         help="finger contact condim(s) to time (FetchConfig.finger_condim: 3 or 4)",
     )
     ap.add_argument(
+        "--solver-iterations",
+        nargs="+",
+        type=int,
+        default=[E.FetchConfig.solver_iterations],
+        help="Newton iterations per substep to time (FetchConfig.solver_iterations)",
+    )
+    ap.add_argument(
         "--max-seconds",
         type=float,
         default=60.0,
@@ -125,10 +144,13 @@ def main() -> None:
     print(f"device: {info['device_kind']} ({info['platform']}), jax {info['jax']}", flush=True)
     results = []
     for name in args.envs:
-        for n_substeps, condim in itertools.product(args.n_substeps, args.finger_condim):
+        grid = itertools.product(args.n_substeps, args.finger_condim, args.solver_iterations)
+        for n_substeps, condim, iterations in grid:
             for num_envs in sorted(args.num_envs):
                 try:
-                    r = bench(name, num_envs, args.steps, args.repeats, n_substeps, condim)
+                    r = bench(
+                        name, num_envs, args.steps, args.repeats, n_substeps, condim, iterations
+                    )
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
                     print(f"{name} num_envs={num_envs}: failed ({msg})", flush=True)
@@ -138,13 +160,15 @@ def main() -> None:
                             "num_envs": num_envs,
                             "n_substeps": n_substeps,
                             "finger_condim": condim,
+                            "solver_iterations": iterations,
                             "error": msg,
                         }
                     )
                     break
                 results.append(r)
                 print(
-                    f"{name:<17} substeps {n_substeps:>2} condim {condim} envs {num_envs:>6}: "
+                    f"{name:<17} substeps {n_substeps:>2} condim {condim} iters {iterations} "
+                    f"envs {num_envs:>6}: "
                     f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
                     f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB",
                     flush=True,
@@ -163,6 +187,7 @@ def main() -> None:
                 and "error" not in r
                 and r["n_substeps"] == 20
                 and r["finger_condim"] == E.FetchConfig.finger_condim
+                and r["solver_iterations"] == E.FetchConfig.solver_iterations
             ]
             if not ours:
                 continue

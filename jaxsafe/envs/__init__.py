@@ -2,7 +2,8 @@
 
 Names: ``FetchReach``, ``FetchPush``, ``FetchPushBarrier``. Options are the fields of
 :class:`jaxsafe.envs.fetch.FetchConfig` (``reward_type``, ``episode_length``,
-``n_substeps``, ``auto_reset``, ``cost_geometry``, ``finger_condim``); defaults per task
+``n_substeps``, ``auto_reset``, ``cost_geometry``, ``finger_condim``,
+``solver_iterations``, ``ls_iterations``); defaults per task
 follow SPEC A.1.
 """
 

@@ -143,6 +143,9 @@ class FetchConfig:
             and barrier). 3 (default): tangential friction only. 4: the original's finger
             pads, which add torsional friction 0.05 (their rolling friction 0.01 would
             need condim 6; it is unused here as in the original).
+        solver_iterations: Newton iterations per substep (default 4; 2 shot a squeezed
+            block off the table, see the module docstring).
+        ls_iterations: line-search iterations per Newton iteration (default 4).
     """
 
     reward_type: str = "dense"
@@ -151,6 +154,8 @@ class FetchConfig:
     auto_reset: bool = True
     cost_geometry: str = "original"
     finger_condim: int = 3
+    solver_iterations: int = 4
+    ls_iterations: int = 4
 
 
 class FetchEnv:
@@ -182,6 +187,10 @@ class FetchEnv:
                 f"cost_geometry={config.cost_geometry!r} is not allowed; "
                 "use 'original' or 'physical'."
             )
+        for field in ("solver_iterations", "ls_iterations"):
+            value = getattr(config, field)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{field}={value!r} must be an int >= 1.")
         self.config = config
         self.episode_length = config.episode_length
         self.mj_model = mujoco.MjModel.from_xml_string(
@@ -189,6 +198,8 @@ class FetchEnv:
         )
         self.mj_model.opt.timestep = CONTROL_DT / config.n_substeps
         self._n_substeps = config.n_substeps
+        self.mj_model.opt.iterations = config.solver_iterations
+        self.mj_model.opt.ls_iterations = config.ls_iterations
         m = self.mj_model
         self._gripper_body = m.body("robot0:gripper_link").id
         self._grip_site = m.site("robot0:grip").id
