@@ -67,6 +67,11 @@ class EvaluateArgs:
     """Selector candidates n to evaluate (each a separate compile); default: the run's."""
     safety_threshold: tuple[float, ...] = ()
     """Selector thresholds delta, set for every run; default: each run's own."""
+    reward_type: Literal["dense", "sparse"] | None = None
+    """Reward of the evaluation episodes (Fetch tasks); default: the run's. Only the
+    reported return changes (observations, dynamics and success do not depend on it):
+    for example the dense return of agents trained on the sparse reward, next to the
+    thesis' dense-reward tables."""
     out: str | None = None
     """Output JSON; default: RUN/evaluation.json."""
     devices: int = 1
@@ -140,6 +145,17 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
     env_steps = int(state.env_steps.value())
+    reward_type = base.env.option_dict.get("reward_type", "dense")
+    if args.reward_type is not None and ":" in base.env.name:
+        raise ValueError(
+            f"--reward-type applies to the registered Fetch tasks, not the factory env "
+            f"{base.env.name!r} of {args.run}"
+        )
+    if args.reward_type is not None and args.reward_type != reward_type:
+        reward_type = args.reward_type
+        options = [o for o in base.env.env_options if not o.startswith("reward_type=")]
+        base = base.replace(env_options=(*options, f"reward_type={reward_type}"))
+        env = program_lib.make_env(base)
 
     settings = []
     for n in samples:
@@ -177,6 +193,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "best_actors": best_meta,
         "env_steps": env_steps,
         "policy_option": args.policy,
+        "reward_type": reward_type,
         "device": jax.devices()[0].device_kind,
         "num_devices": restored.program.num_devices,
         **distributed.describe(),

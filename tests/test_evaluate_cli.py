@@ -158,27 +158,12 @@ def test_video_needs_a_mujoco_scene(trained, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_video_of_a_fetch_run(tmp_path, capsys):
-    # A FetchReach run directory with the untrained state as its checkpoint (training is
-    # not what is tested here): config.json + checkpoints/0.
+    # The untrained state as the checkpoint (training is not what is tested here).
     import imageio_ffmpeg
     import numpy as np
 
-    from jaxsafe import program as program_lib
-    from jaxsafe.checkpoint import Checkpointer
-    from jaxsafe.config import TrainConfig, to_dict
-    from jaxsafe.logging import write_json
-
-    config = TrainConfig.from_flat(
-        env="FetchReach", feature_dim=8, hidden_dims=(16,), num_envs=1, replay_capacity=64,
-        batch_size=4, init_steps=2, log_interval=4, total_env_steps=4, eval_interval=0,
-        env_options=("episode_length=10",),
-    )  # fmt: skip
-    program = program_lib.build(config)
-    state = program.sweep.init(program.keys, program.hparams)
     out = str(tmp_path)
-    write_json(os.path.join(out, "config.json"), {"config": to_dict(config)})
-    Checkpointer(os.path.join(out, "checkpoints")).save(0, state, {"config": to_dict(config)})
-
+    _untrained_fetch_run(out, ("episode_length=10",))
     video = str(tmp_path / "eval.mp4")
     assert evaluate.main([out, "--video", video, "--video-episodes", "2"]) == 0
     assert f"wrote {video} (2 episode(s) of run 0)" in capsys.readouterr().err
@@ -189,3 +174,42 @@ def test_video_of_a_fetch_run(tmp_path, capsys):
     frame = np.frombuffer(next(reader), np.uint8).reshape(size[1], size[0], 3)
     reader.close()
     assert size == (480, 480) and frame.std() > 10  # a rendered scene, not a blank image
+
+
+def _untrained_fetch_run(out: str, env_options: tuple[str, ...]) -> None:
+    """A FetchReach run directory whose checkpoint is the untrained state."""
+    from jaxsafe import program as program_lib
+    from jaxsafe.checkpoint import Checkpointer
+    from jaxsafe.config import TrainConfig, to_dict
+    from jaxsafe.logging import write_json
+
+    config = TrainConfig.from_flat(
+        env="FetchReach", feature_dim=8, hidden_dims=(16,), num_envs=1, replay_capacity=64,
+        batch_size=4, init_steps=2, log_interval=4, total_env_steps=4, eval_interval=0,
+        final_eval_episodes=8, num_eval_envs=8, env_options=env_options,
+    )  # fmt: skip
+    program = program_lib.build(config)
+    state = program.sweep.init(program.keys, program.hparams)
+    write_json(os.path.join(out, "config.json"), {"config": to_dict(config)})
+    Checkpointer(os.path.join(out, "checkpoints")).save(0, state, {"config": to_dict(config)})
+
+
+def test_reward_type_changes_only_the_return(tmp_path):
+    out = str(tmp_path)
+    _untrained_fetch_run(out, ("reward_type=sparse", "episode_length=10"))
+    results = {}
+    for reward in ("sparse", "dense"):
+        path = str(tmp_path / f"{reward}.json")
+        assert evaluate.main([out, "--reward-type", reward, "--out", path]) == 0
+        with open(path) as f:
+            results[reward] = json.load(f)
+        assert results[reward]["reward_type"] == reward
+    sparse, dense = (results[r]["settings"][0]["mean"] for r in ("sparse", "dense"))
+    assert sparse["eval/success_rate"] == dense["eval/success_rate"]  # same episodes
+    episodes = 8 * sparse["eval/episode_return"]  # a mean of 8 integer returns
+    assert episodes == pytest.approx(round(episodes))
+    assert -10.0 <= sparse["eval/episode_return"] <= 0.0  # -1 per step away from the goal
+    assert -10.0 < dense["eval/episode_return"] < 0.0  # -distance (< 1 m) per step
+    assert dense["eval/episode_return"] != pytest.approx(sparse["eval/episode_return"])
+    with open(os.path.join(out, "config.json")) as f:  # the run itself is unchanged
+        assert "reward_type=sparse" in json.load(f)["config"]["env"]["env_options"]
