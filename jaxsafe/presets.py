@@ -141,6 +141,51 @@ BARRIER_TABLE54 = BARRIER_FAST.replace(
     hparams=dataclasses.replace(BARRIER_FAST.hparams, gamma=0.99),
 )
 
+# The hindsight recipe (issue: off-policy recipe; docs/results.md, "Hindsight replay and
+# the off-policy recipe"): sparse reward, HER future (ratio 0.8), running observation
+# normalisation, LayerNorm networks 256 / 256-256, batch 256, 1/2 update per env step,
+# gamma 0.98, and a scripted warm-up (20,480 steps of jaxsafe.envs.scripted with noise
+# 0.3) instead of random actions. Measured on the 2-core CPU with 8 envs: FetchPush 0.985
+# after 180k env steps (0.055 with 2,000 random warm-up steps instead); FetchPushBarrier
+# 0.210 at 117k steps with --cost none and 0.180 (cost 5.7) with safety_training, both
+# still rising. The scripted warm-up is a deviation from the thesis (which started from
+# random actions; --init-policy random restores that) and its demonstrations decide the
+# result. 32 envs here for a GPU; that scale is not measured yet.
+PUSH_HER = TrainConfig.from_flat(
+    env="FetchPush",
+    env_options=("reward_type=sparse",),
+    network="modern",
+    feature_dim=256,
+    hidden_dims=(256, 256),
+    her="future",
+    obs_norm=True,
+    num_envs=32,
+    batch_size=256,
+    updates_per_iteration=16,
+    replay_capacity=1_000_000,
+    init_steps=20_480,
+    init_policy="scripted",
+    init_noise=0.3,
+    total_env_steps=1_000_000,
+    log_interval=16_384,
+    eval_interval=32_768,
+    eval_episodes=50,
+    final_eval_episodes=1_000,
+    num_eval_envs=1_000,
+    eval_seed=121320,
+    hparams=HyperparamsConfig(gamma=0.98),
+)
+
+# PUSH_HER on FetchPushBarrier for the Table 5.4 program (--sweep.cost ...): the thesis
+# seeds and final-evaluation seed, 3 M env steps, no replay in checkpoints (12 buffers).
+BARRIER_HER = PUSH_HER.replace(
+    env="FetchPushBarrier",
+    total_env_steps=3_000_000,
+    seed_list=(211755, 368011, 771143),
+    eval_seed=837355,
+    checkpoint_replay=False,
+)
+
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
@@ -254,6 +299,9 @@ PRESETS: dict[str, TrainConfig] = {
     "barrier_fast": BARRIER_FAST,
     # The same with 4x the updates per env step and gamma 0.99 (learns; see README).
     "barrier_table54": BARRIER_TABLE54,
+    # The hindsight recipe with a scripted warm-up (measured on the CPU; see above).
+    "push_her": PUSH_HER,
+    "barrier_her": BARRIER_HER,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
