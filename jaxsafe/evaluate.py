@@ -42,6 +42,7 @@ from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params, with_policy_params
 from jaxsafe.checkpoint import BestActors, CheckpointMismatchError
 from jaxsafe.distributed import DistributedArgs
+from jaxsafe.envs import FetchConfig
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
 
@@ -145,7 +146,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
     env_steps = int(state.env_steps.value())
-    reward_type = base.env.option_dict.get("reward_type", "dense")
+    reward_type = base.env.option_dict.get("reward_type", FetchConfig.reward_type)
     if args.reward_type is not None and ":" in base.env.name:
         raise ValueError(
             f"--reward-type applies to the registered Fetch tasks, not the factory env "
