@@ -270,6 +270,15 @@ class Trainer:
             f"compiling the training program ({len(self.runs)} run(s) x {config.env.num_envs} "
             f"envs, {config.env_steps_per_chunk} env steps per chunk)"
         )
+        planned = config.num_chunks * config.env_steps_per_chunk
+        if planned != config.schedule.total_env_steps and distributed.is_primary():
+            print(
+                f"  note: total_env_steps {config.schedule.total_env_steps:,} is not a whole "
+                f"number of chunks of {config.env_steps_per_chunk:,} env steps; the run "
+                f"stops after {planned:,} (set --log-interval or --chunk-length to change "
+                "the chunk)",
+                file=sys.stderr,
+            )
         compile_start = time.perf_counter()
         train_chunk = self.program.sweep.train_chunk.lower(state).compile()
         self.compile_s = time.perf_counter() - compile_start

@@ -102,6 +102,17 @@ def test_target_success_and_time_limit_stop_early(tmp_path):
             assert final["target_reached"] is None
 
 
+def test_total_not_a_whole_number_of_chunks_is_announced(tmp_path, capsys):
+    # chunks of 32 env steps: 80 rounds up to 96, and the run says so before it starts
+    out = str(tmp_path / "run")
+    assert train.main(TINY_ARGS + ["--total-env-steps", "80", "--out", out]) == 0
+    err = capsys.readouterr().err
+    assert "total_env_steps 80 is not a whole number of chunks of 32" in err
+    assert "stops after 96" in err
+    with open(os.path.join(out, "final.json")) as f:
+        assert json.load(f)["env_steps"] == 96
+
+
 def test_target_success_counts_float32_rounded_rates():
     # 99 of 100 successes as an H100 evaluation reported them (a float32 mean one ulp
     # below 0.99: 0.98999995); this stopped a run one evaluation late.
