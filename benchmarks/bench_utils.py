@@ -8,26 +8,13 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import resource
 import sys
 from typing import Any
 
 import jax
 
-
-def device_info() -> dict[str, Any]:
-    """The default JAX device and the software around it (for every results JSON)."""
-    dev = jax.devices()[0]
-    return {
-        "platform": dev.platform,
-        "device_kind": dev.device_kind,
-        "num_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
+from jaxsafe.distributed import device_info  # noqa: F401  (re-exported for the scripts)
 
 
 def peak_memory_bytes() -> int | None:

@@ -101,10 +101,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.out:
         import jax
 
+        from jaxsafe import distributed
+
         with open(args.out, "w") as f:
             json.dump(
                 {
                     "machine": f"{os.cpu_count()}-core {jax.devices()[0].platform}",
+                    "device_info": distributed.device_info(),
                     "date": time.strftime("%Y-%m-%d"),
                     "tests": list(args.tests),
                     "rows": rows,

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import platform
 import re
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -144,6 +146,21 @@ def initialize(args: DistributedArgs) -> bool:
 def is_primary() -> bool:
     """Process 0, the one that writes the run directory's files."""
     return jax.process_index() == 0
+
+
+def device_info() -> dict[str, Any]:
+    """The default JAX device and the software around it: platform, device kind, device
+    count, CPU count, jax and Python versions, ``XLA_FLAGS`` (for every results file)."""
+    device = jax.devices()[0]
+    return {
+        "platform": device.platform,
+        "device_kind": device.device_kind,
+        "num_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
 
 
 def describe() -> dict[str, Any]:

@@ -468,6 +468,7 @@ class Trainer:
             "device": jax.devices()[0].device_kind,
             "num_devices": self.program.num_devices,
             **distributed.describe(),
+            "device_info": distributed.device_info(),
         }
         if distributed.is_primary():
             write_json(os.path.join(self.out, "final.json"), final)
