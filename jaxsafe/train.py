@@ -199,7 +199,9 @@ def run(
         if stop.reason == "interrupted":
             result = {"status": "interrupted", "env_steps": stop.env_steps,
                       "exit_status": stop.exit_status}  # fmt: skip
-            return result | ({"agreed": True} if stop.agreed else {})
+            return result | ({"agreed": True} if stop.agreed else {}) | (
+                {"in_flight": True} if stop.in_flight else {}
+            )
         try:
             final = trainer.finish(stop)
         except KeyboardInterrupt:
@@ -306,6 +308,12 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
             raise
     if result.get("status") == "interrupted":
         code = int(result.get("exit_status", 130))
+        if result.get("in_flight"):
+            # A second signal during a chunk: the files are closed; leave the chunk's
+            # computation behind (the interpreter's exit would wait for it).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
         # Several processes that stopped together exit normally (JAX's shutdown barrier).
         return code if result.get("agreed") else distributed.exit_status(code)
     return 0

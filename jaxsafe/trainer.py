@@ -91,6 +91,11 @@ def check_finite(metrics: list[dict[str, float]], agent_state, checker, runs, en
         raise NonFiniteError(f"non-finite parameter(s) at env step {env_steps}: {names}")
 
 
+def _ready(tree) -> bool:
+    """Whether every array of ``tree`` is computed (False while a chunk is in flight)."""
+    return all(getattr(leaf, "is_ready", lambda: True)() for leaf in jax.tree.leaves(tree))
+
+
 def _state_deleted(state) -> bool:
     return any(getattr(leaf, "is_deleted", lambda: False)() for leaf in jax.tree.leaves(state))
 
@@ -104,6 +109,7 @@ class Stop(NamedTuple):
     reached: dict[str, Any] | None
     exit_status: int = 0  # interrupted: 130 (SIGINT) or 143 (SIGTERM)
     agreed: bool = False  # interrupted: every process stopped at the same chunk
+    in_flight: bool = False  # interrupted while a chunk computes (exit without waiting)
 
 
 def _next_multiple(value: int, interval: int) -> int | float:
@@ -372,7 +378,7 @@ class Trainer:
                     if distributed.any_process(stop.requested):
                         break  # this chunk is complete: its state is the one to keep
         except KeyboardInterrupt:
-            return self._interrupted(state)
+            return self._interrupted(state, stop.exit_status or 130)
         if distributed.any_process(stop.requested):
             step = self.save(state)
             if self.bar is not None:
@@ -386,9 +392,11 @@ class Trainer:
             return Stop(state, step, "interrupted", None, stop.exit_status or 143, agreed=True)
         return Stop(state, env_steps, "total_env_steps", None)
 
-    def _interrupted(self, state) -> Stop:
+    def _interrupted(self, state, exit_status: int) -> Stop:
         """A second Ctrl-C/SIGTERM (or a KeyboardInterrupt from ``on_chunk``): a
-        checkpoint only if the state is intact and its host work done."""
+        checkpoint only if the state is intact and its host work done. A chunk still
+        computing is left behind (``in_flight``: the CLI exits without waiting for it).
+        ``exit_status``: 128 + the first signal's number (130 when there was none)."""
         if self.bar is not None:
             self.bar.close()
             self.bar = None
@@ -399,6 +407,13 @@ class Trainer:
                 f"last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
+        elif not _ready(state):  # a chunk in flight: the caller exits without waiting
+            step = self.checkpointer.latest_step()
+            print(
+                f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
+                file=sys.stderr,
+            )
+            return Stop(state, step or 0, "interrupted", None, exit_status, in_flight=True)
         elif not _state_deleted(state) and int(state.env_steps.value()) == self.completed:
             step = self.save(state)
             print(
@@ -412,7 +427,7 @@ class Trainer:
                 f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
-        return Stop(state, step, "interrupted", None, 130)
+        return Stop(state, step, "interrupted", None, exit_status)
 
     def _target_reached(self, eval_metrics, env_steps: int) -> dict[str, Any] | None:
         target = self.config.schedule.target_success

@@ -151,6 +151,38 @@ def test_external_sigterm_mid_run_then_resume(straight, tmp_path):
     assert _outputs(out) == (straight[1], straight[2])
 
 
+@pytest.mark.slow
+def test_second_sigterm_during_a_long_chunk_exits_at_once(tmp_path):
+    # One chunk of 1.6 M env steps (over a minute on the 2-core machine): the first SIGTERM is
+    # acknowledged while it computes, and the second ends the process without waiting
+    # for it, keeping the (here: no) checkpoint.
+    out = str(tmp_path)
+    args = [*TINY_CLI_ARGS, "--no-tensorboard", "--total-env-steps", "1600000",
+            "--chunk-length", "400000", "--eval-interval", "0", "--out", out]  # fmt: skip
+    process = subprocess.Popen([sys.executable, "-m", "jaxsafe.train", *args], cwd=REPO,
+                               env=ENV, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    lines: list[str] = []
+    for line in process.stderr:  # wait until the chunk runs
+        lines.append(line)
+        if "compiled in" in line:
+            break
+    time.sleep(1.0)
+    process.send_signal(signal.SIGTERM)
+    for line in process.stderr:
+        lines.append(line)
+        if "stopping after the current chunk" in line:
+            break
+    start = time.monotonic()
+    process.send_signal(signal.SIGTERM)
+    _, rest = process.communicate(timeout=600)
+    seconds = time.monotonic() - start
+    err = "".join(lines) + rest
+    assert process.returncode == 143, err
+    assert "interrupted during a chunk; the last checkpoint (env step None) is kept" in err
+    assert seconds < 20, f"exit took {seconds:.1f} s after the second signal"
+    assert not os.path.exists(os.path.join(out, "final.json"))
+
+
 def test_run_directories_are_never_mixed(straight, tmp_path, capsys):
     out = str(tmp_path / "run")
     shutil.copytree(straight[0], out)
