@@ -25,9 +25,10 @@ Schedule (SPEC C.2, per agent, counted in env steps):
   ``init_steps`` updates instead (the original's catch-up burst).
 
 The schedule depends only on ``TrainState.iteration``, which :mod:`jaxsafe.sweep`
-keeps *unbatched* across seeds, so these branches stay real ``lax.cond``/``switch``
-under the seed ``vmap`` (a batched predicate would run both branches, burst included,
-on every iteration).
+keeps *unbatched* across seeds, so the warm-up ``lax.cond`` stays a real branch and
+the update count (0, ``updates_per_iteration`` or the burst) an unbatched trip count
+of one ``while`` loop under the seed ``vmap`` (a batched predicate would run both
+branches, and a batched count the longest loop for every agent).
 
 Replay content: ``obs = observation_fn(obs_t)``, ``next_obs =
 observation_fn(final_obs)`` (the true s_{t+1}, before any auto-reset), the raw env
@@ -50,7 +51,6 @@ axis and the ``jit`` (with the train state donated).
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -402,45 +402,44 @@ def make_train_parts(
             return replay.sample(replay_state, key, batch_size, gamma=hparams.gamma)
         return replay.sample(replay_state, key, batch_size)
 
-    def update_step(carry, _):
-        agent_state, replay_state, hparams, key = carry
-        key, key_sample, key_update = jax.random.split(key, 3)
-        batch = sample(replay_state, key_sample, hparams)
-        agent_state, metrics = agent.update(agent_state, batch, hparams, key_update)
-        return (agent_state, replay_state, hparams, key), metrics
-
     def metric_shapes(agent_state, replay_state, hparams, key):
         batch = jax.eval_shape(sample, replay_state, key, hparams)
         _, metrics = jax.eval_shape(agent.update, agent_state, batch, hparams, key)
         return metrics
 
-    # The update branches take and return only what they change or read (agent state,
-    # key; replay and hparams read-only), so the big env/replay buffers are not
-    # operands that a conditional would have to copy.
     def run_updates(num_updates, agent_state, replay_state, hparams, key):
-        key_updates = key
-        (new_agent_state, *_), metrics = jax.lax.scan(
-            update_step,
-            (agent_state, replay_state, hparams, key_updates),
-            None,
-            length=num_updates,
-        )
-        # Per agent: hold updates while the buffer is short (resume without buffer).
+        """``num_updates`` gradient updates (a traced count, the same for every agent).
+
+        One ``while`` loop whose carry XLA updates in place; a conditional with an
+        update branch and an empty one returned a fresh copy of the whole agent state
+        (parameters and optimiser moments) every round, updating or not. Each agent
+        holds its state while its buffer is short (resume without buffer); the select
+        fuses with the optimiser's element-wise update.
+        """
         can_update = replay_state.size >= batch_size
-        new_agent_state = jax.tree.map(
-            lambda new, old: jnp.where(can_update, new, old), new_agent_state, agent_state
-        )
-        sums = jax.tree.map(
-            lambda m: jnp.where(can_update, jnp.sum(m.astype(jnp.float32), axis=0), 0.0),
-            metrics,
+        shapes = metric_shapes(agent_state, replay_state, hparams, key)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
+
+        def update_step(_, carry):
+            agent_state, sums, key = carry
+            key, key_sample, key_update = jax.random.split(key, 3)
+            batch = sample(replay_state, key_sample, hparams)
+            new_agent_state, metrics = agent.update(agent_state, batch, hparams, key_update)
+            agent_state = jax.tree.map(
+                lambda new, old: jnp.where(can_update, new, old), new_agent_state, agent_state
+            )
+            sums = jax.tree.map(
+                lambda total, m: total + jnp.where(can_update, m.astype(jnp.float32), 0.0),
+                sums,
+                metrics,
+            )
+            return agent_state, sums, key
+
+        agent_state, sums, _ = jax.lax.fori_loop(
+            0, num_updates, update_step, (agent_state, zeros, key)
         )
         updates = jnp.where(can_update, num_updates, 0).astype(jnp.int32)
-        return new_agent_state, RoundMetrics(sums, updates)
-
-    def no_updates(agent_state, replay_state, hparams, key):
-        shapes = metric_shapes(agent_state, replay_state, hparams, key)
-        sums = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
-        return agent_state, RoundMetrics(sums, jnp.zeros((), jnp.int32))
+        return agent_state, RoundMetrics(sums, updates)
 
     def train_round(state: TrainState) -> tuple[TrainState, RoundMetrics]:
         """``update_every`` iterations, then this round's gradient updates."""
@@ -450,21 +449,14 @@ def make_train_parts(
             state = jax.lax.fori_loop(0, update_every, lambda _, s: iterate(s), state)
         done = state.iteration  # iterations completed, after this round's env steps
         learning = done >= learn_iterations
-        branches = [no_updates]
-        phase = jnp.zeros((), jnp.int32)
-        if updates_per_round > 0:
-            branches.append(functools.partial(run_updates, updates_per_round))
-            phase = jnp.where(learning, len(branches) - 1, phase)
+        num_updates = jnp.where(learning, updates_per_round, 0)
         if burst_updates > 0:
-            branches.append(functools.partial(run_updates, burst_updates))
             first = learning & (done - update_every < learn_iterations)
-            phase = jnp.where(first, len(branches) - 1, phase)
+            num_updates = jnp.where(first, burst_updates, num_updates)
         key, key_updates = jax.random.split(state.key)
-        operands = (state.agent, state.replay, state.hparams, key_updates)
-        if len(branches) == 1:
-            agent_state, metrics = no_updates(*operands)
-        else:
-            agent_state, metrics = jax.lax.switch(phase, branches, *operands)
+        agent_state, metrics = run_updates(
+            num_updates.astype(jnp.int32), state.agent, state.replay, state.hparams, key_updates
+        )
         return state.replace(agent=agent_state, key=key), metrics
 
     def train_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
