@@ -2,8 +2,9 @@
 
 For every (num_envs, update ratio) pair this builds the real ``train_chunk`` of
 :mod:`jaxsafe.loop` (vmapped over ``--seeds`` by :mod:`jaxsafe.sweep`), AOT-compiles it
-(compile wall-clock reported), runs one untimed warm-up chunk (so the buffer is past
-``batch_size`` and updates run), then times ``--chunks`` chunks. The update ratio is
+(compile wall-clock reported), runs untimed chunks until the buffer is past
+``batch_size`` and updates run, then times ``--chunks`` chunks (``--phase warmup``: the
+random-action phase before the first update instead). The update ratio is
 gradient updates per env step per agent: ``updates_per_iteration / (update_every *
 num_envs)``.
 
@@ -39,7 +40,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Literal
 
 import jax
 import numpy as np
@@ -79,6 +80,9 @@ class Args:
     """Iterations per chunk (rounded up to whole update rounds)."""
     chunks: int = 3
     """Timed chunks per setting."""
+    phase: Literal["learning", "warmup"] = "learning"
+    """learning: time chunks once updates run. warmup: time the random-action phase
+    before the first update (``init_steps`` past every timed chunk; 0 updates)."""
     cost: str = "none"
     """Cost mode (safety modes add the cost critic)."""
     devices: int = 1
@@ -109,11 +113,18 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
 def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None) -> dict:
     updates, every = update_schedule(ratio, num_envs)
     chunk_length = math.ceil(args.chunk_length / every) * every
+    chunk_steps = chunk_length * num_envs
+    # Untimed chunks until the buffer holds batch_size transitions (updates run from the
+    # round after), or, for the warm-up phase, init_steps beyond every chunk run here.
+    warmup_chunks = math.ceil(args.batch_size / chunk_steps) if args.phase == "learning" else 1
+    init_steps = (
+        args.batch_size if args.phase == "learning" else (args.chunks + 2) * chunk_steps
+    )
     config = TrainConfig.from_flat(
         env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
         hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
         replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
-        init_steps=args.batch_size, init_burst=False, chunk_length=chunk_length,
+        init_steps=init_steps, init_burst=False, chunk_length=chunk_length,
         eval_interval=0, seeds=args.seeds, teacher=teacher,
     )
     env = program_lib.make_env(config)
@@ -130,7 +141,8 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     compiled = swept.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - start
 
-    state, metrics = compiled(state)  # warm-up: past batch_size, updates running
+    for _ in range(warmup_chunks):  # untimed (learning: past batch_size, updates running)
+        state, metrics = compiled(state)
     jax.block_until_ready(metrics)
     total_updates = 0.0
     start = time.perf_counter()
@@ -142,7 +154,7 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
         "update_every": every, "seeds": len(runs), "devices": len(devices), "teacher": teacher,
-        "processes": jax.process_count(),
+        "processes": jax.process_count(), "phase": args.phase,
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
         "updates_per_s": total_updates / elapsed,
