@@ -287,17 +287,17 @@ def stop_on_error(error: BaseException) -> bool:
     return True  # not reached
 
 
-def exit_status(code: int) -> int:
-    """A CLI's exit status; after an error (or a Ctrl-C) with several processes, exits
-    at once.
+def exit_status(code: int, at_once: bool = False) -> int:
+    """A CLI's exit status; after an error (or a Ctrl-C) with several processes, or with
+    ``at_once`` (a computation still running that the interpreter's exit would wait
+    for), exits at once.
 
     JAX's normal shutdown would wait for every process at a barrier (up to
     ``--shutdown-timeout-seconds``), which a failed or stopped process never reaches.
     Stops that all processes agreed on (a signal seen by :func:`any_process` after a
     chunk) return their status normally instead.
     """
-    if code != 0 and jax.process_count() > 1:
-        import os
+    if code != 0 and (at_once or jax.process_count() > 1):
         import sys
 
         sys.stdout.flush()

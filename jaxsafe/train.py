@@ -308,14 +308,11 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
             raise
     if result.get("status") == "interrupted":
         code = int(result.get("exit_status", 130))
-        if result.get("in_flight"):
-            # A second signal during a chunk: the files are closed; leave the chunk's
-            # computation behind (the interpreter's exit would wait for it).
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
-        # Several processes that stopped together exit normally (JAX's shutdown barrier).
-        return code if result.get("agreed") else distributed.exit_status(code)
+        # Several processes that stopped together exit normally (JAX's shutdown barrier);
+        # a chunk still computing (a second signal) is left behind, its files closed.
+        if result.get("agreed"):
+            return code
+        return distributed.exit_status(code, at_once=bool(result.get("in_flight")))
     return 0
 
 

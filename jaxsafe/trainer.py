@@ -407,27 +407,25 @@ class Trainer:
                 f"last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
-        elif not _ready(state):  # a chunk in flight: the caller exits without waiting
-            step = self.checkpointer.latest_step()
-            print(
-                f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
-                file=sys.stderr,
-            )
-            return Stop(state, step or 0, "interrupted", None, exit_status, in_flight=True)
-        elif not _state_deleted(state) and int(state.env_steps.value()) == self.completed:
+        elif (
+            _ready(state)  # a chunk still computing is not waited for
+            and not _state_deleted(state)
+            and int(state.env_steps.value()) == self.completed
+        ):
             step = self.save(state)
             print(
                 f"\ninterrupted: checkpoint saved at env step {step} in "
                 f"{self.checkpointer.directory}; continue with --resume",
                 file=sys.stderr,
             )
-        else:  # mid-chunk: the state is gone or its records are not written
+        else:  # mid-chunk: computing, gone, or its records are not written
             step = self.checkpointer.latest_step()
             print(
                 f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
-        return Stop(state, step, "interrupted", None, exit_status)
+        in_flight = not _ready(state)
+        return Stop(state, step, "interrupted", None, exit_status, in_flight=in_flight)
 
     def _target_reached(self, eval_metrics, env_steps: int) -> dict[str, Any] | None:
         target = self.config.schedule.target_success
