@@ -12,7 +12,8 @@ Example (one GPU, FetchPush)::
     python experiments/ablation.py --out runs/ablation_push --budget-seconds 300 \\
         --base "--preset push_fast" --target 0.9
 
-``--only full her`` runs some variants; ``--dry-run`` prints the commands; ``--print-only``
+``--ingredients her obs_norm`` ablates a subset (the others keep the base's flags: on a
+2-core CPU, leave ``big_batch`` out); ``--only full no_her`` runs some variants; ``--dry-run`` prints the commands; ``--print-only``
 prints the table of what exists. A stopped variant is continued with ``--resume``.
 """
 
@@ -42,16 +43,29 @@ INGREDIENTS: dict[str, tuple[list[str], list[str]]] = {
 """Ingredient -> (flags of the full recipe, flags with the ingredient removed)."""
 
 
-def variants(only: list[str] | None = None) -> dict[str, list[str]]:
+def variants(
+    only: list[str] | None = None, ingredients: list[str] | None = None
+) -> dict[str, list[str]]:
     """``{variant: recipe flags}``: ``full`` and ``no_<ingredient>`` for each ingredient.
 
+    Args:
+        only: the variants to keep (default: all).
+        ingredients: the ingredients to ablate (default: all of ``INGREDIENTS``); the
+            others get no flags, so they stay as the base flags set them.
+
     Raises:
-        ValueError: an ``only`` name that is no variant (the message lists them).
+        ValueError: an ``only`` name that is no variant, or an ingredient that is not in
+            ``INGREDIENTS`` (the message lists the allowed names).
     """
-    table = {"full": [f for on, _ in INGREDIENTS.values() for f in on]}
-    for name in INGREDIENTS:
+    names = list(INGREDIENTS) if ingredients is None else list(ingredients)
+    unknown = [n for n in names if n not in INGREDIENTS]
+    if unknown:
+        raise ValueError(f"unknown ingredient(s) {unknown}; choose from {list(INGREDIENTS)}")
+    chosen = {n: INGREDIENTS[n] for n in INGREDIENTS if n in names}
+    table = {"full": [f for on, _ in chosen.values() for f in on]}
+    for name in chosen:
         table[f"no_{name}"] = [
-            f for other, (on, off) in INGREDIENTS.items() for f in (off if other == name else on)
+            f for other, (on, off) in chosen.items() for f in (off if other == name else on)
         ]
     if only:
         unknown = [v for v in only if v not in table]
@@ -119,10 +133,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-seconds", type=float, default=300.0, help="per variant")
     ap.add_argument("--target", type=float, default=0.9, help="--target-success")
     ap.add_argument("--only", nargs="+", default=None, help="variants to run")
+    ap.add_argument(
+        "--ingredients",
+        nargs="+",
+        default=None,
+        help=f"ingredients to ablate (default: all of {', '.join(INGREDIENTS)})",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
-    plan = variants(args.only)
+    try:
+        plan = variants(args.only, args.ingredients)
+    except ValueError as err:
+        ap.error(str(err))
     if not args.print_only:
         for name, flags in plan.items():
             cmd = command(
@@ -139,7 +162,16 @@ def main(argv: list[str] | None = None) -> int:
     print(table(rows, args.target))
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "ablation.json"), "w") as f:
-        json.dump({"base": args.base, "target": args.target, "rows": rows}, f, indent=2)
+        json.dump(
+            {
+                "base": args.base,
+                "target": args.target,
+                "ingredients": list(args.ingredients or INGREDIENTS),
+                "rows": rows,
+            },
+            f,
+            indent=2,
+        )
     return 0
 
 

@@ -53,3 +53,16 @@ def test_table_reads_time_to_target_and_final_success(tmp_path, capsys):
     assert "| no_her | missing |" in printed
     rows = json.loads((out / "ablation.json").read_text())["rows"]
     assert rows[0]["seconds_to_target"] == 41.5 and rows[1]["status"] == "missing"
+
+
+def test_a_subset_of_ingredients_leaves_the_others_to_the_base(capsys):
+    table = ablation.variants(ingredients=["obs_norm", "her"])
+    assert list(table) == ["full", "no_her", "no_obs_norm"]  # INGREDIENTS' order
+    assert table["full"] == ["--her", "future", "--obs-norm"]
+    assert table["no_her"] == ["--her", "none", "--obs-norm"]
+    assert not any("--batch-size" in flags for flags in table.values())
+    with pytest.raises(ValueError, match=r"unknown ingredient\(s\) \['magic'\]; choose from"):
+        ablation.variants(ingredients=["her", "magic"])
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", "x", "--ingredients", "magic", "--dry-run"])
+    assert "unknown ingredient(s) ['magic']" in capsys.readouterr().err
