@@ -150,7 +150,8 @@ BARRIER_TABLE54 = BARRIER_FAST.replace(
 # 0.210 at 117k steps with --cost none and 0.180 (cost 5.7) with safety_training, both
 # still rising. The scripted warm-up is a deviation from the thesis (which started from
 # random actions; --init-policy random restores that) and its demonstrations decide the
-# result. 32 envs here for a GPU; that scale is not measured yet.
+# result. With 32 envs on one H100 (three programs sharing it): 0.941 after 81,920 env
+# steps (benchmarks/results/push_her_scripted_h100).
 PUSH_HER = TrainConfig.from_flat(
     env="FetchPush",
     env_options=("reward_type=sparse",),
@@ -174,6 +175,25 @@ PUSH_HER = TrainConfig.from_flat(
     num_eval_envs=1_000,
     eval_seed=121320,
     hparams=HyperparamsConfig(gamma=0.98),
+)
+
+# The same recipe at GPU width from the thesis' random start: 1024 envs, 16 updates of batch
+# 4096 per iteration (1/64 update per env step, 64 sampled transitions per env step) and
+# 100 random steps per env (whole 100-step episodes). Measured on one H100 with --seeds 3
+# (benchmarks/results/push_her_wide_h100, another program sharing the GPU): periodic
+# success 0.02 / 0.07 / 0.11 / 0.61 / 0.97 at 0.26 / 0.52 / 0.79 / 1.05 / 1.31 M env steps,
+# 0.95 passed 189 s after the start (compile included), final 1000 episodes 0.965. The
+# same width on FetchPushBarrier (reward and safety_training x 3 seeds, 153,600 random
+# steps) stayed at 0.000 for 2.03 M env steps (benchmarks/results/barrier_her_wide_h100).
+PUSH_HER_WIDE = PUSH_HER.replace(
+    init_policy="random",
+    num_envs=1024,
+    batch_size=4096,
+    updates_per_iteration=16,
+    init_steps=102_400,
+    total_env_steps=3_000_000,
+    log_interval=65_536,
+    eval_interval=262_144,
 )
 
 # PUSH_HER on FetchPushBarrier for the Table 5.4 program (--sweep.cost ...): the thesis
@@ -301,6 +321,7 @@ PRESETS: dict[str, TrainConfig] = {
     "barrier_table54": BARRIER_TABLE54,
     # The hindsight recipe with a scripted warm-up (measured on the CPU; see above).
     "push_her": PUSH_HER,
+    "push_her_wide": PUSH_HER_WIDE,
     "barrier_her": BARRIER_HER,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),

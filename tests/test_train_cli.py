@@ -275,3 +275,26 @@ def test_target_entropy_reaches_the_agent_and_is_checked():
         TrainConfig.from_flat(target_entropy=float("nan"))
     with pytest.raises(ValueError, match="--target-entropy -2.0: supported by the state agent"):
         TrainConfig.from_flat(target_entropy=-2.0, pixels=True, algo="drq")
+
+
+@pytest.mark.parametrize(
+    "preset, run_dir, flags",
+    [
+        (
+            "push_her_wide",
+            "benchmarks/results/push_her_wide_h100/run_3m",
+            dict(seeds=3, target_success=0.95, max_train_seconds=400.0),
+        ),
+    ],
+)
+def test_a_measured_preset_is_the_configuration_of_its_recorded_run(preset, run_dir, flags):
+    # A preset whose comment quotes a measurement must still be that run's configuration
+    # (up to the flags given on its command line), or the comment describes another one.
+    from jaxsafe.presets import get_preset
+    from jaxsafe.program import load_run_config
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    recorded = load_run_config(os.path.join(root, run_dir))
+    expected = get_preset(preset).replace(**flags)
+    got, want = recorded.to_flat(), expected.to_flat()
+    assert {k: got[k] for k in want if got[k] != want[k]} == {}
