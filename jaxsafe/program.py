@@ -21,6 +21,7 @@ boundary; the host logs, evaluates and checkpoints between chunks, :mod:`jaxsafe
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 from collections.abc import Callable, Sequence
@@ -359,10 +360,13 @@ def make_evaluator(
     The returned function maps ``(agent_state [S], hparams [S], keys [S, 2])`` to metrics
     ``{prefix/...: [S]}`` (:func:`jaxsafe.evaluation.make_evaluate` vmapped over runs, by
     ``map_runs``: the program's :attr:`jaxsafe.sweep.Sweep.map_runs`, default
-    ``jit(vmap(f))`` on one device).
+    ``jit(vmap(f))`` on one device). The jitted function of each ``(episodes, policy,
+    prefix)`` is made once and reused, so repeated evaluations (a threshold grid, the
+    final evaluation after the periodic ones) compile once.
     """
     map_runs = map_runs or (lambda fn: jax.jit(jax.vmap(fn)))
 
+    @functools.cache
     def evaluator(episodes: int, policy: str, prefix: str):
         evaluate = make_evaluate(
             env,

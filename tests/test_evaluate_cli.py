@@ -73,6 +73,22 @@ def test_threshold_grid_changes_only_the_selector_runs(trained, tmp_path):
     assert returns[(1, 0.0)] != returns[(4, 0.0)]
 
 
+def test_a_threshold_grid_compiles_each_evaluation_once(trained, tmp_path, monkeypatch):
+    # Thresholds are traced: three of them must reuse one jitted evaluation per policy
+    # (the selector and tanh(mu)), not build and compile a new one per threshold.
+    from jaxsafe import program as program_lib
+
+    built = []
+    real = program_lib.make_evaluate
+    monkeypatch.setattr(
+        program_lib, "make_evaluate", lambda *a, **k: built.append(k["policy"]) or real(*a, **k)
+    )
+    out, _ = trained
+    args = [out, "--safety-threshold", "0.0", "0.5", "100.0", "--out", str(tmp_path / "g.json")]
+    assert evaluate.main(args) == 0
+    assert sorted(built) == ["deterministic", "safety"]
+
+
 def test_deterministic_policy_for_every_run(trained, tmp_path):
     out, final = trained
     path = str(tmp_path / "det.json")
