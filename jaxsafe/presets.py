@@ -198,6 +198,10 @@ PUSH_HER_WIDE = PUSH_HER.replace(
 
 # PUSH_HER on FetchPushBarrier for the Table 5.4 program (--sweep.cost ...): the thesis
 # seeds and final-evaluation seed, 3 M env steps, no replay in checkpoints (12 buffers).
+# On one H100 shared with two other programs, 15 agents (5 cost modes x 3 seeds) of it
+# ran about 305 env steps/s each (65k steps in 300 s; benchmarks/results/
+# barrier_her_sweep_h100_partial): at 32 envs and 1/2 update per env step it is
+# update-bound, so its GPU runs want PUSH_HER_WIDE's width.
 BARRIER_HER = PUSH_HER.replace(
     env="FetchPushBarrier",
     total_env_steps=3_000_000,
