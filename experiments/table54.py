@@ -99,6 +99,9 @@ def table_5_5(evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for setting in evaluation["settings"]:
         group = setting.get("by_cost_mode", {}).get("safety_evaluation")
+        runs = setting.get("runs", [])
+        if group is None and runs and all(r.get("cost_mode") == "safety_evaluation" for r in runs):
+            group = setting  # a run trained with --cost safety_evaluation alone: no groups
         if group is None:
             continue
         n, delta = setting["safety_eval_samples"], setting["safety_threshold"]

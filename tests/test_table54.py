@@ -83,6 +83,22 @@ def test_grid_keeps_one_n1_row_and_reads_the_selector_group():
     assert rows[1]["success"] == 0.5 and rows[1]["thesis"] == (0.576, -15.498, 16.069)
 
 
+def test_grid_of_a_run_with_only_the_selector_mode():
+    # `--cost safety_evaluation` without --sweep.cost: final.json and evaluation.json have
+    # no by_cost_mode, and the setting's own mean is the Safety Evaluation row.
+    def setting(n, delta, modes):
+        mean = {"eval/success_rate": 0.4, "eval/episode_return": -2.0, "eval/episode_cost": n}
+        runs = [{"cost_mode": mode} for mode in modes]
+        return {"safety_eval_samples": n, "safety_threshold": delta, "mean": mean, "runs": runs}
+
+    selector_only = {"settings": [setting(1, 0.0, ["safety_evaluation"] * 2),
+                                  setting(5, 0.1, ["safety_evaluation"] * 2)]}  # fmt: skip
+    rows = table54.table_5_5(selector_only)
+    assert [(r["n"], r["delta"], r["cost"]) for r in rows] == [(1, None, 1), (5, 0.1, 5)]
+    mixed = {"settings": [setting(5, 0.1, ["safety_evaluation", "reward"])]}
+    assert table54.table_5_5(mixed) == []  # a mixed program without groups: not guessed
+
+
 def test_missing_final_json_is_a_named_error(tmp_path, capsys):
     assert table54.main([str(tmp_path)]) == 1
     assert "final.json does not exist" in capsys.readouterr().err
