@@ -13,8 +13,9 @@ Example (one GPU, FetchPush)::
         --base "--preset push_fast" --target 0.9
 
 ``--ingredients her obs_norm`` ablates a subset (the others keep the base's flags: on a
-2-core CPU, leave ``big_batch`` out); ``--only full no_her`` runs some variants; ``--dry-run`` prints the commands; ``--print-only``
-prints the table of what exists. A stopped variant is continued with ``--resume``.
+2-core CPU, leave ``big_batch`` out); ``--only full no_her`` runs some variants;
+``--dry-run`` prints the commands; ``--print-only`` prints the table of what exists. A
+stopped variant is continued with ``--resume``.
 """
 
 from __future__ import annotations
