@@ -400,6 +400,7 @@ class Trainer:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+        in_flight = not _ready(state)  # read once: the branch and the exit agree
         if jax.process_count() > 1:  # the others may be anywhere: no collective save
             step = self.checkpointer.latest_step()
             print(
@@ -408,7 +409,7 @@ class Trainer:
                 file=sys.stderr,
             )
         elif (
-            _ready(state)  # a chunk still computing is not waited for
+            not in_flight  # a chunk still computing is not waited for
             and not _state_deleted(state)
             and int(state.env_steps.value()) == self.completed
         ):
@@ -424,7 +425,6 @@ class Trainer:
                 f"\ninterrupted during a chunk; the last checkpoint (env step {step}) is kept",
                 file=sys.stderr,
             )
-        in_flight = not _ready(state)
         return Stop(state, step, "interrupted", None, exit_status, in_flight=in_flight)
 
     def _target_reached(self, eval_metrics, env_steps: int) -> dict[str, Any] | None:
