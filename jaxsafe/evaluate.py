@@ -159,6 +159,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         env = program_lib.make_env(base)
 
     settings = []
+    cache: dict = {}  # the tanh(mu) evaluation, the same at every (n, delta)
     for n in samples:
         config = base.replace(safety_eval_samples=int(n))
         # Same parameters; only the (static) selector differs.
@@ -179,7 +180,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
                 run_state = program.place(
                     state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
                 )
-            final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator)
+            final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator, cache)
             final.pop("status", None)
             settings.append(
                 {

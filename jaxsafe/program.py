@@ -403,7 +403,9 @@ def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
     }
 
 
-def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -> dict[str, Any]:
+def final_evaluation(
+    config: TrainConfig, state, runs, policy: str, evaluator, cache: dict | None = None
+) -> dict[str, Any]:
     """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs.
 
     Every run is evaluated with its own policy (``policy``; for a ``per_run`` program
@@ -419,6 +421,9 @@ def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -
         runs: the run table.
         policy: the program's policy (:func:`jaxsafe.evaluation.default_policy`).
         evaluator: :func:`make_evaluator` of the program.
+        cache: a dict kept across calls on the same parameters (an evaluation grid):
+            the tanh(mu) evaluation of the selector runs, which no (n, delta) setting
+            changes, then runs once.
 
     Returns:
         The ``final.json`` dict (without the training's timings).
@@ -434,10 +439,16 @@ def final_evaluation(config: TrainConfig, state, runs, policy: str, evaluator) -
         if len(selector_runs) < len(runs):
             index = np.asarray(selector_runs)
             agent_state, hparams = jax.tree.map(lambda x: x[index], (agent_state, hparams))
-        deterministic = evaluator(config.evaluation.final_eval_episodes, "deterministic", "eval_deterministic")
-        extra = sweep.per_run_metrics(
-            deterministic(agent_state, hparams, keys[: len(selector_runs)])
-        )
+        extra = None if cache is None else cache.get("eval_deterministic")
+        if extra is None:
+            deterministic = evaluator(
+                config.evaluation.final_eval_episodes, "deterministic", "eval_deterministic"
+            )
+            extra = sweep.per_run_metrics(
+                deterministic(agent_state, hparams, keys[: len(selector_runs)])
+            )
+            if cache is not None:
+                cache["eval_deterministic"] = extra
         for i, metrics in zip(selector_runs, extra, strict=True):
             per_run[i] = per_run[i] | metrics
     for run, metrics in zip(runs, per_run, strict=True):

@@ -71,6 +71,26 @@ def test_threshold_grid_changes_only_the_selector_runs(trained, tmp_path):
         for s in settings
     }
     assert returns[(1, 0.0)] != returns[(4, 0.0)]
+    # tanh(mu) of the selector runs is the same at every setting, as in final.json.
+    for setting in settings:
+        for i in selector:
+            det = {k: v for k, v in setting["runs"][i].items() if k.startswith("eval_deterministic/")}
+            assert det and det == {k: final["runs"][i][k] for k in det}
+
+
+def test_a_grid_evaluates_tanh_mu_once(trained, tmp_path, monkeypatch):
+    # The selector's (n, delta) does not change tanh(mu): one evaluation per setting for
+    # the selector policy, and one tanh(mu) evaluation for the whole grid.
+    from jaxsafe import sweep
+
+    calls = []
+    real = sweep.per_run_metrics
+    monkeypatch.setattr(sweep, "per_run_metrics", lambda m: calls.append(1) or real(m))
+    out, _ = trained
+    args = [out, "--safety-eval-samples", "1", "4", "--safety-threshold", "0.0", "0.5",
+            "--out", str(tmp_path / "g.json")]
+    assert evaluate.main(args) == 0
+    assert len(calls) == 4 + 1
 
 
 def test_a_threshold_grid_compiles_each_evaluation_once(trained, tmp_path, monkeypatch):
