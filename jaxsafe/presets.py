@@ -271,6 +271,10 @@ REACH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     hidden_dims=(256, 256),
     robot_hidden_dims=(32, 64),
     total_env_steps=100_000,
+    # The thesis' 300k buffer holds at most 100k transitions in a 100k-step run; a 100k buffer
+    # holds the same ones in a third of the memory (3 seeds of 84x84 frames: about 6.4 GB
+    # instead of 19 GB, which a 24 GiB machine cannot hold).
+    replay_capacity=100_000,
     seeds=3,
     eval_seed=865110,
     teacher="runs/teacher_reach",
