@@ -13,6 +13,7 @@ machine and prints the ratio.
     python benchmarks/env_throughput.py --json runs/env_throughput_cpu.json
     python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --steps 100
     python benchmarks/env_throughput.py --envs FetchPushBarrier --finger-condim 3 4
+    python benchmarks/env_throughput.py --envs FetchPush --physics-impl jax warp  # warp-lang
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 from bench_utils import device_info, peak_memory_bytes, write_json
 
 import jaxsafe.envs as E
+from jaxsafe.envs.physics import PHYSICS_IMPLS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
@@ -43,12 +45,14 @@ def bench(
     n_substeps: int,
     finger_condim: int = 3,
     solver_iterations: int = 4,
+    physics_impl: str = "jax",
 ) -> dict:
     env = E.make(
         name,
         n_substeps=n_substeps,
         finger_condim=finger_condim,
         solver_iterations=solver_iterations,
+        physics_impl=physics_impl,
     )
 
     def rollout(state, key):
@@ -82,6 +86,7 @@ def bench(
         "n_substeps": n_substeps,
         "finger_condim": finger_condim,
         "solver_iterations": solver_iterations,
+        "physics_impl": physics_impl,
         "steps_per_run": steps,
         "compile_s": compile_s,
         "median_run_s": median,
@@ -130,6 +135,13 @@ def main() -> None:
         help="Newton iterations per substep to time (FetchConfig.solver_iterations)",
     )
     ap.add_argument(
+        "--physics-impl",
+        nargs="+",
+        default=[E.FetchConfig.physics_impl],
+        choices=list(PHYSICS_IMPLS),
+        help="physics implementation(s) to time (jaxsafe.envs.physics; warp needs warp-lang)",
+    )
+    ap.add_argument(
         "--max-seconds",
         type=float,
         default=60.0,
@@ -144,12 +156,21 @@ def main() -> None:
     print(f"device: {info['device_kind']} ({info['platform']}), jax {info['jax']}", flush=True)
     results = []
     for name in args.envs:
-        grid = itertools.product(args.n_substeps, args.finger_condim, args.solver_iterations)
-        for n_substeps, condim, iterations in grid:
+        grid = itertools.product(
+            args.physics_impl, args.n_substeps, args.finger_condim, args.solver_iterations
+        )
+        for impl, n_substeps, condim, iterations in grid:
             for num_envs in sorted(args.num_envs):
                 try:
                     r = bench(
-                        name, num_envs, args.steps, args.repeats, n_substeps, condim, iterations
+                        name,
+                        num_envs,
+                        args.steps,
+                        args.repeats,
+                        n_substeps,
+                        condim,
+                        iterations,
+                        impl,
                     )
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
@@ -161,13 +182,15 @@ def main() -> None:
                             "n_substeps": n_substeps,
                             "finger_condim": condim,
                             "solver_iterations": iterations,
+                            "physics_impl": impl,
                             "error": msg,
                         }
                     )
                     break
                 results.append(r)
                 print(
-                    f"{name:<17} substeps {n_substeps:>2} condim {condim} iters {iterations} "
+                    f"{name:<17} {impl:<4} substeps {n_substeps:>2} condim {condim} "
+                    f"iters {iterations} "
                     f"envs {num_envs:>6}: "
                     f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
                     f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB",
@@ -188,6 +211,7 @@ def main() -> None:
                 and r["n_substeps"] == 20
                 and r["finger_condim"] == E.FetchConfig.finger_condim
                 and r["solver_iterations"] == E.FetchConfig.solver_iterations
+                and r["physics_impl"] == E.FetchConfig.physics_impl
             ]
             if not ours:
                 continue
@@ -209,11 +233,11 @@ def main() -> None:
 
     print()
     print(
-        f"{'env':<17} {'substeps':>8} {'condim':>6} {'num_envs':>8} {'env steps/s':>13} "
+        f"{'env':<17} {'impl':<4} {'substeps':>8} {'condim':>6} {'num_envs':>8} {'env steps/s':>13} "
         f"{'compile s':>9} {'peak MiB':>9}"
     )
     for r in results:
-        head = f"{r['env']:<17} {r['n_substeps']:>8} {r['finger_condim']:>6} {r['num_envs']:>8}"
+        head = f"{r['env']:<17} {r['physics_impl']:<4} {r['n_substeps']:>8} {r['finger_condim']:>6} {r['num_envs']:>8}"
         if "error" in r:
             print(f"{head}  failed: {r['error'][:40]}")
         else:

@@ -16,6 +16,7 @@ from typing import Any, Literal, get_args
 from jaxsafe.algos.distributional import check_support
 from jaxsafe.algos.hyperparams import RUN_COST_MODES as COST_MODES
 from jaxsafe.algos.sac_types import check_target_entropy
+from jaxsafe.envs.physics import PHYSICS_IMPLS
 from jaxsafe.normalization import check_options
 
 InitPolicy = Literal["random", "scripted"]
@@ -179,7 +180,20 @@ def validate_flat(fields: dict[str, Any]) -> None:
             "--pixels"
         )
     _validate_recipe(config)
-    parse_env_options(config.env_options)
+    _validate_physics_impl(config)
+
+
+def _validate_physics_impl(config: SimpleNamespace) -> None:
+    if config.physics_impl not in PHYSICS_IMPLS:
+        raise ValueError(
+            f"physics_impl={config.physics_impl!r} is not allowed; choose one of "
+            f"{list(PHYSICS_IMPLS)}"
+        )
+    if "physics_impl" in parse_env_options(config.env_options):
+        raise ValueError(
+            "physics_impl is given in --env-options; set it with --physics-impl "
+            f"{'|'.join(PHYSICS_IMPLS)} instead"
+        )
 
 
 

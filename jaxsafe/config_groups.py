@@ -13,6 +13,7 @@ import tyro
 
 from jaxsafe.algos.hyperparams import CostMode
 from jaxsafe.config_checks import HerStrategy, InitPolicy, parse_env_options
+from jaxsafe.envs.physics import PhysicsImpl
 
 
 @dataclass(frozen=True)
@@ -36,10 +37,17 @@ class EnvConfig:
     """Shortest episode the env produces, sizing the pixel replay's frame rings; None: the
     env's time limit (Fetch envs never terminate early). 1 is always safe."""
 
+    physics_impl: PhysicsImpl = "jax"
+    """Physics implementation (``jaxsafe.envs.physics``): jax (MJX's JAX pipeline) or warp
+    (MuJoCo Warp; needs ``pip install -e ".[warp]"``)."""
+
     @property
     def option_dict(self) -> dict[str, Any]:
-        """``env_options`` as keyword arguments of the env factory."""
-        return parse_env_options(self.env_options)
+        """``env_options`` (and a non-default ``physics_impl``) as the env factory's kwargs."""
+        options = parse_env_options(self.env_options)
+        if self.physics_impl != "jax":
+            options["physics_impl"] = self.physics_impl
+        return options
 
 
 @dataclass(frozen=True)

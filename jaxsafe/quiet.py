@@ -45,6 +45,20 @@ def import_mjx():
     return mujoco.mjx
 
 
+def warp_available() -> bool:
+    """Whether MJX found ``warp-lang`` (``mujoco.mjx`` tries to import it on its import).
+
+    Both the MuJoCo Warp physics (``jaxsafe.envs.physics``) and the Warp renderer
+    (``jaxsafe.render.warp_backend``) need it.
+    """
+    try:
+        import_mjx()
+        import mujoco.mjx.warp as mjxw
+    except ImportError:
+        return False
+    return bool(mjxw.WARP_INSTALLED)
+
+
 class _DropOrbaxReadOnly(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         return record.msg != ORBAX_READ_ONLY_MESSAGE

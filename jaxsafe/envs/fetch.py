@@ -41,6 +41,7 @@ import mujoco
 import numpy as np
 
 from jaxsafe import quiet
+from jaxsafe.envs import physics
 from jaxsafe.envs.base import EnvState, EpisodeStats, Obs
 
 mjx = quiet.import_mjx()
@@ -146,6 +147,8 @@ class FetchConfig:
         solver_iterations: Newton iterations per substep (default 4; 2 shot a squeezed
             block off the table, see the module docstring).
         ls_iterations: line-search iterations per Newton iteration (default 4).
+        physics_impl: ``"jax"`` (default, MJX's JAX pipeline) or ``"warp"`` (MuJoCo Warp,
+            needs ``warp-lang``); see :mod:`jaxsafe.envs.physics`.
     """
 
     reward_type: str = "dense"
@@ -156,6 +159,7 @@ class FetchConfig:
     finger_condim: int = 3
     solver_iterations: int = 4
     ls_iterations: int = 4
+    physics_impl: str = "jax"
 
 
 class FetchEnv:
@@ -191,6 +195,7 @@ class FetchEnv:
             value = getattr(config, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{field}={value!r} must be an int >= 1.")
+        physics.check_physics_impl(config.physics_impl)
         self.config = config
         self.episode_length = config.episode_length
         self.mj_model = mujoco.MjModel.from_xml_string(
@@ -238,8 +243,8 @@ class FetchEnv:
         self._init_qpos = np.asarray(d.qpos).copy()
         self._init_mocap_pos = np.asarray(d.mocap_pos).copy()
         self._init_mocap_quat = np.asarray(d.mocap_quat).copy()
-        self.mjx_model = mjx.put_model(m)
-        self._data_template = mjx.put_data(m, d)
+        self.mjx_model = physics.put_model(m, config.physics_impl)
+        self._data_template = physics.put_data(m, d, config.physics_impl)
 
     # ------------------------------------------------------------------ task hooks
     def _sample_task(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -349,7 +354,7 @@ class FetchEnv:
             return jnp.where(done, new, old)
 
         return next_state.replace(
-            data=jax.tree.map(pick, fresh.data, data),
+            data=physics.select_data(done, fresh.data, data),
             obs=jax.tree.map(pick, fresh.obs, obs),
             goal=pick(fresh.goal, state.goal),
             step_count=jnp.where(done, 0, step_count),

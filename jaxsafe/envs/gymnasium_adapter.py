@@ -51,7 +51,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from jaxsafe.envs import ENVS, make
+from jaxsafe.envs import ENVS, make, physics
 from jaxsafe.envs.fetch import FetchEnv
 
 GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
@@ -164,13 +164,19 @@ def _vector_fns(env: FetchEnv):
     v_reset = jax.vmap(env.reset)
     v_step = jax.vmap(env.step)
 
+    def select(mask, a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
     def where(mask, new, old):
-        return jax.tree.map(
-            lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old
-        )
+        return jax.tree.map(functools.partial(select, mask), new, old)
+
+    def where_state(mask, new, old):
+        # The physics data through select_data: MuJoCo Warp's shared buffers stay old's.
+        data = physics.select_data(mask, new.data, old.data, where=select)
+        return where(mask, new.replace(data=None), old.replace(data=None)).replace(data=data)
 
     def reset(state, keys, mask):
-        state = where(mask, v_reset(keys), state)
+        state = where_state(mask, v_reset(keys), state)
         return state, _goal_obs(state.obs)
 
     def step(state, actions, reset_first, same_step):
@@ -178,7 +184,7 @@ def _vector_fns(env: FetchEnv):
         # Resets run only on the steps where some env needs one (a cond on the whole batch).
         stepped = jax.lax.cond(
             jnp.any(reset_first),
-            lambda: where(reset_first, v_reset(state.key), stepped),
+            lambda: where_state(reset_first, v_reset(state.key), stepped),
             lambda: stepped,
         )
         swap = jnp.logical_and(stepped.done, same_step)
@@ -186,7 +192,7 @@ def _vector_fns(env: FetchEnv):
         def swap_in_fresh():
             fresh = v_reset(stepped.key)
             return stepped.replace(
-                data=where(swap, fresh.data, stepped.data),
+                data=physics.select_data(swap, fresh.data, stepped.data, where=select),
                 obs=where(swap, fresh.obs, stepped.obs),
                 goal=where(swap, fresh.goal, stepped.goal),
                 step_count=jnp.where(swap, 0, stepped.step_count),

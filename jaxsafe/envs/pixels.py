@@ -45,6 +45,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxsafe.envs import physics
 from jaxsafe.envs.base import EnvState, Obs, observation_shapes
 from jaxsafe.render import make_renderer
 
@@ -216,7 +217,7 @@ class PixelObsWrapper:
         obs = jax.tree.map(pick, fresh.obs, nxt.obs)
         stack = pick(repeat_frame(fresh_frame, self.frame_stack), final_stack)
         return nxt.replace(
-            data=jax.tree.map(pick, fresh.data, nxt.data),
+            data=physics.select_data(done, fresh.data, nxt.data),
             obs=self._with_pixels(obs, stack),
             final_obs=self._with_pixels(nxt.final_obs, final_stack),
             goal=pick(fresh.goal, state.goal),

@@ -53,13 +53,8 @@ INSTALL_HINT = (
 
 
 def warp_available() -> bool:
-    """Whether MJX found ``warp-lang`` (``mujoco.mjx`` tries to import it on its import)."""
-    try:
-        quiet.import_mjx()
-        import mujoco.mjx.warp as mjxw
-    except ImportError:
-        return False
-    return bool(mjxw.WARP_INSTALLED)
+    """Whether MJX found ``warp-lang`` (:func:`jaxsafe.quiet.warp_available`)."""
+    return quiet.warp_available()
 
 
 def _require_warp():
