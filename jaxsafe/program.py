@@ -54,6 +54,11 @@ def make_env(config: TrainConfig):
         ValueError: unknown env (listing the registered ones) or bad option.
     """
     options = config.env.option_dict
+    if config.env.physics_impl == "warp":
+        # MuJoCo Warp's contact buffer is shared by every world of a vmapped call.
+        runs = len(sweep.make_runs(config))
+        widest = max(config.env.num_envs, config.evaluation.num_eval_envs)
+        options.setdefault("warp_max_worlds", runs * widest)
     if ":" in config.env.name:
         module_name, attr = config.env.name.split(":", 1)
         try:

@@ -149,6 +149,10 @@ class FetchConfig:
         ls_iterations: line-search iterations per Newton iteration (default 4).
         physics_impl: ``"jax"`` (default, MJX's JAX pipeline) or ``"warp"`` (MuJoCo Warp,
             needs ``warp-lang``); see :mod:`jaxsafe.envs.physics`.
+        warp_max_worlds: warp only: the most envs one vmapped call steps (all vmap axes
+            together). MuJoCo Warp's contact buffer is shared by those worlds and sized
+            for this many; ``jaxsafe.train`` sets it from the run's envs, seeds and eval
+            envs.
     """
 
     reward_type: str = "dense"
@@ -160,6 +164,7 @@ class FetchConfig:
     solver_iterations: int = 4
     ls_iterations: int = 4
     physics_impl: str = "jax"
+    warp_max_worlds: int = 1024
 
 
 class FetchEnv:
@@ -191,7 +196,7 @@ class FetchEnv:
                 f"cost_geometry={config.cost_geometry!r} is not allowed; "
                 "use 'original' or 'physical'."
             )
-        for field in ("solver_iterations", "ls_iterations"):
+        for field in ("solver_iterations", "ls_iterations", "warp_max_worlds"):
             value = getattr(config, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{field}={value!r} must be an int >= 1.")
@@ -244,7 +249,9 @@ class FetchEnv:
         self._init_mocap_pos = np.asarray(d.mocap_pos).copy()
         self._init_mocap_quat = np.asarray(d.mocap_quat).copy()
         self.mjx_model = physics.put_model(m, config.physics_impl)
-        self._data_template = physics.put_data(m, d, config.physics_impl)
+        self._data_template = physics.put_data(
+            m, d, config.physics_impl, max_worlds=config.warp_max_worlds
+        )
 
     # ------------------------------------------------------------------ task hooks
     def _sample_task(self, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

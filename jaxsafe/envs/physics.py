@@ -57,11 +57,35 @@ def put_model(m: mujoco.MjModel, impl: str):
     return mjx.put_model(m, impl=impl)
 
 
-def put_data(m: mujoco.MjModel, d: mujoco.MjData, impl: str):
-    """``mjx.put_data`` with the chosen implementation (checked first)."""
+def contacts_per_world(m: mujoco.MjModel) -> int:
+    """Contact slots one world of ``m`` gets in MuJoCo Warp's shared buffer.
+
+    The larger of MJX-JAX's static contact count for the model (every contact its
+    collision functions can produce) and MuJoCo Warp's own default per world.
+    """
+    mjx = quiet.import_mjx()
+    jax_contacts = int(mjx.make_data(m, impl="jax")._impl.contact.dist.shape[0])
+    return max(jax_contacts, WARP_MIN_CONTACTS_PER_WORLD)
+
+
+WARP_MIN_CONTACTS_PER_WORLD = 48
+"""MuJoCo Warp's default ``nconmax`` for a model without height fields, flex or SDF."""
+
+
+def put_data(m: mujoco.MjModel, d: mujoco.MjData, impl: str, *, max_worlds: int = 1):
+    """``mjx.put_data`` with the chosen implementation (checked first).
+
+    Args:
+        max_worlds: warp only: the most worlds (envs) one vmapped call holds. MuJoCo
+            Warp's contact list is one buffer for all of them; it gets
+            ``max_worlds * contacts_per_world(m)`` slots, so no contact is dropped (a
+            full buffer drops contacts and prints "narrowphase overflow").
+    """
     check_physics_impl(impl)
     mjx = quiet.import_mjx()
-    return mjx.put_data(m, d, impl=impl)
+    if impl != "warp":
+        return mjx.put_data(m, d, impl=impl)
+    return mjx.put_data(m, d, impl=impl, naconmax=max_worlds * contacts_per_world(m))
 
 
 def _shared_fields(impl_data) -> frozenset[str]:

@@ -49,7 +49,7 @@ def _with_warp_impl(data, value: float):
 def test_select_data_takes_the_shared_warp_buffers_from_old():
     from mujoco.mjx.warp.types import DATA_NON_VMAP
 
-    template = E.make("FetchReach")._data_template
+    template = E.make("FetchReach", physics_impl="jax")._data_template
     old = _with_warp_impl(template.replace(qpos=jnp.zeros_like(template.qpos)), 0.0)
     new = _with_warp_impl(template.replace(qpos=jnp.ones_like(template.qpos)), 1.0)
     picked = physics.select_data(jnp.array(True), new, old)
@@ -63,7 +63,7 @@ def test_select_data_takes_the_shared_warp_buffers_from_old():
 
 
 def test_select_data_of_the_jax_impl_is_the_plain_select():
-    env = E.make("FetchReach")
+    env = E.make("FetchReach", physics_impl="jax")
     both = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2)).data
     first, second = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
     for pred, expected in ((True, first), (False, second)):
@@ -89,3 +89,18 @@ def test_warp_auto_reset_under_vmap_and_scan_matches_the_jax_impl():
     for jax_leaf, warp_leaf in zip(out["jax"], out["warp"], strict=True):
         np.testing.assert_allclose(np.asarray(warp_leaf), np.asarray(jax_leaf), atol=1e-4)
     assert int(out["jax"][2].sum()) == 8  # both resets happened in every env
+
+
+def test_a_warp_run_sizes_the_shared_contact_buffer_for_all_its_worlds(monkeypatch):
+    """``jaxsafe.train`` asks for seeds x max(train envs, eval envs) worlds."""
+    from jaxsafe import program
+
+    with pytest.raises(ValueError, match="warp_max_worlds=0 must be an int >= 1"):
+        E.make("FetchReach", warp_max_worlds=0)
+    made = {}
+    monkeypatch.setattr(program.envs, "make", lambda name, **options: made.update(options))
+    config = TrainConfig.from_flat(
+        physics_impl="warp", seeds=3, num_envs=64, num_eval_envs=100, env="FetchPush"
+    )
+    program.make_env(config)
+    assert made == {"physics_impl": "warp", "warp_max_worlds": 300}
