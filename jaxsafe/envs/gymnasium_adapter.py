@@ -363,6 +363,8 @@ class JaxsafeVectorGoalEnv(VectorEnv):
                     f"max_episode_steps={max_episode_steps!r} and episode_length={length!r} "
                     "disagree; pass one of them."
                 )
+        if options.get("physics_impl") == "warp":  # MuJoCo Warp's contacts: one buffer
+            options.setdefault("warp_max_worlds", num_envs)
         self.task = task
         self.num_envs = num_envs
         self.autoreset_mode = mode
