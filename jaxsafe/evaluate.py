@@ -16,7 +16,10 @@ once per combination of the safety-evaluation settings given:
 ``safety_evaluation`` runs only; the other runs act with tanh(mu), so their numbers do
 not change across the grid. ``--policy deterministic`` evaluates every run with tanh(mu).
 The replay buffer is not read. Writes ``RUN/evaluation.json`` (or ``--out``): one entry per
-setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_cost_mode``.
+setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_cost_mode``,
+and under ``arguments`` the options that chose the evaluation. An existing default
+``RUN/evaluation.json`` written with other options is not overwritten: the call stops
+before evaluating and asks for ``--out``.
 
 ``--video PATH`` writes a video of ``--video-episodes`` evaluation episodes of run
 ``--video-run`` instead (its policy as in the evaluation, the eval seed's episodes,
@@ -97,6 +100,47 @@ class EvaluateArgs:
     training's."""
 
 
+# The options that decide what an evaluation measures (not where or on how many devices).
+_DEFINING = (
+    "step", "episodes", "eval_seed", "policy", "safety_eval_samples", "safety_threshold",
+    "reward_type", "best_actors",
+)
+
+
+def defining_arguments(args: EvaluateArgs) -> dict[str, Any]:
+    """The options of ``args`` that choose the evaluation, as JSON values."""
+    return {
+        name: list(value) if isinstance(value, tuple) else value
+        for name in _DEFINING
+        for value in (getattr(args, name),)
+    }
+
+
+def check_default_output(args: EvaluateArgs) -> None:
+    """Refuses to overwrite ``RUN/evaluation.json`` that holds an evaluation with other
+    options (files written before the options were recorded are overwritten)."""
+    if args.out is not None:
+        return
+    path = os.path.join(args.run, "evaluation.json")
+    if not os.path.exists(path):
+        return
+    import json
+
+    try:
+        with open(path) as f:
+            previous = json.load(f).get("arguments")
+    except (OSError, ValueError):
+        return
+    current = defining_arguments(args)
+    if previous is not None and previous != current:
+        changed = sorted(k for k in current if previous.get(k) != current[k])
+        detail = ", ".join(f"{k}: {previous.get(k)!r} there, {current[k]!r} now" for k in changed)
+        raise ValueError(
+            f"{path} holds an evaluation with other options ({detail}); pass --out PATH "
+            "to write this one elsewhere, or remove that file"
+        )
+
+
 def _validate(args: EvaluateArgs) -> None:
     for name in ("episodes", "num_eval_envs"):
         value = getattr(args, name)
@@ -112,6 +156,7 @@ def _validate(args: EvaluateArgs) -> None:
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
+    check_default_output(args)
     distributed.check_same(  # every process must evaluate the same
         {k: v for k, v in dataclasses.asdict(args).items() if k != "distributed"}, "flags"
     )
@@ -196,6 +241,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         "env_steps": env_steps,
         "policy_option": args.policy,
         "reward_type": reward_type,
+        "arguments": defining_arguments(args),
         "device": jax.devices()[0].device_kind,
         "num_devices": restored.program.num_devices,
         **distributed.describe(),

@@ -249,3 +249,24 @@ def test_reward_type_changes_only_the_return(tmp_path):
     assert dense["eval/episode_return"] != pytest.approx(sparse["eval/episode_return"])
     with open(os.path.join(out, "config.json")) as f:  # the run itself is unchanged
         assert "reward_type=sparse" in json.load(f)["config"]["env"]["env_options"]
+
+
+def test_a_default_output_with_other_options_is_not_overwritten(tmp_path, capsys):
+    out = str(tmp_path)
+    _untrained_fetch_run(out, ("episode_length=10",))
+    path = os.path.join(out, "evaluation.json")
+    assert evaluate.main([out]) == 0
+    assert evaluate.main([out]) == 0  # the same options again: rewritten
+    with open(path) as f:
+        first = f.read()
+    assert json.loads(first)["arguments"]["reward_type"] is None
+    capsys.readouterr()
+    assert evaluate.main([out, "--reward-type", "sparse"]) == 1
+    message = capsys.readouterr().err
+    assert path in message and "reward_type" in message and "--out" in message
+    with open(path) as f:
+        assert f.read() == first  # untouched
+    other = str(tmp_path / "sparse.json")
+    assert evaluate.main([out, "--reward-type", "sparse", "--out", other]) == 0
+    with open(other) as f:
+        assert json.load(f)["arguments"]["reward_type"] == "sparse"
