@@ -284,13 +284,16 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
     """Inverse of :func:`to_dict`; also reads the flat dicts of earlier versions.
 
     A flat dict (the ``config.json`` of jaxsafe before the groups: ``"env": "FetchReach"``,
-    ``"num_envs": 16``, ...) is converted field by field with :data:`FLAT_FIELDS`.
+    ``"num_envs": 16``, ...) is converted field by field with :data:`FLAT_FIELDS`. The
+    static ``pr_alpha`` of earlier versions (flat, or under ``teacher``) becomes
+    ``hparams.pr_alpha`` (traced since).
 
     Raises:
         ValueError: unknown keys (naming them).
     """
     data = dict(data)
-    hparams = HyperparamsConfig(**data.pop("hparams", {}))
+    hparams = _moved_pr_alpha(data, dict(data.pop("hparams", None) or {}))
+    hparams = HyperparamsConfig(**hparams)
     sweep = SweepConfig(**_tuples(data.pop("sweep", {})))
     grouped = all(isinstance(data.get(g, {}), dict) for g in GROUPS)
     if not grouped:  # a flat config.json of an earlier version
@@ -309,3 +312,19 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
                 raise ValueError(f"unknown TrainConfig.{top.name} field(s) {unknown}")
             groups[top.name] = top.default_factory(**_tuples(values))
     return TrainConfig(**_tuples(data), **groups, hparams=hparams, sweep=sweep)
+
+
+def _moved_pr_alpha(data: dict[str, Any], hparams: dict[str, Any]) -> dict[str, Any]:
+    """``hparams`` with the ``pr_alpha`` of an earlier config.json (flat, or under
+    ``teacher``; removed from ``data``) unless ``hparams`` sets one itself."""
+    teacher = data.get("teacher")
+    old = None
+    if isinstance(teacher, dict) and "pr_alpha" in teacher:
+        teacher = dict(teacher)
+        old = teacher.pop("pr_alpha")
+        data["teacher"] = teacher
+    elif "pr_alpha" in data:
+        old = data.pop("pr_alpha")
+    if old is not None and hparams.get("pr_alpha") is None:
+        hparams["pr_alpha"] = old
+    return hparams

@@ -145,8 +145,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
         raise ValueError(
             f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
         )
-    if not 0.0 <= config.pr_alpha <= 1.0:
-        raise ValueError(f"pr_alpha must be in [0, 1], got {config.pr_alpha}")
+    _validate_pr_alpha(config)
     if config.pr_reward_min >= 0.0:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
@@ -196,6 +195,19 @@ def _validate_physics_impl(config: SimpleNamespace) -> None:
         )
 
 
+def _validate_pr_alpha(config: SimpleNamespace) -> None:
+    """``--hparams.pr-alpha`` and every ``--sweep.pr-alpha`` value in [0, 1] (also NaN)."""
+    single = config.hparams.pr_alpha
+    for flag, values in (
+        ("--hparams.pr-alpha", () if single is None else (single,)),
+        ("--sweep.pr-alpha", config.sweep.pr_alpha),
+    ):
+        bad = [v for v in values if not 0.0 <= v <= 1.0]
+        if bad:
+            raise ValueError(
+                f"{flag} {' '.join(f'{v:g}' for v in bad)}: the Preference-Reward alpha "
+                "must be in [0, 1]"
+            )
 
 
 def _validate_init_policy(config) -> None:

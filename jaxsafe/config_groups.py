@@ -192,12 +192,9 @@ class TeacherConfig:
 
     pr_alpha_schedule: Literal["constant", "steps_based", "reward_based"] = "constant"
     """Preference-reward alpha, set per env at each episode start.
-    constant: --pr-alpha. steps_based: 1 - env steps / total_env_steps.
+    constant: --hparams.pr-alpha (traced: --sweep.pr-alpha trains several). steps_based: 1 - env steps / total_env_steps.
     reward_based: the thesis' adaptive alpha, clip(m / R_min, 0, 1),
     m the EMA of the episode returns (0 for an env's first 2 episodes)."""
-
-    pr_alpha: float = 1.0
-    """alpha of the constant schedule: r_pr = (1 - alpha) r_env - alpha r_teacher."""
 
     pr_reward_min: float = -20.0
     """R_min of the reward_based schedule (thesis -20; the original code's default -15)."""

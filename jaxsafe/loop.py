@@ -280,17 +280,17 @@ def make_train_parts(
             iteration=jnp.zeros((), jnp.int32),
             env_steps=StepCounter.zero(),
             episodes=EpisodeWindow.empty(),
-            teacher=None if teacher_model is None else init_teacher_state(),
+            teacher=None if teacher_model is None else init_teacher_state(hparams),
         )
 
-    def init_teacher_state() -> TeacherState:
+    def init_teacher_state(hparams) -> TeacherState:
         zero = jnp.zeros((), jnp.float32)
         return TeacherState(
             ensemble=teacher_ensemble,
             alpha=pr.init_alpha(
                 num_envs,
                 config.teacher.pr_alpha_schedule,
-                pr_alpha=config.teacher.pr_alpha,
+                pr_alpha=hparams.pr_alpha,
                 reward_min=config.teacher.pr_reward_min,
                 total_env_steps=config.schedule.total_env_steps,
             ),
@@ -330,7 +330,7 @@ def make_train_parts(
             done,
             episode_r_env,
             config.teacher.pr_alpha_schedule,
-            pr_alpha=config.teacher.pr_alpha,
+            pr_alpha=hparams.pr_alpha,
             reward_min=config.teacher.pr_reward_min,
             env_steps=(state.iteration + 1).astype(jnp.float32) * num_envs,
             total_env_steps=config.schedule.total_env_steps,

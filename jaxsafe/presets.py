@@ -278,12 +278,13 @@ REACH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     seeds=3,
     eval_seed=865110,
     teacher="runs/teacher_reach",
-    pr_alpha=1.0,
-    hparams=dataclasses.replace(_THESIS_PIXEL.hparams, actor_lr=1e-4, critic_lr=1e-4),
+    hparams=dataclasses.replace(
+        _THESIS_PIXEL.hparams, actor_lr=1e-4, critic_lr=1e-4, pr_alpha=1.0
+    ),
 )
 
-# Table 5.3 "Adaptive alpha" (--pr-alpha-schedule constant --pr-alpha 0.5 / 1.0: the other
-# rows); lr left at the original's default 1e-5.
+# Table 5.3 "Adaptive alpha" (--pr-alpha-schedule constant --hparams.pr-alpha 0.5 / 1.0: the
+# other rows); lr left at the original's default 1e-5.
 PUSH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     env="FetchPush",
     feature_dim=1024,
@@ -295,7 +296,7 @@ PUSH_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     pr_reward_min=-20.0,
 )
 
-# Table 5.6: cost reward (or --cost safety_training), alpha 0.5 (or --pr-alpha 1.0), one run
+# Table 5.6: cost reward (or --cost safety_training), alpha 0.5 (or --hparams.pr-alpha 1.0), one run
 # per setting, the three barrier teachers (SPEC H.10).
 BARRIER_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     env="FetchPushBarrier",
@@ -305,7 +306,7 @@ BARRIER_PIXELS_STUDENT = _THESIS_PIXEL.replace(
     seeds=1,
     eval_seed=652508,
     teacher="runs/teacher_barrier",
-    pr_alpha=0.5,
+    hparams=dataclasses.replace(_THESIS_PIXEL.hparams, pr_alpha=0.5),
 )
 
 PRESETS: dict[str, TrainConfig] = {

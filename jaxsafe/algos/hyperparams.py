@@ -84,6 +84,11 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "0 with tanh(mu); 1 for safety_evaluation runs.", derived=True,
     ),
     Hyperparameter(
+        "pr_alpha", 1.0, "alpha of the constant Preference-Reward schedule (--pr-alpha-schedule "
+        "constant): r_pr = (1 - alpha) r_env - alpha r_teacher, in [0, 1]; runs without a "
+        "teacher ignore it.",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),
