@@ -172,6 +172,9 @@ class Table:
         for field, value in self.fixed.items():
             if config.get(field) != value:
                 return f"{field} {config.get(field)!r} (Table {self.number} has {value!r})"
+        swept = [name for name, values in (config.get("sweep") or {}).items() if values]
+        if swept:  # one row per program: the rows of a sweep are not told apart yet
+            return f"a sweep over {', '.join(swept)} (one program per row is read)"
         return None
 
 

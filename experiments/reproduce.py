@@ -57,12 +57,12 @@ the preset says so, not yet measured.
 - 5.2: ``teacher_reach``, then ``reach_pixels_student`` with the same 12 variants
   (``--teacher None`` for the no-teacher rows).
 - 5.3: ``teacher_push``, then ``push_pixels_student`` (adaptive alpha), with
-  ``--pr-alpha-schedule constant --pr-alpha 0.5`` / ``1.0``, and ``--teacher None``; 3
-  seeds each (the thesis ran its no-teacher row with 1).
+  ``--pr-alpha-schedule constant --hparams.pr-alpha 0.5`` / ``1.0``, and ``--teacher None``;
+  3 seeds each (the thesis ran its no-teacher row with 1).
 - 5.4: ``barrier_state --sweep.cost reward safety_training safety_evaluation`` (the
   thesis' three modes), then the Table 5.5 grid.
 - 5.6: ``teacher_barrier``, then ``barrier_pixels_student`` with ``--cost reward`` or
-  ``safety_training`` x ``--pr-alpha 0.5`` or ``1.0``.
+  ``safety_training`` x ``--hparams.pr-alpha 0.5`` or ``1.0``.
 
 A table of one protocol can be swapped for a better recipe by editing its entry of
 :data:`PLANS` (for example a barrier preset that solves the task, for the barrier
@@ -142,8 +142,8 @@ FAST_BARRIER = (
 )
 ALPHA = {
     "adaptive": "--pr-alpha-schedule reward_based --pr-reward-min -20",
-    "alpha0.5": "--pr-alpha-schedule constant --pr-alpha 0.5",
-    "alpha1.0": "--pr-alpha-schedule constant --pr-alpha 1.0",
+    "alpha0.5": "--pr-alpha-schedule constant --hparams.pr-alpha 0.5",
+    "alpha1.0": "--pr-alpha-schedule constant --hparams.pr-alpha 1.0",
 }
 TEACHER_FLAGS = {
     "teacher_reach": "--reach",

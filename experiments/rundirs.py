@@ -70,6 +70,9 @@ def flat_config(config: dict[str, Any]) -> dict[str, Any]:
     The trainer writes it flat (``{"env": "FetchReach", "algo": "drq", ...}``) or, once
     TrainConfig is grouped, by group (``{"env": {"name": "FetchReach", ...}, "agent":
     {"algo": "drq", ...}, "pixels": {"enabled": true, ...}, ...}``); both read the same.
+    ``pr_alpha`` is the static one of earlier versions (flat, or under ``teacher``) or, since
+    it is traced, ``hparams.pr_alpha`` when set (a run of ``--sweep.pr-alpha`` has one per
+    run in ``config.json["hyperparams"]``).
     """
     flat: dict[str, Any] = {}
     for key, value in config.items():
@@ -78,6 +81,9 @@ def flat_config(config: dict[str, Any]) -> dict[str, Any]:
                 flat[GROUPED_NAMES.get((key, name), name)] = field
         else:
             flat[key] = value
+    hparams = flat.get("hparams")
+    if isinstance(hparams, dict) and hparams.get("pr_alpha") is not None:
+        flat.setdefault("pr_alpha", hparams["pr_alpha"])
     return flat
 
 

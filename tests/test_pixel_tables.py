@@ -175,3 +175,28 @@ def test_grouped_config_json_reads_like_a_flat_one(tmp_path, capsys):
     write_run(str(tmp_path / "g"), grouped, [(0.7, -2.0, 0.0)])
     assert pixel_tables.main(["5.2", str(tmp_path / "g")]) == 0
     assert _row(capsys.readouterr().out, "| sac_ae | no | yes |")[3] == "0.700 (0.657)"
+
+
+def test_traced_pr_alpha_labels_the_row_and_a_swept_program_is_left_out(tmp_path, capsys):
+    """Since pr_alpha is traced it is ``hparams.pr_alpha`` (unset: 1); a ``--sweep.pr-alpha``
+    program (several alphas in one directory) is left out with a note."""
+    teacher = write_run(str(tmp_path / "teacher_push"), {"env": "FetchPush"}, [(0.9, -4.0, 0.0)])
+    config = {
+        "env": {"name": "FetchPush", "num_envs": 16},
+        "agent": {"algo": "drq", "cost": "none"},
+        "pixels": {"enabled": True, "pixel_robot": True},
+        "teacher": {"run": teacher, "pr_alpha_schedule": "constant"},
+        "schedule": {"total_env_steps": 100_000},
+        "hparams": {"actor_lr": 1e-5, "pr_alpha": 0.5},
+        "sweep": {"cost": [], "pr_alpha": []},
+    }
+    write_run(str(tmp_path / "half"), config, [(0.5, -9.0, 0.0)])
+    write_run(str(tmp_path / "one"), config | {"hparams": {"pr_alpha": None}}, [(0.4, -11.0, 0.0)])
+    swept = config | {"sweep": {"cost": [], "pr_alpha": [0.0, 1.0]}}
+    write_run(str(tmp_path / "swept"), swept, [(0.1, -17.0, 0.0), (0.4, -11.0, 0.0)])
+    assert rundirs.flat_config(config)["pr_alpha"] == 0.5
+    assert pixel_tables.main(["5.3", *(str(tmp_path / n) for n in ("half", "one", "swept"))]) == 0
+    captured = capsys.readouterr()
+    assert _row(captured.out, "| α = 0.5 |")[1] == "0.500 (0.615)"
+    assert _row(captured.out, "| α = 1.0 |")[1] == "0.400 (0.403)"
+    assert "swept left out of Table 5.3: a sweep over pr_alpha" in captured.err

@@ -71,7 +71,7 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
     )
     assert shlex.join(commands[-2]) == (
         f"python -m jaxsafe.train --preset barrier_pixels_student --teacher {out}/teacher_barrier "
-        "--cost safety_training --pr-alpha-schedule constant --pr-alpha 1.0 "
+        "--cost safety_training --pr-alpha-schedule constant --hparams.pr-alpha 1.0 "
         f"--out {out}/barrier_safety_training_alpha1.0 --max-train-seconds 100"
     )
 

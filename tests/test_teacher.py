@@ -5,6 +5,7 @@ jaxsafe run acting as that run's agents."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -15,6 +16,7 @@ import pytest
 from jaxsafe import networks, teacher, train
 from jaxsafe import program as program_lib
 from jaxsafe.algos import registry
+from jaxsafe.config import FAST_REACH_HPARAMS, SweepConfig
 from tests.probes import TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -219,6 +221,11 @@ def _one_run(config, env):
     return state, metrics
 
 
+def _alpha(value):
+    """The loop tests' hyper-parameters (the fast defaults) with ``pr_alpha`` = value."""
+    return dataclasses.replace(FAST_REACH_HPARAMS, pr_alpha=value)
+
+
 def _student(teacher_run, **overrides):
     from tests.probes import tiny_train_config
 
@@ -231,7 +238,7 @@ def _student(teacher_run, **overrides):
 def test_stored_teacher_reward_is_the_teachers_for_the_next_state(teacher_run):
     from tests.probes import PointReach
 
-    config = _student(teacher_run, teacher_members=(1,), pr_alpha=0.5)
+    config = _student(teacher_run, teacher_members=(1,), hparams=_alpha(0.5))
     state, metrics = _one_run(config, PointReach())
     data, size = state.replay.data, int(state.replay.size)
     assert size == 48
@@ -277,7 +284,7 @@ def test_reward_based_alpha_in_the_loop_uses_each_envs_episode_returns(teacher_r
 def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
     from tests.probes import PointReach
 
-    with_teacher, _ = _one_run(_student(teacher_run, pr_alpha=0.0), PointReach())
+    with_teacher, _ = _one_run(_student(teacher_run, hparams=_alpha(0.0)), PointReach())
     without, _ = _one_run(_student(None), PointReach())
     for a, b in zip(
         jax.tree.leaves(with_teacher.agent), jax.tree.leaves(without.agent), strict=True
@@ -289,12 +296,70 @@ def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
     )
 
 
+def _cli_metrics(out):
+    """Per run: every metrics.jsonl record's values and the final evaluation (run i)."""
+    import json
+
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        records = [json.loads(line) for line in f]
+    with open(os.path.join(out, "final.json")) as f:
+        final = json.load(f)["runs"]
+
+    def run(i):  # the metrics (not the timings) of each record
+        chunks = [
+            {
+                k: (v[i] if "per_run" in r else v)
+                for k, v in r.get("per_run", r).items()
+                if "/" in k and not k.startswith("time/")
+            }
+            for r in records
+        ]
+        return chunks, {k: v for k, v in final[i].items() if k.startswith("eval")}
+
+    return run
+
+
+@pytest.mark.slow
+def test_swept_alphas_are_one_program_and_alpha_zero_is_no_teacher(teacher_run, tmp_path):
+    """``--sweep.pr-alpha 0 1`` with a teacher: run 0 trains exactly as a student without a
+    teacher (same seed), run 1 as a single program with ``--hparams.pr-alpha 1``."""
+    common = TINY_CLI_ARGS + ["--seeds", "1"]
+    teacher_flags = ["--teacher", teacher_run, "--pr-alpha-schedule", "constant"]
+    outs = {name: str(tmp_path / name) for name in ("swept", "none", "one")}
+    assert train.main(common + teacher_flags + ["--sweep.pr-alpha", "0", "1",
+                                                "--out", outs["swept"]]) == 0  # fmt: skip
+    assert train.main(common + ["--out", outs["none"]]) == 0
+    assert train.main(common + teacher_flags + ["--hparams.pr-alpha", "1",
+                                                "--out", outs["one"]]) == 0  # fmt: skip
+    swept = _cli_metrics(outs["swept"])
+    (chunks0, final0), (chunks1, final1) = swept(0), swept(1)
+    assert [c["train/pr_alpha"] for c in chunks0] == [0.0] * len(chunks0)
+    assert [c["train/pr_alpha"] for c in chunks1] == [1.0] * len(chunks1)
+    taught = ("train/teacher_reward", "train/teacher_confidence", "train/pr_alpha")
+    # alpha 0: r_pr = 1 r_env - 0 r_teacher = r_env exactly, and the teacher's keys are
+    # folded from the loop key: the same actions, updates, losses and evaluations, bit for bit.
+    chunks, final = _cli_metrics(outs["none"])(0)
+    assert [{k: v for k, v in c.items() if k not in taught} for c in chunks0] == chunks
+    assert final0 == final and "eval/success_rate" in final
+    assert float(np.mean([c["loss/critic"] for c in chunks])) > 0.0
+    # alpha 1 = the single program with --hparams.pr-alpha 1, up to float rounding: the
+    # teacher's forward pass is batched over the runs in the sweep (an alpha of 0 multiplies
+    # its rounding away, an alpha of 1 trains on it).
+    chunks, final = _cli_metrics(outs["one"])(0)
+    assert len(chunks1) == len(chunks) and chunks1[0].keys() == chunks[0].keys()
+    for got, want in zip(chunks1, chunks, strict=True):
+        for name, value in want.items():
+            np.testing.assert_allclose(got[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
+    for name, value in final.items():
+        np.testing.assert_allclose(final1[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
+
+
 def test_alpha_one_trains_on_minus_the_teacher_reward(teacher_run):
     """With alpha 1 the critic's reward is -r_teacher: the update sees a different reward."""
     from tests.probes import PointReach
 
-    one, _ = _one_run(_student(teacher_run, pr_alpha=1.0), PointReach())
-    zero, _ = _one_run(_student(teacher_run, pr_alpha=0.0), PointReach())
+    one, _ = _one_run(_student(teacher_run, hparams=_alpha(1.0)), PointReach())
+    zero, _ = _one_run(_student(teacher_run, hparams=_alpha(0.0)), PointReach())
     np.testing.assert_array_equal(one.replay.data.teacher_alpha[:48], 1.0)
     # Random actions before learning starts (init_steps 12: 3 iterations): same transitions.
     np.testing.assert_allclose(
@@ -308,8 +373,10 @@ def test_alpha_one_trains_on_minus_the_teacher_reward(teacher_run):
 def test_teacher_config_errors(teacher_run):
     from tests.probes import tiny_train_config
 
-    with pytest.raises(ValueError, match="pr_alpha must be in \\[0, 1\\], got 1.5"):
-        tiny_train_config(teacher=teacher_run, pr_alpha=1.5)
+    with pytest.raises(ValueError, match="--hparams.pr-alpha 1.5: .* must be in \\[0, 1\\]"):
+        tiny_train_config(teacher=teacher_run, hparams=_alpha(1.5))
+    with pytest.raises(ValueError, match="--sweep.pr-alpha -0.1: .* must be in \\[0, 1\\]"):
+        tiny_train_config(teacher=teacher_run, sweep=SweepConfig(pr_alpha=(0.0, -0.1)))
     with pytest.raises(ValueError, match="teacher_members=\\[0\\] needs --teacher"):
         tiny_train_config(teacher_members=(0,))
     with pytest.raises(ValueError, match="pr_reward_min must be < 0"):
@@ -359,15 +426,14 @@ def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
         feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
         total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,
         init_steps=16, chunk_length=10, eval_interval=0, teacher=teacher_run,
-        teacher_members=(2,), pr_alpha=0.5,
-        hparams=HyperparamsConfig(gamma=0.9),
+        teacher_members=(2,), hparams=HyperparamsConfig(gamma=0.9, pr_alpha=0.5),
     )
     # The probe's state part is PointReach's: the state teacher applies (the env names
     # differ, so the teacher is handed over instead of loaded with the name check).
     model, one = program_lib.load_teacher(teacher_run, members=[2])
     env = PixelPointReach(cost_center=None)
     parts = program_lib.make_train_parts(config, env, teacher=(model, one))
-    hparams = registry.get_algo("drq", True).make_hyperparams()
+    hparams = registry.get_algo("drq", True).make_hyperparams(pr_alpha=0.5)  # traced
     state = jax.jit(parts.init)(jax.random.PRNGKey(0), hparams)
     state, metrics = jax.jit(parts.train_chunk)(state)
     assert float(metrics["train/updates"]) > 0 and np.isfinite(float(metrics["loss/critic"]))

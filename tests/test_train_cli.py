@@ -202,7 +202,8 @@ def test_presets_construct_and_parse():
         assert (student.env.num_envs, student.schedule.batch_size, student.hparams.gamma) == (1, 256, 0.85)
     assert students["reach"].hparams.actor_lr == 1e-4 and students["push"].hparams.actor_lr == 1e-5
     assert students["push"].teacher.pr_alpha_schedule == "reward_based"
-    assert (students["barrier"].agent.cost, students["barrier"].teacher.pr_alpha) == ("reward", 0.5)
+    assert (students["barrier"].agent.cost, students["barrier"].hparams.pr_alpha) == ("reward", 0.5)
+    assert students["reach"].hparams.pr_alpha == 1.0 and students["push"].hparams.pr_alpha is None
     none = train.parse_args(["--preset", "reach_pixels_student", "--teacher", "None"]).config
     assert none.teacher.run is None and none.env.name == "FetchReach"
 
