@@ -41,7 +41,7 @@ from typing import Annotated, Any
 
 import tyro
 
-from jaxsafe.algos.hyperparams import USER_HYPERPARAMETERS, CostMode
+from jaxsafe.algos.hyperparams import STATE_DEFAULTS, USER_HYPERPARAMETERS, CostMode
 from jaxsafe.config_checks import validate_flat
 from jaxsafe.config_groups import (
     AgentConfig,
@@ -286,7 +286,7 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
     A flat dict (the ``config.json`` of jaxsafe before the groups: ``"env": "FetchReach"``,
     ``"num_envs": 16``, ...) is converted field by field with :data:`FLAT_FIELDS`. The
     static ``pr_alpha`` of earlier versions (flat, or under ``teacher``) becomes
-    ``hparams.pr_alpha`` (traced since).
+    ``hparams.pr_alpha`` (traced since; its default 1 stays unset).
 
     Raises:
         ValueError: unknown keys (naming them).
@@ -325,6 +325,7 @@ def _moved_pr_alpha(data: dict[str, Any], hparams: dict[str, Any]) -> dict[str, 
         data["teacher"] = teacher
     elif "pr_alpha" in data:
         old = data.pop("pr_alpha")
-    if old is not None and hparams.get("pr_alpha") is None:
+    # The default (1) stays unset, as the same run's config is written now.
+    if old is not None and old != STATE_DEFAULTS["pr_alpha"] and hparams.get("pr_alpha") is None:
         hparams["pr_alpha"] = old
     return hparams

@@ -286,14 +286,12 @@ def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
 
     with_teacher, _ = _one_run(_student(teacher_run, hparams=_alpha(0.0)), PointReach())
     without, _ = _one_run(_student(None), PointReach())
+    # r_pr = 1 r_env - 0 r_teacher = r_env, and the same random stream: bit for bit.
     for a, b in zip(
         jax.tree.leaves(with_teacher.agent), jax.tree.leaves(without.agent), strict=True
     ):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    # The same random stream: the same actions (up to float rounding of the fused graph).
-    np.testing.assert_allclose(
-        with_teacher.replay.data.action, without.replay.data.action, rtol=1e-5, atol=1e-6
-    )
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(with_teacher.replay.data.action, without.replay.data.action)
 
 
 def _cli_metrics(out):

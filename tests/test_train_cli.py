@@ -179,6 +179,24 @@ def test_unknown_cost_mode_lists_choices(tmp_path, capsys):
     assert "safety_training" in err and "penalty" in err
 
 
+def test_pr_alpha_is_traced_and_old_config_json_moves_it_into_hparams():
+    from jaxsafe.config import to_dict
+
+    args = train.parse_args(["--hparams.pr-alpha", "0.5", "--sweep.pr-alpha", "0", "1"])
+    assert (args.config.hparams.pr_alpha, args.config.sweep.pr_alpha) == (0.5, (0.0, 1.0))
+    for bad, shown in ((["--hparams.pr-alpha", "1.5"], "--hparams.pr-alpha 1.5"),
+                       (["--sweep.pr-alpha", "0", "-0.1"], "--sweep.pr-alpha -0.1")):  # fmt: skip
+        with pytest.raises(ValueError, match=f"{shown}: .* must be in \\[0, 1\\]"):
+            train.parse_args(bad)
+    # A config.json of before: pr_alpha under teacher (grouped) or at the top (flat).
+    grouped = to_dict(TrainConfig())
+    grouped["teacher"]["pr_alpha"] = 0.5
+    assert from_dict(grouped).hparams.pr_alpha == 0.5
+    assert from_dict({"env": "FetchReach", "pr_alpha": 0.25}).hparams.pr_alpha == 0.25
+    assert from_dict(to_dict(TrainConfig().replace(hparams=dataclasses.replace(
+        TrainConfig().hparams, pr_alpha=0.75)))).hparams.pr_alpha == 0.75  # fmt: skip
+
+
 def test_presets_construct_and_parse():
     from jaxsafe.presets import PRESETS
 
