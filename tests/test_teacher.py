@@ -286,12 +286,16 @@ def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
 
     with_teacher, _ = _one_run(_student(teacher_run, hparams=_alpha(0.0)), PointReach())
     without, _ = _one_run(_student(None), PointReach())
-    # r_pr = 1 r_env - 0 r_teacher = r_env, and the same random stream: bit for bit.
+    # r_pr = 1 r_env - 0 r_teacher = r_env and the same random stream, but not bit for bit:
+    # the program with a teacher is another XLA graph, whose fusions may round an update
+    # differently (seen: one weight 1 ulp off after 2 chunks on the CPU).
     for a, b in zip(
         jax.tree.leaves(with_teacher.agent), jax.tree.leaves(without.agent), strict=True
     ):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(with_teacher.replay.data.action, without.replay.data.action)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        with_teacher.replay.data.action, without.replay.data.action, rtol=1e-5, atol=1e-6
+    )
 
 
 def _cli_metrics(out):
@@ -334,22 +338,27 @@ def test_swept_alphas_are_one_program_and_alpha_zero_is_no_teacher(teacher_run, 
     assert [c["train/pr_alpha"] for c in chunks0] == [0.0] * len(chunks0)
     assert [c["train/pr_alpha"] for c in chunks1] == [1.0] * len(chunks1)
     taught = ("train/teacher_reward", "train/teacher_confidence", "train/pr_alpha")
-    # alpha 0: r_pr = 1 r_env - 0 r_teacher = r_env exactly, and the teacher's keys are
-    # folded from the loop key: the same actions, updates, losses and evaluations, bit for bit.
+
+    def same(chunks_a, final_a, chunks_b, final_b):
+        assert len(chunks_a) == len(chunks_b) and "eval/success_rate" in final_b
+        for got, want in zip(chunks_a, chunks_b, strict=True):
+            assert set(got) - set(taught) == set(want) - set(taught)
+            for name in set(want) - set(taught):
+                np.testing.assert_allclose(got[name], want[name], rtol=1e-4, atol=1e-6,
+                                           err_msg=name)  # fmt: skip
+        for name, value in final_b.items():
+            np.testing.assert_allclose(final_a[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
+
+    # alpha 0: r_pr = 1 r_env - 0 r_teacher = r_env, and the teacher's keys are folded from
+    # the loop key: the same actions, updates, losses and evaluations. Up to float rounding
+    # only (another XLA graph: its fusions may round an update differently; this CPU run
+    # matched bit for bit, test_alpha_zero_trains_exactly_as_without_teacher's is 1 ulp off).
     chunks, final = _cli_metrics(outs["none"])(0)
-    assert [{k: v for k, v in c.items() if k not in taught} for c in chunks0] == chunks
-    assert final0 == final and "eval/success_rate" in final
+    same(chunks0, final0, chunks, final)
     assert float(np.mean([c["loss/critic"] for c in chunks])) > 0.0
-    # alpha 1 = the single program with --hparams.pr-alpha 1, up to float rounding: the
-    # teacher's forward pass is batched over the runs in the sweep (an alpha of 0 multiplies
-    # its rounding away, an alpha of 1 trains on it).
-    chunks, final = _cli_metrics(outs["one"])(0)
-    assert len(chunks1) == len(chunks) and chunks1[0].keys() == chunks[0].keys()
-    for got, want in zip(chunks1, chunks, strict=True):
-        for name, value in want.items():
-            np.testing.assert_allclose(got[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
-    for name, value in final.items():
-        np.testing.assert_allclose(final1[name], value, rtol=1e-4, atol=1e-6, err_msg=name)
+    # alpha 1 = the single program with --hparams.pr-alpha 1, up to float rounding (also:
+    # the teacher's forward pass is batched over the sweep's runs; alpha 1 trains on it).
+    same(chunks1, final1, *_cli_metrics(outs["one"])(0))
 
 
 def test_alpha_one_trains_on_minus_the_teacher_reward(teacher_run):
