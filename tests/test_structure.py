@@ -141,7 +141,10 @@ def test_flat_config_json_of_earlier_versions_loads():
             flat_paths.append(path)
             continue
         saved = to_dict(from_dict(data))  # grouped: this version or a later-extended one
+        _check_moved_pr_alpha(data.get("teacher", {}), saved)
         for group, fields in data.items():
+            if group == "teacher":
+                fields = {k: v for k, v in fields.items() if k != "pr_alpha"}
             if isinstance(fields, dict):
                 assert {k: saved[group][k] for k in fields} == fields, (path, group)
             else:
@@ -152,7 +155,10 @@ def test_flat_config_json_of_earlier_versions_loads():
             flat = json.load(f)["config"]
         config = from_dict(flat)
         values = config.to_flat()
+        _check_moved_pr_alpha(flat, to_dict(config))
         for key, value in flat.items():
+            if key == "pr_alpha":
+                continue
             if key in ("hparams", "sweep"):
                 saved = to_dict(config)[key]  # older files lack later fields
                 assert {k: saved[k] for k in value} == value, (path, key)
@@ -160,6 +166,12 @@ def test_flat_config_json_of_earlier_versions_loads():
                 got = list(values[key]) if isinstance(values[key], tuple) else values[key]
                 assert got == value, (path, key)
         assert from_dict(to_dict(config)) == config  # and the grouped dict round-trips
+
+
+def _check_moved_pr_alpha(old: dict, saved: dict) -> None:
+    """The static pr_alpha of before is hparams.pr_alpha now (its default 1 left unset)."""
+    if "pr_alpha" in old:
+        assert saved["hparams"]["pr_alpha"] == (None if old["pr_alpha"] == 1.0 else old["pr_alpha"])
 
 
 def test_config_dicts_with_unknown_names_are_refused():
