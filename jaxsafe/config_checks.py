@@ -208,6 +208,11 @@ def _validate_pr_alpha(config: SimpleNamespace) -> None:
                 f"{flag} {' '.join(f'{v:g}' for v in bad)}: the Preference-Reward alpha "
                 "must be in [0, 1]"
             )
+    if config.sweep.pr_alpha and config.teacher is None:
+        raise ValueError(
+            f"--sweep.pr-alpha {' '.join(f'{v:g}' for v in config.sweep.pr_alpha)} needs "
+            "--teacher RUN: without a teacher every alpha trains the same agent"
+        )
 
 
 def _validate_init_policy(config) -> None:

@@ -281,7 +281,7 @@ def test_reward_based_alpha_in_the_loop_uses_each_envs_episode_returns(teacher_r
     np.testing.assert_array_equal(state.teacher.episode_r_env, 0.0)  # all episodes just ended
 
 
-def test_alpha_zero_trains_exactly_as_without_teacher(teacher_run):
+def test_alpha_zero_trains_as_without_teacher_up_to_rounding(teacher_run):
     from tests.probes import PointReach
 
     with_teacher, _ = _one_run(_student(teacher_run, hparams=_alpha(0.0)), PointReach())

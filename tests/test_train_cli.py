@@ -182,10 +182,13 @@ def test_unknown_cost_mode_lists_choices(tmp_path, capsys):
 def test_pr_alpha_is_traced_and_old_config_json_moves_it_into_hparams():
     from jaxsafe.config import to_dict
 
-    args = train.parse_args(["--hparams.pr-alpha", "0.5", "--sweep.pr-alpha", "0", "1"])
+    teacher = ["--teacher", "runs/teacher"]  # parsing does not read it
+    args = train.parse_args(teacher + ["--hparams.pr-alpha", "0.5", "--sweep.pr-alpha", "0", "1"])
     assert (args.config.hparams.pr_alpha, args.config.sweep.pr_alpha) == (0.5, (0.0, 1.0))
+    with pytest.raises(ValueError, match="--sweep.pr-alpha 0 1 needs --teacher"):
+        train.parse_args(["--sweep.pr-alpha", "0", "1"])  # every alpha the same agent
     for bad, shown in ((["--hparams.pr-alpha", "1.5"], "--hparams.pr-alpha 1.5"),
-                       (["--sweep.pr-alpha", "0", "-0.1"], "--sweep.pr-alpha -0.1")):  # fmt: skip
+                       (teacher + ["--sweep.pr-alpha", "0", "-0.1"], "--sweep.pr-alpha -0.1")):  # fmt: skip
         with pytest.raises(ValueError, match=f"{shown}: .* must be in \\[0, 1\\]"):
             train.parse_args(bad)
     # A config.json of before: pr_alpha under teacher (grouped) or at the top (flat).
