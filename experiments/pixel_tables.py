@@ -2,7 +2,7 @@
 
 ::
 
-    python experiments/pixel_tables.py 5.2 runs/tables/reach_drq_robot_teacher ... --out t.json
+    python experiments/pixel_tables.py 5.2 runs/tables/reach_drq_robot ... --out t.json
     python experiments/pixel_tables.py 5.3 runs/tables       # every run directory under it
 
 Each RUN is a ``python -m jaxsafe.train`` output directory or a directory whose
@@ -17,11 +17,18 @@ alpha, say) gets a row of its own marked "not in the thesis". The reward column 
 -cost for cost mode ``reward``, as the thesis' did. Teacher rows show the teacher's own
 success (its best actors' evaluation.json, else its final.json) beside the thesis'
 teacher (Table 5.1, mean of the members).
+
+A ``--sweep.pr-alpha`` program (several constant alphas in one directory) gives one row
+per alpha, from its final.json runs of that alpha (``grid.pr_alpha``), labelled
+``DIR#pr_alpha=A``; its wall-clock is the whole program's. A constant alpha of 0 counts as
+"no teacher": r_pr = r_env, and such a run trains as one without a teacher up to float
+rounding (tests/test_teacher.py), so a teacher / no-teacher pair can be one program.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -103,7 +110,8 @@ def teacher_label(config: dict[str, Any]) -> str:
         return "no teacher"
     schedule = config.get("pr_alpha_schedule", "constant")
     if schedule == "constant":
-        return f"α = {_number(float(config.get('pr_alpha', 1.0)))}"
+        alpha = float(config.get("pr_alpha", 1.0))
+        return "no teacher" if alpha == 0.0 else f"α = {_number(alpha)}"
     if schedule == "reward_based":
         r_min = float(config.get("pr_reward_min", THESIS_R_MIN))
         return "adaptive α" + ("" if r_min == THESIS_R_MIN else f" (R_min {r_min:g})")
@@ -172,9 +180,13 @@ class Table:
         for field, value in self.fixed.items():
             if config.get(field) != value:
                 return f"{field} {config.get(field)!r} (Table {self.number} has {value!r})"
-        swept = [name for name, values in (config.get("sweep") or {}).items() if values]
-        if swept:  # one row per program: the rows of a sweep are not told apart yet
-            return f"a sweep over {', '.join(swept)} (one program per row is read)"
+        swept = [
+            name
+            for name, values in (config.get("sweep") or {}).items()
+            if values and name != "pr_alpha"  # split into rows by split_alpha_sweep
+        ]
+        if swept:  # one row per program or per alpha: the rows of other sweeps are not told apart
+            return f"a sweep over {', '.join(swept)} (only --sweep.pr-alpha is split into rows)"
         return None
 
 
@@ -235,6 +247,46 @@ def _settings(config: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
     return {field: config.get(field) for field in fields} | {"seeds": seeds}
 
 
+def alpha_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The (flat) config of each alpha of a ``--sweep.pr-alpha`` program (``[config]``
+    without that sweep)."""
+    sweep = config.get("sweep") or {}
+    values = sweep.get("pr_alpha") or []
+    if not values:
+        return [config]
+    return [config | {"pr_alpha": float(v), "sweep": sweep | {"pr_alpha": []}} for v in values]
+
+
+def split_alpha_sweep(run: rundirs.RunDir) -> list[rundirs.RunDir]:
+    """A ``--sweep.pr-alpha`` program as one RunDir per alpha (``[run]`` otherwise).
+
+    Raises:
+        ValueError: final.json has no run of a swept alpha.
+    """
+    configs = alpha_configs(run.config)
+    if configs == [run.config]:
+        return [run]
+    parts = []
+    values = run.config["sweep"]["pr_alpha"]
+    for value, config in zip(values, configs, strict=True):
+        final = run.final
+        if final is not None:
+            entries = [
+                entry
+                for entry in final["runs"]
+                if (entry.get("grid") or {}).get("pr_alpha") == float(value)
+            ]
+            if not entries:
+                raise ValueError(
+                    f"{os.path.join(run.path, 'final.json')} has no run with grid pr_alpha "
+                    f"{value:g} (its sweep lists {list(values)})"
+                )
+            final = final | {"runs": entries}
+        path = f"{os.path.normpath(run.path)}#pr_alpha={value:g}"
+        parts.append(dataclasses.replace(run, path=path, config=config, final=final))
+    return parts
+
+
 def build_rows(table: Table, runs: list[rundirs.RunDir]) -> list[dict[str, Any]]:
     """The table's rows: every thesis row (with its runs, or "not run"), then the runs
     of settings the thesis has not. A row per run when several runs share a setting."""
@@ -265,7 +317,7 @@ def build_rows(table: Table, runs: list[rundirs.RunDir]) -> list[dict[str, Any]]
                     "settings": _settings(run.config, run.info),
                     "results": rundirs.results(run),
                     "timing": rundirs.timing(run),
-                    "teacher": rundirs.teacher_success(run),
+                    "teacher": rundirs.teacher_success(run) if table.has_teacher(key) else None,
                 }
             )
     return rows
@@ -349,13 +401,16 @@ def main(argv: list[str] | None = None) -> int:
     table = TABLES[args.table]
     try:
         runs = []
-        for path in rundirs.find_runs(args.runs):
-            run = rundirs.read_run(path)
-            reason = table.membership(run.config)
-            if reason is None:
-                runs.append(run)
-            else:
-                print(f"note: {path} left out of Table {table.number}: {reason}", file=sys.stderr)
+        for found in rundirs.find_runs(args.runs):
+            for run in split_alpha_sweep(rundirs.read_run(found)):
+                reason = table.membership(run.config)
+                if reason is None:
+                    runs.append(run)
+                else:
+                    print(
+                        f"note: {run.path} left out of Table {table.number}: {reason}",
+                        file=sys.stderr,
+                    )
         rows = build_rows(table, runs)
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -36,10 +36,12 @@ the preset says so, not yet measured.
   and ``barrier_table54 --cost reward`` (4 M env steps), each with the thesis teachers'
   seeds, ``--save-best-actors`` and Table 5.1's evaluation seed; then ``jaxsafe.evaluate
   --best-actors`` on each.
-- 5.2: the Reach teacher, then 12 students ``reach_pixels_drq --seeds 3`` (DrQ + robot,
+- 5.2: the Reach teacher, then 6 programs ``reach_pixels_drq --seeds 3`` (DrQ + robot,
   16 envs, bfloat16 CNN, 100k env steps) with ``--algo drq|sac|sac_ae`` (sac_ae: AE lr
-  1e-5), robot on or ``--no-pixel-robot``, and no teacher or ``--teacher DIR/teacher_reach
-  --teacher-checkpoint best`` with constant alpha 1.
+  1e-5) and robot on or ``--no-pixel-robot``, each with ``--teacher DIR/teacher_reach
+  --teacher-checkpoint best --sweep.pr-alpha 0 1``: constant alpha 1 (the teacher row)
+  and alpha 0 (the no-teacher row, which trains as without a teacher up to float
+  rounding) as 6 agents of one program; ``pixel_tables.py`` splits them into the rows.
 - 5.3: the Push teacher, then ``reach_pixels_drq`` moved to FetchPush (robot encoder
   64 128, 2 M env steps, eval seed 121320, 3 seeds): no teacher, adaptive alpha
   (reward_based, R_min -20), constant alpha 0.5 and 1.0.
@@ -158,23 +160,33 @@ def _teacher(fast: bool, task: str) -> str:
     return f"--teacher {{out}}/teacher_{task}" + (" --teacher-checkpoint best" if fast else "")
 
 
-def _reach_students(preset: str, common: str, no_teacher: str, fast: bool) -> tuple[Train, ...]:
-    """Table 5.2's 12 programs: {drq, sac, sac_ae} x robot on/off x teacher off/on."""
+ALPHA_PAIR = "--pr-alpha-schedule constant --sweep.pr-alpha 0 1"
+"""The teacher and no-teacher rows of a table as one program (alpha 0 = no teacher)."""
+
+
+def _reach_students(
+    preset: str, common: str, no_teacher: str, fast: bool, paired: bool = False
+) -> tuple[Train, ...]:
+    """Table 5.2's 12 settings {drq, sac, sac_ae} x robot on/off x teacher off/on: 12
+    programs, or with ``paired`` 6 whose runs are alpha 0 and 1 (:data:`ALPHA_PAIR`)."""
     students = []
     for algo in ("drq", "sac", "sac_ae"):
         for robot in ("robot", "norobot"):
-            for teacher in ("noteacher", "teacher"):
+            for teacher in ("paired",) if paired else ("noteacher", "teacher"):
                 flags = [f"--algo {algo}", common]
                 if algo == "sac_ae":
                     flags.append("--hparams.autoencoder-lr 1e-5")
                 if robot == "norobot":
                     flags.append("--no-pixel-robot")
-                if teacher == "teacher":
+                if teacher == "paired":
+                    flags.append(f"{_teacher(fast, 'reach')} {ALPHA_PAIR}")
+                elif teacher == "teacher":
                     flags.append(f"{_teacher(fast, 'reach')} {ALPHA['alpha1.0']}")
                 else:
                     flags.append(no_teacher)
                 flags_text = " ".join(flag for flag in flags if flag)
-                students.append(Train(f"reach_{algo}_{robot}_{teacher}", preset, flags_text))
+                name = f"reach_{algo}_{robot}" + ("" if paired else f"_{teacher}")
+                students.append(Train(name, preset, flags_text))
     return tuple(students)
 
 
@@ -228,7 +240,7 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
         "5.1": sum((_evaluated(t) for t in FAST_TEACHERS.values()), ()),
         "5.2": (
             *_evaluated(FAST_TEACHERS["reach"]),
-            *_reach_students("reach_pixels_drq", "--seeds 3", "", fast=True),
+            *_reach_students("reach_pixels_drq", "--seeds 3", "", fast=True, paired=True),
         ),
         "5.3": (
             *_evaluated(FAST_TEACHERS["push"]),

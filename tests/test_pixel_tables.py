@@ -177,9 +177,12 @@ def test_grouped_config_json_reads_like_a_flat_one(tmp_path, capsys):
     assert _row(capsys.readouterr().out, "| sac_ae | no | yes |")[3] == "0.700 (0.657)"
 
 
-def test_traced_pr_alpha_labels_the_row_and_a_swept_program_is_left_out(tmp_path, capsys):
+def test_traced_pr_alpha_labels_the_row_and_a_swept_program_gives_a_row_per_alpha(
+    tmp_path, capsys
+):
     """Since pr_alpha is traced it is ``hparams.pr_alpha`` (unset: 1); a ``--sweep.pr-alpha``
-    program (several alphas in one directory) is left out with a note."""
+    program (several alphas in one directory) gives one row per alpha, alpha 0 as the
+    no-teacher row; another sweep is left out with a note."""
     teacher = write_run(str(tmp_path / "teacher_push"), {"env": "FetchPush"}, [(0.9, -4.0, 0.0)])
     config = {
         "env": {"name": "FetchPush", "num_envs": 16},
@@ -191,12 +194,34 @@ def test_traced_pr_alpha_labels_the_row_and_a_swept_program_is_left_out(tmp_path
         "sweep": {"cost": [], "pr_alpha": []},
     }
     write_run(str(tmp_path / "half"), config, [(0.5, -9.0, 0.0)])
-    write_run(str(tmp_path / "one"), config | {"hparams": {"pr_alpha": None}}, [(0.4, -11.0, 0.0)])
     swept = config | {"sweep": {"cost": [], "pr_alpha": [0.0, 1.0]}}
-    write_run(str(tmp_path / "swept"), swept, [(0.1, -17.0, 0.0), (0.4, -11.0, 0.0)])
+    # seed-major, as the trainer writes it: (seed 0, alpha 0), (seed 0, alpha 1), (seed 1, ...)
+    path = write_run(str(tmp_path / "swept"), swept,
+                     [(0.1, -17.0, 0.0), (0.4, -11.0, 0.0), (0.2, -16.0, 0.0), (0.6, -10.0, 0.0)],
+                     seeds=(7, 7, 8, 8))  # fmt: skip
+    final_path = os.path.join(path, "final.json")
+    with open(final_path) as f:
+        final = json.load(f)
+    for i, entry in enumerate(final["runs"]):
+        entry["grid"] = {"pr_alpha": (0.0, 1.0)[i % 2]}
+    with open(final_path, "w") as f:
+        json.dump(final, f)
+    other = config | {"sweep": {"cost": [], "pr_alpha": [], "critic_lr": [1e-4, 3e-4]}}
+    write_run(str(tmp_path / "other"), other, [(0.3, -12.0, 0.0)] * 2)
     assert rundirs.flat_config(config)["pr_alpha"] == 0.5
-    assert pixel_tables.main(["5.3", *(str(tmp_path / n) for n in ("half", "one", "swept"))]) == 0
+    assert pixel_tables.main(["5.3", str(tmp_path)]) == 0
     captured = capsys.readouterr()
     assert _row(captured.out, "| α = 0.5 |")[1] == "0.500 (0.615)"
-    assert _row(captured.out, "| α = 1.0 |")[1] == "0.400 (0.403)"
-    assert "swept left out of Table 5.3: a sweep over pr_alpha" in captured.err
+    cells = _row(captured.out, "| α = 1.0 |")
+    assert cells[1:3] == ["0.500 (0.403)", "-10.500 (-11.269)"]  # seeds 7 and 8 of alpha 1
+    assert cells[-1] == "swept#pr_alpha=1"
+    cells = _row(captured.out, "| no teacher |")
+    assert cells[1] == "0.150 (0.071)" and cells[-1] == "swept#pr_alpha=0"
+    assert "other left out of Table 5.3: a sweep over critic_lr" in captured.err
+    # final.json without the runs of a swept alpha: named
+    for entry in final["runs"]:
+        entry["grid"] = {"pr_alpha": 1.0}
+    with open(final_path, "w") as f:
+        json.dump(final, f)
+    assert pixel_tables.main(["5.3", path]) == 1
+    assert "has no run with grid pr_alpha 0" in capsys.readouterr().err

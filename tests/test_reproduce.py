@@ -15,6 +15,8 @@ from tests.table_runs import write_run, write_teacher_evaluation
 
 # table -> (training programs, evaluate steps) of both protocols
 COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1, 1), "5.6": (5, 1)}
+# the fast protocol's Table 5.2 pairs each teacher row with its no-teacher row (alpha 0 and 1)
+FAST_COUNTS = COUNTS | {"5.2": (7, 1)}
 
 
 def _dry_run(capsys, *args: str) -> tuple[int, list[list[str]], str]:
@@ -37,7 +39,7 @@ def test_dry_run_lists_the_tables_commands_and_splits_the_budget(tmp_path, capsy
     assert rc == 0
     trains = [c for c in commands if c[:3] == ["python", "-m", "jaxsafe.train"]]
     evaluates = [c for c in commands if c[:3] == ["python", "-m", "jaxsafe.evaluate"]]
-    assert (len(trains), len(evaluates)) == COUNTS[table]
+    assert (len(trains), len(evaluates)) == (FAST_COUNTS if protocol == "fast" else COUNTS)[table]
     assert len(commands) == len(trains) + len(evaluates) + 1  # and the printer
     for argv in trains:
         assert float(_option(argv, "--max-train-seconds")) == round(1300 / len(trains))
@@ -108,8 +110,9 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
                 assert not config["pixels"]
                 continue
             spec = pixel_tables.TABLES[table]
-            assert spec.membership(config) is None, step.out
-            rows.append(spec.key(config))
+            for part in pixel_tables.alpha_configs(config):  # a --sweep.pr-alpha pair: 2 rows
+                assert spec.membership(part) is None, step.out
+                rows.append(spec.key(part))
             if config["teacher"] is not None:
                 assert config["teacher"] == os.path.join(out, step.needs[0])
                 assert config["teacher_checkpoint"] == "best"
@@ -223,11 +226,11 @@ def test_a_failed_teacher_skips_its_students(tmp_path, capsys, monkeypatch):
 def test_only_and_argument_errors(tmp_path, capsys):
     out = str(tmp_path)
     rc, commands, _ = _dry_run(capsys, "5.2", "--budget-seconds", "900", "--out", out,
-                               "--only", "reach_drq_robot_teacher", "reach_sac_robot_teacher")  # fmt: skip
+                               "--only", "reach_drq_robot", "reach_sac_robot")  # fmt: skip
     assert rc == 0 and [_option(c, "--max-train-seconds") for c in commands[:-1]] == ["450"] * 2
     rc, _, err = _dry_run(capsys, "5.2", "--budget-seconds", "900", "--out", out, "--only", "x")
     assert rc == 1 and "--only ['x']: not a program of this table" in err
-    assert "reach_sac_ae_norobot_teacher" in err
+    assert "reach_sac_ae_norobot" in err
     with pytest.raises(SystemExit):
         reproduce.main(["5.2", "--out", out])  # no budget
     assert "--budget-seconds must be > 0" in capsys.readouterr().err
