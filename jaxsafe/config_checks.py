@@ -213,6 +213,11 @@ def _validate_pr_alpha(config: SimpleNamespace) -> None:
             f"--sweep.pr-alpha {' '.join(f'{v:g}' for v in config.sweep.pr_alpha)} needs "
             "--teacher RUN: without a teacher every alpha trains the same agent"
         )
+    if config.sweep.pr_alpha and config.pr_alpha_schedule != "constant":
+        raise ValueError(
+            f"--sweep.pr-alpha needs --pr-alpha-schedule constant, not "
+            f"{config.pr_alpha_schedule!r}: the other schedules ignore the constant alpha"
+        )
 
 
 def _validate_init_policy(config) -> None:

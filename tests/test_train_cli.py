@@ -187,6 +187,8 @@ def test_pr_alpha_is_traced_and_old_config_json_moves_it_into_hparams():
     assert (args.config.hparams.pr_alpha, args.config.sweep.pr_alpha) == (0.5, (0.0, 1.0))
     with pytest.raises(ValueError, match="--sweep.pr-alpha 0 1 needs --teacher"):
         train.parse_args(["--sweep.pr-alpha", "0", "1"])  # every alpha the same agent
+    with pytest.raises(ValueError, match="needs --pr-alpha-schedule constant, not 'reward_based'"):
+        train.parse_args(teacher + ["--pr-alpha-schedule", "reward_based", "--sweep.pr-alpha", "0"])
     for bad, shown in ((["--hparams.pr-alpha", "1.5"], "--hparams.pr-alpha 1.5"),
                        (teacher + ["--sweep.pr-alpha", "0", "-0.1"], "--sweep.pr-alpha -0.1")):  # fmt: skip
         with pytest.raises(ValueError, match=f"{shown}: .* must be in \\[0, 1\\]"):
