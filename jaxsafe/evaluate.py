@@ -156,7 +156,6 @@ def _validate(args: EvaluateArgs) -> None:
 def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
     _validate(args)
-    check_default_output(args)
     distributed.check_same(  # every process must evaluate the same
         {k: v for k, v in dataclasses.asdict(args).items() if k != "distributed"}, "flags"
     )
@@ -203,6 +202,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         base = base.replace(env_options=(*options, f"reward_type={reward_type}"))
         env = program_lib.make_env(base)
 
+    check_default_output(args)  # after the checkpoint and options are known good
     settings = []
     cache: dict = {}  # the tanh(mu) evaluation, the same at every (n, delta)
     for n in samples:

@@ -8,6 +8,7 @@ import json
 import os
 
 import jax
+import numpy as np
 import pytest
 
 from jaxsafe import evaluate, train
@@ -178,7 +179,9 @@ def test_load_policy_replays_the_final_evaluation(trained):
     obs = policy.env.reset(jax.random.PRNGKey(1)).obs
     action = policy.act(obs)
     assert action.shape == (4,) and bool(jnp.all(jnp.abs(action) <= 1.0))
-    assert jnp.array_equal(jax.jit(policy.act)(obs), action)
+    # jit fuses what the eager call runs op by op: equal up to float rounding (bit-equal on
+    # some CPUs, an ulp apart on others, e.g. AVX-512 EPYC).
+    np.testing.assert_allclose(jax.jit(policy.act)(obs), action, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match=r"run 9 does not exist; the program has runs 0..3"):
         jaxsafe.load_policy(out, run=9)
 
