@@ -30,6 +30,7 @@ MuJoCo's CPU renderer: the whole table at 480 x 480, real time; mp4, or gif with
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 from dataclasses import dataclass, field
@@ -109,11 +110,8 @@ _DEFINING = (
 
 def defining_arguments(args: EvaluateArgs) -> dict[str, Any]:
     """The options of ``args`` that choose the evaluation, as JSON values."""
-    return {
-        name: list(value) if isinstance(value, tuple) else value
-        for name in _DEFINING
-        for value in (getattr(args, name),)
-    }
+    values = {name: getattr(args, name) for name in _DEFINING}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
 
 
 def check_default_output(args: EvaluateArgs) -> None:
@@ -124,8 +122,6 @@ def check_default_output(args: EvaluateArgs) -> None:
     path = os.path.join(args.run, "evaluation.json")
     if not os.path.exists(path):
         return
-    import json
-
     try:
         with open(path) as f:
             previous = json.load(f).get("arguments")
