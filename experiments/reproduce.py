@@ -43,14 +43,17 @@ the preset says so, not yet measured.
   and alpha 0 (the no-teacher row, which trains as without a teacher up to float
   rounding) as 6 agents of one program; ``pixel_tables.py`` splits them into the rows.
 - 5.3: the Push teacher, then ``reach_pixels_drq`` moved to FetchPush (robot encoder
-  64 128, 2 M env steps, eval seed 121320, 3 seeds): no teacher, adaptive alpha
-  (reward_based, R_min -20), constant alpha 0.5 and 1.0.
+  64 128, 2 M env steps, eval seed 121320, 3 seeds): adaptive alpha (reward_based,
+  R_min -20) as one program, and ``--sweep.pr-alpha 0 0.5 1`` (the no-teacher row and
+  constant alpha 0.5 and 1.0) as another.
 - 5.4 (and 5.5): ``barrier_table54 --sweep.cost reward safety_training safety_evaluation
   lagrangian`` (12 agents in one program), then the (n, delta) grid of Table 5.5 with
   ``jaxsafe.evaluate``.
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 2 M env steps, eval seed 652508, 1 seed) with ``--cost reward`` or
-  ``safety_training`` x alpha 0.5 or 1.0.
+  ``safety_training``, each program ``--sweep.pr-alpha 0.5 1``.
+
+A paired program's no-teacher row (alpha 0) waits for the teacher like its other rows.
 
 ``thesis``: the thesis presets (SPEC C.5; single env, one update per env step).
 
@@ -160,8 +163,13 @@ def _teacher(fast: bool, task: str) -> str:
     return f"--teacher {{out}}/teacher_{task}" + (" --teacher-checkpoint best" if fast else "")
 
 
-ALPHA_PAIR = "--pr-alpha-schedule constant --sweep.pr-alpha 0 1"
-"""The teacher and no-teacher rows of a table as one program (alpha 0 = no teacher)."""
+def alpha_sweep(*values: str) -> str:
+    """Several constant-alpha rows of a table as one program (alpha 0 = no teacher)."""
+    return f"--pr-alpha-schedule constant --sweep.pr-alpha {' '.join(values)}"
+
+
+ALPHA_PAIR = alpha_sweep("0", "1")
+"""Table 5.2's teacher and no-teacher rows as one program."""
 
 
 def _reach_students(
@@ -190,22 +198,44 @@ def _reach_students(
     return tuple(students)
 
 
-def _push_students(preset: str, common: str, no_teacher: str, fast: bool) -> tuple[Train, ...]:
-    """Table 5.3's 4 programs: no teacher, adaptive alpha, alpha 0.5, alpha 1.0."""
+def _push_students(
+    preset: str, common: str, no_teacher: str, fast: bool, paired: bool = False
+) -> tuple[Train, ...]:
+    """Table 5.3's 4 rows: no teacher, adaptive alpha, alpha 0.5, alpha 1.0; with ``paired``
+    the adaptive program and one of the 3 constant alphas (0, 0.5, 1)."""
+    teacher = _teacher(fast, "push")
+    if paired:
+        return (
+            Train("push_adaptive", preset, f"{common} {teacher} {ALPHA['adaptive']}".strip()),
+            Train("push_constant", preset, f"{common} {teacher} {alpha_sweep('0', '0.5', '1')}"),
+        )
     students = [Train("push_noteacher", preset, f"{common} {no_teacher}".strip())]
     for name in ("adaptive", "alpha0.5", "alpha1.0"):
-        flags = f"{common} {_teacher(fast, 'push')} {ALPHA[name]}".strip()
+        flags = f"{common} {teacher} {ALPHA[name]}".strip()
         students.append(Train(f"push_{name}", preset, flags))
     return tuple(students)
 
 
-def _barrier_students(preset: str, common: str, fast: bool) -> tuple[Train, ...]:
-    """Table 5.6's 4 programs: cost reward / safety_training x alpha 0.5 / 1.0."""
+def _barrier_students(
+    preset: str, common: str, fast: bool, paired: bool = False
+) -> tuple[Train, ...]:
+    """Table 5.6's 4 rows: cost reward / safety_training x alpha 0.5 / 1.0; with ``paired``
+    a program per cost mode whose runs are the 2 alphas."""
+    teacher = _teacher(fast, "barrier")
+    if paired:
+        return tuple(
+            Train(
+                f"barrier_{cost}",
+                preset,
+                f"{common} {teacher} --cost {cost} {alpha_sweep('0.5', '1')}".strip(),
+            )
+            for cost in ("reward", "safety_training")
+        )
     return tuple(
         Train(
             f"barrier_{cost}_alpha{alpha}",
             preset,
-            f"{common} {_teacher(fast, 'barrier')} --cost {cost} {ALPHA[f'alpha{alpha}']}".strip(),
+            f"{common} {teacher} --cost {cost} {ALPHA[f'alpha{alpha}']}".strip(),
         )
         for cost in ("reward", "safety_training")
         for alpha in ("0.5", "1.0")
@@ -244,7 +274,7 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
         ),
         "5.3": (
             *_evaluated(FAST_TEACHERS["push"]),
-            *_push_students("reach_pixels_drq", FAST_PUSH, "", fast=True),
+            *_push_students("reach_pixels_drq", FAST_PUSH, "", fast=True, paired=True),
         ),
         "5.4": (
             Train("table54", "barrier_table54", f"--sweep.cost {FAST_COST_MODES}"),
@@ -252,7 +282,7 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
         ),
         "5.6": (
             *_evaluated(FAST_TEACHERS["barrier"]),
-            *_barrier_students("reach_pixels_drq", FAST_BARRIER, fast=True),
+            *_barrier_students("reach_pixels_drq", FAST_BARRIER, fast=True, paired=True),
         ),
     },
     "thesis": {

@@ -50,6 +50,7 @@ def write_run(
     calls: tuple[tuple[float, float], ...] = ((300.0, 40.0),),
     final_wall_time_s: float | None = None,
     device: str | None = H100,
+    grids: list[dict[str, float]] | None = None,
 ) -> str:
     """A run directory with one agent per ``results`` entry (success, return, cost).
 
@@ -63,6 +64,7 @@ def write_run(
         calls: (last time/elapsed_s, time/compile_s) per trainer call (several: resumed).
         final_wall_time_s: final.json's wall_time_s (default: the last call's elapsed + 5).
         device: the device kind in config.json and final.json (None: not recorded).
+        grids: each agent's swept hyper-parameters (final.json's ``grid``; default none).
     """
     os.makedirs(path)
     count = len(results) if results is not None else 1
@@ -95,9 +97,11 @@ def write_run(
     if results is None:
         return path
     entries = []
-    for index, (seed, (success, ret, c)) in enumerate(zip(seeds, results, strict=True)):
+    grids = grids or [{}] * len(results)
+    rows = zip(seeds, results, grids, strict=True)
+    for index, (seed, (success, ret, c), grid) in enumerate(rows):
         entry = {"index": index, "name": f"seed{seed}", "seed": seed, "cost_mode": cost,
-                 "policy": "deterministic", "grid": {}, "eval/success_rate": success,
+                 "policy": "deterministic", "grid": grid, "eval/success_rate": success,
                  "eval/episode_return": ret, "eval/episode_cost": c,
                  "eval/episodes": 1000.0}  # fmt: skip
         if cost == "reward":

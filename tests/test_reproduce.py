@@ -15,8 +15,10 @@ from tests.table_runs import write_run, write_teacher_evaluation
 
 # table -> (training programs, evaluate steps) of both protocols
 COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1, 1), "5.6": (5, 1)}
-# the fast protocol's Table 5.2 pairs each teacher row with its no-teacher row (alpha 0 and 1)
-FAST_COUNTS = COUNTS | {"5.2": (7, 1)}
+# the fast protocol trains several constant-alpha rows as one program (--sweep.pr-alpha):
+# 5.2 pairs each teacher row with its no-teacher row, 5.3 has the adaptive and the constant
+# program, 5.6 a program per cost mode
+FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.6": (3, 1)}
 
 
 def _dry_run(capsys, *args: str) -> tuple[int, list[list[str]], str]:
@@ -76,6 +78,11 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
         "--cost safety_training --pr-alpha-schedule constant --hparams.pr-alpha 1.0 "
         f"--out {out}/barrier_safety_training_alpha1.0 --max-train-seconds 100"
     )
+    _, commands, _ = _dry_run(capsys, "5.6", "--budget-seconds", "300", "--out", out)
+    assert shlex.join(commands[-2]).endswith(
+        f"--teacher-checkpoint best --cost safety_training --pr-alpha-schedule constant "
+        f"--sweep.pr-alpha 0.5 1 --out {out}/barrier_safety_training --max-train-seconds 100"
+    )
 
 
 def _parsed(argv: list[str]):
@@ -134,7 +141,7 @@ def _finished_teacher(out: str, stop_reason: str = "total_env_steps") -> str:
 def test_finished_runs_are_skipped_and_unfinished_ones_need_resume(tmp_path, capsys):
     out = str(tmp_path)
     _finished_teacher(out)
-    student = os.path.join(out, "barrier_reward_alpha0.5")
+    student = os.path.join(out, "barrier_reward")
     write_run(student, {"env": "FetchPushBarrier", "pixels": True}, [(0.0, -50.0, 3.0)],
               stop_reason="max_train_seconds")  # fmt: skip
     rc, _, err = _dry_run(capsys, "5.6", "--budget-seconds", "1200", "--out", out)
@@ -145,9 +152,9 @@ def test_finished_runs_are_skipped_and_unfinished_ones_need_resume(tmp_path, cap
     assert rc == 0 and printed.startswith("# finished: skipped\n# after teacher_barrier\n")
     commands = [shlex.split(line) for line in printed.splitlines() if line[:1] != "#"]
     trains = [c for c in commands if "jaxsafe.train" in c]
-    assert len(trains) == 4  # the teacher is done: 1200 s over the 4 students
-    assert all(_option(c, "--max-train-seconds") == "300" for c in trains)
-    assert [c[-1] == "--resume" for c in trains] == [True, False, False, False]
+    assert len(trains) == 2  # the teacher is done: 1200 s over the 2 student programs
+    assert all(_option(c, "--max-train-seconds") == "600" for c in trains)
+    assert [c[-1] == "--resume" for c in trains] == [True, False]
 
 
 def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
@@ -162,7 +169,10 @@ def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
         if os.path.basename(out) in fail:
             return 1
         seeds = _seeds(config)
-        write_run(out, config, [(0.5, -20.0, 2.0)] * len(seeds), seeds=tuple(seeds))
+        alphas = config["sweep"]["pr_alpha"] or [None]  # final.json: an agent per alpha x seed
+        grids = [{} if a is None else {"pr_alpha": float(a)} for a in alphas for _ in seeds]
+        write_run(out, config, [(0.5, -20.0, 2.0)] * len(grids), seeds=tuple(seeds) * len(alphas),
+                  grids=grids)  # fmt: skip
         if config["save_best_actors"]:
             os.makedirs(os.path.join(out, "best_actors"))
         return 0
@@ -177,15 +187,14 @@ def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monke
     assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
     printed = capsys.readouterr().out
     assert [os.path.basename(c[3] if "jaxsafe.evaluate" in c else _option(c, "--out"))
-            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier_reward_alpha0.5",
-                                "barrier_reward_alpha1.0", "barrier_safety_training_alpha0.5",
-                                "barrier_safety_training_alpha1.0"]  # fmt: skip
+            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier_reward",
+                                "barrier_safety_training"]  # fmt: skip
     row = [line for line in printed.splitlines() if line.startswith("| Reward Based | α = 1.0 |")]
     assert "| 0.500 (0.003) | -22.000 (-52.985) | 2.000 (6.809) |" in row[0]
     assert "| 0.800 (0.761) |" in row[0]  # the teacher's own success beside the thesis'
     assert "| teacher_barrier | finished | 100,000 | 305 s (40 s compile) |" in printed
     log = json.loads((tmp_path / "runs" / "reproduce.json").read_text())
-    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 6
+    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 4
     assert os.path.exists(os.path.join(out, "table56.json"))
 
     calls.clear()  # everything is done: a second call runs nothing
@@ -213,7 +222,8 @@ def test_a_failed_teacher_skips_its_students(tmp_path, capsys, monkeypatch):
     out = str(tmp_path)
     calls: list[list[str]] = []
     monkeypatch.setattr(reproduce, "_execute", _fake_trainer(calls, fail=("teacher_push",)))
-    assert reproduce.main(["5.3", "--budget-seconds", "500", "--out", out]) == 1
+    thesis = ["--budget-seconds", "500", "--out", out, "--protocol", "thesis"]
+    assert reproduce.main(["5.3", *thesis]) == 1
     captured = capsys.readouterr()
     ran = [os.path.basename(_option(c, "--out")) for c in calls]
     assert ran == ["teacher_push", "push_noteacher"]  # the 3 teacher rows and the evaluation wait
@@ -221,6 +231,12 @@ def test_a_failed_teacher_skips_its_students(tmp_path, capsys, monkeypatch):
     assert "| no teacher | 0.500 (0.071) |" in captured.out
     assert "| α = 0.5 | not run (0.615) |" in captured.out
     assert "| push_alpha0.5 | not run | – | – | – |" in captured.out
+
+    fast = str(tmp_path / "fast")  # there the no-teacher row is alpha 0 of a teacher program
+    calls.clear()
+    assert reproduce.main(["5.3", "--budget-seconds", "500", "--out", fast]) == 1
+    assert [os.path.basename(_option(c, "--out")) for c in calls] == ["teacher_push"]
+    assert capsys.readouterr().err.count(f"{fast}/teacher_push has no final.json") == 3
 
 
 def test_only_and_argument_errors(tmp_path, capsys):
@@ -255,7 +271,7 @@ def test_train_flags_reach_every_training_command(tmp_path, capsys):
     rc, commands, _ = _dry_run(capsys, "5.3", "--budget-seconds", "500", "--out", str(tmp_path),
                                "--train-flags", "--devices 0 --no-progress")  # fmt: skip
     trains = [c for c in commands if "jaxsafe.train" in c]
-    assert rc == 0 and len(trains) == 5
+    assert rc == 0 and len(trains) == 3
     for argv in trains:
         assert argv[argv.index("--devices") : argv.index("--devices") + 3] == [
             "--devices", "0", "--no-progress"
