@@ -14,6 +14,12 @@ machine and prints the ratio.
     python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --steps 100
     python benchmarks/env_throughput.py --envs FetchPushBarrier --finger-condim 3 4
     python benchmarks/env_throughput.py --envs FetchPush --physics-impl jax warp  # warp-lang
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 \
+        python benchmarks/env_throughput.py --envs FetchPush --num-envs 128 256 --devices 1 2
+
+``--devices N`` splits each batch of envs over the first N local devices (on a CPU, XLA
+makes one device per core with ``--xla_force_host_platform_device_count``; the envs of
+each device then step on their own thread).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import time
 import jax
 import jax.numpy as jnp
 from bench_utils import device_info, peak_memory_bytes, write_json
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import jaxsafe.envs as E
 from jaxsafe.envs.physics import PHYSICS_IMPLS
@@ -46,6 +53,7 @@ def bench(
     finger_condim: int = 3,
     solver_iterations: int = 4,
     physics_impl: str = "jax",
+    devices: int = 1,
 ) -> dict:
     env = E.make(
         name,
@@ -55,26 +63,43 @@ def bench(
         physics_impl=physics_impl,
     )
 
+    sharding = env_sharding(devices, num_envs)
+
     def rollout(state, key):
         def body(s, k):
             a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            if sharding is not None:
+                a = jax.lax.with_sharding_constraint(a, sharding)
             return jax.vmap(env.step)(s, a), ()
 
         state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state
 
-    reset = jax.jit(jax.vmap(env.reset))
+    def key(seed: int) -> jax.Array:  # on every device of the mesh
+        k = jax.random.PRNGKey(seed)
+        return (
+            k
+            if sharding is None
+            else jax.device_put(k, NamedSharding(sharding.mesh, PartitionSpec()))
+        )
+
+    reset = jax.jit(jax.vmap(env.reset), out_shardings=sharding)
     state = reset(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    compiled = jax.jit(rollout, donate_argnums=0).lower(state, jax.random.PRNGKey(1)).compile()
+    shardings = {}
+    if sharding is not None:  # pinned: XLA leaves empty leaves (ctrl of the mocap arm) unsplit
+        shardings = {"in_shardings": (sharding, key(1).sharding), "out_shardings": sharding}
+    compiled = jax.jit(rollout, donate_argnums=0, **shardings).lower(state, key(1)).compile()
     compile_s = time.perf_counter() - t0
-    state = compiled(state, jax.random.PRNGKey(1))  # warm-up
+    state = compiled(state, key(1))  # warm-up
     jax.block_until_ready(state)
     times = []
     for r in range(repeats):
         t0 = time.perf_counter()
-        state = compiled(state, jax.random.PRNGKey(2 + r))
+        state = compiled(state, key(2 + r))
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     best = min(times)
@@ -87,6 +112,7 @@ def bench(
         "finger_condim": finger_condim,
         "solver_iterations": solver_iterations,
         "physics_impl": physics_impl,
+        "devices": devices,
         "steps_per_run": steps,
         "compile_s": compile_s,
         "median_run_s": median,
@@ -94,6 +120,25 @@ def bench(
         "env_steps_per_s_best": num_envs * steps / best,
         "peak_memory_bytes": peak_memory_bytes(),
     }
+
+
+def env_sharding(devices: int, num_envs: int) -> NamedSharding | None:
+    """The envs' batch axis split over the first ``devices`` local devices (None: one).
+
+    Raises:
+        ValueError: fewer local devices, or ``num_envs`` not a multiple of ``devices``.
+    """
+    if devices == 1:
+        return None
+    local = jax.local_devices()
+    if devices < 1 or devices > len(local):
+        raise ValueError(
+            f"--devices {devices}: this process has {len(local)} local device(s); on a CPU, "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={max(devices, 1)} makes more"
+        )
+    if num_envs % devices:
+        raise ValueError(f"--num-envs {num_envs} is not a multiple of --devices {devices}")
+    return NamedSharding(Mesh(local[:devices], ("envs",)), PartitionSpec("envs"))
 
 
 def run_reference(seconds: float) -> dict | None:
@@ -142,6 +187,13 @@ def main() -> None:
         help="physics implementation(s) to time (jaxsafe.envs.physics; warp needs warp-lang)",
     )
     ap.add_argument(
+        "--devices",
+        nargs="+",
+        type=int,
+        default=[1],
+        help="local devices to split each batch of envs over (see the module doc for CPUs)",
+    )
+    ap.add_argument(
         "--max-seconds",
         type=float,
         default=60.0,
@@ -157,10 +209,16 @@ def main() -> None:
     results = []
     for name in args.envs:
         grid = itertools.product(
-            args.physics_impl, args.n_substeps, args.finger_condim, args.solver_iterations
+            args.physics_impl,
+            args.n_substeps,
+            args.finger_condim,
+            args.solver_iterations,
+            args.devices,
         )
-        for impl, n_substeps, condim, iterations in grid:
+        for impl, n_substeps, condim, iterations, devices in grid:
             for num_envs in sorted(args.num_envs):
+                if devices > 1 and num_envs % devices:
+                    continue  # a batch that does not split evenly
                 try:
                     r = bench(
                         name,
@@ -171,6 +229,7 @@ def main() -> None:
                         condim,
                         iterations,
                         impl,
+                        devices,
                     )
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
@@ -183,6 +242,7 @@ def main() -> None:
                             "finger_condim": condim,
                             "solver_iterations": iterations,
                             "physics_impl": impl,
+                            "devices": devices,
                             "error": msg,
                         }
                     )
@@ -190,7 +250,7 @@ def main() -> None:
                 results.append(r)
                 print(
                     f"{name:<17} {impl:<4} substeps {n_substeps:>2} condim {condim} "
-                    f"iters {iterations} "
+                    f"iters {iterations} devices {devices} "
                     f"envs {num_envs:>6}: "
                     f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
                     f"  peak {r['peak_memory_bytes'] / 2**20:8.0f} MiB",
@@ -213,31 +273,37 @@ def main() -> None:
                 and r["solver_iterations"] == E.FetchConfig.solver_iterations
                 and r["physics_impl"] == E.FetchConfig.physics_impl
             ]
-            if not ours:
-                continue
-            single = next((r for r in ours if r["num_envs"] == 1), None)
-            best = max(ours, key=lambda r: r["env_steps_per_s"])
-            ratios.append(
-                {
-                    "env": ref["env"],
-                    "reference_mode": ref["mode"],
-                    "reference_env_steps_per_s": ref["env_steps_per_s"],
-                    "jaxsafe_single_env_ratio": single["env_steps_per_s"] / ref["env_steps_per_s"]
-                    if single
-                    else None,
-                    "jaxsafe_best": best["env_steps_per_s"],
-                    "jaxsafe_best_num_envs": best["num_envs"],
-                    "jaxsafe_best_ratio": best["env_steps_per_s"] / ref["env_steps_per_s"],
-                }
-            )
+            for devices in sorted({r["devices"] for r in ours}):
+                mine = [r for r in ours if r["devices"] == devices]
+                single = next((r for r in mine if r["num_envs"] == 1), None)
+                best = max(mine, key=lambda r: r["env_steps_per_s"])
+                ratios.append(
+                    {
+                        "env": ref["env"],
+                        "reference_mode": ref["mode"],
+                        "reference_env_steps_per_s": ref["env_steps_per_s"],
+                        "devices": devices,
+                        "jaxsafe_single_env_ratio": single["env_steps_per_s"]
+                        / ref["env_steps_per_s"]
+                        if single
+                        else None,
+                        "jaxsafe_best": best["env_steps_per_s"],
+                        "jaxsafe_best_num_envs": best["num_envs"],
+                        "jaxsafe_best_ratio": best["env_steps_per_s"] / ref["env_steps_per_s"],
+                    }
+                )
 
     print()
     print(
-        f"{'env':<17} {'impl':<4} {'substeps':>8} {'condim':>6} {'num_envs':>8} {'env steps/s':>13} "
+        f"{'env':<17} {'impl':<4} {'substeps':>8} {'condim':>6} {'devices':>7} {'num_envs':>8} "
+        f"{'env steps/s':>13} "
         f"{'compile s':>9} {'peak MiB':>9}"
     )
     for r in results:
-        head = f"{r['env']:<17} {r['physics_impl']:<4} {r['n_substeps']:>8} {r['finger_condim']:>6} {r['num_envs']:>8}"
+        head = (
+            f"{r['env']:<17} {r['physics_impl']:<4} {r['n_substeps']:>8} "
+            f"{r['finger_condim']:>6} {r['devices']:>7} {r['num_envs']:>8}"
+        )
         if "error" in r:
             print(f"{head}  failed: {r['error'][:40]}")
         else:
@@ -252,7 +318,8 @@ def main() -> None:
             f"{q['env']}: gymnasium-robotics {q['reference_mode']} "
             f"{q['reference_env_steps_per_s']:,.0f}/s; jaxsafe 1 env "
             f"{'n/a' if single is None else f'{single:.2f}x'}, best "
-            f"{q['jaxsafe_best_ratio']:.1f}x ({q['jaxsafe_best_num_envs']} envs)"
+            f"{q['jaxsafe_best_ratio']:.2f}x ({q['jaxsafe_best_num_envs']} envs on "
+            f"{q['devices']} device(s))"
         )
     if args.json:
         write_json(

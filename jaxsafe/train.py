@@ -122,7 +122,7 @@ class Args:
     devices: int = 1
     """Local devices (GPUs) to split the runs (seeds x sweep grid) over; 0: all.
     With several processes: per process. The run count must be a multiple of the
-    devices in all; the results do not depend on it."""
+    devices in all; the results depend on it only through float rounding."""
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
