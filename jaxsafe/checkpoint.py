@@ -11,7 +11,9 @@ A checkpoint (``<out>/checkpoints/<env_steps>/``) has two items:
 Restoring goes into an abstract target, ``jax.eval_shape`` of the swept ``init``
 (STYLE 6). Before orbax reads anything, the saved layout is compared with the target's;
 a checkpoint written by another configuration gives a ``CheckpointMismatchError`` that
-names the differing leaves and the config fields that differ.
+names the differing leaves and the config fields that differ. One difference is bridged:
+a hyper-parameter that the checkpoint lacks because it was written before it became one
+(``pr_alpha``) is filled from the run's configured hyper-parameters, with a note.
 
 Default: the buffer **is** included (``TrainConfig.checkpoint_replay=True``), so a resumed
 state run is bit-identical to an uninterrupted one; state buffers are small (FetchPush:
@@ -34,6 +36,7 @@ import re
 import shutil
 import sys
 import time
+from collections.abc import Collection
 from typing import Any
 
 import jax
@@ -79,11 +82,42 @@ def _drop_empty(tree):
     return jax.tree.map(lambda leaf: None if _is_empty(leaf) else leaf, tree)
 
 
-def _fill_empty(restored, target):
-    leaves, treedef = jax.tree.flatten(target)
+def _fill_empty(restored, target, added: dict[str, Any] | None = None):
+    """``target``'s tree from the ``restored`` leaves: zeros for the empty leaves, and the
+    leaves at the paths of ``added`` (which the checkpoint lacks) from its values."""
+    added = added or {}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(target)
     stored = iter(jax.tree.leaves(restored))
-    filled = [jnp.zeros(t.shape, t.dtype) if _is_empty(t) else next(stored) for t in leaves]
+    filled = []
+    for path, leaf in flat:
+        key = jax.tree_util.keystr(path)
+        if key in added:
+            filled.append(added[key])
+        elif _is_empty(leaf):
+            filled.append(jnp.zeros(leaf.shape, leaf.dtype))
+        else:
+            filled.append(next(stored))
     return jax.tree.unflatten(treedef, filled)
+
+
+def _without(tree, paths: Collection[str]):
+    """``tree`` with None at ``paths`` (keystr form): leaves a checkpoint does not hold."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, leaf: None if jax.tree_util.keystr(path) in paths else leaf, tree
+    )
+
+
+def _added_hparams(saved: dict[str, list], target: Any, hparams: Any) -> dict[str, Any]:
+    """The hyper-parameters of ``target`` that a checkpoint of layout ``saved`` lacks
+    (written before they were hyper-parameters), with their values in ``hparams``."""
+    if hparams is None:
+        return {}
+    values = {
+        ".hparams" + jax.tree_util.keystr(path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(hparams)[0]
+    }
+    current = layout(target)
+    return {path: values[path] for path in values if path in current and path not in saved}
 
 
 def _placed(target):
@@ -239,6 +273,7 @@ class Checkpointer:
         *,
         config: dict | None = None,
         skip_replay: bool = False,
+        hparams: Any = None,
     ):
         """Restores into ``target`` (an abstract ``TrainState``, e.g. from ``eval_shape``).
 
@@ -252,6 +287,10 @@ class Checkpointer:
             config: the current config dict, used to explain a mismatch.
             skip_replay: do not read (or allocate) the replay buffer even if the
                 checkpoint has one (evaluation); ``state.replay`` is then None.
+            hparams: the run's hyper-parameters (``TrainState.hparams``, concrete). A
+                hyper-parameter that a checkpoint written before it became one lacks
+                (``pr_alpha``, once a static teacher option) takes its value from here,
+                with a note; without ``hparams`` the checkpoint does not match.
 
         Returns:
             ``(state, meta)``; ``state.replay`` is None if the checkpoint has no buffer
@@ -271,7 +310,7 @@ class Checkpointer:
         self.unreadable_steps = []
         for candidate in candidates:
             try:
-                result = self._restore_step(target, candidate, config, skip_replay)
+                result = self._restore_step(target, candidate, config, skip_replay, hparams)
             except CheckpointReadError as error:
                 problems.append(str(error))
                 self.unreadable_steps.append(candidate)
@@ -292,10 +331,14 @@ class Checkpointer:
             f"no checkpoint in {self.directory} can be read:\n  " + "\n  ".join(problems)
         )
 
-    def _restore_step(self, target, step: int, config: dict | None, skip_replay: bool):
+    def _restore_step(
+        self, target, step: int, config: dict | None, skip_replay: bool, hparams: Any
+    ):
         meta = self.read_meta(step)
         target = target if meta.get("include_replay", True) else target.replace(replay=None)
-        problems = _diff_layouts(meta.get("layout", {}), layout(target))
+        saved = meta.get("layout", {})
+        added = _added_hparams(saved, target, hparams)
+        problems = _diff_layouts(saved, {k: v for k, v in layout(target).items() if k not in added})
         if problems:
             message = [f"checkpoint {self.step_path(step)} does not match the current setup:"]
             message += [f"  {p}" for p in problems]
@@ -305,9 +348,18 @@ class Checkpointer:
                     message.append("config fields that differ:")
                     message += [f"  {d}" for d in differences]
             raise CheckpointMismatchError("\n".join(message))
+        if added:
+            print(
+                f"note: checkpoint {self.step_path(step)} was written before "
+                f"{', '.join(p.removeprefix('.hparams.') for p in added)} became a "
+                "hyper-parameter; it takes the run's configured value",
+                file=sys.stderr,
+            )
         try:
             if skip_replay and target.replay is not None:
-                return self._restore_without_replay(step, target.replace(replay=None)), meta
+                return self._restore_partial(step, target.replace(replay=None), added), meta
+            if added:  # orbax restores a tree with a leaf fewer only partially
+                return self._restore_partial(step, target, added), meta
             restored = self._manager.restore(
                 step,
                 args=ocp.args.Composite(
@@ -338,11 +390,12 @@ class Checkpointer:
         self._manager.reload()
         return moved
 
-    def _restore_without_replay(self, step: int, target):
-        """Partial restore of everything but the buffer (a fresh read-only manager: orbax
-        picks the item handler from the first call's arguments)."""
+    def _restore_partial(self, step: int, target, added: dict[str, Any]):
+        """Partial restore of ``target`` without the leaves at ``added``'s paths (and without
+        the buffer, if ``target`` has none), through a fresh read-only manager: orbax picks
+        the item handler from the first call's arguments."""
         default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        item = _drop_empty(target)
+        item = _drop_empty(_without(target, added))
         restore_args = jax.tree.map(
             lambda leaf: ocp.ArrayRestoreArgs(
                 global_shape=leaf.shape,
@@ -369,7 +422,7 @@ class Checkpointer:
             )
         finally:
             reader.close()
-        return _fill_empty(restored["state"], target)
+        return _fill_empty(restored["state"], target, added)
 
     def close(self) -> None:
         self._manager.close()
@@ -530,9 +583,7 @@ class SaveSchedule:
         clock: seconds now (monotonic), for tests.
     """
 
-    def __init__(
-        self, env_steps: int, *, interval: int, at_eval: bool, minutes: float, clock=None
-    ):
+    def __init__(self, env_steps: int, *, interval: int, at_eval: bool, minutes: float, clock=None):
         self.interval, self.at_eval, self.seconds = interval, at_eval, 60.0 * minutes
         self._clock = clock or time.monotonic
         self.saved(env_steps)

@@ -283,6 +283,7 @@ def restore_run(
             step,
             config=to_dict(trained),
             skip_replay=True,
+            hparams=program.hparams,
         )
         step = checkpointer.restored_step
     finally:
@@ -436,7 +437,9 @@ def final_evaluation(
     key = jax.random.PRNGKey(config.evaluation.eval_seed)
     keys = jnp.stack([key] * len(runs))
     per_run = sweep.per_run_metrics(
-        evaluator(config.evaluation.final_eval_episodes, policy, "eval")(state.agent, state.hparams, keys)
+        evaluator(config.evaluation.final_eval_episodes, policy, "eval")(
+            state.agent, state.hparams, keys
+        )
     )
     selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
     if policy == "safety" and selector_runs:

@@ -228,7 +228,9 @@ class Trainer:
     def _restore(self):
         program = self.program
         target = program.sweep.abstract_state(program.keys, program.hparams)
-        state, meta = self.checkpointer.restore(target, config=self.config_dict)
+        state, meta = self.checkpointer.restore(
+            target, config=self.config_dict, hparams=program.hparams
+        )
         if state.replay is None:  # checkpoint without buffer: start from an empty one
             # Made on the devices of its runs (not all on the first one).
             empty = program.sweep.map_runs(lambda _: program.replay.init())(

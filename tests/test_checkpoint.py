@@ -199,3 +199,47 @@ def test_no_readable_checkpoint_lists_every_step(tmp_path):
     assert "checkpoint step 64" in message and "checkpoint step 32" in message
     with pytest.raises(FileNotFoundError, match=r"no checkpoint at step 48 .* \[32, 64\]"):
         checkpointer.restore(_SMALL_TARGET, 48)
+
+
+# --- a hyper-parameter added after the checkpoint was written (pr_alpha) ---
+
+
+@flax.struct.dataclass
+class _OldHparams:
+    lr: jax.Array
+
+
+@flax.struct.dataclass
+class _NewHparams:
+    lr: jax.Array
+    pr_alpha: jax.Array
+
+
+@flax.struct.dataclass
+class _WithHparams:
+    weights: jax.Array
+    hparams: _OldHparams | _NewHparams
+    replay: jax.Array | None = None
+
+
+@pytest.mark.parametrize("skip_replay", [False, True])
+def test_a_hyperparameter_the_checkpoint_predates_takes_the_configured_value(
+    tmp_path, capsys, skip_replay
+):
+    old = _WithHparams(jnp.arange(4.0), _OldHparams(lr=jnp.full((2,), 3e-4)), jnp.arange(6.0))
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    checkpointer.save(16, old, {"host": {}})
+    configured = _NewHparams(lr=jnp.full((2,), 1e-3), pr_alpha=jnp.array([0.5, 0.25]))
+    target = jax.eval_shape(lambda: old.replace(hparams=configured))
+    with pytest.raises(CheckpointMismatchError, match=r"\.hparams\.pr_alpha: in the current"):
+        checkpointer.restore(target)  # without the run's hyper-parameters: a mismatch
+    state, _ = checkpointer.restore(target, hparams=configured, skip_replay=skip_replay)
+    np.testing.assert_array_equal(state.hparams.pr_alpha, configured.pr_alpha)  # configured
+    np.testing.assert_array_equal(state.hparams.lr, old.hparams.lr)  # the checkpoint's
+    np.testing.assert_array_equal(state.weights, old.weights)
+    if skip_replay:
+        assert state.replay is None
+    else:
+        np.testing.assert_array_equal(state.replay, old.replay)
+    assert "written before pr_alpha became a hyper-parameter" in capsys.readouterr().err
+    checkpointer.close()
