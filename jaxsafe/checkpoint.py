@@ -36,7 +36,6 @@ import re
 import shutil
 import sys
 import time
-from collections.abc import Collection
 from typing import Any
 
 import jax
@@ -98,13 +97,6 @@ def _fill_empty(restored, target, added: dict[str, Any] | None = None):
         else:
             filled.append(next(stored))
     return jax.tree.unflatten(treedef, filled)
-
-
-def _without(tree, paths: Collection[str]):
-    """``tree`` with None at ``paths`` (keystr form): leaves a checkpoint does not hold."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, leaf: None if jax.tree_util.keystr(path) in paths else leaf, tree
-    )
 
 
 def _added_hparams(saved: dict[str, list], target: Any, hparams: Any) -> dict[str, Any]:
@@ -395,7 +387,10 @@ class Checkpointer:
         the buffer, if ``target`` has none), through a fresh read-only manager: orbax picks
         the item handler from the first call's arguments."""
         default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        item = _drop_empty(_without(target, added))
+        item = jax.tree_util.tree_map_with_path(  # None: the leaves the checkpoint lacks
+            lambda path, leaf: None if jax.tree_util.keystr(path) in added else leaf, target
+        )
+        item = _drop_empty(item)
         restore_args = jax.tree.map(
             lambda leaf: ocp.ArrayRestoreArgs(
                 global_shape=leaf.shape,
