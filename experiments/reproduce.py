@@ -222,23 +222,17 @@ def _barrier_students(
     """Table 5.6's 4 rows: cost reward / safety_training x alpha 0.5 / 1.0; with ``paired``
     a program per cost mode whose runs are the 2 alphas."""
     teacher = _teacher(fast, "barrier")
-    if paired:
-        return tuple(
-            Train(
-                f"barrier_{cost}",
-                preset,
-                f"{common} {teacher} --cost {cost} {alpha_sweep('0.5', '1')}".strip(),
-            )
-            for cost in ("reward", "safety_training")
-        )
+    alphas = (
+        (("", alpha_sweep("0.5", "1")),)  # (name suffix, alpha flags) per program
+        if paired
+        else tuple((f"_alpha{alpha}", ALPHA[f"alpha{alpha}"]) for alpha in ("0.5", "1.0"))
+    )
     return tuple(
         Train(
-            f"barrier_{cost}_alpha{alpha}",
-            preset,
-            f"{common} {teacher} --cost {cost} {ALPHA[f'alpha{alpha}']}".strip(),
+            f"barrier_{cost}{suffix}", preset, f"{common} {teacher} --cost {cost} {flags}".strip()
         )
         for cost in ("reward", "safety_training")
-        for alpha in ("0.5", "1.0")
+        for suffix, flags in alphas
     )
 
 

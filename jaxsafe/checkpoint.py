@@ -99,16 +99,15 @@ def _fill_empty(restored, target, added: dict[str, Any] | None = None):
     return jax.tree.unflatten(treedef, filled)
 
 
-def _added_hparams(saved: dict[str, list], target: Any, hparams: Any) -> dict[str, Any]:
-    """The hyper-parameters of ``target`` that a checkpoint of layout ``saved`` lacks
-    (written before they were hyper-parameters), with their values in ``hparams``."""
+def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: Any) -> dict:
+    """Target (layout ``current``) hyper-parameters that a checkpoint of layout ``saved``
+    lacks (written before they were ones), with their values in ``hparams``."""
     if hparams is None:
         return {}
     values = {
         ".hparams" + jax.tree_util.keystr(path): leaf
         for path, leaf in jax.tree_util.tree_flatten_with_path(hparams)[0]
     }
-    current = layout(target)
     return {path: values[path] for path in values if path in current and path not in saved}
 
 
@@ -329,8 +328,9 @@ class Checkpointer:
         meta = self.read_meta(step)
         target = target if meta.get("include_replay", True) else target.replace(replay=None)
         saved = meta.get("layout", {})
-        added = _added_hparams(saved, target, hparams)
-        problems = _diff_layouts(saved, {k: v for k, v in layout(target).items() if k not in added})
+        current = layout(target)
+        added = _added_hparams(saved, current, hparams)
+        problems = _diff_layouts(saved, {k: v for k, v in current.items() if k not in added})
         if problems:
             message = [f"checkpoint {self.step_path(step)} does not match the current setup:"]
             message += [f"  {p}" for p in problems]
