@@ -44,7 +44,8 @@ import tyro
 from jaxsafe import distributed
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params, with_policy_params
-from jaxsafe.checkpoint import BestActors, CheckpointMismatchError
+from jaxsafe.best_actors import BestActors
+from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.distributed import DistributedArgs
 from jaxsafe.envs import FetchConfig
 from jaxsafe.evaluation import default_policy

@@ -93,7 +93,7 @@ def load_policy(
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
     from jaxsafe.algos.common import policy_params, with_policy_params
-    from jaxsafe.checkpoint import BestActors
+    from jaxsafe.best_actors import BestActors
     from jaxsafe.program import restore_run
 
     if policy not in ("default", "deterministic"):

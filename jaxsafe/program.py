@@ -34,7 +34,8 @@ import numpy as np
 from jaxsafe import envs, loop, sweep
 from jaxsafe.algos import registry
 from jaxsafe.algos.common import AlgoSpec, policy_params
-from jaxsafe.checkpoint import BestActors, Checkpointer
+from jaxsafe.best_actors import BestActors
+from jaxsafe.checkpoint import Checkpointer
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.envs.pixels import PixelObsWrapper
 from jaxsafe.evaluation import make_evaluate

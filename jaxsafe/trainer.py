@@ -19,7 +19,8 @@ import numpy as np
 from jaxsafe import distributed, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params
-from jaxsafe.checkpoint import BestActors, Checkpointer, SaveSchedule
+from jaxsafe.best_actors import BestActors
+from jaxsafe.checkpoint import Checkpointer, SaveSchedule
 from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json

@@ -15,7 +15,8 @@ import pytest
 from jaxsafe import evaluate, normalization, sweep, teacher, train
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params, with_policy_params
-from jaxsafe.checkpoint import BestActors, Checkpointer
+from jaxsafe.best_actors import BestActors
+from jaxsafe.checkpoint import Checkpointer
 from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))

@@ -461,7 +461,7 @@ def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
 def test_best_actors_are_each_runs_best_evaluation(teacher_run):
     import json
 
-    from jaxsafe.checkpoint import BestActors
+    from jaxsafe.best_actors import BestActors
     from jaxsafe.program import restore_run
 
     with open(os.path.join(teacher_run, "metrics.jsonl")) as f:
@@ -498,7 +498,7 @@ def test_best_teacher_needs_saved_best_actors(teacher_run, tmp_path):
 def test_best_actors_continue_across_a_resume(teacher_run, tmp_path):
     import json
 
-    from jaxsafe.checkpoint import BestActors
+    from jaxsafe.best_actors import BestActors
 
     out = str(tmp_path / "resumed")
     extra = ["--seeds", "3", "--eval-interval", "32", "--checkpoint-interval", "32",
@@ -521,7 +521,7 @@ def test_evaluate_best_actors_equals_evaluating_each_runs_best_checkpoint(teache
     import json
 
     from jaxsafe import evaluate
-    from jaxsafe.checkpoint import BestActors
+    from jaxsafe.best_actors import BestActors
 
     def run_metrics(path, *flags):
         assert evaluate.main([teacher_run, "--out", path, *flags]) == 0
