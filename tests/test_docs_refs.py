@@ -32,7 +32,7 @@ _SPEC_RE = re.compile(rf"\bSPEC\s+({_SECTION}(?:\s*(?:,|/|and|or)\s*{_SECTION})*
 _STYLE_RE = re.compile(r"\bSTYLE\s+(?:point\s+)?(\d+(?:\.\d+)?)(?![.\d])")
 _SPEC_HEADING_RE = re.compile(r"^#{1,6}\s+([A-Z](?:\.\d+)?)(?:\.|\s)")
 _STYLE_HEADING_RE = re.compile(r"^#{1,6}\s+(\d+(?:\.\d+)?)(?:\.|\s)")
-_LINK_RE = re.compile(r"(?<!!)\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+_LINK_RE = re.compile(r"\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 _FENCE_RE = re.compile(r"^(```|~~~).*?^\1", re.S | re.M)
 
 
@@ -96,7 +96,7 @@ def anchors(markdown: str) -> set[str]:
 
 
 def broken_links(path: pathlib.Path, text: str, root: pathlib.Path) -> list[str]:
-    """``"file: target (why)"`` for relative links of ``text`` (in ``path``) that miss."""
+    """``"file: target (why)"`` for relative links and images of ``text`` (in ``path``) that miss."""
     problems = []
     root = root.resolve()
     for target in _LINK_RE.findall(_FENCE_RE.sub("", text)):
