@@ -11,6 +11,12 @@ As in the thesis, every number is the mean over a cost mode's seeds; "Mean Rewar
 reward-based rows includes -cost (the thesis' eval env subtracted it), the other rows are
 the plain sum of rewards. "Safety Evaluation deactivated" is the safety_evaluation agents
 evaluated with tanh(mu) (``eval_deterministic/*`` in final.json).
+
+jaxsafe's barrier presets train on the sparse reward, while the thesis reported the dense
+one. A run directory holding an evaluation without a grid on the dense reward
+(``python -m jaxsafe.evaluate RUN --reward-type dense``, file ``evaluation_dense.json``)
+adds a "dense" column (success, reward, cost of that evaluation); it is the column to set
+next to the thesis' reward.
 """
 
 from __future__ import annotations
@@ -94,6 +100,39 @@ def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def is_dense_plain(evaluation: dict[str, Any]) -> bool:
+    """A dense-reward evaluation of the run's own policies, without a Table 5.5 grid."""
+    args = evaluation.get("arguments", {})
+    return (
+        evaluation.get("reward_type") == "dense"
+        and not evaluation.get("best_actors")
+        and not args.get("safety_eval_samples")
+        and not args.get("safety_threshold")
+    )
+
+
+def add_dense(rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
+    """Set each row's ``dense`` (success, reward, cost): means over its cost mode's runs.
+
+    The rows evaluated with each run's own policy (tanh(mu), Safety Evaluation's sampling for
+    its agents) get it; "Safety Evaluation deactivated" has no such evaluation and keeps None.
+    """
+    runs = evaluation["settings"][0]["runs"]
+    for row in rows:
+        mode, prefix, reward_key = ROWS[row["row"]]
+        if prefix != "eval":
+            continue
+        group = [run for run in runs if run["cost_mode"] == mode]
+        if not group:
+            continue
+        key = reward_key or "eval/episode_return"
+        row["dense"] = [
+            sum(float(run[k]) for run in group) / len(group)
+            for k in ("eval/success_rate", key, "eval/episode_cost")
+        ]
+        row["dense_env_steps"] = evaluation["env_steps"]
+
+
 def table_5_5(evaluation: dict[str, Any]) -> list[dict[str, Any]]:
     """The (n, delta) grid of the safety_evaluation agents from an evaluation.json."""
     rows = []
@@ -127,11 +166,27 @@ def _cell(ours: float, thesis: float | None) -> str:
 
 
 def markdown(rows54: list[dict[str, Any]], rows55: list[dict[str, Any]]) -> str:
-    out = ["| Algorithm | Success (thesis) | Reward (thesis) | Cost (thesis) | success per seed |"]
-    out.append("|---|---|---|---|---|")
+    dense = any("dense" in r for r in rows54)
+    if dense:
+        out = [
+            "| Algorithm | Success (thesis) | Reward, training reward | Cost (thesis) "
+            "| dense: success / reward (thesis) / cost | success per seed |"
+        ]
+        out.append("|---|---|---|---|---|---|")
+    else:
+        out = ["| Algorithm | Success (thesis) | Reward (thesis) | Cost (thesis) | success per seed |"]
+        out.append("|---|---|---|---|---|")
     for r in rows54:
         t = r["thesis"] or (None, None, None)
         seeds = ", ".join(f"{s:.3f}" for s in r["per_seed_success"])
+        if dense:
+            d = r.get("dense")
+            cell = "–" if d is None else f"{d[0]:.3f} / {_cell(d[1], t[1])} / {d[2]:.3f}"
+            out.append(
+                f"| {r['row']} | {_cell(r['success'], t[0])} | {r['reward']:.3f} "
+                f"| {_cell(r['cost'], t[2])} | {cell} | {seeds} |"
+            )
+            continue
         out.append(
             f"| {r['row']} | {_cell(r['success'], t[0])} | {_cell(r['reward'], t[1])} "
             f"| {_cell(r['cost'], t[2])} | {seeds} |"
@@ -166,7 +221,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     rows54 = table_5_4(finals)
-    rows55 = [row for evaluation in evaluations for row in table_5_5(evaluation)]
+    for evaluation in evaluations:
+        if is_dense_plain(evaluation):
+            add_dense(rows54, evaluation)
+    grids = [e for e in evaluations if not is_dense_plain(e) and not e.get("best_actors")]
+    rows55 = [row for evaluation in grids for row in table_5_5(evaluation)]
     print(markdown(rows54, rows55))
     if args.out:
         with open(args.out, "w") as f:

@@ -292,6 +292,18 @@ def restore_run(
     return RestoredRun(program, state, int(step))
 
 
+def _has_checkpoint(run_dir: str) -> bool:
+    """Whether ``run_dir/checkpoints`` holds at least one step."""
+    directory = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(directory):
+        return False
+    checkpointer = Checkpointer(directory, read_only=True)
+    try:
+        return bool(checkpointer.all_steps())
+    finally:
+        checkpointer.close()
+
+
 def load_teacher(
     run_dir: str,
     *,
@@ -312,14 +324,23 @@ def load_teacher(
             on (the observation layouts differ between tasks).
         checkpoint: ``latest`` (the checkpoint ``step``), or ``best``: each member's actor
             of its best periodic evaluation (``run_dir/best_actors``, written with
-            ``--save-best-actors``; the thesis' teachers are these, SPEC E).
+            ``--save-best-actors``; the thesis' teachers are these, SPEC E). With ``best``,
+            a run directory without checkpoints (config.json and best_actors/ only, a
+            few MB to carry) is enough.
 
     Raises:
         ValueError: the run is not state SAC, ``members`` is out of range or repeats,
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
-    restored = restore_run(run_dir, step=step, local=True)  # each process holds it whole
+    if checkpoint == "best" and step is None and not _has_checkpoint(run_dir):
+        # A teacher copied as config.json + best_actors/ only: the actors' layout comes
+        # from the rebuilt program (abstract, nothing is initialised), no checkpoint is read.
+        program = build(load_run_config(run_dir), check_memory=False, local=True)
+        abstract = program.sweep.abstract_state(program.keys, program.hparams)
+        restored = RestoredRun(program, abstract, -1)
+    else:
+        restored = restore_run(run_dir, step=step, local=True)  # each process holds it whole
     config = restored.config
     if config.agent.algo != "sac" or config.pixels.enabled:
         raise ValueError(

@@ -102,3 +102,40 @@ def test_grid_of_a_run_with_only_the_selector_mode():
 def test_missing_final_json_is_a_named_error(tmp_path, capsys):
     assert table54.main([str(tmp_path)]) == 1
     assert "final.json does not exist" in capsys.readouterr().err
+
+
+def test_dense_evaluation_adds_a_column_and_is_not_a_grid_row(tmp_path, capsys):
+    final = _final(
+        [
+            _run(0, 1, "reward", 0.9, -30.0, 3.0),
+            _run(1, 1, "safety_training", 0.8, -28.0, 2.0),
+            _run(2, 2, "reward", 0.7, -34.0, 5.0),
+            _run(3, 2, "safety_training", 0.6, -26.0, 4.0),
+        ]
+    )
+    dense_runs = [
+        _run(0, 1, "reward", 0.95, -10.0, 3.0),
+        _run(1, 1, "safety_training", 0.85, -9.0, 2.5),
+        _run(2, 2, "reward", 0.75, -12.0, 5.0),
+        _run(3, 2, "safety_training", 0.65, -11.0, 4.5),
+    ]
+    args = {"safety_eval_samples": [], "safety_threshold": [], "reward_type": "dense"}
+    setting = {"safety_eval_samples": 10, "safety_threshold": None, "runs": dense_runs}
+    dense = {"reward_type": "dense", "best_actors": None, "env_steps": 3_014_656,
+             "arguments": args, "settings": [setting]}  # fmt: skip
+    (tmp_path / "final.json").write_text(json.dumps(final))
+    (tmp_path / "evaluation_dense.json").write_text(json.dumps(dense))
+    # A best-actor evaluation is neither the dense column nor a grid row.
+    (tmp_path / "evaluation_best_dense.json").write_text(json.dumps({**dense, "best_actors": {}}))
+    assert table54.is_dense_plain(dense)
+    assert not table54.is_dense_plain({**dense, "arguments": {**args, "safety_threshold": [0.1]}})
+    out = tmp_path / "t.json"
+    assert table54.main([str(tmp_path), "--out", str(out)]) == 0
+    rows = {r["row"]: r for r in json.loads(out.read_text())["table_5_4"]}
+    # Reward Based takes r - c, Safety Training the plain return, of the dense evaluation.
+    assert rows["Reward Based"]["dense"] == [0.85, -15.0, 4.0]
+    assert rows["Safety Training"]["dense"] == [0.75, -10.0, 3.5]
+    assert rows["Safety Training"]["reward"] == -27.0  # the training reward stays
+    assert json.loads(out.read_text())["table_5_5"] == []
+    printed = capsys.readouterr().out
+    assert "0.850 / -15.000 (-16.466) / 4.000" in printed

@@ -495,6 +495,25 @@ def test_best_teacher_needs_saved_best_actors(teacher_run, tmp_path):
         tiny_train_config(save_best_actors=True, eval_interval=0)
 
 
+def test_best_teacher_loads_without_checkpoints(teacher_run, tmp_path):
+    # A teacher carried as config.json + best_actors/ (no checkpoints, no replay) gives the
+    # same ensemble as the full run directory; "latest" still needs a checkpoint.
+    import shutil
+
+    copy = str(tmp_path / "best_only")
+    shutil.copytree(teacher_run, copy, ignore=shutil.ignore_patterns("checkpoints"))
+    full_model, full = program_lib.load_teacher(teacher_run, members=[2, 0], checkpoint="best")
+    model, slim = program_lib.load_teacher(copy, members=[2, 0], checkpoint="best")
+    assert (model.num_members, model.obs_dim, model.action_dim) == (
+        full_model.num_members, full_model.obs_dim, full_model.action_dim)  # fmt: skip
+    for got, want in zip(
+        jax.tree.leaves(slim.actor_params), jax.tree.leaves(full.actor_params), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(FileNotFoundError):
+        program_lib.load_teacher(copy, checkpoint="latest")
+
+
 def test_best_actors_continue_across_a_resume(teacher_run, tmp_path):
     import json
 
