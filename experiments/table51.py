@@ -8,7 +8,9 @@ with its best periodic evaluation's actor, 1000 episodes, seed 582784::
     python experiments/table51.py --reach runs/teacher_reach --push runs/teacher_push \\
         --barrier runs/teacher_barrier --out table51.json
 
-Give any subset of the three. It prints the table as Markdown, one row per member and the
+Give any subset of the three. A teacher that is a part of a larger program (for example
+the Table 5.4 program's Reward Based runs) is picked with ``--members`` (run indices of
+its evaluation, for every teacher given). It prints the table as Markdown, one row per member and the
 mean, with the thesis' numbers (SPEC E) in brackets. The barrier's "Episode Reward"
 includes -cost, as the thesis' (its teachers were trained and evaluated with cost =
 reward).
@@ -35,7 +37,9 @@ THESIS_TABLE_5_1: dict[str, list[tuple[float, float, float | None]]] = {
 }
 
 
-def teacher_rows(env: str, evaluation: dict[str, Any]) -> dict[str, Any]:
+def teacher_rows(
+    env: str, evaluation: dict[str, Any], members: list[int] | None = None
+) -> dict[str, Any]:
     """The members' and mean numbers of one teacher's ``evaluation.json``.
 
     Raises:
@@ -49,8 +53,18 @@ def teacher_rows(env: str, evaluation: dict[str, Any]) -> dict[str, Any]:
     if len(evaluation["settings"]) != 1:
         raise ValueError(f"the {env} evaluation has {len(evaluation['settings'])} settings, not 1")
     setting = evaluation["settings"][0]
+    runs = setting["runs"]
+    if members is not None:
+        by_index = {int(run["index"]): run for run in runs}
+        missing = [m for m in members if m not in by_index]
+        if missing or len(set(members)) != len(members):
+            raise ValueError(
+                f"--members {members}: the {env} evaluation has runs {sorted(by_index)} "
+                "(give distinct indices among them)"
+            )
+        runs = [by_index[m] for m in members]
     members = []
-    for run in setting["runs"]:
+    for run in runs:
         with_cost = run.get("cost_mode") == "reward"
         reward_key = "eval/episode_return_minus_cost" if with_cost else "eval/episode_return"
         members.append(
@@ -107,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.add_argument(flag, metavar="RUN", help=f"the {env} teacher run directory")
     parser.add_argument("--evaluation", default="evaluation.json",
                         help="the evaluation file in each RUN (default: evaluation.json)")
+    parser.add_argument("--members", type=int, nargs="+",
+                        help="the run indices that form the teacher (default: all runs)")
     parser.add_argument("--out", help="also write the tables as JSON")
     args = parser.parse_args(argv)
     given = [(env, run) for env, run in (("FetchReach", args.reach), ("FetchPush", args.push),
@@ -120,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
             trained_on = config["env"]
             if trained_on != env:
                 raise ValueError(f"{run} was trained on {trained_on}, not on {env}")
-            tables.append(teacher_rows(env, load_json(os.path.join(run, args.evaluation))))
+            evaluation = load_json(os.path.join(run, args.evaluation))
+            tables.append(teacher_rows(env, evaluation, args.members))
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -15,7 +15,7 @@ def _run(root, env, members, best=True, cost_mode="none"):
     with open(os.path.join(root, "config.json"), "w") as f:
         json.dump({"config": {"env": env}}, f)
     runs = [
-        {"name": f"seed{i}", "cost_mode": cost_mode, "eval/success_rate": s,
+        {"index": i, "name": f"seed{i}", "cost_mode": cost_mode, "eval/success_rate": s,
          "eval/episode_return": r, "eval/episode_cost": c,
          "eval/episode_return_minus_cost": r - c}
         for i, (s, r, c) in enumerate(members)
@@ -55,3 +55,18 @@ def test_named_errors(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         table51.main([])
+
+
+def test_members_pick_a_teacher_out_of_a_larger_program(tmp_path, capsys):
+    # e.g. the Reward Based runs 0 and 2 of a program that also trained other cost modes
+    barrier = _run(str(tmp_path / "b"), "FetchPushBarrier",
+                   [(0.7, -14.0, 1.0), (0.1, -50.0, 0.0), (0.9, -12.0, 3.0)], cost_mode="reward")
+    out = str(tmp_path / "t.json")
+    assert table51.main(["--barrier", barrier, "--members", "2", "0", "--out", out]) == 0
+    with open(out) as f:
+        table = json.load(f)["table_5_1"][0]
+    assert [m["name"] for m in table["members"]] == ["seed2", "seed0"]
+    assert table["mean"] == pytest.approx({"success": 0.8, "reward": -15.0, "cost": 2.0})
+    capsys.readouterr()
+    assert table51.main(["--barrier", barrier, "--members", "0", "3"]) == 1
+    assert "--members [0, 3]" in capsys.readouterr().err
