@@ -33,7 +33,8 @@ Protocols (``--protocol``):
 the preset says so, not yet measured.
 
 - 5.1: teachers ``reach_fast`` (20k env steps), ``push_fast`` (``--no-checkpoint-replay``)
-  and ``barrier_table54 --cost reward`` (4 M env steps), each with the thesis teachers'
+  and ``barrier_her_wide --cost reward`` (3 M env steps; its Reward Based runs in the
+  Table 5.4 program were measured at 0.937 as a teacher), each with the thesis teachers'
   seeds, ``--save-best-actors`` and Table 5.1's evaluation seed; then ``jaxsafe.evaluate
   --best-actors`` on each.
 - 5.2: the Reach teacher, then 6 programs ``reach_pixels_drq --seeds 3`` (DrQ + robot,
@@ -46,9 +47,10 @@ the preset says so, not yet measured.
   64 128, 2 M env steps, eval seed 121320, 3 seeds): adaptive alpha (reward_based,
   R_min -20) as one program, and ``--sweep.pr-alpha 0 0.5 1`` (the no-teacher row and
   constant alpha 0.5 and 1.0) as another.
-- 5.4 (and 5.5): ``barrier_table54 --sweep.cost reward safety_training safety_evaluation
-  lagrangian`` (12 agents in one program), then the (n, delta) grid of Table 5.5 with
-  ``jaxsafe.evaluate``.
+- 5.4 (and 5.5): ``barrier_her_wide --sweep.cost reward safety_training safety_evaluation
+  lagrangian`` (12 agents in one program; the hindsight recipe with a scripted warm-up,
+  measured: about 12 minutes of training on one H200), then the (n, delta) grid of Table
+  5.5 with ``jaxsafe.evaluate`` on the dense reward (the thesis' returns are dense).
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 2 M env steps, eval seed 652508, 1 seed) with ``--cost reward`` or
   ``safety_training``, each program ``--sweep.pr-alpha 0.5 1``.
@@ -253,8 +255,8 @@ FAST_TEACHERS = {
     ),
     "barrier": Train(
         "teacher_barrier",
-        "barrier_table54",
-        f"--cost reward --total-env-steps 4000000 {TEACHER_SEEDS['barrier']} {TEACHER_FAST}",
+        "barrier_her_wide",
+        f"--cost reward {TEACHER_SEEDS['barrier']} {TEACHER_FAST}",
     ),
 }
 THESIS_TEACHERS = {task: Train(f"teacher_{task}", f"teacher_{task}") for task in TEACHER_SEEDS}
@@ -271,8 +273,8 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
             *_push_students("reach_pixels_drq", FAST_PUSH, "", fast=True, paired=True),
         ),
         "5.4": (
-            Train("table54", "barrier_table54", f"--sweep.cost {FAST_COST_MODES}"),
-            Evaluate("table54", TABLE_5_5_GRID),
+            Train("table54", "barrier_her_wide", f"--sweep.cost {FAST_COST_MODES}"),
+            Evaluate("table54", f"{TABLE_5_5_GRID} --reward-type dense"),
         ),
         "5.6": (
             *_evaluated(FAST_TEACHERS["barrier"]),

@@ -210,6 +210,25 @@ BARRIER_HER = PUSH_HER.replace(
     checkpoint_replay=False,
 )
 
+# BARRIER_HER at PUSH_HER_WIDE's width, keeping the scripted warm-up (153,600 steps, 150
+# per env), with best actors and the replay in checkpoints (exact resume). Measured on one
+# H200 with --sweep.cost reward safety_training safety_evaluation lagrangian (12 agents,
+# 3 M env steps each, 5.1k to 5.4k env steps/s per agent, about 12 minutes of training;
+# benchmarks/results/barrier_her_scripted_all_h200): final success Safety Training 0.964
+# (cost 2.06), reward 0.955 (3.01), safety_evaluation 0.944 (4.65), lagrangian 0.000 (its
+# multiplier grows to about 60 against the default cost limit 1.0). From random actions
+# (--init-policy random) this width stayed at 0.000 for 2.03 M env steps.
+BARRIER_HER_WIDE = BARRIER_HER.replace(
+    num_envs=1024,
+    batch_size=4096,
+    updates_per_iteration=16,
+    init_steps=153_600,
+    log_interval=65_536,
+    eval_interval=262_144,
+    save_best_actors=True,
+    checkpoint_replay=True,
+)
+
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
@@ -332,6 +351,7 @@ PRESETS: dict[str, TrainConfig] = {
     "push_her": PUSH_HER,
     "push_her_wide": PUSH_HER_WIDE,
     "barrier_her": BARRIER_HER,
+    "barrier_her_wide": BARRIER_HER_WIDE,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from jaxsafe import train
-from jaxsafe.config import TrainConfig, from_dict
+from jaxsafe.config import SweepConfig, TrainConfig, from_dict
 from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -308,6 +308,17 @@ def test_target_entropy_reaches_the_agent_and_is_checked():
             "push_her_wide",
             "benchmarks/results/push_her_wide_h100/run_3m",
             dict(seeds=3, target_success=0.95, max_train_seconds=400.0),
+        ),
+        (
+            "barrier_her_wide",
+            "benchmarks/results/barrier_her_scripted_all_h200",
+            dict(
+                cost="none",  # --sweep.cost replaces the preset's single mode
+                sweep=SweepConfig(
+                    cost=("reward", "safety_training", "safety_evaluation", "lagrangian")
+                ),
+                max_train_seconds=200.0,  # the last of its three calls
+            ),
         ),
     ],
 )
