@@ -289,37 +289,52 @@ def results(run: RunDir) -> dict[str, Any] | None:
 def teacher_success(run: RunDir) -> dict[str, Any] | None:
     """The mean success of the teacher a student run was trained with (None: no teacher).
 
-    Reads the teacher run's ``evaluation.json`` when it evaluated the best actors (what
-    the student's ``--teacher-checkpoint best`` uses; Table 5.1), else its final.json.
+    Reads the teacher run's evaluation of its best actors when there is one (what the
+    student's ``--teacher-checkpoint best`` uses; Table 5.1): ``evaluation.json``, else
+    the first other ``evaluation*.json`` by name that evaluated the best actors without a
+    grid; else its final.json. With ``--teacher-members`` the mean is over those runs.
     The teacher path in config.json is absolute; when it does not exist (run directories
     copied elsewhere) a directory of the same name next to the student is used.
     """
     teacher = run.config.get("teacher")
     if not teacher:
         return None
+    members = [int(m) for m in run.config.get("teacher_members") or ()] or None
     beside = os.path.join(
         os.path.dirname(os.path.normpath(run.path)), os.path.basename(os.path.normpath(teacher))
     )
-    candidates = [teacher, beside]
-    for path in candidates:
-        evaluation = os.path.join(path, "evaluation.json")
-        if os.path.exists(evaluation):
-            data = load_json(evaluation)
-            if data.get("best_actors") and data.get("settings"):
-                success = _mean_success(data["settings"][0], evaluation)
+    for path in (teacher, beside):
+        if not os.path.isdir(path):
+            continue
+        names = sorted(n for n in os.listdir(path) if n.startswith("evaluation"))
+        names.sort(key=lambda n: n != "evaluation.json")
+        for name in names:
+            if not name.endswith(".json"):
+                continue
+            data = load_json(os.path.join(path, name))
+            if data.get("best_actors") and len(data.get("settings") or ()) == 1:
+                where = os.path.join(path, name)
+                success = _mean_success(data["settings"][0], where, members)
                 return {"path": path, "success": success, "source": "best actors"}
         final = os.path.join(path, "final.json")
         if os.path.exists(final):
-            success = _mean_success(load_json(final), final)
+            success = _mean_success(load_json(final), final, members)
             return {"path": path, "success": success, "source": "final.json"}
     return {"path": teacher, "success": None, "source": "not found"}
 
 
-def _mean_success(data: Any, path: str) -> float:
+def _mean_success(data: Any, path: str, members: list[int] | None = None) -> float:
     try:
-        return float(data["mean"]["eval/success_rate"])
+        if members is None:
+            return float(data["mean"]["eval/success_rate"])
+        by_index = {int(r["index"]): float(r["eval/success_rate"]) for r in data["runs"]}
+        return sum(by_index[m] for m in members) / len(members)
     except (KeyError, TypeError, ValueError) as error:
-        raise ValueError(f"{path} has no mean eval/success_rate ({error!r})") from error
+        raise ValueError(
+            f"{path} has no mean eval/success_rate"
+            + ("" if members is None else f" of the teacher members {members}")
+            + f" ({error!r})"
+        ) from error
 
 
 def format_seconds(timing_: dict[str, Any]) -> str:

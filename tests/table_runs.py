@@ -127,9 +127,11 @@ def write_run(
     return path
 
 
-def write_teacher_evaluation(path: str, successes: list[float]) -> None:
-    """An ``evaluate --best-actors`` evaluation.json for the teacher run at ``path``."""
-    runs = [{"name": f"seed{i}", "cost_mode": "none", "eval/success_rate": s,
+def write_teacher_evaluation(
+    path: str, successes: list[float], name: str = "evaluation.json"
+) -> None:
+    """An ``evaluate --best-actors`` evaluation file for the teacher run at ``path``."""
+    runs = [{"index": i, "name": f"seed{i}", "cost_mode": "none", "eval/success_rate": s,
              "eval/episode_return": -1.0, "eval/episode_cost": 0.0}
             for i, s in enumerate(successes)]  # fmt: skip
     mean = {"eval/success_rate": sum(successes) / len(successes), "eval/episode_return": -1.0,
@@ -137,6 +139,6 @@ def write_teacher_evaluation(path: str, successes: list[float]) -> None:
     setting = {"safety_eval_samples": 10, "safety_threshold": None, "episodes": 1000,
                "eval_seed": 582784, "mean": mean, "runs": runs}  # fmt: skip
     write_json(
-        os.path.join(path, "evaluation.json"),
+        os.path.join(path, name),
         {"run": path, "best_actors": {"score": [0.0] * len(runs)}, "settings": [setting]},
     )

@@ -225,3 +225,20 @@ def test_traced_pr_alpha_labels_the_row_and_a_swept_program_gives_a_row_per_alph
         json.dump(final, f)
     assert pixel_tables.main(["5.3", path]) == 1
     assert "has no run with grid pr_alpha 0" in capsys.readouterr().err
+
+
+def test_teacher_success_is_the_mean_of_the_teacher_members(tmp_path):
+    # A teacher picked out of a larger program (--teacher-members), evaluated into a file
+    # other than evaluation.json (here the Table 5.4 program's evaluation_best_dense.json).
+    from experiments import rundirs
+
+    teacher = write_run(str(tmp_path / "teacher_barrier"), {"env": "FetchPushBarrier"},
+                        [(0.1, -5.0, 0.0)] * 4)  # fmt: skip
+    write_teacher_evaluation(teacher, [0.9, 0.0, 0.7, 0.0], name="evaluation_best_dense.json")
+    student = _student(env="FetchPushBarrier", teacher=teacher, seeds=1)
+    picked = write_run(str(tmp_path / "s"), student | {"teacher_members": [2, 0]},
+                       [(0.5, -9.0, 1.0)])  # fmt: skip
+    every = write_run(str(tmp_path / "t"), student, [(0.5, -9.0, 1.0)])
+    got = rundirs.teacher_success(rundirs.read_run(picked))
+    assert got["source"] == "best actors" and got["success"] == pytest.approx(0.8)
+    assert rundirs.teacher_success(rundirs.read_run(every))["success"] == pytest.approx(0.4)
