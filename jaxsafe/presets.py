@@ -215,8 +215,8 @@ BARRIER_HER = PUSH_HER.replace(
 # H200 with --sweep.cost reward safety_training safety_evaluation lagrangian (12 agents,
 # 3 M env steps each, 5.1k to 5.4k env steps/s per agent, about 12 minutes of training;
 # benchmarks/results/barrier_her_scripted_all_h200): final success Safety Training 0.964
-# (cost 2.06), reward 0.955 (3.01), safety_evaluation 0.944 (4.65), lagrangian 0.000 (its
-# multiplier grows to about 60 against the default cost limit 1.0). From random actions
+# (cost 2.06), reward 0.955 (3.01), safety_evaluation 0.944 (4.65), lagrangian 0.000 (it
+# holds its cost value at the default limit 1.0; a solving policy's is about 3.6). From random actions
 # (--init-policy random) this width stayed at 0.000 for 2.03 M env steps.
 BARRIER_HER_WIDE = BARRIER_HER.replace(
     num_envs=1024,
