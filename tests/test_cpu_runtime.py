@@ -1,7 +1,8 @@
 """Regressions for jax 0.10's CPU-runtime deadlock on small machines (2 cores).
 
 Each case runs in a subprocess with a timeout, so a regression fails instead of hanging
-the suite.
+the suite. The subprocesses use the tests' compilation cache: the deadlocks are in running
+the programs (the cache key includes the XLA flags, so a missing flag is a cache miss).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ def test_batched_thesis_init_does_not_deadlock():
     code = textwrap.dedent(
         """
         import jax, jax.numpy as jnp
+        jax.config.update("jax_compilation_cache_dir", "/tmp/jaxsafe_test_jax_cache")
         from jaxsafe.algos import hyperparams, sac
         cfg = sac.SACConfig(obs_dim=31, action_dim=4, network="thesis",
                             cost_mode="safety_training")
@@ -48,6 +50,7 @@ def test_many_fetch_push_envs_step_on_cpu():
         import os
         import jaxsafe.envs as E
         import jax, jax.numpy as jnp
+        jax.config.update("jax_compilation_cache_dir", "/tmp/jaxsafe_test_jax_cache")
         assert "concurrency_optimized_scheduler=false" in os.environ["XLA_FLAGS"]
         env = E.make("FetchPush")
         state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 1024))

@@ -14,7 +14,7 @@ def test_adapter_interface_and_brax_sac_runs():
 
     env = make_brax_env("FetchReach")
     assert env.observation_size == 16 and env.action_size == 4
-    state = env.reset(jax.random.PRNGKey(0))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))  # eager: seconds of op-by-op compiles
     assert state.obs.shape == (16,)
     assert not env.jaxsafe_env.config.auto_reset  # brax's wrappers do the resets
 

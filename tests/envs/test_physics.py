@@ -98,7 +98,7 @@ def test_long_random_rollouts_stay_finite_and_on_the_table():
         s = jax.vmap(env.step)(s, a)
         return s, (s.obs["observation"], s.cost)
 
-    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), n))
     _, (obs, cost) = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, actions)
     obs = np.asarray(obs)
     assert np.all(np.isfinite(obs)) and np.all(np.isfinite(np.asarray(cost)))

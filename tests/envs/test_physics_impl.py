@@ -64,7 +64,7 @@ def test_select_data_takes_the_shared_warp_buffers_from_old():
 
 def test_select_data_of_the_jax_impl_is_the_plain_select():
     env = E.make("FetchReach", physics_impl="jax")
-    both = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2)).data
+    both = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 2)).data
     first, second = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
     for pred, expected in ((True, first), (False, second)):
         picked = physics.select_data(jnp.array(pred), first, second)
