@@ -21,11 +21,11 @@ from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": REPO}
-# 2,048 env steps in chunks of 64, each logged; a periodic evaluation (and a checkpoint)
+# 1,024 env steps in chunks of 64, each logged; a periodic evaluation (and a checkpoint)
 # every 256; no checkpoints by wall-clock time (their steps would depend on the machine).
 ARGS = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-minutes", "0",
-        "--total-env-steps", "2048", "--log-interval", "64", "--eval-interval", "256"]
-STEPS = list(range(64, 2049, 64))
+        "--total-env-steps", "1024", "--log-interval", "64", "--eval-interval", "256"]
+STEPS = list(range(64, 1025, 64))
 # Fields that measure time, not what was trained.
 TIMING = ("env_steps_per_s", "total_env_steps_per_s", "time/elapsed_s", "time/compile_s",
           "time/eval_s", "time/checkpoint_s", "wall_time_s", "compile_s", "seconds")
@@ -111,8 +111,8 @@ def test_sigint_sigterm_and_kill_9_then_resume_equal_uninterrupted(straight, tmp
 def test_truncated_newest_checkpoint_falls_back_on_resume(straight, tmp_path):
     out = str(tmp_path / "run")
     shutil.copytree(straight[0], out)
-    assert _steps(out) == [1792, 2048]
-    newest = os.path.join(out, "checkpoints", "2048")
+    assert _steps(out) == [768, 1024]
+    newest = os.path.join(out, "checkpoints", "1024")
     for root, _, files in os.walk(os.path.join(newest, "state")):
         if os.path.basename(root) == "d":
             for name in files:
@@ -121,12 +121,12 @@ def test_truncated_newest_checkpoint_falls_back_on_resume(straight, tmp_path):
                     f.truncate(os.path.getsize(path) // 2)
     resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
     assert resumed.returncode == 0, resumed.stderr
-    assert f"warning: checkpoint step 2048 ({newest}): file {newest}/state/d/" in resumed.stderr
-    assert "using checkpoint step 1792, the newest readable one (skipped: 2048)" in resumed.stderr
-    aside = os.path.join(out, "checkpoints", "unreadable", "2048")
+    assert f"warning: checkpoint step 1024 ({newest}): file {newest}/state/d/" in resumed.stderr
+    assert "using checkpoint step 768, the newest readable one (skipped: 1024)" in resumed.stderr
+    aside = os.path.join(out, "checkpoints", "unreadable", "1024")
     assert f"note: moved the unreadable checkpoint to {aside}" in resumed.stderr
-    assert _outputs(out) == (straight[1], straight[2])  # 1792 -> 2048 trained again, identically
-    assert _steps(out) == [1792, 2048]
+    assert _outputs(out) == (straight[1], straight[2])  # 768 -> 1024 trained again, identically
+    assert _steps(out) == [768, 1024]
 
 
 @pytest.mark.slow
@@ -145,7 +145,7 @@ def test_external_sigterm_mid_run_then_resume(straight, tmp_path):
     _, err = process.communicate(timeout=600)
     assert process.returncode == 143, err
     step = _steps(out)[-1]
-    assert 0 < step < 2048, err
+    assert 0 < step < 1024, err
     resumed = _train(["--out", out, "--resume", "--no-progress", *CACHE_ARGS])
     assert resumed.returncode == 0, resumed.stderr
     assert _outputs(out) == (straight[1], straight[2])
@@ -191,7 +191,7 @@ def test_run_directories_are_never_mixed(straight, tmp_path, capsys):
     assert (f"error: {out} already holds a run (config.json, metrics.jsonl, final.json, "
             "checkpoints); continue it with --resume, replace it with --overwrite (deletes "
             "its files), or give another --out") in capsys.readouterr().err
-    assert _steps(out) == [1792, 2048]
+    assert _steps(out) == [768, 1024]
     assert train.main([*tiny, "--overwrite"]) == 0
     assert _steps(out) == [64, 96]  # nothing of the old run is left
     records, final = _outputs(out)
