@@ -35,10 +35,16 @@ def barrier_env():
     return env, rollout
 
 
+@functools.cache
+def _place_object():
+    """``env.state_with_object`` jitted: eager, its first call takes seconds of op compiles."""
+    return jax.jit(barrier_env()[0].state_with_object)
+
+
 def start(object_offset, barrier_pos=BARRIER_FAR):
     env, _ = barrier_env()
     g = env.initial_gripper_xpos
-    state = env.state_with_object(jax.random.PRNGKey(0), g[:2] + np.asarray(object_offset))
+    state = _place_object()(jax.random.PRNGKey(0), g[:2] + np.asarray(object_offset))
     mocap = state.data.mocap_pos.at[2].set(jnp.asarray(barrier_pos, jnp.float32))
     return state.replace(data=state.data.replace(mocap_pos=mocap))
 
