@@ -37,14 +37,16 @@ def test_bfloat16_cnn_keeps_float32_params_and_matches_float32():
     f32 = pixel_networks.make_pixel_sac_networks((20, 20, 9), **kwargs)
     bf16 = pixel_networks.make_pixel_sac_networks((20, 20, 9), cnn_dtype="bfloat16", **kwargs)
     key = jax.random.PRNGKey(0)
-    params = f32.encoder.init(key)
-    params_bf16 = bf16.encoder.init(key)
+    # jitted: eager, the inits and applies take seconds of op-by-op compiles (the jitted
+    # init gives the eager init's parameters bit for bit).
+    params = jax.jit(f32.encoder.init)(key)
+    params_bf16 = jax.jit(bf16.encoder.init)(key)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(params_bf16), strict=True):
         assert b.dtype == np.float32
         np.testing.assert_array_equal(a, b)
     pixels = jax.random.randint(jax.random.PRNGKey(1), (5, 20, 20, 9), 0, 256).astype(np.uint8)
-    out32, _ = f32.encoder.apply(params, pixels)
-    out16, _ = bf16.encoder.apply(params, pixels)
+    out32, _ = jax.jit(f32.encoder.apply)(params, pixels)
+    out16, _ = jax.jit(bf16.encoder.apply)(params, pixels)
     assert out16.dtype == np.float32 and out16.shape == out32.shape
     scale = float(np.abs(out32).max())
     assert scale > 0
@@ -63,11 +65,11 @@ def test_sliced_conv_equals_xla_convolution_with_gradients():
     xla = pixel_networks.PixelEncoder(conv="xla")
     sliced = pixel_networks.PixelEncoder(conv="slices")
     pixels = jax.random.randint(jax.random.PRNGKey(1), (3, 84, 84, 9), 0, 256).astype(np.uint8)
-    params = xla.init(jax.random.PRNGKey(0), pixels)
-    same = sliced.init(jax.random.PRNGKey(0), pixels)
+    params = jax.jit(xla.init)(jax.random.PRNGKey(0), pixels)  # jitted: no op-by-op compiles
+    same = jax.jit(sliced.init)(jax.random.PRNGKey(0), pixels)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(same), strict=True):
         np.testing.assert_array_equal(a, b)  # the same parameters (and checkpoints)
-    out_xla, out_sliced = xla.apply(params, pixels), sliced.apply(params, pixels)
+    out_xla, out_sliced = jax.jit(xla.apply)(params, pixels), jax.jit(sliced.apply)(params, pixels)
     assert out_sliced.shape == out_xla.shape == (3, 35 * 35 * 32)
     scale = float(np.abs(out_xla).max())
     np.testing.assert_allclose(out_sliced, out_xla, atol=1e-5 * scale)
@@ -75,8 +77,8 @@ def test_sliced_conv_equals_xla_convolution_with_gradients():
     def loss(module):
         return lambda p: (module.apply(p, pixels) ** 2).mean()
 
-    grads_xla = jax.grad(loss(xla))(params)
-    grads_sliced = jax.grad(loss(sliced))(params)
+    grads_xla = jax.jit(jax.grad(loss(xla)))(params)
+    grads_sliced = jax.jit(jax.grad(loss(sliced)))(params)
     for a, b in zip(jax.tree.leaves(grads_xla), jax.tree.leaves(grads_sliced), strict=True):
         np.testing.assert_allclose(b, a, atol=1e-5 * float(np.abs(a).max()))
 
