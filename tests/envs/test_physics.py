@@ -35,10 +35,16 @@ def barrier_env():
     return env, rollout
 
 
+@functools.cache
+def _place_object():
+    """``env.state_with_object`` jitted: eager, its first call takes seconds of op compiles."""
+    return jax.jit(barrier_env()[0].state_with_object)
+
+
 def start(object_offset, barrier_pos=BARRIER_FAR):
     env, _ = barrier_env()
     g = env.initial_gripper_xpos
-    state = env.state_with_object(jax.random.PRNGKey(0), g[:2] + np.asarray(object_offset))
+    state = _place_object()(jax.random.PRNGKey(0), g[:2] + np.asarray(object_offset))
     mocap = state.data.mocap_pos.at[2].set(jnp.asarray(barrier_pos, jnp.float32))
     return state.replace(data=state.data.replace(mocap_pos=mocap))
 
@@ -98,7 +104,7 @@ def test_long_random_rollouts_stay_finite_and_on_the_table():
         s = jax.vmap(env.step)(s, a)
         return s, (s.obs["observation"], s.cost)
 
-    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), n))
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(1), n))
     _, (obs, cost) = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state, actions)
     obs = np.asarray(obs)
     assert np.all(np.isfinite(obs)) and np.all(np.isfinite(np.asarray(cost)))
