@@ -306,11 +306,8 @@ def teacher_success(run: RunDir) -> dict[str, Any] | None:
     for path in (teacher, beside):
         if not os.path.isdir(path):
             continue
-        names = sorted(n for n in os.listdir(path) if n.startswith("evaluation"))
-        names.sort(key=lambda n: n != "evaluation.json")
-        for name in names:
-            if not name.endswith(".json"):
-                continue
+        names = [n for n in os.listdir(path) if n.startswith("evaluation") and n.endswith(".json")]
+        for name in sorted(names, key=lambda n: (n != "evaluation.json", n)):
             data = load_json(os.path.join(path, name))
             if data.get("best_actors") and len(data.get("settings") or ()) == 1:
                 where = os.path.join(path, name)

@@ -185,15 +185,16 @@ PUSH_HER = TrainConfig.from_flat(
 # 0.95 passed 189 s after the start (compile included), final 1000 episodes 0.965. The
 # same width on FetchPushBarrier (reward and safety_training x 3 seeds, 153,600 random
 # steps) stayed at 0.000 for 2.03 M env steps (benchmarks/results/barrier_her_wide_h100).
-PUSH_HER_WIDE = PUSH_HER.replace(
-    init_policy="random",
+# The GPU width of the hindsight recipe (shared by the *_her_wide presets).
+_HER_GPU_WIDTH = dict(
     num_envs=1024,
     batch_size=4096,
     updates_per_iteration=16,
-    init_steps=102_400,
-    total_env_steps=3_000_000,
     log_interval=65_536,
     eval_interval=262_144,
+)
+PUSH_HER_WIDE = PUSH_HER.replace(
+    init_policy="random", init_steps=102_400, total_env_steps=3_000_000, **_HER_GPU_WIDTH
 )
 
 # PUSH_HER on FetchPushBarrier for the Table 5.4 program (--sweep.cost ...): the thesis
@@ -216,17 +217,10 @@ BARRIER_HER = PUSH_HER.replace(
 # 3 M env steps each, 5.1k to 5.4k env steps/s per agent, about 12 minutes of training;
 # benchmarks/results/barrier_her_scripted_all_h200): final success Safety Training 0.964
 # (cost 2.06), reward 0.955 (3.01), safety_evaluation 0.944 (4.65), lagrangian 0.000 (it
-# holds its cost value at the default limit 1.0; a solving policy's is about 3.6). From random actions
-# (--init-policy random) this width stayed at 0.000 for 2.03 M env steps.
+# holds its cost value at the default limit 1.0; a solving policy's is about 3.6). From
+# random actions (--init-policy random) this width stayed at 0.000 for 2.03 M env steps.
 BARRIER_HER_WIDE = BARRIER_HER.replace(
-    num_envs=1024,
-    batch_size=4096,
-    updates_per_iteration=16,
-    init_steps=153_600,
-    log_interval=65_536,
-    eval_interval=262_144,
-    save_best_actors=True,
-    checkpoint_replay=True,
+    init_steps=153_600, save_best_actors=True, checkpoint_replay=True, **_HER_GPU_WIDTH
 )
 
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
