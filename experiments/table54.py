@@ -69,15 +69,34 @@ ROWS: dict[str, tuple[str, str, str]] = {
 }
 
 
+def _setting(run: dict[str, Any]) -> str:
+    """The run's swept values other than the seed and cost mode (``cost_limit=2``), or ''."""
+    return ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in sorted(run.get("grid", {}).items()))  # fmt: skip
+
+
+def _groups(runs: list[dict[str, Any]], mode: str) -> list[tuple[str, list[dict[str, Any]]]]:
+    """``(setting, runs)`` of one cost mode, one group per swept setting, in run order."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for run in runs:
+        if run["cost_mode"] == mode:
+            groups.setdefault(_setting(run), []).append(run)
+    return list(groups.items())
+
+
+def _row_name(row: str, setting: str) -> str:
+    return f"{row}, {setting}" if setting else row
+
+
 def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per Table 5.4 line whose cost mode is in ``finals``; means over seeds."""
+    """One row per Table 5.4 line whose cost mode is in ``finals`` (one per swept setting
+    of that mode, such as ``--sweep.cost-limit``); means over seeds."""
     runs = [run for final in finals for run in final["runs"]]
     steps = sorted({int(final["env_steps"]) for final in finals})
     rows = []
-    for row, (mode, prefix, reward_key) in ROWS.items():
-        group = [run for run in runs if run["cost_mode"] == mode]
-        if not group:
-            continue
+    for (row, (mode, prefix, reward_key)), (setting, group) in (
+        (item, g) for item in ROWS.items() for g in _groups(runs, item[1][0])
+    ):
         reward_key = reward_key or f"{prefix}/episode_return"
 
         def mean(key: str, group: list[dict[str, Any]] = group) -> float:
@@ -85,7 +104,8 @@ def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
         rows.append(
             {
-                "row": row,
+                "row": _row_name(row, setting),
+                "setting": setting,
                 "cost_mode": mode,
                 "seeds": [run["seed"] for run in group],
                 "env_steps": steps,
@@ -94,7 +114,7 @@ def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "cost": mean(f"{prefix}/episode_cost"),
                 "per_seed_success": [float(run[f"{prefix}/success_rate"]) for run in group],
                 "per_seed_cost": [float(run[f"{prefix}/episode_cost"]) for run in group],
-                "thesis": THESIS_TABLE_5_4.get(row),
+                "thesis": None if setting else THESIS_TABLE_5_4.get(row),
             }
         )
     return rows
@@ -119,10 +139,10 @@ def add_dense(rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
     """
     runs = evaluation["settings"][0]["runs"]
     for row in rows:
-        mode, prefix, reward_key = ROWS[row["row"]]
+        mode, prefix, reward_key = ROWS[row["row"].split(", ")[0]]
         if prefix != "eval":
             continue
-        group = [run for run in runs if run["cost_mode"] == mode]
+        group = [r for r in runs if r["cost_mode"] == mode and _setting(r) == row["setting"]]
         if not group:
             continue
         key = reward_key or "eval/episode_return"

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from experiments import table54
 
 
@@ -139,3 +141,24 @@ def test_dense_evaluation_adds_a_column_and_is_not_a_grid_row(tmp_path, capsys):
     assert json.loads(out.read_text())["table_5_5"] == []
     printed = capsys.readouterr().out
     assert "0.850 / -15.000 (-16.466) / 4.000" in printed
+
+
+def test_a_swept_setting_of_one_cost_mode_gets_its_own_row_and_dense_column():
+    runs = [
+        {**_run(i, seed, "lagrangian", success, -150.0, cost), "grid": {"cost_limit": limit}}
+        for i, (seed, limit, success, cost) in enumerate(
+            [(1, 2.0, 0.0, 1.0), (1, 3.0, 0.2, 2.0), (2, 2.0, 0.0, 3.0), (2, 3.0, 0.4, 4.0)]
+        )
+    ]
+    rows = table54.table_5_4([_final(runs)])
+    assert [r["row"] for r in rows] == [
+        "Lagrangian (not in the thesis), cost_limit=2",
+        "Lagrangian (not in the thesis), cost_limit=3",
+    ]
+    two, three = rows
+    assert two["cost"] == 2.0 and two["seeds"] == [1, 2] and two["per_seed_cost"] == [1.0, 3.0]
+    assert abs(three["success"] - 0.3) < 1e-12 and three["cost"] == 3.0
+    assert two["thesis"] is None
+    dense = [{**run, "eval/episode_return": -50.0 - run["index"]} for run in runs]
+    table54.add_dense(rows, {"settings": [{"runs": dense}], "env_steps": 3_000_000})
+    assert two["dense"] == [0.0, -51.0, 2.0] and three["dense"] == pytest.approx([0.3, -52.0, 3.0])
