@@ -83,6 +83,9 @@ class Args:
     """Which parts to run."""
     trace: str | None = None
     """Directory for jax.profiler traces (device time per phase from them)."""
+    hlo_dir: str | None = None
+    """Directory for the compiled HLO text of each timed scan (``LABEL.hlo``), to read which
+    operations the kernel counts are made of."""
     out: str = "benchmarks/results/profile_phases.json"
     """Output JSON path."""
 
@@ -145,7 +148,8 @@ def count_kernels(compiled, phase_of=None) -> dict:
         "fusion" if op == "fusion" else "custom-call" if op == "custom-call" else "other"
         for _, op, _ in ops
     )
-    result = {"kernels": len(ops), "by_kind": dict(by_kind)}
+    by_opcode = collections.Counter(op for _, op, _ in ops if op != "fusion")
+    result = {"kernels": len(ops), "by_kind": dict(by_kind), "by_opcode": dict(by_opcode)}
     if phase_of is not None:
         result["by_phase"] = dict(collections.Counter(phase_of(name) for _, _, name in ops))
     return result, {instr: phase_of(name) if phase_of else "all" for instr, _, name in ops}
@@ -171,6 +175,14 @@ def time_scan(fn, carry, repeats: int, trace_dir: str | None = None, label: str 
             jax.block_until_ready(compiled(carry))
         device_ns = _device_kernel_ns(path)
     return seconds, compiled, device_ns
+
+
+def save_hlo(hlo_dir: str | None, label: str, compiled) -> None:
+    """Write ``compiled``'s HLO text to ``hlo_dir/label.hlo`` (nothing when ``hlo_dir`` is None)."""
+    if hlo_dir is not None:
+        os.makedirs(hlo_dir, exist_ok=True)
+        with open(os.path.join(hlo_dir, f"{label}.hlo"), "w") as f:
+            f.write(compiled.as_text())
 
 
 def _device_kernel_ns(path: str) -> dict[str, int] | None:
@@ -228,11 +240,13 @@ def profile_env(args: Args, num_envs: int) -> dict:
     rows = {}
     seconds, compiled, _ = time_scan(lambda s: step(s, action), state, args.repeats)
     rows["env_step"] = {"us": seconds * 1e6, **count_kernels(compiled)[0]}
+    save_hlo(args.hlo_dir, f"env_step_{num_envs}", compiled)
     model = env.mjx_model
     for name, stage in ENV_STAGES.items():
         fn = jax.vmap(lambda d, stage=stage: stage(model, d))
         seconds, compiled, _ = time_scan(fn, state.data, args.repeats)
         rows[name] = {"us": seconds * 1e6, **count_kernels(compiled)[0]}
+        save_hlo(args.hlo_dir, f"{name}_{num_envs}", compiled)
     return {
         "num_envs": num_envs, "n_substeps": getattr(env, "_n_substeps", None),
         "env_steps_per_s": num_envs / (rows["env_step"]["us"] / 1e6), "stages": rows,
@@ -277,6 +291,7 @@ def profile_update(args: Args) -> dict:
         one, (agent_state, key), args.repeats, args.trace, "update"
     )
     counts, phase_of_instr = count_kernels(compiled, update_phase)
+    save_hlo(args.hlo_dir, "update", compiled)
     return {
         "batch_size": b, "cost": args.cost, "updates_per_s": 1.0 / seconds,
         "us_per_update": seconds * 1e6, **counts,
@@ -305,6 +320,7 @@ def main(args: Args) -> dict:
             device_us = (row["device_us_per_phase"] or {}).get(phase)
             extra = "" if device_us is None else f" {device_us:>9.1f} us on device"
             print(f"{phase:>20} {count:>6} kernels{extra}")
+        print("  not fused:", ", ".join(f"{op} {n}" for op, n in sorted(row["by_opcode"].items())))
     write_json(args.out, result)
     return result
 

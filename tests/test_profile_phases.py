@@ -1,0 +1,74 @@
+"""benchmarks/profile_phases.py: the kernel count of a compiled program (known values)."""
+
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
+import profile_phases  # noqa: E402
+
+HLO = """HloModule m
+
+%fused_add (p0: f32[4], p1: f32[4]) -> f32[4] {
+  %p0 = f32[4]{0} parameter(0)
+  %p1 = f32[4]{0} parameter(1)
+  ROOT %add.1 = f32[4]{0} add(%p0, %p1), metadata={op_name="jit(f)/critic_update/add"}
+}
+
+%body (c: f32[4]) -> f32[4] {
+  %c = f32[4]{0} parameter(0)
+  %copy.1 = f32[4]{0} copy(%c)
+  ROOT %fusion.1 = f32[4]{0} fusion(%copy.1, %c), kind=kLoop, calls=%fused_add, metadata={op_name="jit(f)/actor_update/add"}
+}
+
+%cond (c: f32[4]) -> pred[] {
+  %c = f32[4]{0} parameter(0)
+  ROOT %lt = pred[] constant(true)
+}
+
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %dot.3 = f32[4]{0} custom-call(%x), custom_call_target="__cublas$gemm", metadata={op_name="jit(f)/critic_update/dot"}
+  ROOT %w = f32[4]{0} while(%dot.3), condition=%cond, body=%body
+}
+"""
+
+
+def test_kernel_ops_counts_launching_ops_outside_fusion_bodies():
+    ops = profile_phases.kernel_ops(HLO)
+    # The fusion body's add runs inside the fusion's kernel; parameter/constant/while launch
+    # nothing; the loop body's copy and fusion and the entry's custom call launch one each.
+    assert sorted((op, profile_phases.update_phase(name)) for _, op, name in ops) == [
+        ("copy", "other"),
+        ("custom-call", "critic_update"),
+        ("fusion", "actor_update"),
+    ]
+
+
+class _Compiled:
+    def as_text(self):
+        return HLO
+
+
+def test_count_kernels_splits_by_kind_opcode_and_phase(tmp_path):
+    counts, phase_of = profile_phases.count_kernels(_Compiled(), profile_phases.update_phase)
+    assert counts == {
+        "kernels": 3,
+        "by_kind": {"custom-call": 1, "other": 1, "fusion": 1},
+        "by_opcode": {"custom-call": 1, "copy": 1},
+        "by_phase": {"critic_update": 1, "other": 1, "actor_update": 1},
+    }
+    assert phase_of["fusion.1"] == "actor_update"
+    profile_phases.save_hlo(str(tmp_path / "hlo"), "update", _Compiled())
+    assert (tmp_path / "hlo" / "update.hlo").read_text() == HLO
+    profile_phases.save_hlo(None, "update", _Compiled())  # no directory: writes nothing
+
+
+def test_a_compiled_scan_has_at_least_its_fusions_counted():
+    seconds, compiled, _ = profile_phases.time_scan(lambda c: jnp.tanh(c) * 2.0 + c, jnp.ones(8), 3)
+    counts, _ = profile_phases.count_kernels(compiled)
+    assert seconds > 0 and counts["kernels"] >= 1
+    assert sum(counts["by_kind"].values()) == counts["kernels"]
+    assert jax.devices()[0].platform == "cpu"
