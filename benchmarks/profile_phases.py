@@ -114,17 +114,54 @@ def _entry_computations(hlo: str) -> dict[str, list[str]]:
     return computations
 
 
-def kernel_ops(hlo: str) -> list[tuple[str, str, str]]:
+_LOOP_REFS = re.compile(r"(?:body|condition|true_computation|false_computation)=%?([\w.\-]+)")
+
+
+def _loop_computations(hlo: str, computations: dict[str, list[str]]) -> set[str] | None:
+    """The computations one iteration of the entry's outermost while loop runs: its body and
+    condition and, transitively, the loops and branches inside them. None without a loop."""
+    entry = re.search(r"^ENTRY\s+(%?[\w.\-]+)", hlo, re.MULTILINE)
+    if entry is None:
+        return None
+    roots = [
+        ref
+        for line in computations.get(entry.group(1).lstrip("%"), [])
+        if " while(" in line
+        for ref in _LOOP_REFS.findall(line)
+    ]
+    if not roots:
+        return None
+    seen, todo = set(), roots
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in computations:
+            continue
+        seen.add(name)
+        for line in computations[name]:
+            todo += _LOOP_REFS.findall(line)
+            branches = re.search(r"branch_computations=\{([^}]*)\}", line)
+            if branches:
+                todo += [b.strip().lstrip("%") for b in branches.group(1).split(",")]
+    return seen
+
+
+def kernel_ops(hlo: str, per_iteration: bool = True) -> list[tuple[str, str, str]]:
     """``(instruction, opcode, op_name)`` of every op that launches work, in the
-    computations that are not fusion bodies (fusion bodies run inside one kernel)."""
+    computations that are not fusion bodies (fusion bodies run inside one kernel).
+
+    With ``per_iteration`` (and a while loop in the entry computation, as in the timed
+    scans) only the ops of one iteration count: the loop's body and condition and what they
+    run, not the entry's own ops, which run once per scan (copies into the loop's buffers).
+    An inner loop's body counts once, however many trips it makes."""
     computations = _entry_computations(hlo)
     fused = set(re.findall(r"calls=%?([\w.\-]+)", hlo)) - set(
         re.findall(r"(?:body|condition)=%?([\w.\-]+)", hlo)
     )
     fused |= set(re.findall(r"to_apply=%?([\w.\-]+)", hlo))
+    keep = _loop_computations(hlo, computations) if per_iteration else None
     ops = []
     for name, lines in computations.items():
-        if name in fused:
+        if name in fused or (keep is not None and name not in keep):
             continue
         for line in lines:
             match = _INSTRUCTION.match(line)
@@ -143,13 +180,16 @@ def update_phase(op_name: str) -> str:
 
 
 def count_kernels(compiled, phase_of=None) -> dict:
-    ops = kernel_ops(compiled.as_text())
+    text = compiled.as_text()
+    ops = kernel_ops(text)
+    outside = len(kernel_ops(text, per_iteration=False)) - len(ops)
     by_kind = collections.Counter(
         "fusion" if op == "fusion" else "custom-call" if op == "custom-call" else "other"
         for _, op, _ in ops
     )
     by_opcode = collections.Counter(op for _, op, _ in ops if op != "fusion")
-    result = {"kernels": len(ops), "by_kind": dict(by_kind), "by_opcode": dict(by_opcode)}
+    result = {"kernels": len(ops), "by_kind": dict(by_kind), "by_opcode": dict(by_opcode),
+              "kernels_outside_loop": outside}  # fmt: skip
     if phase_of is not None:
         result["by_phase"] = dict(collections.Counter(phase_of(name) for _, _, name in ops))
     return result, {instr: phase_of(name) if phase_of else "all" for instr, _, name in ops}

@@ -37,14 +37,17 @@ ENTRY %main (x: f32[4]) -> f32[4] {
 
 
 def test_kernel_ops_counts_launching_ops_outside_fusion_bodies():
-    ops = profile_phases.kernel_ops(HLO)
     # The fusion body's add runs inside the fusion's kernel; parameter/constant/while launch
     # nothing; the loop body's copy and fusion and the entry's custom call launch one each.
-    assert sorted((op, profile_phases.update_phase(name)) for _, op, name in ops) == [
+    every = profile_phases.kernel_ops(HLO, per_iteration=False)
+    assert sorted((op, profile_phases.update_phase(name)) for _, op, name in every) == [
         ("copy", "other"),
         ("custom-call", "critic_update"),
         ("fusion", "actor_update"),
     ]
+    # One iteration of the loop runs the body's two; the entry's custom call runs once.
+    ops = profile_phases.kernel_ops(HLO)
+    assert sorted(op for _, op, _ in ops) == ["copy", "fusion"]
 
 
 class _Compiled:
@@ -55,10 +58,11 @@ class _Compiled:
 def test_count_kernels_splits_by_kind_opcode_and_phase(tmp_path):
     counts, phase_of = profile_phases.count_kernels(_Compiled(), profile_phases.update_phase)
     assert counts == {
-        "kernels": 3,
-        "by_kind": {"custom-call": 1, "other": 1, "fusion": 1},
-        "by_opcode": {"custom-call": 1, "copy": 1},
-        "by_phase": {"critic_update": 1, "other": 1, "actor_update": 1},
+        "kernels": 2,
+        "by_kind": {"other": 1, "fusion": 1},
+        "by_opcode": {"copy": 1},
+        "kernels_outside_loop": 1,
+        "by_phase": {"other": 1, "actor_update": 1},
     }
     assert phase_of["fusion.1"] == "actor_update"
     profile_phases.save_hlo(str(tmp_path / "hlo"), "update", _Compiled())
