@@ -174,11 +174,16 @@ def table_5_5(evaluation: dict[str, Any]) -> list[dict[str, Any]]:
                 "success": mean["eval/success_rate"],
                 "reward": mean["eval/episode_return"],
                 "cost": mean["eval/episode_cost"],
+                "episodes": setting.get("episodes"),
                 "thesis": THESIS_TABLE_5_5.get((n, None if n == 1 else delta)),
             }
         )
-    rows.sort(key=lambda r: (r["n"], -1.0 if r["delta"] is None else r["delta"]))
-    return rows
+    return sort_grid(rows)
+
+
+def sort_grid(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Table 5.5's order: by n, then delta (n = 1's missing delta first)."""
+    return sorted(rows, key=lambda r: (r["n"], -1.0 if r["delta"] is None else r["delta"]))
 
 
 def _cell(ours: float, thesis: float | None) -> str:
@@ -212,14 +217,15 @@ def markdown(rows54: list[dict[str, Any]], rows55: list[dict[str, Any]]) -> str:
             f"| {_cell(r['cost'], t[2])} | {seeds} |"
         )
     if rows55:
-        out += ["", "| n | δ | Success (thesis) | Reward (thesis) | Cost (thesis) |"]
-        out.append("|---|---|---|---|---|")
+        out += ["", "| n | δ | Success (thesis) | Reward (thesis) | Cost (thesis) | episodes per run |"]
+        out.append("|---|---|---|---|---|---|")
         for r in rows55:
             t = r["thesis"] or (None, None, None)
             delta = "–" if r["delta"] is None else f"{r['delta']:.2f}"
             out.append(
                 f"| {r['n']} | {delta} | {_cell(r['success'], t[0])} "
-                f"| {_cell(r['reward'], t[1])} | {_cell(r['cost'], t[2])} |"
+                f"| {_cell(r['reward'], t[1])} | {_cell(r['cost'], t[2])} "
+                f"| {r.get('episodes') or '–'} |"
             )
     return "\n".join(out)
 
@@ -245,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         if is_dense_plain(evaluation):
             add_dense(rows54, evaluation)
     grids = [e for e in evaluations if not is_dense_plain(e) and not e.get("best_actors")]
-    rows55 = [row for evaluation in grids for row in table_5_5(evaluation)]
+    rows55 = sort_grid([row for evaluation in grids for row in table_5_5(evaluation)])
     print(markdown(rows54, rows55))
     if args.out:
         with open(args.out, "w") as f:

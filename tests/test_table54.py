@@ -162,3 +162,30 @@ def test_a_swept_setting_of_one_cost_mode_gets_its_own_row_and_dense_column():
     dense = [{**run, "eval/episode_return": -50.0 - run["index"]} for run in runs]
     table54.add_dense(rows, {"settings": [{"runs": dense}], "env_steps": 3_000_000})
     assert two["dense"] == [0.0, -51.0, 2.0] and three["dense"] == pytest.approx([0.3, -52.0, 3.0])
+
+
+def test_grid_rows_of_several_evaluation_files_come_in_table_order(tmp_path, capsys):
+    # The thesis' grid split over two evaluate calls (n = 1 at 1000 episodes, the rest at
+    # 200): one table, ordered by n and delta, each row with its episode count.
+    def setting(n, delta, episodes):
+        mean = {"eval/success_rate": 0.9, "eval/episode_return": -1.0, "eval/episode_cost": n}
+        runs = [{"cost_mode": "safety_evaluation"}]
+        return {"safety_eval_samples": n, "safety_threshold": delta, "episodes": episodes,
+                "mean": mean, "runs": runs}  # fmt: skip
+
+    run = tmp_path / "run"
+    run.mkdir()
+    final = _final([_run(0, 1, "safety_evaluation", 0.9, -30.0, 4.0, {"success_rate": 0.9,
+                    "episode_return": -27.0, "episode_cost": 16.0})])  # fmt: skip
+    (run / "final.json").write_text(json.dumps(final))
+    grid = {"settings": [setting(5, 0.0, 200), setting(2, 0.5, 200), setting(2, 0.0, 200)]}
+    (run / "evaluation_grid_200.json").write_text(json.dumps(grid))
+    (run / "evaluation_grid_n1.json").write_text(json.dumps({"settings": [setting(1, None, 1000)]}))
+    out = tmp_path / "t.json"
+    assert table54.main([str(run), "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["table_5_5"]
+    assert [(r["n"], r["delta"], r["episodes"]) for r in rows] == [
+        (1, None, 1000), (2, 0.0, 200), (2, 0.5, 200), (5, 0.0, 200)
+    ]  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "| 1 | – | 0.900 (0.550) | -1.000 (-15.608) | 1.000 (21.177) | 1000 |" in printed
