@@ -133,6 +133,8 @@ def read_run(path: str) -> RunDir:
     config = flat_config(config)
     final_path = os.path.join(path, "final.json")
     final = load_json(final_path) if os.path.exists(final_path) else None
+    if final is not None and final.get("status") == "paused":
+        final = None  # --no-eval-at-time-limit: stopped for a --resume, nothing evaluated
     if final is not None:
         _require(final, "runs", final_path)
     return RunDir(path, info, config, final, read_metrics(os.path.join(path, "metrics.jsonl")))
@@ -163,8 +165,9 @@ def find_runs(paths: list[str]) -> list[str]:
 
 
 def status(run: RunDir) -> str:
-    """``finished`` (complete), ``stopped at the time budget`` (resumable) or ``no
-    final.json`` (running, interrupted or failed), with the last periodic evaluation."""
+    """``finished`` (complete), ``stopped at the time budget`` (resumable) or ``no final
+    evaluation`` (running, interrupted, failed, or paused by ``--no-eval-at-time-limit``),
+    with the last periodic evaluation."""
     if run.final is not None:
         reason = run.final.get("stop_reason", "total_env_steps")
         if reason in FINISHED_STOPS:
@@ -176,10 +179,10 @@ def status(run: RunDir) -> str:
     if evals:
         last = evals[-1]
         return (
-            f"no final.json; last periodic eval success {last['eval/success_rate']:.3f} "
+            f"no final evaluation; last periodic eval success {last['eval/success_rate']:.3f} "
             f"at {int(last['env_steps']):,} env steps"
         )
-    return "no final.json"
+    return "no final evaluation"
 
 
 def is_complete(run: RunDir) -> bool:

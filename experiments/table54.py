@@ -237,6 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         finals = [load_json(os.path.join(run, "final.json")) for run in args.runs]
+        paused = [run for run, final in zip(args.runs, finals, strict=True) if final.get("status") == "paused"]
+        if paused:
+            raise ValueError(
+                f"{', '.join(paused)}: final.json is a pause (--no-eval-at-time-limit) "
+                "without a final evaluation; --resume the run to its end first"
+            )
         evaluations = [
             load_json(os.path.join(run, name))
             for run in args.runs

@@ -290,6 +290,11 @@ class ScheduleConfig:
     """Stop training once this much wall-clock has passed (checked between chunks; compile
     included), then run the final evaluation. None: no limit."""
 
+    eval_at_time_limit: bool = True
+    """Run the final evaluation when --max-train-seconds stops the run. Off
+    (--no-eval-at-time-limit): the stop is a pause for a later --resume, and final.json
+    says ``"status": "paused"`` with no evaluation, which saves its time in chained jobs."""
+
 
 
 @dataclass(frozen=True)

@@ -224,6 +224,11 @@ def _final_summary(final: dict[str, Any]) -> str:
             f"cost {mean['eval/episode_cost']:.3f}"
         )
 
+    if final.get("status") == "paused":
+        return (
+            f"paused by max_train_seconds at env step {final['env_steps']} after "
+            f"{final['wall_time_s']:.0f} s (no final evaluation; --resume continues)"
+        )
     mean = final["mean"]
     lines = [
         f"final eval ({final['episodes']} episodes, {final['policy']} policy): "

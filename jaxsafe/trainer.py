@@ -465,16 +465,19 @@ class Trainer:
             self.writer.close()
             self.writer = None
         evaluation = self.config.evaluation
-        self.say(
-            f"final evaluation ({evaluation.final_eval_episodes} episodes per run, "
-            f"{len(self.runs)} run(s))"
-        )
-        eval_start = time.perf_counter()
-        final = program_lib.final_evaluation(
-            self.config, stop.state, self.runs, self.policy, self.evaluator
-        )
-        if distributed.is_primary():
-            print(f"  done in {time.perf_counter() - eval_start:.1f} s", file=sys.stderr)
+        if stop.reason == "max_train_seconds" and not self.config.schedule.eval_at_time_limit:
+            final = {"status": "paused"}  # --resume continues; no evaluation until the end
+        else:
+            self.say(
+                f"final evaluation ({evaluation.final_eval_episodes} episodes per run, "
+                f"{len(self.runs)} run(s))"
+            )
+            eval_start = time.perf_counter()
+            final = program_lib.final_evaluation(
+                self.config, stop.state, self.runs, self.policy, self.evaluator
+            )
+            if distributed.is_primary():
+                print(f"  done in {time.perf_counter() - eval_start:.1f} s", file=sys.stderr)
         final |= {
             "stop_reason": stop.reason,
             "target_reached": stop.reached,

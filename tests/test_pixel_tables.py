@@ -106,7 +106,7 @@ def test_table_5_6_reward_includes_cost_and_unfinished_runs(tmp_path, capsys):
     assert cells[6] == "/nowhere/teacher_barrier not found"
     cells = _row(printed, "| Safety Training | α = 1.0 |")
     assert cells[2] == "– (0.001)"
-    assert cells[-2] == "no final.json; last periodic eval success 0.250 at 100,000 env steps"
+    assert cells[-2] == "no final evaluation; last periodic eval success 0.250 at 100,000 env steps"
     assert _row(printed, "| Reward Based | α = 1.0 |")[2] == "not run (0.003)"
 
 
@@ -242,3 +242,24 @@ def test_teacher_success_is_the_mean_of_the_teacher_members(tmp_path):
     got = rundirs.teacher_success(rundirs.read_run(picked))
     assert got["source"] == "best actors" and got["success"] == pytest.approx(0.8)
     assert rundirs.teacher_success(rundirs.read_run(every))["success"] == pytest.approx(0.4)
+
+
+def test_a_paused_run_reads_as_one_without_a_final_evaluation(tmp_path, capsys):
+    # --no-eval-at-time-limit writes final.json {"status": "paused", ...} without runs: the
+    # table shows the run as unfinished with its last periodic evaluation, and
+    # table54.py refuses it with a message naming the run.
+    from experiments import table54
+
+    barrier = _student(env="FetchPushBarrier", teacher="/nowhere/teacher_barrier", seeds=1)
+    path = str(tmp_path / "r05")
+    write_run(path, barrier | {"cost": "reward", "pr_alpha": 0.5}, None)
+    with open(os.path.join(path, "final.json"), "w") as f:
+        json.dump({"status": "paused", "stop_reason": "max_train_seconds", "env_steps": 50,
+                   "wall_time_s": 9.0, "compile_s": 1.0}, f)  # fmt: skip
+    run = rundirs.read_run(path)
+    assert run.final is None and not rundirs.is_complete(run)
+    assert pixel_tables.main(["5.6", str(tmp_path)]) == 0
+    cells = _row(capsys.readouterr().out, "| Reward Based | α = 0.5 |")
+    assert cells[-2] == "no final evaluation; last periodic eval success 0.250 at 100,000 env steps"
+    assert table54.main([path]) == 1
+    assert f"{path}: final.json is a pause" in capsys.readouterr().err

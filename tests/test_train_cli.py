@@ -102,6 +102,35 @@ def test_target_success_and_time_limit_stop_early(tmp_path):
             assert final["target_reached"] is None
 
 
+def test_a_pause_without_evaluation_resumes_to_the_uninterrupted_result(
+    finished_run, tmp_path, capsys
+):
+    # --no-eval-at-time-limit: the time limit stops after the first chunk (32 of 96) with a
+    # checkpoint and a final.json that says "paused" and holds no evaluation; --resume then
+    # trains to the end and evaluates, as the uninterrupted run did.
+    out = str(tmp_path / "paused")
+    extra = ["--max-train-seconds", "1e-6", "--no-eval-at-time-limit"]
+    assert train.main(TINY_ARGS + extra + ["--out", out]) == 0
+    assert "paused by max_train_seconds at env step 32" in capsys.readouterr().err
+    with open(os.path.join(out, "final.json")) as f:
+        paused = json.load(f)
+    assert paused["status"] == "paused" and paused["env_steps"] == 32
+    assert paused["stop_reason"] == "max_train_seconds"
+    assert "runs" not in paused and "mean" not in paused
+    assert os.path.isdir(os.path.join(out, "checkpoints", "32"))
+    resume = ["--out", out, "--resume", "--max-train-seconds", "None", "--no-progress"]
+    assert train.main(resume + CACHE_ARGS) == 0
+    with open(os.path.join(out, "final.json")) as f:
+        final = json.load(f)
+    with open(os.path.join(finished_run, "final.json")) as f:
+        expected = json.load(f)
+    assert final["status"] == "finished" and final["env_steps"] == 96
+    np.testing.assert_allclose(final["mean"]["eval/success_rate"], expected["mean"]["eval/success_rate"])
+    np.testing.assert_allclose(
+        final["mean"]["eval/episode_return"], expected["mean"]["eval/episode_return"], rtol=1e-5
+    )
+
+
 def test_total_not_a_whole_number_of_chunks_is_announced(tmp_path, capsys):
     # chunks of 32 env steps: 80 rounds up to 96, and the run says so before it starts
     out = str(tmp_path / "run")
