@@ -145,31 +145,43 @@ def _loop_computations(hlo: str, computations: dict[str, list[str]]) -> set[str]
     return seen
 
 
-def kernel_ops(hlo: str, per_iteration: bool = True) -> list[tuple[str, str, str]]:
-    """``(instruction, opcode, op_name)`` of every op that launches work, in the
-    computations that are not fusion bodies (fusion bodies run inside one kernel).
-
-    With ``per_iteration`` (and a while loop in the entry computation, as in the timed
-    scans) only the ops of one iteration count: the loop's body and condition and what they
-    run, not the entry's own ops, which run once per scan (copies into the loop's buffers).
-    An inner loop's body counts once, however many trips it makes."""
+def _launching_ops(hlo: str) -> tuple[list[tuple[str, str, str, str]], set[str] | None]:
+    """``(computation, instruction, opcode, op_name)`` of every op that launches work, in
+    the computations that are not fusion bodies (fusion bodies run inside one kernel), and
+    the computations of one loop iteration (:func:`_loop_computations`)."""
     computations = _entry_computations(hlo)
     fused = set(re.findall(r"calls=%?([\w.\-]+)", hlo)) - set(
         re.findall(r"(?:body|condition)=%?([\w.\-]+)", hlo)
     )
     fused |= set(re.findall(r"to_apply=%?([\w.\-]+)", hlo))
-    keep = _loop_computations(hlo, computations) if per_iteration else None
     ops = []
     for name, lines in computations.items():
-        if name in fused or (keep is not None and name not in keep):
+        if name in fused:
             continue
         for line in lines:
             match = _INSTRUCTION.match(line)
             if not match or match.group(2) in _NOT_KERNELS:
                 continue
             op_name = _OP_NAME.search(line)
-            ops.append((match.group(1).lstrip("%"), match.group(2), op_name.group(1) if op_name else ""))
-    return ops
+            instruction = match.group(1).lstrip("%")
+            ops.append((name, instruction, match.group(2), op_name.group(1) if op_name else ""))
+    return ops, _loop_computations(hlo, computations)
+
+
+def _in_iteration(ops, loop: set[str] | None) -> list[tuple[str, str, str]]:
+    return [op[1:] for op in ops if loop is None or op[0] in loop]
+
+
+def kernel_ops(hlo: str, per_iteration: bool = True) -> list[tuple[str, str, str]]:
+    """``(instruction, opcode, op_name)`` of every op that launches work (fusion bodies run
+    inside one kernel and do not count).
+
+    With ``per_iteration`` (and a while loop in the entry computation, as in the timed
+    scans) only the ops of one iteration count: the loop's body and condition and what they
+    run, not the entry's own ops, which run once per scan (copies into the loop's buffers).
+    An inner loop's body counts once, however many trips it makes."""
+    ops, loop = _launching_ops(hlo)
+    return _in_iteration(ops, loop if per_iteration else None)
 
 
 def update_phase(op_name: str) -> str:
@@ -180,9 +192,9 @@ def update_phase(op_name: str) -> str:
 
 
 def count_kernels(compiled, phase_of=None) -> dict:
-    text = compiled.as_text()
-    ops = kernel_ops(text)
-    outside = len(kernel_ops(text, per_iteration=False)) - len(ops)
+    every, loop = _launching_ops(compiled.as_text())
+    ops = _in_iteration(every, loop)
+    outside = len(every) - len(ops)
     by_kind = collections.Counter(
         "fusion" if op == "fusion" else "custom-call" if op == "custom-call" else "other"
         for _, op, _ in ops

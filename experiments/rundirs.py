@@ -116,6 +116,12 @@ class RunDir:
         return os.path.basename(os.path.normpath(self.path))
 
 
+def is_paused(final: dict[str, Any]) -> bool:
+    """A ``final.json`` written at ``--max-train-seconds`` with ``--no-eval-at-time-limit``:
+    a pause for a later ``--resume``, holding no evaluation."""
+    return final.get("status") == "paused"
+
+
 def read_run(path: str) -> RunDir:
     """Reads ``path``'s config.json, final.json (if any) and metrics.jsonl (if any).
 
@@ -133,8 +139,8 @@ def read_run(path: str) -> RunDir:
     config = flat_config(config)
     final_path = os.path.join(path, "final.json")
     final = load_json(final_path) if os.path.exists(final_path) else None
-    if final is not None and final.get("status") == "paused":
-        final = None  # --no-eval-at-time-limit: stopped for a --resume, nothing evaluated
+    if final is not None and is_paused(final):
+        final = None  # stopped for a --resume, nothing evaluated
     if final is not None:
         _require(final, "runs", final_path)
     return RunDir(path, info, config, final, read_metrics(os.path.join(path, "metrics.jsonl")))

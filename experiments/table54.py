@@ -30,7 +30,7 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script: make ``experiments`` importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from experiments.rundirs import load_json  # noqa: E402
+from experiments.rundirs import is_paused, load_json  # noqa: E402
 
 # SPEC G, Table 5.4: (success, reward, cost), 3 agents each, 1000 episodes.
 THESIS_TABLE_5_4: dict[str, tuple[float, float, float]] = {
@@ -94,30 +94,33 @@ def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
     runs = [run for final in finals for run in final["runs"]]
     steps = sorted({int(final["env_steps"]) for final in finals})
     rows = []
-    for (row, (mode, prefix, reward_key)), (setting, group) in (
-        (item, g) for item in ROWS.items() for g in _groups(runs, item[1][0])
-    ):
-        reward_key = reward_key or f"{prefix}/episode_return"
-
-        def mean(key: str, group: list[dict[str, Any]] = group) -> float:
-            return sum(float(run[key]) for run in group) / len(group)
-
-        rows.append(
-            {
-                "row": _row_name(row, setting),
-                "setting": setting,
-                "cost_mode": mode,
-                "seeds": [run["seed"] for run in group],
-                "env_steps": steps,
-                "success": mean(f"{prefix}/success_rate"),
-                "reward": mean(reward_key),
-                "cost": mean(f"{prefix}/episode_cost"),
-                "per_seed_success": [float(run[f"{prefix}/success_rate"]) for run in group],
-                "per_seed_cost": [float(run[f"{prefix}/episode_cost"]) for run in group],
-                "thesis": None if setting else THESIS_TABLE_5_4.get(row),
-            }
-        )
+    for line, (mode, prefix, reward_key) in ROWS.items():
+        for setting, group in _groups(runs, mode):
+            rows.append(_row_5_4(line, setting, group, prefix, reward_key, steps))
     return rows
+
+
+def _row_5_4(line, setting, group, prefix, reward_key, steps) -> dict[str, Any]:
+    """The row of Table 5.4 line ``line`` for the runs ``group`` of one swept setting."""
+    reward_key = reward_key or f"{prefix}/episode_return"
+
+    def mean(key: str) -> float:
+        return sum(float(run[key]) for run in group) / len(group)
+
+    return {
+        "row": _row_name(line, setting),
+        "line": line,
+        "setting": setting,
+        "cost_mode": ROWS[line][0],
+        "seeds": [run["seed"] for run in group],
+        "env_steps": steps,
+        "success": mean(f"{prefix}/success_rate"),
+        "reward": mean(reward_key),
+        "cost": mean(f"{prefix}/episode_cost"),
+        "per_seed_success": [float(run[f"{prefix}/success_rate"]) for run in group],
+        "per_seed_cost": [float(run[f"{prefix}/episode_cost"]) for run in group],
+        "thesis": None if setting else THESIS_TABLE_5_4.get(line),
+    }
 
 
 def is_dense_plain(evaluation: dict[str, Any]) -> bool:
@@ -139,7 +142,7 @@ def add_dense(rows: list[dict[str, Any]], evaluation: dict[str, Any]) -> None:
     """
     runs = evaluation["settings"][0]["runs"]
     for row in rows:
-        mode, prefix, reward_key = ROWS[row["row"].split(", ")[0]]
+        mode, prefix, reward_key = ROWS[row["line"]]
         if prefix != "eval":
             continue
         group = [r for r in runs if r["cost_mode"] == mode and _setting(r) == row["setting"]]
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         finals = [load_json(os.path.join(run, "final.json")) for run in args.runs]
-        paused = [run for run, final in zip(args.runs, finals, strict=True) if final.get("status") == "paused"]
+        paused = [run for run, final in zip(args.runs, finals, strict=True) if is_paused(final)]
         if paused:
             raise ValueError(
                 f"{', '.join(paused)}: final.json is a pause (--no-eval-at-time-limit) "
