@@ -33,10 +33,13 @@ Protocols (``--protocol``):
 the preset says so, not yet measured.
 
 - 5.1: teachers ``reach_fast`` (20k env steps), ``push_fast`` (``--no-checkpoint-replay``)
-  and ``barrier_her_wide --cost reward`` (3 M env steps; its Reward Based runs in the
-  Table 5.4 program were measured at 0.937 as a teacher), each with the thesis teachers'
-  seeds, ``--save-best-actors`` and Table 5.1's evaluation seed; then ``jaxsafe.evaluate
-  --best-actors`` on each.
+  and ``barrier_her_wide --cost safety_training`` (up to 3 M env steps), each with the
+  thesis teachers' seeds, ``--save-best-actors`` and Table 5.1's evaluation seed; then
+  ``jaxsafe.evaluate --best-actors`` on each. The thesis trained its barrier teacher on
+  r - c (``--cost reward``, the ``thesis`` protocol's ``teacher_barrier``); in the Table
+  5.4 program the Safety Training runs solved the task sooner (mean periodic success 0.93 at 1.57 M env
+  steps against 0.58 for the Reward Based runs) and at a lower cost (1.97 against 2.86 as
+  teachers), so the fast barrier teacher is a Safety Training one.
 - 5.2: the Reach teacher, then 6 programs ``reach_pixels_drq --seeds 3`` (DrQ + robot,
   16 envs, bfloat16 CNN, 100k env steps) with ``--algo drq|sac|sac_ae`` (sac_ae: AE lr
   1e-5) and robot on or ``--no-pixel-robot``, each with ``--teacher DIR/teacher_reach
@@ -52,8 +55,8 @@ the preset says so, not yet measured.
   measured: about 12 minutes of training on one H200), then the (n, delta) grid of Table
   5.5 with ``jaxsafe.evaluate`` on the dense reward (the thesis' returns are dense).
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
-  encoder 64 128, 2 M env steps, eval seed 652508, 1 seed) with ``--cost reward`` or
-  ``safety_training``, each program ``--sweep.pr-alpha 0.5 1``.
+  encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) with ``--cost reward``
+  or ``safety_training``, each program ``--sweep.pr-alpha 0.5 1``.
 
 A paired program's no-teacher row (alpha 0) waits for the teacher like its other rows.
 
@@ -145,7 +148,7 @@ FAST_PUSH = (
 )
 FAST_BARRIER = (
     "--env FetchPushBarrier --robot-hidden-dims 64 128 --total-env-steps 2000000 "
-    "--eval-seed 652508 --log-interval 10000 --eval-interval 50000"
+    "--eval-seed 652508 --log-interval 10000 --eval-interval 50000 --num-envs 64"
 )
 ALPHA = {
     "adaptive": "--pr-alpha-schedule reward_based --pr-reward-min -20",
@@ -256,7 +259,7 @@ FAST_TEACHERS = {
     "barrier": Train(
         "teacher_barrier",
         "barrier_her_wide",
-        f"--cost reward {TEACHER_SEEDS['barrier']} {TEACHER_FAST}",
+        f"--cost safety_training {TEACHER_SEEDS['barrier']} {TEACHER_FAST}",
     ),
 }
 THESIS_TEACHERS = {task: Train(f"teacher_{task}", f"teacher_{task}") for task in TEACHER_SEEDS}
