@@ -37,9 +37,9 @@ the preset says so, not yet measured.
   thesis teachers' seeds, ``--save-best-actors`` and Table 5.1's evaluation seed; then
   ``jaxsafe.evaluate --best-actors`` on each. The thesis trained its barrier teacher on
   r - c (``--cost reward``, the ``thesis`` protocol's ``teacher_barrier``); in the Table
-  5.4 program the Safety Training runs solved the task sooner (mean periodic success 0.93 at 1.57 M env
-  steps against 0.58 for the Reward Based runs) and at a lower cost (1.97 against 2.86 as
-  teachers), so the fast barrier teacher is a Safety Training one.
+  5.4 program the Safety Training runs solved the task sooner (mean periodic success 0.93
+  at 1.57 M env steps against 0.58 for the Reward Based runs) and as teachers at a lower
+  cost (1.97 against 2.86), so the fast barrier teacher is a Safety Training one.
 - 5.2: the Reach teacher, then 6 programs ``reach_pixels_drq --seeds 3`` (DrQ + robot,
   16 envs, bfloat16 CNN, 100k env steps) with ``--algo drq|sac|sac_ae`` (sac_ae: AE lr
   1e-5) and robot on or ``--no-pixel-robot``, each with ``--teacher DIR/teacher_reach
