@@ -20,7 +20,11 @@ teacher (Table 5.1, mean of the members).
 
 A ``--sweep.pr-alpha`` program (several constant alphas in one directory) gives one row
 per alpha, from its final.json runs of that alpha (``grid.pr_alpha``), labelled
-``DIR#pr_alpha=A``; its wall-clock is the whole program's. A constant alpha of 0 counts as
+``DIR#pr_alpha=A``; a ``--sweep.cost`` program (several cost modes in one directory, e.g.
+Table 5.6's Reward Based and Safety Training DrQ students) one row per cost mode, from
+its runs of that mode (``cost_mode``), labelled ``DIR#cost=MODE``; a program with both one
+row per mode and alpha (``DIR#cost=MODE,pr_alpha=A``). Such a row's wall-clock is the
+whole program's. A constant alpha of 0 counts as
 "no teacher": r_pr = r_env, and such a run trains as one without a teacher up to float
 rounding (tests/test_teacher.py), so a teacher / no-teacher pair can be one program.
 """
@@ -183,10 +187,13 @@ class Table:
         swept = [
             name
             for name, values in (config.get("sweep") or {}).items()
-            if values and name != "pr_alpha"  # split into rows by split_alpha_sweep
+            if values and name not in SPLIT_SWEEPS  # split into rows by split_sweeps
         ]
-        if swept:  # one row per program or per alpha: the rows of other sweeps are not told apart
-            return f"a sweep over {', '.join(swept)} (only --sweep.pr-alpha is split into rows)"
+        if swept:  # a row per program, cost mode or alpha: other sweeps' runs not told apart
+            return (
+                f"a sweep over {', '.join(swept)} (only --sweep.cost and --sweep.pr-alpha are "
+                "split into rows)"
+            )
         return None
 
 
@@ -247,42 +254,75 @@ def _settings(config: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
     return {field: config.get(field) for field in fields} | {"seeds": seeds}
 
 
-def alpha_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
-    """The (flat) config of each alpha of a ``--sweep.pr-alpha`` program (``[config]``
-    without that sweep)."""
+SPLIT_SWEEPS = ("cost", "pr_alpha")
+"""The sweeps whose programs are split into one row per value (cost mode, alpha)."""
+
+
+def _row_values(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """``[{"cost": mode, "pr_alpha": alpha}]`` of each row of a program, cost mode major
+    (only the swept ones; ``[{}]`` for a program that sweeps neither)."""
     sweep = config.get("sweep") or {}
-    values = sweep.get("pr_alpha") or []
-    if not values:
+    values: list[dict[str, Any]] = [{}]
+    if sweep.get("cost"):
+        values = [{"cost": mode} for mode in sweep["cost"]]
+    if sweep.get("pr_alpha"):
+        values = [v | {"pr_alpha": float(a)} for v in values for a in sweep["pr_alpha"]]
+    return values
+
+
+def sweep_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The (flat) config of each row of a ``--sweep.cost`` and/or ``--sweep.pr-alpha``
+    program: ``cost`` set to the row's mode, ``pr_alpha`` to its alpha, those sweeps
+    emptied (``[config]`` for a program without them)."""
+    values = _row_values(config)
+    if values == [{}]:
         return [config]
-    return [config | {"pr_alpha": float(v), "sweep": sweep | {"pr_alpha": []}} for v in values]
+    sweep = config["sweep"]
+    emptied = sweep | {name: [] for name in SPLIT_SWEEPS if name in sweep}
+    return [config | v | {"sweep": emptied} for v in values]
 
 
-def split_alpha_sweep(run: rundirs.RunDir) -> list[rundirs.RunDir]:
-    """A ``--sweep.pr-alpha`` program as one RunDir per alpha (``[run]`` otherwise).
+def _in_row(entry: dict[str, Any], values: dict[str, Any]) -> bool:
+    """A final.json run entry has the row's cost mode (``cost_mode``) and alpha (``grid``)."""
+    grid = entry.get("grid") or {}
+    return all(
+        (entry.get("cost_mode") if name == "cost" else grid.get(name)) == value
+        for name, value in values.items()
+    )
+
+
+def split_sweeps(run: rundirs.RunDir) -> list[rundirs.RunDir]:
+    """A ``--sweep.cost`` / ``--sweep.pr-alpha`` program as one RunDir per cost mode x
+    alpha (``[run]`` otherwise), each with the final.json runs of its row and a path
+    labelled ``DIR#cost=MODE``, ``DIR#pr_alpha=A`` or ``DIR#cost=MODE,pr_alpha=A``.
 
     Raises:
-        ValueError: final.json has no run of a swept alpha.
+        ValueError: final.json has no run of a swept cost mode / alpha.
     """
-    configs = alpha_configs(run.config)
-    if configs == [run.config]:
+    rows = _row_values(run.config)
+    if rows == [{}]:
         return [run]
     parts = []
-    values = run.config["sweep"]["pr_alpha"]
-    for value, config in zip(values, configs, strict=True):
+    for values, config in zip(rows, sweep_configs(run.config), strict=True):
         final = run.final
         if final is not None:
-            entries = [
-                entry
-                for entry in final["runs"]
-                if (entry.get("grid") or {}).get("pr_alpha") == float(value)
-            ]
+            entries = [entry for entry in final["runs"] if _in_row(entry, values)]
             if not entries:
+                sweep = run.config["sweep"]
+                wanted = " and ".join(
+                    f"cost mode {v}" if name == "cost" else f"grid pr_alpha {v:g}"
+                    for name, v in values.items()
+                )
+                listed = ", ".join(f"{name} {list(sweep[name])}" for name in values)
                 raise ValueError(
-                    f"{os.path.join(run.path, 'final.json')} has no run with grid pr_alpha "
-                    f"{value:g} (its sweep lists {list(values)})"
+                    f"{os.path.join(run.path, 'final.json')} has no run with {wanted} (its "
+                    f"sweep lists {listed})"
                 )
             final = final | {"runs": entries}
-        path = f"{os.path.normpath(run.path)}#pr_alpha={value:g}"
+        label = ",".join(
+            f"cost={v}" if name == "cost" else f"pr_alpha={v:g}" for name, v in values.items()
+        )
+        path = f"{os.path.normpath(run.path)}#{label}"
         parts.append(dataclasses.replace(run, path=path, config=config, final=final))
     return parts
 
@@ -402,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         runs = []
         for found in rundirs.find_runs(args.runs):
-            for run in split_alpha_sweep(rundirs.read_run(found)):
+            for run in split_sweeps(rundirs.read_run(found)):
                 reason = table.membership(run.config)
                 if reason is None:
                     runs.append(run)

@@ -90,12 +90,12 @@ def _axes(self) -> dict[str, tuple[float, ...]]:
     return {k: tuple(v) for k, v in dataclasses.asdict(self).items() if k != "cost" and len(v) > 0}
 
 
-_SWEEP_COST_HELP = """Cost modes trained side by side in one program (state SAC only), e.g. ``reward
-safety_training safety_evaluation lagrangian``; replaces ``--cost`` (leave it at
-none). Each run's mode fixes the traced parameters that define it (``safety_training``:
-Lagrange multiplier fixed at 1; ``none``/``reward``/``safety_evaluation``: fixed at 0;
-``lagrangian``: --hparams.init-lagrange/lagrange-lr), so those cannot be swept
-alongside. Empty: every run has ``--cost``."""
+_SWEEP_COST_HELP = """Cost modes trained side by side in one program (state and pixel
+agents), e.g. ``reward safety_training safety_evaluation lagrangian``; replaces ``--cost``
+(leave it at none). Each run's mode fixes the traced parameters that define it
+(``safety_training``: Lagrange multiplier fixed at 1; ``none``/``reward``/
+``safety_evaluation``: fixed at 0; ``lagrangian``: --hparams.init-lagrange/lagrange-lr),
+so those cannot be swept alongside. Empty: every run has ``--cost``."""
 
 SweepConfig = dataclasses.make_dataclass(
     "SweepConfig",

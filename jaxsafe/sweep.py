@@ -6,7 +6,8 @@ the same seed index share it: common random numbers across the grid) and its own
 hyper-parameters. With ``--sweep.cost`` the grid is ``cost modes x hyper-parameter grid``
 (cost the slowest axis, ``grid_index = cost_index * G_h + h``); the agent then runs its
 ``per_run`` cost mode, and each run's mode enters as the traced hyper-parameters of
-``AlgoSpec.cost_mode_hyperparams`` (for SAC: ``jaxsafe.algos.hyperparams.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
+``AlgoSpec.cost_mode_hyperparams`` (for the state and pixel agents:
+``jaxsafe.algos.hyperparams.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
 :mod:`jaxsafe.loop` in ``jax.vmap`` over ``S`` and ``jax.jit`` (train state donated).
 
 Shared leaves: ``TrainState.iteration`` and ``TrainState.env_steps`` are identical for

@@ -51,6 +51,7 @@ def write_run(
     final_wall_time_s: float | None = None,
     device: str | None = H100,
     grids: list[dict[str, float]] | None = None,
+    cost_modes: list[str] | None = None,
 ) -> str:
     """A run directory with one agent per ``results`` entry (success, return, cost).
 
@@ -65,12 +66,15 @@ def write_run(
         final_wall_time_s: final.json's wall_time_s (default: the last call's elapsed + 5).
         device: the device kind in config.json and final.json (None: not recorded).
         grids: each agent's swept hyper-parameters (final.json's ``grid``; default none).
+        cost_modes: each agent's cost mode (a ``--sweep.cost`` program; default: the
+            config's ``cost`` for all).
     """
     os.makedirs(path)
     count = len(results) if results is not None else 1
     seeds = seeds or tuple(range(count))
-    cost = config.get("cost", "none")
-    runs = [{"index": i, "seed": s, "name": f"seed{s}", "cost": cost} for i, s in enumerate(seeds)]
+    modes = cost_modes or [config.get("cost", "none")] * len(seeds)
+    runs = [{"index": i, "seed": s, "name": f"seed{s}", "cost": cost}
+            for i, (s, cost) in enumerate(zip(seeds, modes, strict=True))]  # fmt: skip
     info: dict[str, Any] = {"config": config, "runs": runs, "jax_version": "0.11.2"}
     if device is not None:
         info |= {"device": device, "num_devices": 1}
@@ -98,8 +102,8 @@ def write_run(
         return path
     entries = []
     grids = grids or [{}] * len(results)
-    rows = zip(seeds, results, grids, strict=True)
-    for index, (seed, (success, ret, c), grid) in enumerate(rows):
+    rows = zip(seeds, results, grids, modes, strict=True)
+    for index, (seed, (success, ret, c), grid, cost) in enumerate(rows):
         entry = {"index": index, "name": f"seed{seed}", "seed": seed, "cost_mode": cost,
                  "policy": "deterministic", "grid": grid, "eval/success_rate": success,
                  "eval/episode_return": ret, "eval/episode_cost": c,

@@ -263,3 +263,53 @@ def test_a_paused_run_reads_as_one_without_a_final_evaluation(tmp_path, capsys):
     assert cells[-2] == "no final evaluation; last periodic eval success 0.250 at 100,000 env steps"
     assert table54.main([path]) == 1
     assert f"{path}: final.json is a pause" in capsys.readouterr().err
+
+
+def test_a_sweep_cost_program_gives_a_row_per_cost_mode(tmp_path, capsys):
+    """A ``--pixels --sweep.cost`` program (the config's own cost is none, each final.json
+    run has its ``cost_mode``) gives one Table 5.6 row per cost mode, from the runs of that
+    mode; with ``--sweep.pr-alpha`` too, one row per mode and alpha."""
+    barrier = _student(env="FetchPushBarrier", teacher="/nowhere/teacher_barrier", cost="none")
+    modes = ["reward", "safety_training"]
+    by_cost = barrier | {"pr_alpha": 0.5, "sweep": {"cost": modes, "pr_alpha": []}}
+    # seed-major, as the trainer writes it: (seed 0, reward), (seed 0, safety_training), ...
+    write_run(str(tmp_path / "costs"), by_cost,
+              [(0.2, -40.0, 2.0), (0.1, -30.0, 1.0), (0.4, -50.0, 4.0), (0.3, -34.0, 3.0)],
+              seeds=(5, 5, 6, 6), cost_modes=modes * 2)  # fmt: skip
+    both = barrier | {"sweep": {"cost": modes, "pr_alpha": [1.0, 0.25]}}
+    grids = [{"pr_alpha": a} for a in (1.0, 0.25)] * 2
+    write_run(str(tmp_path / "both"), both,
+              [(0.5, -20.0, 1.0), (0.6, -21.0, 2.0), (0.7, -22.0, 3.0), (0.8, -23.0, 4.0)],
+              grids=grids, cost_modes=[m for m in modes for _ in range(2)])  # fmt: skip
+    assert [c["cost"] for c in pixel_tables.sweep_configs(rundirs.flat_config(both))] == [
+        "reward", "reward", "safety_training", "safety_training"
+    ]  # fmt: skip
+    out = tmp_path / "t.json"
+    assert pixel_tables.main(["5.6", str(tmp_path), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "left out" not in captured.err
+
+    cells = _row(captured.out, "| Reward Based | α = 0.5 |")  # seeds 5 and 6 of reward
+    assert cells[2:5] == ["0.300 (0.003)", "-48.000 (-45.532)", "3.000 (2.425)"]  # r - c
+    assert cells[5] == "0.200, 0.400" and cells[-1] == "costs#cost=reward"  # per seed
+    cells = _row(captured.out, "| Safety Training | α = 0.5 |")
+    assert cells[2:5] == ["0.200 (0.003)", "-32.000 (-40.041)", "2.000 (3.080)"]
+    assert cells[-1] == "costs#cost=safety_training"
+    cells = _row(captured.out, "| Safety Training | α = 1.0 |")
+    assert cells[2] == "0.700 (0.001)" and cells[-1] == "both#cost=safety_training,pr_alpha=1"
+    assert _row(captured.out, "| Reward Based | α = 1.0 |")[2] == "0.500 (0.003)"
+    cells = _row(captured.out, "| Reward Based | α = 0.25 |")
+    assert cells[2] == "0.600" and cells[-2] == "finished; not in the thesis"
+    rows = json.loads(out.read_text())["rows"]
+    (row,) = [r for r in rows if r["run"] and r["run"].endswith("costs#cost=reward")]
+    assert row["settings"]["cost"] == "reward" and row["settings"]["seeds"] == [5, 5, 6, 6]
+    assert [s["seed"] for s in row["results"]["per_seed"]] == [5, 6]
+
+    # final.json without the runs of a swept mode: named
+    final_path = tmp_path / "costs" / "final.json"
+    final = json.loads(final_path.read_text())
+    for entry in final["runs"]:
+        entry["cost_mode"] = "reward"
+    final_path.write_text(json.dumps(final))
+    assert pixel_tables.main(["5.6", str(tmp_path / "costs")]) == 1
+    assert "has no run with cost mode safety_training" in capsys.readouterr().err

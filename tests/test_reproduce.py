@@ -117,7 +117,7 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
                 assert not config["pixels"]
                 continue
             spec = pixel_tables.TABLES[table]
-            for part in pixel_tables.alpha_configs(config):  # a --sweep.pr-alpha pair: 2 rows
+            for part in pixel_tables.sweep_configs(config):  # a --sweep.pr-alpha pair: 2 rows
                 assert spec.membership(part) is None, step.out
                 rows.append(spec.key(part))
             if config["teacher"] is not None:

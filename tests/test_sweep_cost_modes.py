@@ -134,16 +134,18 @@ def test_bad_combinations_give_clear_errors(tmp_path, capsys):
     _hparams(
         clash.replace(sweep=SweepConfig(cost=("lagrangian",), lagrange_lr=(1e-3,)))
     )
-    # The pixel agents train one cost mode per program.
+    # The pixel agents train several cost modes in one program too; an agent registered
+    # without per-mode hyper-parameters is refused, naming the modes it can train one by one.
     pixel = MIXED.replace(pixels=True)
+    spec = registry.get_algo("sac", pixels=True)
+    registry.check_cost_modes(pixel, spec)
     with pytest.raises(ValueError, match="cannot train several cost modes") as info:
-        registry.check_cost_modes(pixel, registry.get_algo("sac", pixels=True))
+        registry.check_cost_modes(pixel, spec._replace(cost_mode_hyperparams=None))
     assert "safety_evaluation" in str(info.value)
     # Through the CLI: status 1 (2 for names tyro rejects) with the reason on stderr.
     for args, status, text in [
         (["--cost", "reward", "--sweep.cost", "reward", "lagrangian"], 1, "both set the cost mode"),
         (["--sweep.cost", "reward", "penalty"], 2, "penalty"),
-        (["--pixels", "--sweep.cost", "reward", "lagrangian"], 1, "cannot train several"),
     ]:
         try:
             result = train.main(args + ["--out", str(tmp_path), "--no-progress"])

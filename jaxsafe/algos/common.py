@@ -8,7 +8,10 @@
 * :func:`polyak_update`, :func:`soft_update`: the soft target updates.
 * :func:`apply_critic_step`, :func:`apply_actor_step`, :func:`apply_target_step`,
   :func:`actor_objective`, :func:`make_alpha_loss`, :func:`training_reward`: the steps of
-  one SAC update (SPEC C.2) that state and pixel SAC share.
+  one SAC update (SPEC C.2) that state and pixel SAC share; :func:`eval_action`, the
+  choice of the evaluation action, and :func:`check_cost_mode`, the static cost-mode
+  checks, are shared too (with them every agent supports every cost mode, ``per_run``
+  included).
 * :func:`pixel_observation`, :func:`obs_pixels`, :func:`obs_robot`: the pixel agents'
   observation dicts.
 
@@ -27,7 +30,7 @@ from flax import struct
 
 from jaxsafe import networks as nets
 from jaxsafe.algos import safety
-from jaxsafe.algos.hyperparams import LAGRANGE_MODES
+from jaxsafe.algos.hyperparams import COST_MODES, LAGRANGE_MODES, PER_RUN, SELECTOR_MODES
 from jaxsafe.envs.base import flatten_obs
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
 
@@ -77,7 +80,8 @@ class Agent(NamedTuple):
             tanh-Gaussian sample).
         eval_act: ``(agent_state, obs [..., O], key, hparams) -> action [..., A]``;
             ``tanh(mu)``, or the safety-evaluation selector for
-            ``cost_mode == "safety_evaluation"``.
+            ``cost_mode == "safety_evaluation"`` and the ``per_run`` runs with
+            ``safety_selector = 1`` (:func:`eval_action`).
         networks: the underlying networks (``jaxsafe.networks.SACNetworks`` or
             ``PixelSACNetworks``).
         losses: the pure loss functions used by ``update`` (for tests); they take
@@ -354,6 +358,41 @@ def actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier) -> jax
     return jnp.mean(per_sample)
 
 
+def eval_action(
+    config, hparams, deterministic: Callable[[], jax.Array], select: Callable[[], jax.Array]
+) -> jax.Array:
+    """The evaluation action of ``config.cost_mode`` (SPEC C.3 / F), shared by state and
+    pixel SAC.
+
+    ``deterministic()`` (``tanh(mu)``), except for ``safety_evaluation``: ``select()``
+    (the safety-evaluation selector), and for ``per_run``: both, ``select()``'s action
+    where ``hparams.safety_selector > 0`` (per run). The callables build the agent's
+    computation when called (only the ones this cost mode needs are traced).
+    """
+    if config.cost_mode not in SELECTOR_MODES:
+        return deterministic()
+    selected = select()
+    if config.cost_mode != PER_RUN:
+        return selected
+    return jnp.where(hparams.safety_selector > 0, selected, deterministic())
+
+
+def check_cost_mode(config) -> None:
+    """Raises ValueError for a ``config.cost_mode`` not in ``COST_MODES``, or ``per_run``
+    with ``config.lagrange_normalize`` (state and pixel agent configs)."""
+    name = type(config).__name__
+    if config.cost_mode not in COST_MODES:
+        raise ValueError(
+            f"unknown {name}.cost_mode {config.cost_mode!r}; expected one of {COST_MODES}"
+        )
+    if config.cost_mode == PER_RUN and config.lagrange_normalize:
+        raise ValueError(
+            f"{name}: lagrange_normalize is not supported with cost_mode 'per_run': it would "
+            "divide the safety_training runs' loss by 1 + lambda = 2 (SPEC C.3 uses weight 1); "
+            "train normalised lagrangian agents in a cost_mode='lagrangian' program"
+        )
+
+
 def make_alpha_loss(target_entropy: float) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """``(log_alpha, log_prob [B]) -> mean(alpha (-log pi - target_entropy).detach())``.
 
@@ -429,8 +468,9 @@ class AlgoSpec(NamedTuple):
             replay is a :func:`jaxsafe.pixel_replay.make_pixel_replay` buffer.
         cost_mode_hyperparams: ``cost_mode -> {name: value}``, the traced
             hyper-parameters that make a run of the agent's ``per_run`` cost mode act as
-            ``cost_mode`` (``jaxsafe.algos.hyperparams.cost_mode_hyperparams``); None: the agent
-            cannot train several cost modes in one program (``--sweep.cost``).
+            ``cost_mode`` (``jaxsafe.algos.hyperparams.cost_mode_hyperparams``; every
+            registered agent, state and pixel, has it); None: the agent cannot train
+            several cost modes in one program (``--sweep.cost``).
     """
 
     make_agent: Callable[..., Any]

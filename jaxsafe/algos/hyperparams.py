@@ -31,13 +31,16 @@ low-cost actions at evaluation; ``lagrangian`` learns a Lagrange multiplier (a j
 extension)."""
 PER_RUN = "per_run"
 """The static cost mode whose runs each take their cost mode from traced hyper-parameters
-(``--sweep.cost``; state SAC only)."""
+(``--sweep.cost``; state SAC and the pixel agents)."""
 COST_MODES: tuple[str, ...] = RUN_COST_MODES + (PER_RUN,)
 """Every static cost mode of an agent."""
 COST_CRITIC_MODES = ("safety_training", "safety_evaluation", "lagrangian", PER_RUN)
 """Cost modes that train a cost critic."""
 LAGRANGE_MODES = ("lagrangian", PER_RUN)
 """Cost modes whose agent state carries a Lagrange multiplier."""
+SELECTOR_MODES = ("safety_evaluation", PER_RUN)
+"""Cost modes whose ``eval_act`` may use the safety-evaluation selector (``per_run``: the
+runs with ``safety_selector = 1``)."""
 
 
 class Hyperparameter(NamedTuple):

@@ -52,6 +52,13 @@ discarded with ``jnp.where``). Computations shared between steps (the online and
 CNN on the next-state views, the CNN on the obs views before the critic step) appear
 once per step in the jaxpr; XLA's common-subexpression elimination merges them.
 
+Cost modes are those of state SAC (:mod:`jaxsafe.algos.sac`), ``per_run`` included
+(``jaxsafe.train --pixels --sweep.cost``): the training reward, actor loss, multiplier
+and evaluation action come from the helpers both agents share
+(:mod:`jaxsafe.algos.common`). Every mode splits the init and update keys the same way,
+so a ``per_run`` run configured as mode M matches the dedicated mode-M agent up to float
+rounding (``tests/algos/test_pixel_per_run.py``).
+
 Shapes use ``B`` batch, ``H``/``W``/``C`` image axes, ``R`` robot dims, ``D`` CNN
 features, ``A`` action dims, ``K``/``M`` target/Q views, ``N`` safety candidates.
 """
@@ -76,6 +83,7 @@ from jaxsafe.algos.common import (
     apply_actor_step,
     apply_critic_step,
     apply_target_step,
+    eval_action,
     init_learner,
     make_adam,
     make_alpha_loss,
@@ -265,11 +273,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             cost_critic=cost_critic,
             cost_critic_target=cost_critic_target,
             log_alpha=init_learner(alpha_tx, log_alpha, hparams.alpha_lr),
-            lagrange=(
-                safety.init_lagrange(hparams.init_lagrange)
-                if config.cost_mode == "lagrangian"
-                else None
-            ),
+            lagrange=safety.init_lagrange(hparams.init_lagrange) if config.use_lagrange else None,
             autoencoder=autoencoder,
             update_step=jnp.zeros((), jnp.int32),
         )
@@ -470,26 +474,30 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         key: PRNGKey,
         hparams: PixelSACHyperparams,
     ) -> jax.Array:
-        """Evaluation action: ``tanh(mu)``, or the safety-evaluation selector (SPEC C.3).
+        """Evaluation action: ``tanh(mu)``, or the safety-evaluation selector (SPEC C.3)
+        for ``safety_evaluation`` and the ``per_run`` runs with ``safety_selector = 1``
+        (:func:`jaxsafe.algos.common.eval_action`).
 
         The encoder runs once per observation; its features are shared by the N
         candidates. Shapes: ``obs [...] -> float32[..., A]``.
         """
-        if config.cost_mode != "safety_evaluation":
-            return act(state, obs, key, True)
-        image_features, robot_features = features(state, obs)
-        lead = image_features.shape[:-1]
-        flat_image = image_features.reshape((-1, image_features.shape[-1]))
-        flat_robot = (
-            None
-            if robot_features is None
-            else robot_features.reshape((-1, robot_features.shape[-1]))
-        )
-        keys = jax.random.split(key, flat_image.shape[0])
-        actions = jax.vmap(_select_one, in_axes=(None, 0, 0, 0, None))(
-            state, flat_image, flat_robot, keys, hparams.safety_threshold
-        )
-        return actions.reshape(lead + (config.action_dim,))
+
+        def select() -> jax.Array:
+            image_features, robot_features = features(state, obs)
+            lead = image_features.shape[:-1]
+            flat_image = image_features.reshape((-1, image_features.shape[-1]))
+            flat_robot = (
+                None
+                if robot_features is None
+                else robot_features.reshape((-1, robot_features.shape[-1]))
+            )
+            keys = jax.random.split(key, flat_image.shape[0])
+            actions = jax.vmap(_select_one, in_axes=(None, 0, 0, 0, None))(
+                state, flat_image, flat_robot, keys, hparams.safety_threshold
+            )
+            return actions.reshape(lead + (config.action_dim,))
+
+        return eval_action(config, hparams, lambda: act(state, obs, key, True), select)
 
     return Agent(
         init=init,

@@ -19,8 +19,8 @@ from flax import struct
 from jaxsafe import networks as nets
 from jaxsafe import pixel_networks
 from jaxsafe.algos import safety
-from jaxsafe.algos.common import ActorAux, Learner, check_positive_ints
-from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, PER_RUN, RUN_COST_MODES
+from jaxsafe.algos.common import ActorAux, Learner, check_cost_mode, check_positive_ints
+from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, LAGRANGE_MODES
 from jaxsafe.algos.sac_ae import AutoencoderState
 from jaxsafe.types import Params
 
@@ -45,15 +45,16 @@ class PixelSACConfig:
         cnn_dtype: the CNN's compute dtype, ``"float32"`` (original) or ``"bfloat16"``.
         cnn_conv: how the CNN convolves, one of ``pixel_networks.CNN_CONVS`` (``"auto"``: slices
             on the CPU, XLA's convolution elsewhere).
-        cost_mode: one of ``RUN_COST_MODES`` (as :class:`jaxsafe.algos.sac.SACConfig`;
-            ``per_run`` is state-agent only).
+        cost_mode: one of ``COST_MODES``, as :class:`jaxsafe.algos.sac.SACConfig`
+            (``per_run``: several cost modes in one program, see :mod:`jaxsafe.algos.sac`).
         entropy_in_cost_target: the cost target includes ``-alpha log pi`` (SPEC C.3).
         safety_eval_samples: candidates of the safety-evaluation selector.
         actor_update_freq: actor/alpha step every this many updates.
         target_update_freq: soft target update every this many updates.
         use_teacher_reward: train on the Preference Reward (``teacher_reward``,
             ``teacher_alpha``; :func:`jaxsafe.algos.safety.compose_reward`).
-        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda``.
+        lagrange_normalize: divide the ``lagrangian`` actor loss by ``1 + lambda`` (not
+            with ``per_run``).
         augmentation: ``"none"`` or ``"crop"`` (DrQ's pad + random crop).
         image_pad: crop padding (``image_pad``, 4).
         target_augmentations: K, next-obs views averaged in the target (DrQ 2).
@@ -99,16 +100,7 @@ class PixelSACConfig:
             raise ValueError(
                 f"PixelSACConfig.image_shape must be (H, W, C), got {self.image_shape}"
             )
-        if self.cost_mode == PER_RUN:
-            raise ValueError(
-                "the pixel agents do not support cost_mode 'per_run' (several cost modes in "
-                f"one program, --sweep.cost); use one cost mode per program, one of "
-                f"{RUN_COST_MODES}, or the state agent (jaxsafe.algos.sac)"
-            )
-        if self.cost_mode not in RUN_COST_MODES:
-            raise ValueError(
-                f"unknown cost_mode {self.cost_mode!r}; expected one of {RUN_COST_MODES}"
-            )
+        check_cost_mode(self)
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
         if self.cnn_conv not in pixel_networks.CNN_CONVS:
@@ -179,6 +171,10 @@ class PixelSACConfig:
         return self.cost_mode in COST_CRITIC_MODES
 
     @property
+    def use_lagrange(self) -> bool:
+        return self.cost_mode in LAGRANGE_MODES
+
+    @property
     def use_robot(self) -> bool:
         return self.robot_dim > 0
 
@@ -200,7 +196,8 @@ class PixelAgentState:
         cost_critic_target: the target cost head (None without a cost critic); reads
             ``critic_target["encoder"]``.
         log_alpha: ``log alpha`` + Adam state.
-        lagrange: the Lagrange multiplier (``cost_mode == "lagrangian"``) or None.
+        lagrange: the Lagrange multiplier (cost modes ``lagrangian`` and ``per_run``) or
+            None.
         autoencoder: SAC-AE decoder + Adam state (None unless ``autoencoder``).
         update_step: int32[], number of updates done.
     """

@@ -99,6 +99,7 @@ def _pixel_spec(make_agent) -> AlgoSpec:
         observation_fn=pixel_observation,
         cost_modes=RUN_COST_MODES,
         pixels=True,
+        cost_mode_hyperparams=cost_mode_hyperparams,
     )
 
 
@@ -113,8 +114,9 @@ ALGOS: dict[str, AlgoSpec] = {
     "drq": _pixel_spec(_make_drq_agent),
     "sac_ae": _pixel_spec(_make_sac_ae_agent),
 }
-"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels. Only
-the state agent trains several cost modes in one program (``--sweep.cost``)."""
+"""``--algo`` name -> spec. ``sac`` is the state agent; drq and sac_ae read pixels. Every
+agent, state and pixel, trains several cost modes in one program (``--sweep.cost``,
+cost mode ``per_run``)."""
 
 PIXEL_ALGOS: dict[str, AlgoSpec] = {
     "sac": _pixel_spec(_make_pixel_sac_agent),
@@ -146,7 +148,8 @@ def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
 
     ``config.agent.cost`` must be one of ``spec.cost_modes``; with ``config.sweep.cost`` every
     listed mode must be, and the agent must train several modes in one program
-    (``spec.cost_mode_hyperparams``).
+    (``spec.cost_mode_hyperparams``; every registered agent does, an agent registered
+    without it is refused here).
     """
     kind = "pixel " if spec.pixels else ""
     if config.sweep.cost:
@@ -154,8 +157,7 @@ def check_cost_modes(config: TrainConfig, spec: AlgoSpec) -> None:
             raise ValueError(
                 f"--sweep.cost {' '.join(config.sweep.cost)}: the {kind}agent {config.agent.algo!r} "
                 "cannot train several cost modes in one program; give one --cost per "
-                f"program (one of {list(spec.cost_modes)}), or use the state agent "
-                "(--algo sac without --pixels)"
+                f"program (one of {list(spec.cost_modes)})"
             )
         unsupported = [mode for mode in config.sweep.cost if mode not in spec.cost_modes]
         if unsupported:

@@ -50,7 +50,8 @@ Cost modes (:data:`jaxsafe.algos.hyperparams.COST_MODES`):
   ``none``/``reward``/``safety_evaluation``: fixed at 0; ``lagrangian``: its own
   ``init_lagrange``/``lagrange_lr``); such a run matches the dedicated program of
   that mode up to float rounding, because every mode splits the init and update
-  keys the same way (``tests/algos/test_sac_per_run.py``).
+  keys the same way (``tests/algos/test_sac_per_run.py``). The pixel agents
+  (:mod:`jaxsafe.algos.pixel_sac`) have the same mode, from the same shared helpers.
 
 Options of the parallel off-policy recipe (static ``SACConfig`` fields; their defaults
 are the agent above): ``layer_norm=False`` drops the LayerNorms of the networks;
@@ -83,6 +84,7 @@ from jaxsafe.algos.common import (
     apply_critic_step,
     apply_target_step,
     as_flat_obs,
+    eval_action,
     init_learner,
     make_adam,
     make_alpha_loss,
@@ -90,10 +92,7 @@ from jaxsafe.algos.common import (
     target_taus,
     training_reward,
 )
-from jaxsafe.algos.hyperparams import (
-    PER_RUN,
-    SACHyperparams,
-)
+from jaxsafe.algos.hyperparams import SACHyperparams
 from jaxsafe.algos.sac_types import AgentState, SACConfig, SACLosses
 from jaxsafe.types import Metrics, Params, PRNGKey, Transition
 
@@ -451,18 +450,16 @@ def make_sac(config: SACConfig) -> Agent:
             float32[..., A].
         """
         obs = as_flat_obs(obs)
-        if config.cost_mode not in ("safety_evaluation", PER_RUN):
-            return act(state, obs, key, True)
-        lead = obs.shape[:-1]
-        flat_obs = normalize_obs(state.obs_norm, obs.reshape((-1, obs.shape[-1])))
-        keys = jax.random.split(key, flat_obs.shape[0])
-        actions = jax.vmap(_select_one, in_axes=(None, 0, 0, None))(
-            state, flat_obs, keys, hparams.safety_threshold
-        )
-        selected = actions.reshape(lead + (config.action_dim,))
-        if config.cost_mode == "safety_evaluation":
-            return selected
-        return jnp.where(hparams.safety_selector > 0, selected, act(state, obs, key, True))
+
+        def select() -> jax.Array:
+            flat_obs = normalize_obs(state.obs_norm, obs.reshape((-1, obs.shape[-1])))
+            keys = jax.random.split(key, flat_obs.shape[0])
+            actions = jax.vmap(_select_one, in_axes=(None, 0, 0, None))(
+                state, flat_obs, keys, hparams.safety_threshold
+            )
+            return actions.reshape(obs.shape[:-1] + (config.action_dim,))
+
+        return eval_action(config, hparams, lambda: act(state, obs, key, True), select)
 
     def observe(state: AgentState, obs: jax.Array) -> AgentState:
         """Merges collected observations float32[..., O] (raw) into ``obs_norm``."""

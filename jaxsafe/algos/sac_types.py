@@ -19,8 +19,8 @@ from flax import struct
 from jaxsafe import networks as nets
 from jaxsafe import normalization
 from jaxsafe.algos import distributional, safety
-from jaxsafe.algos.common import ActorAux, Learner, check_positive_ints
-from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, COST_MODES, LAGRANGE_MODES, PER_RUN
+from jaxsafe.algos.common import ActorAux, Learner, check_cost_mode, check_positive_ints
+from jaxsafe.algos.hyperparams import COST_CRITIC_MODES, LAGRANGE_MODES
 from jaxsafe.types import Params
 
 
@@ -91,14 +91,7 @@ class SACConfig:
         if self.target_entropy is None:  # -|A| (SPEC C.2)
             object.__setattr__(self, "target_entropy", -float(self.action_dim))
         check_target_entropy(self.target_entropy)
-        if self.cost_mode not in COST_MODES:
-            raise ValueError(f"unknown cost_mode {self.cost_mode!r}; expected one of {COST_MODES}")
-        if self.cost_mode == PER_RUN and self.lagrange_normalize:
-            raise ValueError(
-                "lagrange_normalize is not supported with cost_mode 'per_run': it would divide "
-                "the safety_training runs' loss by 1 + lambda = 2 (SPEC C.3 uses weight 1); "
-                "train normalised lagrangian agents in a cost_mode='lagrangian' program"
-            )
+        check_cost_mode(self)
         if self.network not in nets.PRESETS:
             raise ValueError(f"unknown network {self.network!r}; expected one of {nets.PRESETS}")
         check_positive_ints(
