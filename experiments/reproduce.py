@@ -55,8 +55,8 @@ the preset says so, not yet measured.
   measured: about 12 minutes of training on one H200), then the (n, delta) grid of Table
   5.5 with ``jaxsafe.evaluate`` on the dense reward (the thesis' returns are dense).
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
-  encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) with ``--cost reward``
-  or ``safety_training``, each program ``--sweep.pr-alpha 0.5 1``.
+  encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
+  runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``.
 
 A paired program's no-teacher row (alpha 0) waits for the teacher like its other rows.
 
@@ -225,19 +225,19 @@ def _barrier_students(
     preset: str, common: str, fast: bool, paired: bool = False
 ) -> tuple[Train, ...]:
     """Table 5.6's 4 rows: cost reward / safety_training x alpha 0.5 / 1.0; with ``paired``
-    a program per cost mode whose runs are the 2 alphas."""
+    one program of the 4 (``--sweep.cost`` x ``--sweep.pr-alpha``)."""
     teacher = _teacher(fast, "barrier")
-    alphas = (
-        (("", alpha_sweep("0.5", "1")),)  # (name suffix, alpha flags) per program
-        if paired
-        else tuple((f"_alpha{alpha}", ALPHA[f"alpha{alpha}"]) for alpha in ("0.5", "1.0"))
-    )
+    if paired:
+        flags = f"{common} {teacher} --sweep.cost reward safety_training {alpha_sweep('0.5', '1')}"
+        return (Train("barrier", preset, flags.strip()),)
     return tuple(
         Train(
-            f"barrier_{cost}{suffix}", preset, f"{common} {teacher} --cost {cost} {flags}".strip()
+            f"barrier_{cost}_alpha{alpha}",
+            preset,
+            f"{common} {teacher} --cost {cost} {ALPHA[f'alpha{alpha}']}".strip(),
         )
         for cost in ("reward", "safety_training")
-        for suffix, flags in alphas
+        for alpha in ("0.5", "1.0")
     )
 
 

@@ -17,8 +17,8 @@ from tests.table_runs import write_run, write_teacher_evaluation
 COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1, 1), "5.6": (5, 1)}
 # the fast protocol trains several constant-alpha rows as one program (--sweep.pr-alpha):
 # 5.2 pairs each teacher row with its no-teacher row, 5.3 has the adaptive and the constant
-# program, 5.6 a program per cost mode
-FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.6": (3, 1)}
+# program, 5.6 one program of both cost modes x both alphas (--sweep.cost)
+FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.6": (2, 1)}
 
 
 def _dry_run(capsys, *args: str) -> tuple[int, list[list[str]], str]:
@@ -80,8 +80,8 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
     )
     _, commands, _ = _dry_run(capsys, "5.6", "--budget-seconds", "300", "--out", out)
     assert shlex.join(commands[-2]).endswith(
-        f"--teacher-checkpoint best --cost safety_training --pr-alpha-schedule constant "
-        f"--sweep.pr-alpha 0.5 1 --out {out}/barrier_safety_training --max-train-seconds 100"
+        "--teacher-checkpoint best --sweep.cost reward safety_training --pr-alpha-schedule "
+        f"constant --sweep.pr-alpha 0.5 1 --out {out}/barrier --max-train-seconds 150"
     )
 
 
@@ -141,20 +141,23 @@ def _finished_teacher(out: str, stop_reason: str = "total_env_steps") -> str:
 def test_finished_runs_are_skipped_and_unfinished_ones_need_resume(tmp_path, capsys):
     out = str(tmp_path)
     _finished_teacher(out)
-    student = os.path.join(out, "barrier_reward")
+    student = os.path.join(out, "barrier_reward_alpha0.5")
     write_run(student, {"env": "FetchPushBarrier", "pixels": True}, [(0.0, -50.0, 3.0)],
               stop_reason="max_train_seconds")  # fmt: skip
-    rc, _, err = _dry_run(capsys, "5.6", "--budget-seconds", "1200", "--out", out)
+    thesis = ("--protocol", "thesis")
+    rc, _, err = _dry_run(capsys, "5.6", "--budget-seconds", "1200", "--out", out, *thesis)
     assert rc == 1 and f"{student} holds an unfinished run; pass --resume" in err
 
-    rc = reproduce.main(["5.6", "--budget-seconds", "1200", "--out", out, "--resume", "--dry-run"])
+    rc = reproduce.main(
+        ["5.6", "--budget-seconds", "1200", "--out", out, "--resume", "--dry-run", *thesis]
+    )
     printed = capsys.readouterr().out
     assert rc == 0 and printed.startswith("# finished: skipped\n# after teacher_barrier\n")
     commands = [shlex.split(line) for line in printed.splitlines() if line[:1] != "#"]
     trains = [c for c in commands if "jaxsafe.train" in c]
-    assert len(trains) == 2  # the teacher is done: 1200 s over the 2 student programs
-    assert all(_option(c, "--max-train-seconds") == "600" for c in trains)
-    assert [c[-1] == "--resume" for c in trains] == [True, False]
+    assert len(trains) == 4  # the teacher is done: 1200 s over the 4 student programs
+    assert all(_option(c, "--max-train-seconds") == "300" for c in trains)
+    assert [c[-1] == "--resume" for c in trains] == [True, False, False, False]
 
 
 def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
@@ -169,10 +172,14 @@ def _fake_trainer(calls: list[list[str]], fail: tuple[str, ...] = ()):
         if os.path.basename(out) in fail:
             return 1
         seeds = _seeds(config)
-        alphas = config["sweep"]["pr_alpha"] or [None]  # final.json: an agent per alpha x seed
-        grids = [{} if a is None else {"pr_alpha": float(a)} for a in alphas for _ in seeds]
-        write_run(out, config, [(0.5, -20.0, 2.0)] * len(grids), seeds=tuple(seeds) * len(alphas),
-                  grids=grids)  # fmt: skip
+        alphas = config["sweep"]["pr_alpha"] or [None]  # final.json: an agent per seed x grid
+        costs = config["sweep"]["cost"] or [config["cost"]]
+        grid = [(cost, alpha) for cost in costs for alpha in alphas]
+        runs = [(seed, cost, alpha) for seed in seeds for cost, alpha in grid]
+        write_run(out, config, [(0.5, -20.0, 2.0)] * len(runs),
+                  seeds=tuple(seed for seed, _, _ in runs),
+                  grids=[{} if a is None else {"pr_alpha": float(a)} for _, _, a in runs],
+                  cost_modes=[cost for _, cost, _ in runs])  # fmt: skip
         if config["save_best_actors"]:
             os.makedirs(os.path.join(out, "best_actors"))
         return 0
@@ -187,14 +194,13 @@ def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monke
     assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
     printed = capsys.readouterr().out
     assert [os.path.basename(c[3] if "jaxsafe.evaluate" in c else _option(c, "--out"))
-            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier_reward",
-                                "barrier_safety_training"]  # fmt: skip
+            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier"]  # fmt: skip
     row = [line for line in printed.splitlines() if line.startswith("| Reward Based | α = 1.0 |")]
     assert "| 0.500 (0.003) | -22.000 (-52.985) | 2.000 (6.809) |" in row[0]
     assert "| 0.800 (0.761) |" in row[0]  # the teacher's own success beside the thesis'
     assert "| teacher_barrier | finished | 100,000 | 305 s (40 s compile) |" in printed
     log = json.loads((tmp_path / "runs" / "reproduce.json").read_text())
-    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 4
+    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 3
     assert os.path.exists(os.path.join(out, "table56.json"))
 
     calls.clear()  # everything is done: a second call runs nothing
