@@ -48,7 +48,7 @@ def conv_output_hw(image_hw: tuple[int, int], num_layers: int = 4) -> tuple[int,
     if min(out) < 1:
         raise ValueError(
             f"images of {tuple(image_hw)} are too small for {num_layers} conv layers "
-            f"(need at least {2 * num_layers + 1} pixels per side)"
+            f"(need at least {4 * num_layers - 1} pixels per side)"
         )
     return out[0], out[1]
 

@@ -106,3 +106,12 @@ def test_cnn_conv_auto_picks_slices_on_cpu_and_names_are_checked():
     assert pixel_networks.resolve_cnn_conv("xla") == "xla"
     with pytest.raises(ValueError, match="cnn_conv 'im2col'.*auto"):
         pixel_networks.make_pixel_sac_networks((20, 20, 9), 0, 4, cnn_conv="im2col")
+
+
+@pytest.mark.parametrize("num_layers", [1, 2, 4])
+def test_conv_output_hw_names_the_true_minimum_size(num_layers):
+    assert pixel_networks.conv_output_hw((84, 84)) == (35, 35)
+    smallest = 4 * num_layers - 1
+    assert pixel_networks.conv_output_hw((smallest, smallest + 5), num_layers)[0] == 1
+    with pytest.raises(ValueError, match=f"need at least {smallest} pixels per side"):
+        pixel_networks.conv_output_hw((smallest - 1, 84), num_layers)
