@@ -27,6 +27,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
+from jaxsafe.algos.hyperparams import SELECTOR_MODES
 from jaxsafe.envs.base import flatten_obs
 from jaxsafe.types import Metrics, PRNGKey
 
@@ -40,7 +41,7 @@ def default_policy(cost_mode: str) -> Policy:
         cost_mode: the agent's static cost mode; ``per_run`` gets ``"safety"``, i.e.
             ``eval_act``, which picks per run.
     """
-    return "safety" if cost_mode in ("safety_evaluation", "per_run") else "deterministic"
+    return "safety" if cost_mode in SELECTOR_MODES else "deterministic"
 
 
 def make_evaluate(
