@@ -2,13 +2,16 @@
 
     python benchmarks/pixel_throughput.py --algo drq sac_ae sac --batch-size 256 --seeds 1
     python benchmarks/pixel_throughput.py --algo drq --size reach --cnn-dtype float32 bfloat16
+    python benchmarks/pixel_throughput.py --algo drq --size reach --cnn-dtype bfloat16 \
+        --cnn-conv xla slices --seeds 1 4 --skip-replay
 
 Measures, on the default JAX device:
 
 - one compiled gradient update of each ``--algo`` and ``--cnn-dtype`` (84 x 84 x 9 pixels
   + robot vector; ``--size barrier``: the FetchPushBarrier pixel networks of SPEC C.5,
   feature 1024, hidden 1024 512 256, robot 64 128; ``--size reach``: the FetchReach ones,
-  feature 128, hidden 256 256, robot 32 64), vmapped over ``--seeds``: updates per second;
+  feature 128, hidden 256 256, robot 32 64), vmapped over ``--seeds`` agents (several
+  values: one measurement each): updates per second per agent;
 - with ``--also-unrolled``, the same updates with the ``lax.scan`` unrolled: XLA's CPU
   backend runs convolution gradients inside loops far slower than outside
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import itertools
 import json
 import os
 import sys
@@ -47,7 +51,7 @@ if importlib.util.find_spec("mujoco") is None:
 
 from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
 from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
-from jaxsafe.networks import CNN_CONVS, resolve_cnn_conv
+from jaxsafe.pixel_networks import CNN_CONVS, resolve_cnn_conv
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.types import Transition
 
@@ -170,7 +174,8 @@ def main():
     parser.add_argument("--cnn-conv", nargs="+", default=["auto"], choices=list(CNN_CONVS),
                         help="how the CNN convolves (auto: slices on the CPU, xla elsewhere)")
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1],
+                        help="agents vmapped in one update (several: one measurement each)")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--capacity", type=int, default=300_000)
     parser.add_argument("--num-envs", type=int, default=16)
@@ -183,16 +188,18 @@ def main():
     if not args.skip_replay:
         result["replay"] = bench_replay(args.capacity, args.num_envs, 300, args.batch_size)
         print(json.dumps(result["replay"]), flush=True)
-    for algo in args.algo:
-        for dtype in args.cnn_dtype:
-            for conv in args.cnn_conv:
-                for unroll in [False, True] if args.also_unrolled else [False]:
-                    name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
-                    name += "" if conv == "auto" else f"_{conv}"
-                    name += "_unrolled" if unroll else ""
-                    result[name] = bench_update(algo, args.cost, args.batch_size, args.seeds,
-                                                args.steps, args.size, dtype, unroll, conv)
-                    print(json.dumps(result[name]), flush=True)
+    settings = itertools.product(
+        args.algo, args.cnn_dtype, args.cnn_conv, args.seeds,
+        [False, True] if args.also_unrolled else [False],
+    )  # fmt: skip
+    for algo, dtype, conv, seeds, unroll in settings:
+        name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
+        name += "" if conv == "auto" else f"_{conv}"
+        name += "" if len(args.seeds) == 1 else f"_seeds{seeds}"
+        name += "_unrolled" if unroll else ""
+        result[name] = bench_update(algo, args.cost, args.batch_size, seeds, args.steps,
+                                    args.size, dtype, unroll, conv)  # fmt: skip
+        print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
     if args.out:
         write_json(args.out, result)
