@@ -3,7 +3,7 @@
     python benchmarks/pixel_throughput.py --algo drq sac_ae sac --batch-size 256 --seeds 1
     python benchmarks/pixel_throughput.py --algo drq --size reach --cnn-dtype float32 bfloat16
     python benchmarks/pixel_throughput.py --algo drq --size reach --cnn-dtype bfloat16 \
-        --cnn-conv xla slices --seeds 1 4 --skip-replay
+        --cnn-conv xla slices --seeds 1 4 --run-map vmap sequential --skip-replay
 
 Measures, on the default JAX device:
 
@@ -15,6 +15,9 @@ Measures, on the default JAX device:
 - with ``--also-unrolled``, the same updates with the ``lax.scan`` unrolled: XLA's CPU
   backend runs convolution gradients inside loops far slower than outside
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
+- with ``--run-map vmap sequential``, several agents batched into one update (vmap) or
+  updated one after the other in the same compiled step (``jaxsafe.sweep.sequential_map``,
+  as ``--run-map sequential`` trains them);
 - with ``--cnn-conv xla slices``, both ways of convolving (``auto``, the default, is
   ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.pixel_networks.sliced_conv``);
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
@@ -51,8 +54,10 @@ if importlib.util.find_spec("mujoco") is None:
 
 from jaxsafe.algos.hyperparams import pixel_default_hyperparams as default_hyperparams
 from jaxsafe.algos.pixel_sac import PixelSACConfig, make_pixel_sac
+from jaxsafe.config_checks import RUN_MAPS
 from jaxsafe.pixel_networks import CNN_CONVS, resolve_cnn_conv
 from jaxsafe.pixel_replay import make_pixel_replay
+from jaxsafe.sweep import sequential_map
 from jaxsafe.types import Transition
 
 IMAGE = (84, 84, 9)
@@ -84,7 +89,7 @@ def config_for(algo: str, cost: str, size: str = "barrier",
 
 
 def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype="float32",
-                 unroll=False, cnn_conv="auto"):
+                 unroll=False, cnn_conv="auto", run_map="vmap"):
     agent = make_pixel_sac(config_for(algo, cost, size, cnn_dtype, cnn_conv))
     hparams = jax.tree.map(lambda x: jnp.stack([x] * seeds), default_hyperparams())
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
@@ -97,8 +102,9 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
 
     def many(state, key):
         def body(state, key):
-            state, metrics = jax.vmap(agent.update)(state, batch, hparams,
-                                                    jax.random.split(key, seeds))
+            mapped = jax.vmap if run_map == "vmap" else sequential_map
+            state, metrics = mapped(agent.update)(state, batch, hparams,
+                                                  jax.random.split(key, seeds))
             return state, metrics["loss/critic"]
 
         return jax.lax.scan(body, state, jax.random.split(key, steps), unroll=unroll)
@@ -114,7 +120,7 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     jax.block_until_ready(losses)
     elapsed = time.perf_counter() - start
     return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype,
-            "cnn_conv": resolve_cnn_conv(cnn_conv), "unrolled": unroll,
+            "cnn_conv": resolve_cnn_conv(cnn_conv), "unrolled": unroll, "run_map": run_map,
             "batch_size": batch_size, "seeds": seeds, "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
             "final_critic_loss": float(losses[-1].mean())}
 
@@ -176,6 +182,9 @@ def main():
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1],
                         help="agents vmapped in one update (several: one measurement each)")
+    parser.add_argument("--run-map", nargs="+", default=["vmap"], choices=list(RUN_MAPS),
+                        help="how several agents share an update (as --run-map of training): "
+                        "vmap (batched) or sequential (one after the other)")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--capacity", type=int, default=300_000)
     parser.add_argument("--num-envs", type=int, default=16)
@@ -190,15 +199,18 @@ def main():
         print(json.dumps(result["replay"]), flush=True)
     settings = itertools.product(
         args.algo, args.cnn_dtype, args.cnn_conv, args.seeds,
-        [False, True] if args.also_unrolled else [False],
+        [False, True] if args.also_unrolled else [False], args.run_map,
     )  # fmt: skip
-    for algo, dtype, conv, seeds, unroll in settings:
+    for algo, dtype, conv, seeds, unroll, run_map in settings:
+        if run_map == "sequential" and seeds == 1 and "vmap" in args.run_map:
+            continue  # one agent: the same program
         name = f"update_{algo}" + ("" if dtype == "float32" else f"_{dtype}")
         name += "" if conv == "auto" else f"_{conv}"
         name += "" if len(args.seeds) == 1 else f"_seeds{seeds}"
         name += "_unrolled" if unroll else ""
+        name += "" if run_map == "vmap" else f"_{run_map}"
         result[name] = bench_update(algo, args.cost, args.batch_size, seeds, args.steps,
-                                    args.size, dtype, unroll, conv)  # fmt: skip
+                                    args.size, dtype, unroll, conv, run_map)  # fmt: skip
         print(json.dumps(result[name]), flush=True)
     print(json.dumps(result, indent=1))
     if args.out:

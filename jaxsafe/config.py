@@ -42,7 +42,7 @@ from typing import Annotated, Any
 import tyro
 
 from jaxsafe.algos.hyperparams import STATE_DEFAULTS, USER_HYPERPARAMETERS, CostMode
-from jaxsafe.config_checks import validate_flat
+from jaxsafe.config_checks import RunMap, validate_flat
 from jaxsafe.config_groups import (
     AgentConfig,
     CheckpointConfig,
@@ -156,6 +156,11 @@ class TrainConfig:
     """Independent agents trained in one program (vmapped)."""
     seed_list: tuple[int, ...] = ()
     """Explicit seeds (overrides --seed/--seeds), e.g. the thesis' 211755 368011 771143."""
+    run_map: RunMap = "vmap"
+    """How the program maps its runs (seeds x sweep grid): vmap, one batched program; or
+    sequential, a loop that trains each run's own unbatched chunk in turn (no batched
+    convolutions, one run's working memory at a time; for pixel agents, whose
+    convolutions lose speed when batched over runs). The results agree up to float rounding."""
 
     hparams: HyperparamsConfig = field(default_factory=lambda: FAST_REACH_HPARAMS)
     """Traced hyper-parameters (default: the fast FetchReach values; unset fields take

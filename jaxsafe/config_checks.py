@@ -29,6 +29,12 @@ HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
 the relabelled goal comes from in the sample's episode)."""
 
 
+RunMap = Literal["vmap", "sequential"]
+RUN_MAPS: tuple[str, ...] = get_args(RunMap)
+"""How a program maps its runs (``--run-map``, :func:`jaxsafe.sweep.make_sweep`): vmap
+(one batched program) or sequential (each run's own program in turn, in one loop)."""
+
+
 def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
     """Raises ValueError for a bad hindsight strategy, relabel ratio or n-step length."""
     if her not in HER_STRATEGIES:
@@ -63,6 +69,8 @@ def validate_flat(fields: dict[str, Any]) -> None:
     """
     config = SimpleNamespace(**fields)
     config.episode_replay = config.her != "none" or config.n_step > 1
+    if config.run_map not in RUN_MAPS:
+        raise ValueError(f"unknown run_map {config.run_map!r}; choose one of {list(RUN_MAPS)}")
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
     if config.sweep.cost:

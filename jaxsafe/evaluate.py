@@ -87,7 +87,9 @@ class EvaluateArgs:
     """Act with each run's actor of its best periodic evaluation.
     They are in RUN/best_actors (trained with --save-best-actors);
     Table 5.1 evaluates the teachers so. The critics (used only by
-    the safety-evaluation selector) stay the checkpoint's."""
+    the safety-evaluation selector) stay the checkpoint's. A run directory
+    without checkpoints/ (config.json and best_actors/ only, as the teachers
+    kept in benchmarks/results/) is enough, except for that selector."""
     video: str | None = None
     """Write a video of evaluation episodes to this path (.mp4 or .gif) instead of
     evaluating; rendered with MuJoCo's CPU renderer (Fetch tasks)."""
@@ -165,11 +167,22 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         )
         if value is not None
     }
-    restored = program_lib.restore_run(
-        args.run, step=args.step, devices=args.devices, overrides=overrides
-    )
+    # A run kept as config.json + best_actors/ only (a committed teacher) has no
+    # checkpoint: its actors go into a zero state of the same layout.
+    best_only = args.best_actors and args.step is None and not program_lib.has_checkpoint(args.run)
+    restore = program_lib.best_actors_only_run if best_only else program_lib.restore_run
+    restored = restore(args.run, devices=args.devices, overrides=overrides, **(
+        {} if best_only else {"step": args.step}
+    ))  # fmt: skip
     base, runs, state = restored.config, restored.runs, restored.state
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
+    if best_only and args.policy == "default" and any(r.cost == "safety_evaluation" for r in runs):
+        names = [r.name for r in runs if r.cost == "safety_evaluation"]
+        raise ValueError(
+            f"{args.run} has no checkpoints/, only best_actors/, and its runs {names} act "
+            "through the safety-evaluation selector, which needs the critics of a checkpoint; "
+            "pass --policy deterministic to evaluate tanh(mu) of the best actors"
+        )
     best_meta = None
     if args.best_actors:
         store = BestActors(args.run)
@@ -186,7 +199,12 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
     samples = args.safety_eval_samples or (base.agent.safety_eval_samples,)
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
 
-    env_steps = int(state.env_steps.value())
+    # Without a checkpoint the run's length is the newest best actor's step.
+    env_steps = (
+        max((s for s in best_meta["env_steps"] if s is not None), default=0)
+        if best_only
+        else int(state.env_steps.value())
+    )
     reward_type = base.env.option_dict.get("reward_type", FetchConfig.reward_type)
     if args.reward_type is not None and ":" in base.env.name:
         raise ValueError(
@@ -233,7 +251,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
             )
     return {
         "run": os.path.abspath(args.run),
-        "checkpoint_step": restored.step,
+        "checkpoint_step": None if best_only else restored.step,
         "best_actors": best_meta,
         "env_steps": env_steps,
         "policy_option": args.policy,

@@ -186,7 +186,9 @@ def build(
         check_memory=check_memory,
     )
     parts = make_train_parts(config, env, replay=replay)
-    program = sweep.make_sweep(parts.init, parts.train_chunk, devices=device_list)
+    program = sweep.make_sweep(
+        parts.init, parts.train_chunk, devices=device_list, run_map=config.run_map
+    )
     hparams = sweep.make_run_hyperparams(config, runs, spec)
     return Program(
         config=config,
@@ -292,7 +294,40 @@ def restore_run(
     return RestoredRun(program, state, int(step))
 
 
-def _has_checkpoint(run_dir: str) -> bool:
+def best_actors_only_run(
+    run_dir: str,
+    *,
+    devices: int = 1,
+    overrides: dict[str, Any] | None = None,
+    local: bool = False,
+    concrete: bool = True,
+) -> RestoredRun:
+    """The program of a run kept as ``config.json`` + ``best_actors/`` only (host).
+
+    Such a directory (a teacher committed to the repository, a few MB) has no checkpoint.
+    The state is the checkpoint layout without the buffer, step -1: zeros (``concrete``)
+    or ``ShapeDtypeStruct`` leaves, with the run's own hyper-parameters. Only the policy
+    part is meant to be used, after :meth:`BestActors.restore` has filled it in; the
+    critics are zeros, so the safety-evaluation selector cannot act from it.
+
+    Raises:
+        FileNotFoundError: no config.json; ValueError: no best actors there.
+    """
+    config = load_run_config(run_dir).replace(**(overrides or {}))
+    if not BestActors(run_dir).exists():
+        raise ValueError(
+            f"{run_dir} has neither checkpoints/ nor best_actors/; nothing to evaluate"
+        )
+    program = build(config, devices=devices, check_memory=False, local=local)
+    abstract = program.sweep.abstract_state(program.keys, program.hparams).replace(replay=None)
+    if not concrete:
+        return RestoredRun(program, abstract, -1)
+    zeros = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), abstract)
+    state = program.sweep.place(zeros.replace(hparams=program.hparams))
+    return RestoredRun(program, state, -1)
+
+
+def has_checkpoint(run_dir: str) -> bool:
     """Whether ``run_dir/checkpoints`` holds at least one step."""
     directory = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(directory):
@@ -333,12 +368,10 @@ def load_teacher(
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
-    if checkpoint == "best" and step is None and not _has_checkpoint(run_dir):
+    if checkpoint == "best" and step is None and not has_checkpoint(run_dir):
         # A teacher copied as config.json + best_actors/ only: the actors' layout comes
         # from the rebuilt program (abstract, nothing is initialised), no checkpoint is read.
-        program = build(load_run_config(run_dir), check_memory=False, local=True)
-        abstract = program.sweep.abstract_state(program.keys, program.hparams)
-        restored = RestoredRun(program, abstract, -1)
+        restored = best_actors_only_run(run_dir, local=True, concrete=False)
     else:
         restored = restore_run(run_dir, step=step, local=True)  # each process holds it whole
     config = restored.config

@@ -42,6 +42,7 @@ from jax.sharding import PartitionSpec as P
 from jaxsafe import distributed
 from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
+from jaxsafe.config_checks import RUN_MAPS
 from jaxsafe.train_state import TrainState
 
 
@@ -272,8 +273,61 @@ class Sweep(NamedTuple):
     map_runs: Callable
 
 
+def sequential_chunk(train_chunk: Callable) -> Callable:
+    """``train_chunk`` of every run in turn: ``TrainState[S] -> (TrainState[S], metrics [S])``.
+
+    The stacked state is the carry of a ``lax.fori_loop`` over the runs; iteration ``i``
+    reads run ``i``'s rows (with the shared counters), runs the unbatched chunk and writes
+    the rows back in place. Run ``i`` computes what the single-agent program computes
+    (no operation is batched over runs), so its numbers agree with the vmapped program's
+    up to float rounding. The counters advance as in every run (they are shared).
+    """
+
+    def chunk_all(state: TrainState):
+        counters = {"iteration": state.iteration, "env_steps": state.env_steps}
+        stacked = state.replace(iteration=None, env_steps=None)
+        num_runs = int(jax.tree.leaves(stacked)[0].shape[0])
+
+        def one(i, stacked):
+            run = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, False), stacked)
+            new, metrics = train_chunk(run.replace(**counters))
+            shared = {k: getattr(new, k) for k in counters}
+            return new.replace(iteration=None, env_steps=None), metrics, shared
+
+        _, metric_shapes, shared_shapes = jax.eval_shape(one, 0, stacked)
+
+        def body(i, carry):
+            stacked, metrics, _ = carry
+            new, run_metrics, shared = one(i, stacked)
+
+            def put(rows, row):
+                return jax.lax.dynamic_update_index_in_dim(rows, row, i, 0)
+
+            return jax.tree.map(put, stacked, new), jax.tree.map(put, metrics, run_metrics), shared
+
+        metrics = jax.tree.map(
+            lambda m: jnp.zeros((num_runs, *m.shape), m.dtype), metric_shapes
+        )
+        shared = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), shared_shapes)
+        stacked, metrics, shared = jax.lax.fori_loop(
+            0, num_runs, body, (stacked, metrics, shared)
+        )
+        return stacked.replace(**shared), metrics
+
+    return chunk_all
+
+
+def sequential_map(fn: Callable) -> Callable:
+    """``fn`` over the leading (run) axis of every argument, one run after another."""
+    return lambda *args: jax.lax.map(lambda one: fn(*one), args)
+
+
 def make_sweep(
-    init: Callable, train_chunk: Callable, *, devices: list[jax.Device] | None = None
+    init: Callable,
+    train_chunk: Callable,
+    *,
+    devices: list[jax.Device] | None = None,
+    run_map: str = "vmap",
 ) -> Sweep:
     """vmaps and jits the single-agent ``init``/``train_chunk`` over the ``S`` axis.
 
@@ -282,10 +336,19 @@ def make_sweep(
         train_chunk: single-agent ``TrainState -> (TrainState, metrics)``.
         devices: split the runs over these devices (:func:`run_devices`, those of every
             process); None or one device: everything on the default device.
+        run_map: ``vmap`` (one batched program) or ``sequential``: ``train_chunk`` and
+            ``map_runs`` go through the runs one at a time (:func:`sequential_chunk`);
+            ``init`` is vmapped either way (it runs once).
     """
+    if run_map not in RUN_MAPS:
+        raise ValueError(f"unknown run_map {run_map!r}; choose one of {list(RUN_MAPS)}")
     axes = state_axes()
     init_many = jax.vmap(init, in_axes=(0, 0), out_axes=axes)
-    chunk_many = jax.vmap(train_chunk, in_axes=(axes,), out_axes=(axes, 0))
+    if run_map == "sequential":
+        chunk_many, map_many = sequential_chunk(train_chunk), sequential_map
+    else:
+        chunk_many = jax.vmap(train_chunk, in_axes=(axes,), out_axes=(axes, 0))
+        map_many = jax.vmap
 
     def abstract(keys, hparams):
         return jax.eval_shape(init_many, keys, hparams)
@@ -296,7 +359,7 @@ def make_sweep(
             train_chunk=jax.jit(chunk_many, donate_argnums=0),
             abstract_state=abstract,
             place=lambda state: state,
-            map_runs=lambda fn: jax.jit(jax.vmap(fn)),
+            map_runs=lambda fn: jax.jit(map_many(fn)),
         )
 
     mesh = Mesh(np.asarray(devices), (RUN_AXIS,))
@@ -344,10 +407,10 @@ def make_sweep(
     def map_runs(fn: Callable) -> Callable:
         split = jax.jit(
             jax.shard_map(
-                jax.vmap(fn), mesh=mesh, in_specs=runs, out_specs=runs, check_vma=False
+                map_many(fn), mesh=mesh, in_specs=runs, out_specs=runs, check_vma=False
             )
         )
-        whole = jax.jit(jax.vmap(fn))  # a subset of the runs that does not split evenly
+        whole = jax.jit(map_many(fn))  # a subset of the runs that does not split evenly
 
         def mapped(*args):
             size = int(jax.tree.leaves(args)[0].shape[0])

@@ -123,6 +123,46 @@ def test_vmapped_seed_equals_single_run(single):
     )
 
 
+def test_sequential_run_map_equals_single_run(single):
+    """``run_map="sequential"``: run i of the loop over runs is the single-agent program."""
+    init, train_chunk = program_lib.make_train(TINY, PointReach())
+    program = sweep.make_sweep(init, train_chunk, run_map="sequential")
+    runs = sweep.make_runs(TINY)
+    state = program.init(sweep.run_keys(runs), _hparams(TINY, runs))
+    state, _ = program.train_chunk(state)
+    state, metrics = program.train_chunk(state)
+    assert state.iteration.shape == () and int(state.iteration) == int(single["state2"].iteration)
+    assert_trees_close(sweep.select_run(state, 1), single["state2"])
+    for name, value in single["metrics"][1].items():
+        np.testing.assert_allclose(metrics[name][1], value, rtol=1e-5, atol=1e-6, err_msg=name)
+    doubled = program.map_runs(lambda x, y: x * y + 1.0)(jnp.arange(3.0), jnp.full(3, 2.0))
+    np.testing.assert_array_equal(doubled, [1.0, 3.0, 5.0])
+    with pytest.raises(ValueError, match="unknown run_map 'scan'; choose one of"):
+        sweep.make_sweep(init, train_chunk, run_map="scan")
+
+
+def test_sequential_program_evaluates_as_the_vmapped_one():
+    """The whole program (chunks, then the final evaluation through ``map_runs``)."""
+    config = TINY.replace(seeds=3, final_eval_episodes=8, num_eval_envs=4)
+    results = {}
+    for run_map in ("vmap", "sequential"):
+        program = program_lib.build(config.replace(run_map=run_map))
+        state = program.sweep.init(program.keys, program.hparams)
+        for _ in range(2):
+            state, _ = program.sweep.train_chunk(state)
+        evaluator = program_lib.make_evaluator(
+            program.config, program.env, program.parts, program.sweep.map_runs
+        )
+        final = program_lib.final_evaluation(
+            program.config, state, program.runs, "deterministic", evaluator, {}
+        )
+        results[run_map] = (state.replace(replay=None), final["runs"])
+    assert_trees_close(results["sequential"][0], results["vmap"][0], rtol=1e-4, atol=1e-5)
+    for got, want in zip(results["sequential"][1], results["vmap"][1], strict=True):
+        for name in ("eval/success_rate", "eval/episode_return", "eval/episode_cost"):
+            np.testing.assert_allclose(got[name], want[name], rtol=1e-4, atol=1e-5, err_msg=name)
+
+
 def test_fractional_update_ratio():
     """update_every=2, 1 update per round = 0.5 updates per iteration; no burst."""
     config = TINY.replace(

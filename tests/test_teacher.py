@@ -558,3 +558,39 @@ def test_evaluate_best_actors_equals_evaluating_each_runs_best_checkpoint(teache
         for i, best_step in enumerate(meta["env_steps"]):
             if best_step == step:
                 assert best[i] == at_step[i], (i, step)
+
+
+def test_evaluate_best_actors_without_checkpoints_equals_the_full_run(teacher_run, tmp_path):
+    """A teacher kept as config.json + best_actors/ (as in benchmarks/results/) evaluates
+    to the same numbers as its full run directory; the selector needs the critics."""
+    import json
+    import shutil
+
+    from jaxsafe import evaluate
+
+    copy = str(tmp_path / "best_only")
+    shutil.copytree(teacher_run, copy, ignore=shutil.ignore_patterns("checkpoints"))
+
+    def runs(run, path):
+        assert evaluate.main([run, "--best-actors", "--out", path]) == 0
+        with open(path) as f:
+            result = json.load(f)
+        return result, [
+            {k: v for k, v in r.items() if k.startswith("eval")} for r in result["settings"][0]["runs"]
+        ]
+
+    full, full_runs = runs(teacher_run, str(tmp_path / "full.json"))
+    slim, slim_runs = runs(copy, str(tmp_path / "slim.json"))
+    assert slim_runs == full_runs
+    assert slim["checkpoint_step"] is None and slim["best_actors"] == full["best_actors"]
+    assert slim["env_steps"] == max(full["best_actors"]["env_steps"])
+    config_path = os.path.join(copy, "config.json")
+    with open(config_path) as f:
+        saved = json.load(f)
+    saved["config"]["agent"]["cost"] = "safety_evaluation"
+    for row in saved["runs"]:
+        row["cost"] = "safety_evaluation"
+    with open(config_path, "w") as f:
+        json.dump(saved, f)
+    with pytest.raises(ValueError, match="needs the critics of a checkpoint"):
+        evaluate.evaluate_run(evaluate.EvaluateArgs(run=copy, best_actors=True))
