@@ -17,7 +17,9 @@ Measures, on the default JAX device:
   (jax-ml/jax#12868), and the training program runs its updates inside a scan;
 - with ``--run-map vmap sequential``, several agents batched into one update (vmap) or
   updated one after the other in the same compiled step (``jaxsafe.sweep.sequential_map``,
-  as ``--run-map sequential`` trains them);
+  as ``--run-map sequential`` trains them); each result also counts the update's
+  convolutions and their ``feature_group_count`` in the lowered program (a vmapped
+  convolution of agents with their own kernels is a grouped one);
 - with ``--cnn-conv xla slices``, both ways of convolving (``auto``, the default, is
   ``slices`` on the CPU and ``xla`` elsewhere: ``jaxsafe.pixel_networks.sliced_conv``);
 - the frame-once pixel replay (``--capacity`` transitions, ``--num-envs`` envs, 150-step
@@ -34,6 +36,7 @@ import importlib.util
 import itertools
 import json
 import os
+import re
 import sys
 import time
 import types
@@ -111,7 +114,9 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
 
     run = jax.jit(many, donate_argnums=0)
     start = time.perf_counter()
-    compiled = run.lower(state, keys[0]).compile()
+    lowered = run.lower(state, keys[0])
+    structure = conv_structure(lowered.as_text())
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - start
     state, _ = compiled(state, keys[0])
     jax.block_until_ready(state)
@@ -122,7 +127,16 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     return {"algo": algo, "cost": cost, "size": size, "cnn_dtype": cnn_dtype,
             "cnn_conv": resolve_cnn_conv(cnn_conv), "unrolled": unroll, "run_map": run_map,
             "batch_size": batch_size, "seeds": seeds, "compile_s": compile_s, "updates_per_s_per_seed": steps / elapsed,
-            "final_critic_loss": float(losses[-1].mean())}
+            "final_critic_loss": float(losses[-1].mean()), **structure}
+
+
+def conv_structure(stablehlo: str) -> dict:
+    """The convolutions of a lowered program and their group counts (vmapping a
+    convolution over agents, each with its own kernels, makes it a grouped one)."""
+    convs = re.findall(r"stablehlo\.convolution.*", stablehlo)
+    groups = sorted({int(g) for c in convs for g in re.findall(r"feature_group_count = (\d+)", c)})
+    return {"convolutions": len(convs), "feature_group_counts": groups,
+            "dot_generals": stablehlo.count("stablehlo.dot_general")}
 
 
 def bench_replay(capacity, num_envs, steps, batch_size):
