@@ -8,7 +8,9 @@ hyper-parameters. With ``--sweep.cost`` the grid is ``cost modes x hyper-paramet
 ``per_run`` cost mode, and each run's mode enters as the traced hyper-parameters of
 ``AlgoSpec.cost_mode_hyperparams`` (for the state and pixel agents:
 ``jaxsafe.algos.hyperparams.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
-:mod:`jaxsafe.loop` in ``jax.vmap`` over ``S`` and ``jax.jit`` (train state donated).
+:mod:`jaxsafe.loop` in ``jax.vmap`` over ``S`` and ``jax.jit`` (train state donated);
+with ``run_map="sequential"`` (``--run-map``) the chunk is a loop over the runs instead
+(:func:`sequential_chunk`: each run's unbatched chunk in turn, on the same stacked state).
 
 Shared leaves: ``TrainState.iteration`` and ``TrainState.env_steps`` are identical for
 all runs and stay *unbatched* (``in_axes``/``out_axes`` None), which keeps the
