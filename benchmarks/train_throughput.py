@@ -51,6 +51,7 @@ from jaxsafe import distributed, loop, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
+from jaxsafe.config_checks import RunMap
 from jaxsafe.distributed import DistributedArgs
 
 
@@ -88,6 +89,9 @@ class Args:
     devices: int = 1
     """Local devices to split the --seeds agents over (0: all; per process with several
     processes; their total must divide --seeds)."""
+    run_map: tuple[RunMap, ...] = ("vmap",)
+    """How the --seeds agents share the program (as --run-map of jaxsafe.train); several
+    values: each setting once per value, in the same invocation."""
     teacher: str | None = None
     """Also measure every setting with this ensemble teacher in the loop.
     A finished state-SAC run of --env (as for jaxsafe.train --teacher);
@@ -110,7 +114,9 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
     return 1, max(1, round(1 / per_iteration))
 
 
-def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None) -> dict:
+def measure(
+    args: Args, num_envs: int, ratio: float, teacher: str | None = None, run_map: str = "vmap"
+) -> dict:
     updates, every = update_schedule(ratio, num_envs)
     chunk_length = math.ceil(args.chunk_length / every) * every
     chunk_steps = chunk_length * num_envs
@@ -133,7 +139,7 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
     replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // len(devices))
     parts = program_lib.make_train_parts(config, env, replay=replay)
-    swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices)
+    swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices, run_map=run_map)
     hparams = sweep.make_run_hyperparams(config, runs, spec)
     state = jax.block_until_ready(swept.init(sweep.run_keys(runs), hparams))
 
@@ -154,6 +160,7 @@ def measure(args: Args, num_envs: int, ratio: float, teacher: str | None = None)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
         "update_every": every, "seeds": len(runs), "devices": len(devices), "teacher": teacher,
+        "run_map": run_map,
         "processes": jax.process_count(), "phase": args.phase,
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
@@ -168,12 +175,15 @@ def main(args: Args) -> list[dict]:
     rows = []
     for num_envs in args.num_envs:
         for ratio in args.ratios:
-            for teacher in (None, args.teacher) if args.teacher else (None,):
-                row = measure(args, num_envs, ratio, teacher)
-                if teacher is not None:  # the row before is the same setting without
-                    row["rate_vs_no_teacher"] = row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
-                rows.append(row)
-                say(json.dumps(row), flush=True)
+            for run_map in args.run_map:
+                for teacher in (None, args.teacher) if args.teacher else (None,):
+                    row = measure(args, num_envs, ratio, teacher, run_map)
+                    if teacher is not None:  # the row before is the same setting without
+                        row["rate_vs_no_teacher"] = (
+                            row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
+                        )
+                    rows.append(row)
+                    say(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
         "device_info": device_info() | distributed.describe(),
@@ -182,14 +192,14 @@ def main(args: Args) -> list[dict]:
     if not distributed.is_primary():
         return rows
     write_json(args.out, result)
-    header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'teacher':>7} {'compile s':>9} "
+    header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'run map':>10} {'teacher':>7} {'compile s':>9} "
               f"{'env steps/s':>12} {'updates/s':>10} {'vs none':>7}")
     print(f"\n{args.env} on {device.device_kind} ({len(rows)} settings, seeds={args.seeds})")
     print(header)
     for row in rows:
         schedule = f"{row['updates_per_iteration']}/{row['update_every']}"
         versus = row.get("rate_vs_no_teacher")
-        print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} "
+        print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} {row['run_map']:>10} "
               f"{'yes' if row['teacher'] else 'no':>7} {row['compile_s']:>9.1f} "
               f"{row['env_steps_per_s']:>12,.0f} {row['updates_per_s']:>10,.0f} "
               f"{'' if versus is None else f'{versus:.2f}x':>7}")
