@@ -4,7 +4,9 @@ For every (num_envs, update ratio) pair this builds the real ``train_chunk`` of
 :mod:`jaxsafe.loop` (vmapped over ``--seeds`` by :mod:`jaxsafe.sweep`), AOT-compiles it
 (compile wall-clock reported), runs untimed chunks until the buffer is past
 ``batch_size`` and updates run, then times ``--chunks`` chunks (``--phase warmup``: the
-random-action phase before the first update instead). The update ratio is
+random-action phase before the first update instead). Each row also has XLA's
+memory analysis of the compiled chunk (``temp_bytes``: working memory beyond the state;
+``--run-map sequential`` shows one run's copy there). The update ratio is
 gradient updates per env step per agent: ``updates_per_iteration / (update_every *
 num_envs)``.
 
@@ -146,6 +148,8 @@ def measure(
     start = time.perf_counter()
     compiled = swept.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - start
+    memory = compiled.memory_analysis()  # XLA's own figures (None on some backends)
+    replay_bytes = sum(leaf.nbytes for leaf in jax.tree.leaves(state.replay))
 
     for _ in range(warmup_chunks):  # untimed (learning: past batch_size, updates running)
         state, metrics = compiled(state)
@@ -165,6 +169,9 @@ def measure(
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
         "updates_per_s": total_updates / elapsed,
+        "replay_bytes": replay_bytes,
+        "temp_bytes": None if memory is None else memory.temp_size_in_bytes,
+        "argument_bytes": None if memory is None else memory.argument_size_in_bytes,
     }
 
 

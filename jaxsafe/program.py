@@ -182,7 +182,9 @@ def build(
         config,
         env,
         spec,
-        num_buffers=len(runs) // len(device_list),
+        # --run-map sequential holds one run's state (its replay too) as the loop's
+        # working copy: XLA's memory analysis shows it as temporaries (docs/reference.md).
+        num_buffers=len(runs) // len(device_list) + int(config.run_map == "sequential"),
         check_memory=check_memory,
     )
     parts = make_train_parts(config, env, replay=replay)
