@@ -168,21 +168,16 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         if value is not None
     }
     # A run kept as config.json + best_actors/ only (a committed teacher) has no
-    # checkpoint: its actors go into a zero state of the same layout.
-    best_only = args.best_actors and args.step is None and not program_lib.has_checkpoint(args.run)
-    restore = program_lib.best_actors_only_run if best_only else program_lib.restore_run
-    restored = restore(args.run, devices=args.devices, overrides=overrides, **(
-        {} if best_only else {"step": args.step}
-    ))  # fmt: skip
+    # checkpoint: its actors go into a zero state of the same layout (step -1).
+    restored = program_lib.restore_for_actors(
+        args.run, best_actors=args.best_actors, step=args.step, devices=args.devices,
+        overrides=overrides,
+    )  # fmt: skip
+    best_only = restored.step < 0
     base, runs, state = restored.config, restored.runs, restored.state
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
-    if best_only and args.policy == "default" and any(r.cost == "safety_evaluation" for r in runs):
-        names = [r.name for r in runs if r.cost == "safety_evaluation"]
-        raise ValueError(
-            f"{args.run} has no checkpoints/, only best_actors/, and its runs {names} act "
-            "through the safety-evaluation selector, which needs the critics of a checkpoint; "
-            "pass --policy deterministic to evaluate tanh(mu) of the best actors"
-        )
+    if args.policy == "default":
+        program_lib.check_selector_has_critics(args.run, restored, runs)
     best_meta = None
     if args.best_actors:
         store = BestActors(args.run)

@@ -94,19 +94,14 @@ def load_policy(
     """
     from jaxsafe.algos.common import policy_params, with_policy_params
     from jaxsafe.best_actors import BestActors
-    from jaxsafe.program import best_actors_only_run, has_checkpoint, restore_run
+    from jaxsafe.program import check_selector_has_critics, restore_for_actors
 
     if policy not in ("default", "deterministic"):
         raise ValueError(f"unknown policy {policy!r}; choose 'default' or 'deterministic'")
-    best_only = best_actor and step is None and not has_checkpoint(run_dir)
-    restored = best_actors_only_run(run_dir) if best_only else restore_run(run_dir, step=step)
+    restored = restore_for_actors(run_dir, best_actors=best_actor, step=step)
     chosen = _pick_run(restored.runs, run)
-    if best_only and policy == "default" and chosen.cost == "safety_evaluation":
-        raise ValueError(
-            f"{run_dir} has no checkpoints/, only best_actors/, and run {chosen.name!r} acts "
-            "through the safety-evaluation selector, which needs a checkpoint's critics; "
-            "use policy='deterministic' (--policy deterministic)"
-        )
+    if policy == "default":
+        check_selector_has_critics(run_dir, restored, [chosen])
     agent = restored.state.agent
     if best_actor:  # the actor (and with --obs-norm its statistics) of the best evaluation
         best = BestActors(run_dir).restore(policy_params(agent), required=[chosen.index])

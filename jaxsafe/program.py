@@ -313,12 +313,13 @@ def best_actors_only_run(
     critics are zeros, so the safety-evaluation selector cannot act from it.
 
     Raises:
-        FileNotFoundError: no config.json; ValueError: no best actors there.
+        FileNotFoundError: no config.json, or no best actors there.
     """
     config = load_run_config(run_dir).replace(**(overrides or {}))
     if not BestActors(run_dir).exists():
-        raise ValueError(
-            f"{run_dir} has neither checkpoints/ nor best_actors/; nothing to evaluate"
+        raise FileNotFoundError(
+            f"{run_dir} has neither checkpoints/ nor best_actors/ (train with "
+            "--save-best-actors to keep the best actors)"
         )
     program = build(config, devices=devices, check_memory=False, local=local)
     abstract = program.sweep.abstract_state(program.keys, program.hparams).replace(replay=None)
@@ -327,6 +328,36 @@ def best_actors_only_run(
     zeros = jax.tree.map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), abstract)
     state = program.sweep.place(zeros.replace(hparams=program.hparams))
     return RestoredRun(program, state, -1)
+
+
+def restore_for_actors(
+    run_dir: str,
+    *,
+    best_actors: bool,
+    step: int | None = None,
+    devices: int = 1,
+    overrides: dict[str, Any] | None = None,
+) -> RestoredRun:
+    """:func:`restore_run`, or, to act with the best actors of a run directory without
+    checkpoints (and no ``step``), :func:`best_actors_only_run` (its ``step`` is -1)."""
+    if best_actors and step is None and not has_checkpoint(run_dir):
+        return best_actors_only_run(run_dir, devices=devices, overrides=overrides)
+    return restore_run(run_dir, step=step, devices=devices, overrides=overrides)
+
+
+def check_selector_has_critics(
+    run_dir: str, restored: RestoredRun, runs: Sequence[sweep.Run]
+) -> None:
+    """Raises ValueError if ``restored`` has no checkpoint (:func:`best_actors_only_run`)
+    and some of ``runs``, which will act through the safety-evaluation selector, need the
+    critics that only a checkpoint holds."""
+    names = [r.name for r in runs if r.cost == "safety_evaluation"]
+    if restored.step < 0 and names:
+        raise ValueError(
+            f"{run_dir} has no checkpoints/, only best_actors/, and its runs {names} act "
+            "through the safety-evaluation selector, which needs the critics of a checkpoint; "
+            "pass --policy deterministic to evaluate tanh(mu) of the best actors"
+        )
 
 
 def has_checkpoint(run_dir: str) -> bool:

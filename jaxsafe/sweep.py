@@ -278,43 +278,32 @@ class Sweep(NamedTuple):
 def sequential_chunk(train_chunk: Callable) -> Callable:
     """``train_chunk`` of every run in turn: ``TrainState[S] -> (TrainState[S], metrics [S])``.
 
-    The stacked state is the carry of a ``lax.fori_loop`` over the runs; iteration ``i``
+    The stacked state is the carry of a ``lax.scan`` over the run indices; step ``i``
     reads run ``i``'s rows (with the shared counters), runs the unbatched chunk and writes
-    the rows back in place. Run ``i`` computes what the single-agent program computes
-    (no operation is batched over runs), so its numbers agree with the vmapped program's
-    up to float rounding. The counters advance as in every run (they are shared).
+    the rows back in place; the scan stacks the metrics. Run ``i`` computes what the
+    single-agent program computes (no operation is batched over runs), so its numbers
+    agree with the vmapped program's up to float rounding. The counters advance as in
+    every run (they are shared).
     """
 
     def chunk_all(state: TrainState):
         counters = {"iteration": state.iteration, "env_steps": state.env_steps}
         stacked = state.replace(iteration=None, env_steps=None)
-        num_runs = int(jax.tree.leaves(stacked)[0].shape[0])
 
-        def one(i, stacked):
+        def body(stacked, i):
             run = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, False), stacked)
             new, metrics = train_chunk(run.replace(**counters))
-            shared = {k: getattr(new, k) for k in counters}
-            return new.replace(iteration=None, env_steps=None), metrics, shared
+            rows = new.replace(iteration=None, env_steps=None)
+            stacked = jax.tree.map(
+                lambda all_rows, row: jax.lax.dynamic_update_index_in_dim(all_rows, row, i, 0),
+                stacked,
+                rows,
+            )
+            return stacked, (metrics, {k: getattr(new, k) for k in counters})
 
-        _, metric_shapes, shared_shapes = jax.eval_shape(one, 0, stacked)
-
-        def body(i, carry):
-            stacked, metrics, _ = carry
-            new, run_metrics, shared = one(i, stacked)
-
-            def put(rows, row):
-                return jax.lax.dynamic_update_index_in_dim(rows, row, i, 0)
-
-            return jax.tree.map(put, stacked, new), jax.tree.map(put, metrics, run_metrics), shared
-
-        metrics = jax.tree.map(
-            lambda m: jnp.zeros((num_runs, *m.shape), m.dtype), metric_shapes
-        )
-        shared = jax.tree.map(lambda m: jnp.zeros(m.shape, m.dtype), shared_shapes)
-        stacked, metrics, shared = jax.lax.fori_loop(
-            0, num_runs, body, (stacked, metrics, shared)
-        )
-        return stacked.replace(**shared), metrics
+        num_runs = jax.tree.leaves(stacked)[0].shape[0]
+        stacked, (metrics, shared) = jax.lax.scan(body, stacked, jnp.arange(num_runs))
+        return stacked.replace(**jax.tree.map(lambda x: x[-1], shared)), metrics
 
     return chunk_all
 
