@@ -103,11 +103,11 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     batch = batch._replace(obs={**batch.obs, "pixels": pixels},
                            next_obs={**batch.next_obs, "pixels": pixels})
 
+    update = (jax.vmap if run_map == "vmap" else sequential_map)(agent.update)
+
     def many(state, key):
         def body(state, key):
-            mapped = jax.vmap if run_map == "vmap" else sequential_map
-            state, metrics = mapped(agent.update)(state, batch, hparams,
-                                                  jax.random.split(key, seeds))
+            state, metrics = update(state, batch, hparams, jax.random.split(key, seeds))
             return state, metrics["loss/critic"]
 
         return jax.lax.scan(body, state, jax.random.split(key, steps), unroll=unroll)
@@ -115,9 +115,9 @@ def bench_update(algo, cost, batch_size, seeds, steps, size="barrier", cnn_dtype
     run = jax.jit(many, donate_argnums=0)
     start = time.perf_counter()
     lowered = run.lower(state, keys[0])
-    structure = conv_structure(lowered.as_text())
     compiled = lowered.compile()
     compile_s = time.perf_counter() - start
+    structure = conv_structure(lowered.as_text())  # outside the compile time
     state, _ = compiled(state, keys[0])
     jax.block_until_ready(state)
     start = time.perf_counter()

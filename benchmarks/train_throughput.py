@@ -49,9 +49,8 @@ import numpy as np
 import tyro
 from bench_utils import device_info, write_json
 
-from jaxsafe import distributed, loop, sweep
+from jaxsafe import distributed
 from jaxsafe import program as program_lib
-from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
 from jaxsafe.config_checks import RunMap
 from jaxsafe.distributed import DistributedArgs
@@ -133,17 +132,11 @@ def measure(
         hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
         replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
         init_steps=init_steps, init_burst=False, chunk_length=chunk_length,
-        eval_interval=0, seeds=args.seeds, teacher=teacher,
+        eval_interval=0, seeds=args.seeds, teacher=teacher, run_map=run_map,
     )
-    env = program_lib.make_env(config)
-    runs = sweep.make_runs(config)
-    devices = sweep.devices_for_runs(args.devices, len(runs))
-    spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
-    replay = loop.build_replay(config, env, spec, num_buffers=len(runs) // len(devices))
-    parts = program_lib.make_train_parts(config, env, replay=replay)
-    swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=devices, run_map=run_map)
-    hparams = sweep.make_run_hyperparams(config, runs, spec)
-    state = jax.block_until_ready(swept.init(sweep.run_keys(runs), hparams))
+    program = program_lib.build(config, devices=args.devices)  # as jaxsafe.train builds it
+    runs, swept = program.runs, program.sweep
+    state = jax.block_until_ready(swept.init(program.keys, program.hparams))
 
     start = time.perf_counter()
     compiled = swept.train_chunk.lower(state).compile()
@@ -163,7 +156,8 @@ def measure(
     env_steps = args.chunks * chunk_length * num_envs * len(runs)
     return {
         "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
-        "update_every": every, "seeds": len(runs), "devices": len(devices), "teacher": teacher,
+        "update_every": every, "seeds": len(runs), "devices": program.num_devices,
+        "teacher": teacher,
         "run_map": run_map,
         "processes": jax.process_count(), "phase": args.phase,
         "chunk_length": chunk_length,
