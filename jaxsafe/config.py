@@ -42,7 +42,7 @@ from typing import Annotated, Any
 import tyro
 
 from jaxsafe.algos.hyperparams import STATE_DEFAULTS, USER_HYPERPARAMETERS, CostMode
-from jaxsafe.config_checks import RunMap, validate_flat
+from jaxsafe.config_checks import RunMapChoice, validate_flat
 from jaxsafe.config_groups import (
     AgentConfig,
     CheckpointConfig,
@@ -156,11 +156,12 @@ class TrainConfig:
     """Independent agents trained in one program (vmapped)."""
     seed_list: tuple[int, ...] = ()
     """Explicit seeds (overrides --seed/--seeds), e.g. the thesis' 211755 368011 771143."""
-    run_map: RunMap = "vmap"
+    run_map: RunMapChoice = "auto"
     """How the program maps its runs (seeds x sweep grid): vmap, one batched program; or
     sequential, a loop that trains each run's own unbatched chunk in turn (no batched
     convolutions, one run's working memory at a time; for pixel agents, whose
-    convolutions lose speed when batched over runs). The results agree up to float rounding."""
+    convolutions lose speed when batched over runs); auto: sequential for pixel programs of
+    several runs per device, vmap otherwise. The results agree up to float rounding."""
 
     hparams: HyperparamsConfig = field(default_factory=lambda: FAST_REACH_HPARAMS)
     """Traced hyper-parameters (default: the fast FetchReach values; unset fields take
@@ -291,7 +292,9 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
     A flat dict (the ``config.json`` of jaxsafe before the groups: ``"env": "FetchReach"``,
     ``"num_envs": 16``, ...) is converted field by field with :data:`FLAT_FIELDS`. The
     static ``pr_alpha`` of earlier versions (flat, or under ``teacher``) becomes
-    ``hparams.pr_alpha`` (traced since; its default 1 stays unset).
+    ``hparams.pr_alpha`` (traced since; its default 1 stays unset). A config.json without
+    ``run_map`` (written before the run map existed, when every program was vmapped)
+    reads as ``vmap``, so that such a run resumes as it trained.
 
     Raises:
         ValueError: unknown keys (naming them).
@@ -300,6 +303,7 @@ def from_dict(data: dict[str, Any]) -> TrainConfig:
     hparams = _moved_pr_alpha(data, dict(data.pop("hparams", None) or {}))
     hparams = HyperparamsConfig(**hparams)
     sweep = SweepConfig(**_tuples(data.pop("sweep", {})))
+    data.setdefault("run_map", "vmap")
     grouped = all(isinstance(data.get(g, {}), dict) for g in GROUPS)
     if not grouped:  # a flat config.json of an earlier version
         return TrainConfig.from_flat(**_tuples(data), hparams=hparams, sweep=sweep)

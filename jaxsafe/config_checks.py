@@ -31,8 +31,28 @@ the relabelled goal comes from in the sample's episode)."""
 
 RunMap = Literal["vmap", "sequential"]
 RUN_MAPS: tuple[str, ...] = get_args(RunMap)
-"""How a program maps its runs (``--run-map``, :func:`jaxsafe.sweep.make_sweep`): vmap
-(one batched program) or sequential (each run's own program in turn, in one loop)."""
+"""How a program maps its runs (:func:`jaxsafe.sweep.make_sweep`): vmap (one batched
+program) or sequential (each run's own program in turn, in one loop)."""
+
+RunMapChoice = Literal["auto", "vmap", "sequential"]
+RUN_MAP_CHOICES: tuple[str, ...] = get_args(RunMapChoice)
+"""``--run-map``: one of :data:`RUN_MAPS`, or auto (:func:`resolve_run_map`)."""
+
+
+def resolve_run_map(run_map: str, pixels: bool, runs_per_device: int) -> str:
+    """The run map a program uses: ``auto`` is sequential for a pixel program of several
+    runs per device and vmap otherwise.
+
+    Measured (benchmarks/results/pixel_update_run_map_h200.json, one H200): the DrQ update
+    of 3 agents runs at 59.5 updates/s per agent in turn against 42.1 vmapped, whose
+    convolutions become grouped ones; state agents have no convolutions and are faster
+    vmapped (benchmarks/results/train_throughput_cpu_run_map.json). One run needs no loop
+    (and sequential would count its replay twice in the memory check)."""
+    if run_map not in RUN_MAP_CHOICES:
+        raise ValueError(f"unknown run_map {run_map!r}; choose one of {list(RUN_MAP_CHOICES)}")
+    if run_map != "auto":
+        return run_map
+    return "sequential" if pixels and runs_per_device > 1 else "vmap"
 
 
 def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
@@ -69,8 +89,10 @@ def validate_flat(fields: dict[str, Any]) -> None:
     """
     config = SimpleNamespace(**fields)
     config.episode_replay = config.her != "none" or config.n_step > 1
-    if config.run_map not in RUN_MAPS:
-        raise ValueError(f"unknown run_map {config.run_map!r}; choose one of {list(RUN_MAPS)}")
+    if config.run_map not in RUN_MAP_CHOICES:
+        raise ValueError(
+            f"unknown run_map {config.run_map!r}; choose one of {list(RUN_MAP_CHOICES)}"
+        )
     if config.cost not in COST_MODES:
         raise ValueError(f"unknown cost mode {config.cost!r}; choose one of {list(COST_MODES)}")
     if config.sweep.cost:

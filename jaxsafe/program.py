@@ -37,6 +37,7 @@ from jaxsafe.algos.common import AlgoSpec, policy_params
 from jaxsafe.best_actors import BestActors
 from jaxsafe.checkpoint import Checkpointer
 from jaxsafe.config import TrainConfig, from_dict, to_dict
+from jaxsafe.config_checks import resolve_run_map
 from jaxsafe.envs.pixels import PixelObsWrapper
 from jaxsafe.evaluation import make_evaluate
 from jaxsafe.logging import RunFileError, read_json
@@ -142,6 +143,8 @@ class Program(NamedTuple):
         parts: the single-agent pure functions (``parts.agent``: the agent).
         sweep: the vmapped, jitted (and device-split) program of all runs.
         num_devices: the devices the runs are split over.
+        run_map: how the runs are mapped on each device (``config.run_map`` resolved:
+            vmap or sequential).
     """
 
     config: TrainConfig
@@ -154,6 +157,7 @@ class Program(NamedTuple):
     parts: loop.TrainParts
     sweep: sweep.Sweep
     num_devices: int
+    run_map: str
 
 
 def build(
@@ -178,18 +182,20 @@ def build(
     env = make_env(config)
     runs = sweep.make_runs(config)
     device_list = sweep.devices_for_runs(devices, len(runs), local=local)
+    runs_per_device = len(runs) // len(device_list)
+    run_map = resolve_run_map(config.run_map, config.pixels.enabled, runs_per_device)
     replay = loop.build_replay(
         config,
         env,
         spec,
         # --run-map sequential holds one run's state (its replay too) as the loop's
         # working copy: XLA's memory analysis shows it as temporaries (docs/reference.md).
-        num_buffers=len(runs) // len(device_list) + int(config.run_map == "sequential"),
+        num_buffers=runs_per_device + int(run_map == "sequential"),
         check_memory=check_memory,
     )
     parts = make_train_parts(config, env, replay=replay)
     program = sweep.make_sweep(
-        parts.init, parts.train_chunk, devices=device_list, run_map=config.run_map
+        parts.init, parts.train_chunk, devices=device_list, run_map=run_map
     )
     hparams = sweep.make_run_hyperparams(config, runs, spec)
     return Program(
@@ -203,6 +209,7 @@ def build(
         parts=parts,
         sweep=program,
         num_devices=len(device_list),
+        run_map=run_map,
     )
 
 

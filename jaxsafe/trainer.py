@@ -277,7 +277,8 @@ class Trainer:
         config = self.config
         self.say(
             f"compiling the training program ({len(self.runs)} run(s) x {config.env.num_envs} "
-            f"envs, {config.env_steps_per_chunk} env steps per chunk)"
+            f"envs, {config.env_steps_per_chunk} env steps per chunk"
+            + (", runs in turn)" if self.program.run_map == "sequential" else ")")
         )
         planned = config.num_chunks * config.env_steps_per_chunk
         if planned != config.schedule.total_env_steps and distributed.is_primary():
@@ -486,6 +487,7 @@ class Trainer:
             "compile_s": self.compile_s,
             "device": jax.devices()[0].device_kind,
             "num_devices": self.program.num_devices,
+            "run_map": self.program.run_map,
             **distributed.describe(),
             "device_info": distributed.device_info(),
         }

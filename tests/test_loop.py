@@ -17,7 +17,8 @@ import pytest
 from jaxsafe import program as program_lib
 from jaxsafe import sweep
 from jaxsafe.algos import registry
-from jaxsafe.config import TrainConfig
+from jaxsafe.config import TrainConfig, from_dict, to_dict
+from jaxsafe.config_checks import resolve_run_map
 from jaxsafe.train_state import EpisodeWindow, StepCounter
 from tests.probes import CountingEnv, PointReach, tiny_train_config
 
@@ -161,6 +162,31 @@ def test_sequential_program_evaluates_as_the_vmapped_one():
     for got, want in zip(results["sequential"][1], results["vmap"][1], strict=True):
         for name in ("eval/success_rate", "eval/episode_return", "eval/episode_cost"):
             np.testing.assert_allclose(got[name], want[name], rtol=1e-4, atol=1e-5, err_msg=name)
+
+
+def test_auto_run_map_loops_over_pixel_runs_only():
+    """``run_map="auto"`` (the default): sequential for a pixel program of several runs
+    per device, vmap for state programs and single runs; an older config.json (no
+    ``run_map``) reads as the vmap it trained with."""
+    assert TrainConfig().run_map == "auto"
+    cases = {(True, 3): "sequential", (True, 1): "vmap", (False, 3): "vmap"}
+    for (pixels, runs), want in cases.items():
+        assert resolve_run_map("auto", pixels, runs) == want, (pixels, runs)
+    assert resolve_run_map("vmap", True, 3) == "vmap"
+    assert program_lib.build(TINY).run_map == "vmap"
+    pixel = TrainConfig.from_flat(
+        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
+        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4, batch_size=8,
+        replay_capacity=400, init_steps=16, chunk_length=10, eval_interval=0,
+    )  # fmt: skip
+    assert program_lib.build(pixel.replace(seeds=2)).run_map == "sequential"
+    assert program_lib.build(pixel).run_map == "vmap"
+    with pytest.raises(ValueError, match=r"unknown run_map 'scan'; choose one of \['auto'"):
+        TINY.replace(run_map="scan")
+    written_before = to_dict(TINY)
+    del written_before["run_map"]
+    assert from_dict(written_before).run_map == "vmap"
+    assert from_dict(to_dict(TINY)).run_map == "auto"
 
 
 def test_fractional_update_ratio():

@@ -330,6 +330,14 @@ def test_target_entropy_reaches_the_agent_and_is_checked():
         TrainConfig.from_flat(target_entropy=-2.0, pixels=True, algo="drq")
 
 
+def _resolved_run_map(config):
+    from jaxsafe import sweep
+    from jaxsafe.config_checks import resolve_run_map
+
+    runs = len(sweep.make_runs(config))
+    return config.replace(run_map=resolve_run_map(config.run_map, config.pixels.enabled, runs))
+
+
 @pytest.mark.parametrize(
     "preset, run_dir, flags",
     [
@@ -360,5 +368,7 @@ def test_a_measured_preset_is_the_configuration_of_its_recorded_run(preset, run_
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     recorded = load_run_config(os.path.join(root, run_dir))
     expected = get_preset(preset).replace(**flags)
-    got, want = recorded.to_flat(), expected.to_flat()
+    # Runs recorded before the run map existed read as run_map "vmap", which is what the
+    # presets' "auto" resolves to for a one-device program of state agents.
+    got, want = _resolved_run_map(recorded).to_flat(), _resolved_run_map(expected).to_flat()
     assert {k: got[k] for k in want if got[k] != want[k]} == {}
