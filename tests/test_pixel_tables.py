@@ -313,3 +313,32 @@ def test_a_sweep_cost_program_gives_a_row_per_cost_mode(tmp_path, capsys):
     final_path.write_text(json.dumps(final))
     assert pixel_tables.main(["5.6", str(tmp_path / "costs")]) == 1
     assert "has no run with cost mode safety_training" in capsys.readouterr().err
+
+
+COMMITTED = [
+    # The Table 5.2 pair's teacher was a copy outside the repository (runs/teacher_reach,
+    # retrained with the command of teacher_reach_fast20k_cpu/), so its lookup is skipped.
+    ("5.2", "table52_drq_robot_pair_h100_partial", "table52_drq_robot_pair_h100_partial/table52.json", False),
+    ("5.3", "table53_h200_partial", "table53_h200_partial/table53.json", True),
+    ("5.6", "table56_h100_partial/barrier", "table56_h100_partial/table56.json", True),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("table, runs, written, teacher_committed", COMMITTED)
+def test_the_committed_tables_are_what_the_printer_makes_of_their_runs(
+    table, runs, written, teacher_committed, tmp_path, monkeypatch, capsys
+):
+    """docs/results.md quotes these files: their rows must still come from the committed
+    run directories (a changed printer or a hand-edited file fails here)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    monkeypatch.chdir(root)  # the files name the runs by their path from the root
+    results = os.path.join("benchmarks", "results")
+    out = str(tmp_path / "table.json")
+    assert pixel_tables.main([table, os.path.join(results, runs), "--out", out]) == 0
+    with open(out) as f, open(os.path.join(results, written)) as g:
+        made, committed = json.load(f), json.load(g)
+    if not teacher_committed:
+        for rows in (made["rows"], committed["rows"]):
+            for row in rows:
+                row.pop("teacher", None)
+    assert made == committed
