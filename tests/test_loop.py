@@ -189,6 +189,28 @@ def test_auto_run_map_loops_over_pixel_runs_only():
     assert from_dict(to_dict(TINY)).run_map == "auto"
 
 
+@pytest.mark.slow
+def test_a_pixel_program_trains_its_runs_in_turn_as_the_vmapped_one():
+    """The default map of a pixel program of several runs (sequential) computes what the
+    vmapped program computes: DrQ + robot on the pixel probe, 2 seeds, two chunks."""
+    config = TrainConfig.from_flat(
+        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
+        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4, batch_size=8,
+        replay_capacity=400, init_steps=16, chunk_length=8, updates_per_iteration=1,
+        eval_interval=0, seeds=2,
+    )  # fmt: skip
+    states = {}
+    for run_map in ("auto", "vmap"):
+        program = program_lib.build(config.replace(run_map=run_map))
+        state = program.sweep.init(program.keys, program.hparams)
+        for _ in range(2):
+            state, metrics = program.sweep.train_chunk(state)
+        assert float(metrics["train/updates"][0]) > 0
+        states[program.run_map] = state.replace(replay=None)
+    assert set(states) == {"sequential", "vmap"}
+    assert_trees_close(states["sequential"], states["vmap"], rtol=1e-4, atol=1e-5)
+
+
 def test_fractional_update_ratio():
     """update_every=2, 1 update per round = 0.5 updates per iteration; no burst."""
     config = TINY.replace(
