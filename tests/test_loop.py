@@ -25,6 +25,22 @@ from tests.probes import CountingEnv, PointReach, tiny_train_config
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
 
 TINY = tiny_train_config(seeds=2)
+# DrQ + robot on the pixel probe, tiny networks (one run; builds in seconds).
+PIXEL_PROBE = TrainConfig.from_flat(
+    env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
+    feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4, batch_size=8,
+    replay_capacity=400, init_steps=16, chunk_length=10, eval_interval=0,
+)  # fmt: skip
+
+
+def _two_chunks(config):
+    """``config``'s whole program (``program.build``), initialised and run for two chunks:
+    ``(program, state, metrics of the second chunk)``."""
+    program = program_lib.build(config)
+    state = program.sweep.init(program.keys, program.hparams)
+    for _ in range(2):
+        state, metrics = program.sweep.train_chunk(state)
+    return program, state, metrics
 
 
 def _hparams(config, runs):
@@ -147,10 +163,7 @@ def test_sequential_program_evaluates_as_the_vmapped_one():
     config = TINY.replace(seeds=3, final_eval_episodes=8, num_eval_envs=4)
     results = {}
     for run_map in ("vmap", "sequential"):
-        program = program_lib.build(config.replace(run_map=run_map))
-        state = program.sweep.init(program.keys, program.hparams)
-        for _ in range(2):
-            state, _ = program.sweep.train_chunk(state)
+        program, state, _ = _two_chunks(config.replace(run_map=run_map))
         evaluator = program_lib.make_evaluator(
             program.config, program.env, program.parts, program.sweep.map_runs
         )
@@ -174,13 +187,8 @@ def test_auto_run_map_loops_over_pixel_runs_only():
         assert resolve_run_map("auto", pixels, runs) == want, (pixels, runs)
     assert resolve_run_map("vmap", True, 3) == "vmap"
     assert program_lib.build(TINY).run_map == "vmap"
-    pixel = TrainConfig.from_flat(
-        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
-        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4, batch_size=8,
-        replay_capacity=400, init_steps=16, chunk_length=10, eval_interval=0,
-    )  # fmt: skip
-    assert program_lib.build(pixel.replace(seeds=2)).run_map == "sequential"
-    assert program_lib.build(pixel).run_map == "vmap"
+    assert program_lib.build(PIXEL_PROBE.replace(seeds=2)).run_map == "sequential"
+    assert program_lib.build(PIXEL_PROBE).run_map == "vmap"
     with pytest.raises(ValueError, match=r"unknown run_map 'scan'; choose one of \['auto'"):
         TINY.replace(run_map="scan")
     written_before = to_dict(TINY)
@@ -193,18 +201,10 @@ def test_auto_run_map_loops_over_pixel_runs_only():
 def test_a_pixel_program_trains_its_runs_in_turn_as_the_vmapped_one():
     """The default map of a pixel program of several runs (sequential) computes what the
     vmapped program computes: DrQ + robot on the pixel probe, 2 seeds, two chunks."""
-    config = TrainConfig.from_flat(
-        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
-        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4, batch_size=8,
-        replay_capacity=400, init_steps=16, chunk_length=8, updates_per_iteration=1,
-        eval_interval=0, seeds=2,
-    )  # fmt: skip
+    config = PIXEL_PROBE.replace(chunk_length=8, updates_per_iteration=1, seeds=2)
     states = {}
     for run_map in ("auto", "vmap"):
-        program = program_lib.build(config.replace(run_map=run_map))
-        state = program.sweep.init(program.keys, program.hparams)
-        for _ in range(2):
-            state, metrics = program.sweep.train_chunk(state)
+        program, state, metrics = _two_chunks(config.replace(run_map=run_map))
         assert float(metrics["train/updates"][0]) > 0
         states[program.run_map] = state.replace(replay=None)
     assert set(states) == {"sequential", "vmap"}
