@@ -176,6 +176,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
             f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
         )
     _validate_pr_alpha(config)
+    _validate_lagrange(config)
     if config.pr_reward_min >= 0.0:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
@@ -248,6 +249,31 @@ def _validate_pr_alpha(config: SimpleNamespace) -> None:
             f"--sweep.pr-alpha needs --pr-alpha-schedule constant, not "
             f"{config.pr_alpha_schedule!r}: the other schedules ignore the constant alpha"
         )
+
+
+_LAGRANGE_RANGES = {
+    "lagrange_lr": ("must be >= 0", lambda v: v >= 0.0),
+    "lagrange_kp": ("must be >= 0", lambda v: v >= 0.0),
+    "lagrange_kd": ("must be >= 0", lambda v: v >= 0.0),
+    "lagrange_ema": ("must be in [0, 1)", lambda v: 0.0 <= v < 1.0),
+}
+
+
+def _validate_lagrange(config: SimpleNamespace) -> None:
+    """The multiplier's gains and averaging decay, in ``--hparams`` and ``--sweep`` (NaN
+    fails every range)."""
+    for name, (allowed, ok) in _LAGRANGE_RANGES.items():
+        single = getattr(config.hparams, name)
+        flag = name.replace("_", "-")
+        for prefix, values in (
+            ("--hparams", () if single is None else (single,)),
+            ("--sweep", getattr(config.sweep, name)),
+        ):
+            bad = [v for v in values if not ok(v)]
+            if bad:
+                raise ValueError(
+                    f"{prefix}.{flag} {' '.join(f'{v:g}' for v in bad)}: {name} {allowed}"
+                )
 
 
 def _validate_init_policy(config) -> None:

@@ -114,6 +114,7 @@ def test_run_hyperparams_follow_each_runs_cost_mode():
     np.testing.assert_array_equal(values.safety_selector, [0, 0, 0, 1, 0])
     np.testing.assert_array_equal(values.init_lagrange, [0, 0, 1, 0, 0.5])
     np.testing.assert_allclose(values.lagrange_lr, [0, 0, 0, 0, 0.05])
+    np.testing.assert_allclose(values.lagrange_kp, [0, 0, 0, 0, 0])  # fixed modes' multiplier stays
     np.testing.assert_allclose(values.reward_weight, [0.7] * 5)  # only the reward run reads it
 
 
@@ -134,6 +135,9 @@ def test_bad_combinations_give_clear_errors(tmp_path, capsys):
     _hparams(
         clash.replace(sweep=SweepConfig(cost=("lagrangian",), lagrange_lr=(1e-3,)))
     )
+    pid = TINY.replace(sweep=SweepConfig(cost=("reward", "lagrangian"), lagrange_kp=(0.0, 1.0)))
+    with pytest.raises(ValueError, match="--sweep.lagrange-kp cannot be combined"):
+        _hparams(pid)
     # The pixel agents train several cost modes in one program too; an agent registered
     # without per-mode hyper-parameters is refused, naming the modes it can train one by one.
     pixel = MIXED.replace(pixels=True)

@@ -231,6 +231,17 @@ def test_pr_alpha_is_traced_and_old_config_json_moves_it_into_hparams():
         TrainConfig().hparams, pr_alpha=0.75)))).hparams.pr_alpha == 0.75  # fmt: skip
 
 
+def test_lagrange_pid_gains_parse_sweep_and_reject_bad_values():
+    args = train.parse_args(["--cost", "lagrangian", "--hparams.lagrange-kp", "2",
+                             "--sweep.lagrange-kd", "0", "10", "--hparams.lagrange-ema", "0.9"])  # fmt: skip
+    assert (args.config.hparams.lagrange_kp, args.config.sweep.lagrange_kd) == (2.0, (0.0, 10.0))
+    for bad, shown in ((["--hparams.lagrange-kp", "-1"], "--hparams.lagrange-kp -1: lagrange_kp must be >= 0"),
+                       (["--sweep.lagrange-ema", "0.5", "1"], "--sweep.lagrange-ema 1: lagrange_ema must be in \\[0, 1\\)"),
+                       (["--hparams.lagrange-lr", "nan"], "--hparams.lagrange-lr nan: lagrange_lr must be >= 0")):  # fmt: skip
+        with pytest.raises(ValueError, match=shown):
+            train.parse_args(bad)
+
+
 def test_presets_construct_and_parse():
     from jaxsafe.presets import PRESETS
 

@@ -248,6 +248,9 @@ def apply_actor_step(
             jnp.mean(actor_aux.cost_q_pi),
             cost_limit=hparams.cost_limit,
             learning_rate=hparams.lagrange_lr,
+            kp=hparams.lagrange_kp,
+            kd=hparams.lagrange_kd,
+            ema=hparams.lagrange_ema,
         )
     if use_cost_critic:
         metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)

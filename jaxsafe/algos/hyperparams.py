@@ -76,7 +76,7 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
     Hyperparameter("cost_weight", 1.0, "Weight of c in the shaped reward of cost mode reward (lambda_c of eq. 4.1)."),
     Hyperparameter("safety_threshold", 0.05, "delta of the safety-evaluation selector (SPEC C.3: 0.05)."),
     Hyperparameter("cost_limit", 1.0, "Cost limit of the Lagrangian mode, in discounted cost-value units."),
-    Hyperparameter("lagrange_lr", 1e-3, "Learning rate of the Lagrange multiplier (plain projected ascent)."),
+    Hyperparameter("lagrange_lr", 1e-3, "Learning rate (integral gain) of the Lagrange multiplier: projected ascent on the violation."),
     Hyperparameter("init_lagrange", 0.0, "Initial Lagrange multiplier (>= 0)."),
     Hyperparameter(
         "cost_shaping", 0.0, "per_run only: weight s of the eq. 4.1 shaping in the training "
@@ -92,6 +92,18 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "teacher ignore it.",
     ),
     Hyperparameter(
+        "lagrange_kp", 0.0, "Proportional gain of the Lagrange multiplier's PID controller "
+        "(0: plain integral ascent with lagrange_lr).",
+    ),
+    Hyperparameter(
+        "lagrange_kd", 0.0, "Derivative gain of the Lagrange multiplier's PID controller, on "
+        "the rise of the averaged cost value per update (0: none).",
+    ),
+    Hyperparameter(
+        "lagrange_ema", 0.95, "Decay per update of the moving average of the cost value that "
+        "the proportional and derivative terms read, in [0, 1).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),
@@ -104,15 +116,17 @@ PER_RUN_HYPERPARAMS = tuple(h.name for h in HYPERPARAMETERS if h.derived)
 """Traced fields that only the ``per_run`` cost mode reads (derived from each run's mode)."""
 
 # What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
-# weight s, the Lagrange multiplier (fixed when lagrange_lr = 0) and the eval selector.
-# Values not listed (``lagrangian``'s ``init_lagrange``, ``lagrange_lr``) are the run's own.
+# weight s, the Lagrange multiplier (fixed when its gains lagrange_lr, lagrange_kp and
+# lagrange_kd are 0) and the eval selector. Values not listed (``lagrangian``'s
+# ``init_lagrange`` and gains) are the run's own.
+_FIXED = {"lagrange_lr": 0.0, "lagrange_kp": 0.0, "lagrange_kd": 0.0}
 COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
     mode: {"cost_shaping": shaping, **multiplier, "safety_selector": selector}
     for mode, shaping, multiplier, selector in (
-        ("none", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
-        ("reward", 1.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 0.0),
-        ("safety_training", 0.0, {"init_lagrange": 1.0, "lagrange_lr": 0.0}, 0.0),
-        ("safety_evaluation", 0.0, {"init_lagrange": 0.0, "lagrange_lr": 0.0}, 1.0),
+        ("none", 0.0, {**_FIXED, "init_lagrange": 0.0}, 0.0),
+        ("reward", 1.0, {**_FIXED, "init_lagrange": 0.0}, 0.0),
+        ("safety_training", 0.0, {**_FIXED, "init_lagrange": 1.0}, 0.0),
+        ("safety_evaluation", 0.0, {**_FIXED, "init_lagrange": 0.0}, 1.0),
         ("lagrangian", 0.0, {}, 0.0),
     )
 }

@@ -159,29 +159,53 @@ def select_low_cost_action(
 
 @struct.dataclass
 class LagrangeState:
-    """SAC-Lagrangian multiplier.
+    """SAC-Lagrangian multiplier and its PID controller's memory.
 
     Attributes:
-        multiplier: float32[], lambda >= 0.
+        multiplier: float32[], lambda >= 0, the value the actor loss uses.
+        integral: float32[], the integral term in multiplier units (>= 0); equal to
+            ``multiplier`` when the proportional and derivative gains are 0.
+        cost_ema: float32[], exponential moving average of the constraint value
+            E[Q_C(s, pi)], read by the proportional and derivative terms.
     """
 
     multiplier: jax.Array
+    integral: jax.Array
+    cost_ema: jax.Array
 
 
 def init_lagrange(init_multiplier: jax.Array) -> LagrangeState:
-    """Starts the multiplier at ``max(init_multiplier, 0)`` (float32[])."""
-    return LagrangeState(multiplier=jnp.maximum(jnp.asarray(init_multiplier, jnp.float32), 0.0))
+    """Starts the multiplier (and its integral term) at ``max(init_multiplier, 0)``."""
+    start = jnp.maximum(jnp.asarray(init_multiplier, jnp.float32), 0.0)
+    return LagrangeState(multiplier=start, integral=start, cost_ema=jnp.zeros((), jnp.float32))
 
 
 def lagrange_update(
-    state: LagrangeState, cost_value: jax.Array, *, cost_limit: jax.Array, learning_rate: jax.Array
+    state: LagrangeState,
+    cost_value: jax.Array,
+    *,
+    cost_limit: jax.Array,
+    learning_rate: jax.Array,
+    kp: jax.Array | float = 0.0,
+    kd: jax.Array | float = 0.0,
+    ema: jax.Array | float = 0.95,
 ) -> LagrangeState:
-    """One projected gradient-ascent step on ``lambda (E[Q_C(s, pi)] - cost_limit)``.
+    """One step of the multiplier's PID controller on ``E[Q_C(s, pi)] - cost_limit``.
 
-    ``lambda <- max(0, lambda + lr (E[Q_C] - cost_limit))``: the multiplier grows
-    while the estimated constraint value is above the limit and shrinks (never
-    below 0) while it is below. Plain SGD (not Adam), so the step size is
-    ``learning_rate`` in multiplier units per unit of violation.
+    With the violation ``e = E[Q_C] - cost_limit`` of this batch and ``m`` the moving
+    average of ``E[Q_C]`` (``m <- ema m + (1 - ema) E[Q_C]``, from 0):
+
+    * integral: ``I <- max(0, I + learning_rate e)``;
+    * proportional: ``P = m - cost_limit``;
+    * derivative: ``D = max(0, m - m_prev)`` (only a rising cost value pushes);
+    * ``lambda = max(0, I + kp P + kd D)``.
+
+    With ``kp = kd = 0`` (the defaults) this is plain projected gradient ascent on
+    ``lambda (E[Q_C] - cost_limit)``: ``lambda <- max(0, lambda + lr e)``, SGD rather
+    than Adam, so the step is ``learning_rate`` multiplier units per unit of violation.
+    The gains follow the PID Lagrangian of Stooke, Achiam and Abbeel (2020): the
+    proportional term reacts at once and lets go as soon as the cost value falls, where
+    the integral alone keeps what a transient (a cost critic still learning) put in.
 
     ``cost_value`` is a cost-*critic* value, i.e. an expected discounted sum of
     future costs from the sampled states (``sum_t gamma^t c_t``, plus the entropy
@@ -191,14 +215,24 @@ def lagrange_update(
     ``D`` (for ``gamma -> 1`` and ``T`` within the horizon).
 
     Args:
-        state: the current multiplier.
+        state: the current multiplier and controller memory.
         cost_value: float32[], batch mean of ``max(QC1, QC2)(s, pi(s))``.
         cost_limit: float32[], the constraint threshold (see above).
-        learning_rate: float32[], ascent step size (``lagrange_lr``).
+        learning_rate: float32[], the integral gain (``lagrange_lr``).
+        kp: float32[], the proportional gain (``lagrange_kp``).
+        kd: float32[], the derivative gain (``lagrange_kd``), per update.
+        ema: float32[], the moving average's decay per update (``lagrange_ema``).
 
     Returns:
         The updated :class:`LagrangeState`.
     """
-    violation = jax.lax.stop_gradient(cost_value) - cost_limit
-    multiplier = jnp.maximum(state.multiplier + learning_rate * violation, 0.0)
-    return state.replace(multiplier=multiplier.astype(jnp.float32))
+    value = jax.lax.stop_gradient(cost_value)
+    integral = jnp.maximum(state.integral + learning_rate * (value - cost_limit), 0.0)
+    cost_ema = ema * state.cost_ema + (1.0 - ema) * value
+    rise = jnp.maximum(cost_ema - state.cost_ema, 0.0)
+    multiplier = jnp.maximum(integral + kp * (cost_ema - cost_limit) + kd * rise, 0.0)
+    return LagrangeState(
+        multiplier=multiplier.astype(jnp.float32),
+        integral=integral.astype(jnp.float32),
+        cost_ema=cost_ema.astype(jnp.float32),
+    )

@@ -128,3 +128,63 @@ def test_lagrange_multiplier_moves_the_right_way():
     clipped = safety.lagrange_update(state, jnp.float32(-100.0), cost_limit=1.0, learning_rate=0.1)
     assert float(clipped.multiplier) == 0.0
     assert float(safety.init_lagrange(-2.0).multiplier) == 0.0
+
+
+def _pid_by_hand(values, *, init, limit, ki, kp, kd, ema):
+    """The PID multiplier of ``safety.lagrange_update`` in plain floats."""
+    integral, avg, out = max(init, 0.0), 0.0, []
+    for value in values:
+        integral = max(0.0, integral + ki * (value - limit))
+        previous, avg = avg, ema * avg + (1.0 - ema) * value
+        out.append(max(0.0, integral + kp * (avg - limit) + kd * max(0.0, avg - previous)))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("ki", "kp", "kd", "ema"),
+    [(0.1, 0.0, 0.0, 0.95), (0.01, 2.0, 0.0, 0.9), (0.01, 0.5, 20.0, 0.5), (0.0, 1.0, 5.0, 0.0)],
+)
+def test_pid_multiplier_matches_a_hand_computation(ki, kp, kd, ema):
+    # A cost value that rises through the limit, overshoots, and falls back below it.
+    values = [0.0, 0.5, 3.0, 8.0, 16.0, 12.0, 4.0, 1.0, 0.2, 0.2, 2.5]
+    expected = _pid_by_hand(values, init=0.3, limit=1.5, ki=ki, kp=kp, kd=kd, ema=ema)
+    state = safety.init_lagrange(0.3)
+    got = []
+    for value in values:
+        state = safety.lagrange_update(
+            state, jnp.float32(value), cost_limit=1.5, learning_rate=ki, kp=kp, kd=kd, ema=ema
+        )
+        got.append(float(state.multiplier))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    assert min(got) >= 0.0
+
+
+def test_pid_without_gains_is_the_plain_ascent():
+    state = plain = safety.init_lagrange(0.5)
+    for value in (3.0, 0.0, 7.5, -2.0):
+        state = safety.lagrange_update(
+            state, jnp.float32(value), cost_limit=1.0, learning_rate=0.2, kp=0.0, kd=0.0, ema=0.7
+        )
+        plain = plain.replace(multiplier=jnp.maximum(plain.multiplier + 0.2 * (value - 1.0), 0.0))
+        np.testing.assert_allclose(state.multiplier, plain.multiplier, rtol=1e-6)
+        np.testing.assert_allclose(state.integral, state.multiplier, rtol=1e-6)
+
+
+def test_proportional_term_lets_go_when_the_cost_value_falls():
+    # A transient: 40 updates far above the limit, then 400 below it. The integral alone
+    # keeps a large multiplier long after; with a proportional gain and a smaller integral
+    # gain the multiplier is back near 0 once the averaged cost value is below the limit.
+    values = [17.0] * 40 + [0.5] * 400
+    def run(ki, kp):
+        state = safety.init_lagrange(0.0)
+        peak = 0.0
+        for value in values:
+            state = safety.lagrange_update(
+                state, jnp.float32(value), cost_limit=1.0, learning_rate=ki, kp=kp, ema=0.9
+            )
+            peak = max(peak, float(state.multiplier))
+        return peak, float(state.multiplier)
+    peak_i, end_i = run(ki=0.05, kp=0.0)
+    peak_pi, end_pi = run(ki=0.001, kp=1.0)
+    assert peak_pi > 10.0 and peak_i > 10.0  # both respond to the transient
+    assert end_i > 20.0 and end_pi < 0.1, (end_i, end_pi)
