@@ -25,6 +25,10 @@ INIT_POLICIES: tuple[str, ...] = get_args(InitPolicy)
 
 HerStrategy = Literal["none", "future", "final", "episode"]
 HER_STRATEGIES: tuple[str, ...] = get_args(HerStrategy)
+ExploreGoals = Literal["none", "frontier"]
+EXPLORE_GOALS: tuple[str, ...] = get_args(ExploreGoals)
+"""Behaviour goals of the training episodes (:mod:`jaxsafe.goal_explore`): ``none``, the
+task's; ``frontier``, a share of them sparse achieved goals from the replay."""
 """Hindsight replay strategies (``jaxsafe.her``): none (off); future, final, episode (where
 the relabelled goal comes from in the sample's episode)."""
 
@@ -65,6 +69,18 @@ def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
         raise ValueError(f"her_ratio must be in [0, 1], got {her_ratio}")
     if isinstance(n_step, bool) or not isinstance(n_step, int) or n_step < 1:
         raise ValueError(f"n_step must be an int >= 1 (1: one-step targets), got {n_step!r}")
+
+
+def check_explore_options(explore_goals: str, ratio: float, bandwidth: float) -> None:
+    """Raises ValueError for an unknown --explore-goals or a ratio / bandwidth out of range."""
+    if explore_goals not in EXPLORE_GOALS:
+        raise ValueError(
+            f"unknown explore_goals {explore_goals!r}; choose one of {list(EXPLORE_GOALS)}"
+        )
+    if not 0.0 <= ratio <= 1.0:  # also NaN
+        raise ValueError(f"explore_goal_ratio must be in [0, 1], got {ratio}")
+    if not bandwidth > 0.0:
+        raise ValueError(f"explore_bandwidth must be > 0, got {bandwidth}")
 
 
 def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
@@ -208,6 +224,13 @@ def validate_flat(fields: dict[str, Any]) -> None:
             f"her={config.her!r} / n_step={config.n_step} apply to the state agents only "
             "(a pixel agent's goal is drawn in its image); use --her none --n-step 1 with "
             "--pixels"
+        )
+    check_explore_options(config.explore_goals, config.explore_goal_ratio, config.explore_bandwidth)
+    if config.explore_goals != "none" and config.her == "none":
+        raise ValueError(
+            f"explore_goals={config.explore_goals!r} needs hindsight replay (--her future, "
+            "final or episode): without relabelling the behaviour goals teach nothing about "
+            "the task's goals"
         )
     _validate_recipe(config)
     _validate_physics_impl(config)

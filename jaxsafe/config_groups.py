@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from jaxsafe.algos.hyperparams import CostMode
-from jaxsafe.config_checks import HerStrategy, InitPolicy, parse_env_options
+from jaxsafe.config_checks import ExploreGoals, HerStrategy, InitPolicy, parse_env_options
 from jaxsafe.envs.physics import PhysicsImpl
 
 
@@ -231,6 +231,20 @@ class ReplayConfig:
     """n-step returns: discounted sums of up to N consecutive stored steps of the same
     episode, bootstrapped with gamma^n from the last one's next observation (a truncation
     bootstraps, a termination does not). 1: one-step targets. State SAC only."""
+
+    explore_goals: ExploreGoals = "none"
+    """Behaviour goals (state SAC, with --her): frontier gives --explore-goal-ratio of the
+    episodes that start a goal of their own, the sparsest of 16 achieved goals drawn from
+    the replay (a kernel density estimate over 1024 others), so that the agent pushes the
+    edge of what it has achieved outwards; none: every episode aims at the task's goal.
+    Evaluation always uses the task's goals."""
+
+    explore_goal_ratio: float = 0.5
+    """Share of the starting episodes that --explore-goals gives a behaviour goal."""
+
+    explore_bandwidth: float = 0.2
+    """Kernel width of --explore-goals' density estimate, in units of the achieved goals'
+    standard deviation per axis."""
 
     @property
     def episode_replay(self) -> bool:

@@ -37,7 +37,9 @@ reward and cost (shaping is the agent's job), ``terminated`` and ``truncated``, 
 for s_{t+1} together with ``teacher_alpha``, the alpha of the transition's episode (the
 agent trains on the Preference Reward ``(1 - alpha) r_env - alpha r_teacher``; SPEC D),
 and with hindsight replay or n-step returns (``config.replay.episode_replay``) ``episode_step``,
-the env's step count at s_t, which :mod:`jaxsafe.her` samples by.
+the env's step count at s_t, which :mod:`jaxsafe.her` samples by. With
+``--explore-goals`` the episodes that start in an iteration may get a behaviour goal
+(:mod:`jaxsafe.goal_explore`) before the next iteration acts.
 With ``--obs-norm`` (an agent with ``observe``) each iteration first merges its ``E``
 observations s_t into the agent's running statistics (random warm-up steps included),
 then acts; the buffer keeps the raw observations and the agent normalises what it reads.
@@ -64,6 +66,7 @@ from jaxsafe.algos import safety
 from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import EnvState, flatten_obs
+from jaxsafe.goal_explore import make_goal_explorer
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.replay import make_replay
 from jaxsafe.train_state import EpisodeWindow, StepCounter, TeacherState, TrainState
@@ -268,6 +271,7 @@ def make_train_parts(
     step_envs = jax.vmap(env.step)
     warmup_actions = _warmup_policy(config, env)
     observe = getattr(agent, "observe", None)  # running obs statistics (--obs-norm)
+    explore_goals = make_goal_explorer(config, env)  # --explore-goals (None: off)
 
     def init(key: PRNGKey, hparams) -> TrainState:
         key, key_agent, key_env = jax.random.split(key, 3)
@@ -364,6 +368,8 @@ def make_train_parts(
         )
         action = jnp.clip(action, -1.0, 1.0)
         env_state = step_envs(state.env, action)
+        if explore_goals is not None:  # new episodes may aim at a behaviour goal
+            env_state, _ = explore_goals(env_state, state.replay, state.key)
         teacher_reward = jnp.zeros((num_envs,), jnp.float32)
         teacher_alpha, teacher_state = None, state.teacher
         if teacher_model is not None:

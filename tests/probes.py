@@ -138,6 +138,11 @@ class PointReach:
         )
         return jax.tree.map(lambda a, b: jnp.where(done, a, b), restarted, stepped)
 
+    def with_goal(self, state: EnvState, goal: jax.Array) -> EnvState:
+        """``state`` asking for ``goal`` (as ``FetchEnv.with_goal``)."""
+        goal = jnp.asarray(goal, jnp.float32)
+        return state.replace(obs={**state.obs, "desired_goal": goal}, goal=goal)
+
 
 class CountingEnv:
     """Delegates to ``env`` and counts Python executions (= traces) of reset and step."""

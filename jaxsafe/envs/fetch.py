@@ -450,6 +450,19 @@ class FetchEnv:
             "robot": robot.astype(jnp.float32),
         }
 
+    def with_goal(self, state: EnvState, goal: jax.Array) -> EnvState:
+        """``state`` asking for ``goal`` instead of its own goal (unbatched).
+
+        Sets the desired goal of the observation, the goal marker and the goal that the
+        next steps' rewards and success are computed for; the physics, the object and
+        the barrier stay. ``final_obs`` (the previous episode's last observation after an
+        auto-reset) is left alone. Used for exploratory behaviour goals
+        (:mod:`jaxsafe.goal_explore`); a state's own goal gives it back unchanged.
+        """
+        goal = jnp.asarray(goal, jnp.float32)
+        data = state.data.replace(mocap_pos=state.data.mocap_pos.at[1].set(goal))
+        return state.replace(data=data, obs={**state.obs, "desired_goal": goal}, goal=goal)
+
     # ------------------------------------------------------------------ test utilities
     def state_with_object(self, key: jax.Array, object_xy, goal=None) -> EnvState:
         """A reset state with the object placed at ``object_xy`` (and optionally the goal).

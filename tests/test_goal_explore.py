@@ -1,0 +1,139 @@
+"""Exploratory behaviour goals (``--explore-goals frontier``, :mod:`jaxsafe.goal_explore`)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe import goal_explore, sweep, train
+from jaxsafe import program as program_lib
+from tests.probes import PointReach, tiny_train_config
+from tests.test_loop import _hparams, assert_trees_close
+
+
+def test_log_density_matches_numpy():
+    rng = np.random.default_rng(0)
+    refs = rng.normal(size=(50, 3)).astype(np.float32) * np.array([0.1, 0.02, 0.0], np.float32)
+    points = rng.normal(size=(7, 3)).astype(np.float32) * np.array([0.1, 0.1, 0.002], np.float32)
+    got = np.asarray(goal_explore.log_density(jnp.asarray(points), jnp.asarray(refs), 0.3))
+    scale = np.maximum(refs.std(axis=0), 1e-3)  # the constant z axis keeps a floor of 1e-3
+    sq = (((points[:, None] - refs[None]) / scale) ** 2).sum(-1) / (2 * 0.3**2)
+    top = (-sq).max(-1)
+    expected = top + np.log(np.exp(-sq - top[:, None]).sum(-1)) - np.log(50)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def _frontier_inputs(size=300, capacity=512):
+    """A dense cluster at the origin, a sparse ring of 12 goals at radius 0.3, and slots
+    past ``size`` that hold garbage (they are not filled yet)."""
+    rng = np.random.default_rng(1)
+    achieved = np.full((capacity, 3), 1e6, np.float32)
+    achieved[:size] = 0.0  # the height stays, as an object's on the table
+    achieved[:size, :2] = rng.normal(size=(size, 2)) * 0.01
+    ring = rng.choice(size, 12, replace=False)
+    angle = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    achieved[ring, :2] = 0.3 * np.stack([np.cos(angle), np.sin(angle)], -1)
+    return jnp.asarray(achieved), jnp.int32(size)
+
+
+def test_frontier_goal_is_the_sparsest_of_its_candidates():
+    achieved, size = _frontier_inputs()
+    key = jax.random.PRNGKey(3)
+    goals = np.asarray(goal_explore.frontier_goals(key, achieved, size, 64, 0.2))
+    # The same draws by hand: K candidates per env, R references, all in [0, size).
+    key_candidates, key_references = jax.random.split(key)
+    candidates = np.asarray(
+        jax.random.randint(key_candidates, (64, goal_explore.CANDIDATES), 0, int(size))
+    )
+    references = np.asarray(
+        jax.random.randint(key_references, (goal_explore.REFERENCES,), 0, int(size))
+    )
+    points = np.asarray(achieved)[candidates]
+    density = np.asarray(
+        goal_explore.log_density(jnp.asarray(points), achieved[references], 0.2)
+    )
+    expected = points[np.arange(64), density.argmin(-1)]
+    np.testing.assert_array_equal(goals, expected)
+    assert np.abs(goals).max() < 1.0  # never an unfilled slot
+    on_ring = np.isclose(np.linalg.norm(goals[:, :2], axis=-1), 0.3, atol=1e-4)
+    drew_ring = (np.linalg.norm(points[..., :2], axis=-1) > 0.29).any(-1)
+    np.testing.assert_array_equal(on_ring, drew_ring)  # a sparse goal wins whenever drawn
+
+
+def test_fetch_with_goal_changes_only_the_goal():
+    from jaxsafe.envs import make
+
+    env = make("FetchPush")
+    state = env.reset(jax.random.PRNGKey(0))
+    same = env.with_goal(state, state.goal)
+    assert_trees_close(same, state, rtol=0, atol=0)
+    goal = jnp.asarray([1.2, 0.8, 0.43], jnp.float32)
+    moved = env.with_goal(state, goal)
+    np.testing.assert_array_equal(moved.goal, goal)
+    np.testing.assert_array_equal(moved.obs["desired_goal"], goal)
+    np.testing.assert_array_equal(moved.data.mocap_pos[1], goal)  # the goal marker
+    np.testing.assert_array_equal(moved.final_obs["desired_goal"], state.goal)
+    for name in ("observation", "achieved_goal"):
+        np.testing.assert_array_equal(moved.obs[name], state.obs[name])
+    np.testing.assert_array_equal(moved.data.qpos, state.data.qpos)
+
+
+EXPLORE_TINY = tiny_train_config(seeds=2, her="future", explore_goals="frontier",
+                                 explore_goal_ratio=1.0)  # fmt: skip
+
+
+def _run(config, chunks=4):
+    env = PointReach()
+    parts = program_lib.make_train_parts(config, env)
+    runs = sweep.make_runs(config)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    state = program.init(sweep.run_keys(runs), _hparams(config, runs))
+    for _ in range(chunks):
+        state, _ = program.train_chunk(state)
+    return state
+
+
+def test_new_episodes_aim_at_stored_achieved_goals():
+    # 16 iterations of 4 envs: every env started its second episode at iteration 10,
+    # with 40 stored transitions, and ratio 1 gives each one a behaviour goal.
+    state = _run(EXPLORE_TINY)
+    for run in range(2):
+        size = int(np.asarray(state.replay.size)[run])
+        achieved = np.asarray(state.replay.data.next_obs)[run, :size, -6:-3]
+        goals = np.asarray(state.env.goal)[run]
+        np.testing.assert_array_equal(np.asarray(state.env.obs["desired_goal"])[run], goals)
+        distance = np.abs(goals[:, None] - achieved[None]).max(-1).min(-1)
+        np.testing.assert_array_equal(distance, 0.0)
+        # The second episodes' transitions (iterations 10 to 15: slots 40 to 63, env-minor)
+        # are stored with their behaviour goal and rewarded for it.
+        data = jax.tree.map(lambda x: np.asarray(x)[run, 40:64], state.replay.data)
+        assert size == 64 and (data.episode_step.reshape(6, 4) == np.arange(6)[:, None]).all()
+        np.testing.assert_array_equal(
+            data.obs[:, -3:].reshape(6, 4, 3), np.broadcast_to(goals, (6, 4, 3))
+        )
+        np.testing.assert_allclose(
+            data.reward,
+            -np.linalg.norm(data.next_obs[:, -6:-3] - data.next_obs[:, -3:], axis=-1),
+            atol=1e-6,
+        )
+
+
+def test_ratio_zero_is_the_run_without_exploration():
+    plain = _run(tiny_train_config(seeds=2, her="future"), chunks=3)
+    off = _run(EXPLORE_TINY.replace(explore_goal_ratio=0.0), chunks=3)
+    assert_trees_close(off, plain, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--explore-goals", "frontier"], "needs hindsight replay"),
+        (["--her", "future", "--explore-goal-ratio", "1.5"], "explore_goal_ratio must be in"),
+        (["--her", "future", "--explore-bandwidth", "0"], "explore_bandwidth must be > 0"),
+    ],
+)
+def test_bad_explore_options_are_refused(args, message):
+    with pytest.raises(ValueError, match=message):
+        train.parse_args(args)
