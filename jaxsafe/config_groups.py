@@ -244,7 +244,7 @@ class ReplayConfig:
 
     explore_bandwidth: float = 0.2
     """Kernel width of --explore-goals' density estimate, in units of the achieved goals'
-    standard deviation per axis."""
+    spread (the root mean square of their per-axis standard deviations)."""
 
     @property
     def episode_replay(self) -> bool:

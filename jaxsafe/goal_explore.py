@@ -19,8 +19,8 @@ Selection, for each env whose episode has just started (all inside the program):
 * ``K`` candidates drawn uniformly from the achieved goals of the stored ``next_obs``
   (the entries ``[-2 G, -G)`` of the flat observation, :mod:`jaxsafe.her`'s layout);
 * the log-density of each under a Gaussian kernel density estimate over ``R`` reference
-  achieved goals, also drawn uniformly from the buffer, with every axis in units of the
-  reference goals' standard deviation and bandwidth ``h``;
+  achieved goals, also drawn uniformly from the buffer, with distances in units of the
+  reference goals' spread (:func:`log_density`) and bandwidth ``h``;
 * the candidate of the lowest density is the goal (a tournament of ``K``); with an
   empty buffer the episode keeps the task's goal.
 
@@ -51,8 +51,10 @@ _KEY_SALT = 0x60A1
 def log_density(points: jax.Array, references: jax.Array, bandwidth) -> jax.Array:
     """Gaussian-KDE log-density (up to a constant) of ``points`` among ``references``.
 
-    Every axis is scaled by the references' standard deviation (at least 1e-3, so a
-    goal axis that never moved, such as the table height, does not blow up).
+    Distances are in units of the references' spread: the root mean square of their
+    per-axis standard deviations (at least 1e-6), one scale for every axis, so that an
+    axis that hardly moves (the height of a block on the table) counts no more than the
+    others.
 
     Args:
         points: float32[..., G].
@@ -62,7 +64,7 @@ def log_density(points: jax.Array, references: jax.Array, bandwidth) -> jax.Arra
     Returns:
         float32[...]: ``logsumexp_r(-|x - y_r|^2 / (2 h^2)) - log R``.
     """
-    scale = jnp.maximum(jnp.std(references, axis=0), 1e-3)
+    scale = jnp.maximum(jnp.sqrt(jnp.mean(jnp.var(references, axis=0))), 1e-6)
     diff = (points[..., None, :] - references) / scale
     sq = jnp.sum(jnp.square(diff), axis=-1) / (2.0 * jnp.square(bandwidth))
     return jax.nn.logsumexp(-sq, axis=-1) - jnp.log(references.shape[0])

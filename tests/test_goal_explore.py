@@ -16,9 +16,9 @@ from tests.test_loop import _hparams, assert_trees_close
 def test_log_density_matches_numpy():
     rng = np.random.default_rng(0)
     refs = rng.normal(size=(50, 3)).astype(np.float32) * np.array([0.1, 0.02, 0.0], np.float32)
-    points = rng.normal(size=(7, 3)).astype(np.float32) * np.array([0.1, 0.1, 0.002], np.float32)
+    points = rng.normal(size=(7, 3)).astype(np.float32) * 0.1
     got = np.asarray(goal_explore.log_density(jnp.asarray(points), jnp.asarray(refs), 0.3))
-    scale = np.maximum(refs.std(axis=0), 1e-3)  # the constant z axis keeps a floor of 1e-3
+    scale = np.sqrt(np.mean(refs.var(axis=0)))  # one scale; the constant z axis adds nothing
     sq = (((points[:, None] - refs[None]) / scale) ** 2).sum(-1) / (2 * 0.3**2)
     top = (-sq).max(-1)
     expected = top + np.log(np.exp(-sq - top[:, None]).sum(-1)) - np.log(50)
@@ -137,3 +137,36 @@ def test_ratio_zero_is_the_run_without_exploration():
 def test_bad_explore_options_are_refused(args, message):
     with pytest.raises(ValueError, match=message):
         train.parse_args(args)
+
+
+def test_coverage_diagnostic_on_a_hand_buffer():
+    from types import SimpleNamespace
+
+    from experiments.explore_coverage import coverage
+
+    # 2 envs, 3 steps each (slots env-minor); obs = [barrier xyz (3), achieved (3), desired (3)].
+    barrier = np.array([1.3, 0.75, 0.42], np.float32)
+    start = np.array([[1.30, 0.85, 0.42], [1.20, 0.85, 0.42]], np.float32)
+    path = np.array([  # the next_obs achieved goal of each stored step
+        [[1.30, 0.85, 0.42], [1.20, 0.85, 0.42]],
+        [[1.31, 0.85, 0.42], [1.10, 0.80, 0.42]],
+        [[1.335, 0.85, 0.42], [1.10, 0.70, 0.42]],  # env 1 ends past the barrier's y
+    ], np.float32)  # fmt: skip
+    achieved_t = np.concatenate([start[None], path[:-1]])  # obs's achieved goal at step t
+    obs = np.concatenate(
+        [np.broadcast_to(barrier, (3, 2, 3)), achieved_t, np.zeros((3, 2, 3), np.float32)], -1
+    ).reshape(6, 9)
+    next_obs = np.concatenate(
+        [np.broadcast_to(barrier, (3, 2, 3)), path, np.zeros((3, 2, 3), np.float32)], -1
+    ).reshape(6, 9)
+    pad = lambda x: np.concatenate([x, np.zeros((4,) + x.shape[1:], x.dtype)])  # noqa: E731
+    data = SimpleNamespace(
+        obs=pad(obs), next_obs=pad(next_obs),
+        episode_step=pad(np.repeat(np.arange(3, dtype=np.int32), 2)),
+    )  # fmt: skip
+    state = SimpleNamespace(data=data, size=np.int32(6))
+    got = coverage(state, num_envs=2, barrier_slice=slice(0, 3))
+    assert got["stored"] == 6
+    assert got["moved"] == pytest.approx(2 / 6)  # env 1 at steps 1 and 2 (>= 5 cm), env 0 never
+    assert got["far_side"] == pytest.approx(1 / 6)
+    assert got["cells"] == 5
