@@ -75,9 +75,15 @@ def frontier_goals(
 ) -> jax.Array:
     """``num_goals`` behaviour goals, each the sparsest of ``CANDIDATES`` stored ones.
 
+    Gathers ``num_goals * CANDIDATES + REFERENCES`` rows of ``achieved``; the density
+    costs ``num_goals * CANDIDATES * REFERENCES`` distances (16 M at 1024 envs), so it
+    runs every iteration rather than behind a conditional, whose operands (the replay)
+    XLA may copy.
+
     Args:
         key: PRNG key.
-        achieved: float32[C, G], the achieved goals of the buffer's slots.
+        achieved: float32[C, G], the achieved goals of the buffer's slots (a slice of
+            the stored ``next_obs``; XLA fuses it into the gathers).
         size: int32[], the filled slots ``[0, size)``; at least 1.
         num_goals: ``E``.
         bandwidth: see :func:`log_density`.
@@ -127,13 +133,9 @@ def make_goal_explorer(config, env) -> Callable | None:
             & (replay_state.size > 0)
         )
 
-        def choose(state):
-            achieved = replay_state.data.next_obs[:, -2 * GOAL_DIM : -GOAL_DIM]
-            goals = frontier_goals(key_goals, achieved, replay_state.size, num_envs, bandwidth)
-            goals = jnp.where(explored[:, None], goals.astype(jnp.float32), state.goal)
-            return set_goal(state, goals)
-
-        env_state = jax.lax.cond(jnp.any(explored), choose, lambda state: state, env_state)
-        return env_state, explored
+        achieved = replay_state.data.next_obs[:, -2 * GOAL_DIM : -GOAL_DIM]
+        goals = frontier_goals(key_goals, achieved, replay_state.size, num_envs, bandwidth)
+        goals = jnp.where(explored[:, None], goals.astype(jnp.float32), env_state.goal)
+        return set_goal(env_state, goals), explored
 
     return explore
