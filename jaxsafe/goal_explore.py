@@ -71,19 +71,20 @@ def log_density(points: jax.Array, references: jax.Array, bandwidth) -> jax.Arra
 
 
 def frontier_goals(
-    key: jax.Array, achieved: jax.Array, size: jax.Array, num_goals: int, bandwidth
+    key: jax.Array, next_obs: jax.Array, size: jax.Array, num_goals: int, bandwidth
 ) -> jax.Array:
     """``num_goals`` behaviour goals, each the sparsest of ``CANDIDATES`` stored ones.
 
-    Gathers ``num_goals * CANDIDATES + REFERENCES`` rows of ``achieved``; the density
-    costs ``num_goals * CANDIDATES * REFERENCES`` distances (16 M at 1024 envs), so it
-    runs every iteration rather than behind a conditional, whose operands (the replay)
-    XLA may copy.
+    Gathers ``num_goals * CANDIDATES + REFERENCES`` whole rows of the buffer and slices
+    the achieved goals from them (slicing the buffer first made XLA copy the whole
+    column on the CPU: 35 % of an iteration at 1 M slots). The density costs
+    ``num_goals * CANDIDATES * REFERENCES`` distances (16 M at 1024 envs), so it runs
+    every iteration rather than behind a conditional, whose operands XLA may copy.
 
     Args:
         key: PRNG key.
-        achieved: float32[C, G], the achieved goals of the buffer's slots (a slice of
-            the stored ``next_obs``; XLA fuses it into the gathers).
+        next_obs: float32[C, O], the buffer's stored next observations (flat; the
+            achieved goal is ``[-2 G, -G)``).
         size: int32[], the filled slots ``[0, size)``; at least 1.
         num_goals: ``E``.
         bandwidth: see :func:`log_density`.
@@ -95,8 +96,9 @@ def frontier_goals(
     high = jnp.maximum(size, 1)
     candidates = jax.random.randint(key_candidates, (num_goals, CANDIDATES), 0, high)
     references = jax.random.randint(key_references, (REFERENCES,), 0, high)
-    points = achieved[candidates]  # [E, K, G]
-    density = log_density(points, achieved[references], bandwidth)  # [E, K]
+    achieved = slice(next_obs.shape[-1] - 2 * GOAL_DIM, next_obs.shape[-1] - GOAL_DIM)
+    points = next_obs[candidates][..., achieved]  # [E, K, G]
+    density = log_density(points, next_obs[references][:, achieved], bandwidth)  # [E, K]
     pick = jnp.argmin(density, axis=-1)
     return jnp.take_along_axis(points, pick[:, None, None], axis=1)[:, 0]
 
@@ -133,8 +135,9 @@ def make_goal_explorer(config, env) -> Callable | None:
             & (replay_state.size > 0)
         )
 
-        achieved = replay_state.data.next_obs[:, -2 * GOAL_DIM : -GOAL_DIM]
-        goals = frontier_goals(key_goals, achieved, replay_state.size, num_envs, bandwidth)
+        goals = frontier_goals(
+            key_goals, replay_state.data.next_obs, replay_state.size, num_envs, bandwidth
+        )
         goals = jnp.where(explored[:, None], goals.astype(jnp.float32), env_state.goal)
         return set_goal(env_state, goals), explored
 

@@ -41,7 +41,10 @@ def _frontier_inputs(size=300, capacity=512):
 def test_frontier_goal_is_the_sparsest_of_its_candidates():
     achieved, size = _frontier_inputs()
     key = jax.random.PRNGKey(3)
-    goals = np.asarray(goal_explore.frontier_goals(key, achieved, size, 64, 0.2))
+    # Stored next observations [C, 7 + achieved + desired]: the goals are sliced from them.
+    other = jnp.ones((achieved.shape[0], 3), jnp.float32)
+    next_obs = jnp.concatenate([other, other * 5, other[:, :1], achieved, -other], -1)
+    goals = np.asarray(goal_explore.frontier_goals(key, next_obs, size, 64, 0.2))
     # The same draws by hand: K candidates per env, R references, all in [0, size).
     key_candidates, key_references = jax.random.split(key)
     candidates = np.asarray(
@@ -108,7 +111,7 @@ def test_new_episodes_aim_at_stored_achieved_goals():
         np.testing.assert_array_equal(distance, 0.0)
         # The second episodes' transitions (iterations 10 to 15: slots 40 to 63, env-minor)
         # are stored with their behaviour goal and rewarded for it.
-        data = jax.tree.map(lambda x: np.asarray(x)[run, 40:64], state.replay.data)
+        data = jax.tree.map(lambda x, run=run: np.asarray(x)[run, 40:64], state.replay.data)
         assert size == 64 and (data.episode_step.reshape(6, 4) == np.arange(6)[:, None]).all()
         np.testing.assert_array_equal(
             data.obs[:, -3:].reshape(6, 4, 3), np.broadcast_to(goals, (6, 4, 3))
