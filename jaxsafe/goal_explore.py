@@ -14,7 +14,8 @@ Exploration for Long Horizon Multi-goal Reinforcement Learning"), without its
 achievability filter (MEGA drops candidates whose Q-value says the agent cannot reach
 them; here the tournament below only prefers sparse ones).
 
-Selection, for each env whose episode has just started (all inside the program):
+Selection, for each env whose episode has just started (all inside the program, after
+the iteration's transitions are stored):
 
 * ``K`` candidates drawn uniformly from the achieved goals of the stored ``next_obs``
   (the entries ``[-2 G, -G)`` of the flat observation, :mod:`jaxsafe.her`'s layout);
@@ -75,9 +76,8 @@ def frontier_goals(
 ) -> jax.Array:
     """``num_goals`` behaviour goals, each the sparsest of ``CANDIDATES`` stored ones.
 
-    Gathers ``num_goals * CANDIDATES + REFERENCES`` whole rows of the buffer and slices
-    the achieved goals from them (slicing the buffer first made XLA copy the whole
-    column on the CPU: 35 % of an iteration at 1 M slots). The density costs
+    Gathers ``num_goals * CANDIDATES + REFERENCES`` rows of the buffer and slices the
+    achieved goals from them. The density costs
     ``num_goals * CANDIDATES * REFERENCES`` distances (16 M at 1024 envs), so it runs
     every iteration rather than behind a conditional, whose operands XLA may copy.
 
@@ -105,6 +105,11 @@ def frontier_goals(
 
 def make_goal_explorer(config, env) -> Callable | None:
     """``(env_state [E], replay_state, loop_key) -> (env_state, explored bool[E])``.
+
+    The loop calls it with the buffer that already holds the iteration's transitions: a
+    read of the buffer before that in-place write made XLA copy the whole buffer every
+    iteration (on the CPU, 1 M FetchPushBarrier slots made an iteration about 50 %
+    slower), and the just-ended episodes' last steps are candidates too.
 
     Returns None for ``explore_goals = "none"``.
 

@@ -368,8 +368,6 @@ def make_train_parts(
         )
         action = jnp.clip(action, -1.0, 1.0)
         env_state = step_envs(state.env, action)
-        if explore_goals is not None:  # new episodes may aim at a behaviour goal
-            env_state, _ = explore_goals(env_state, state.replay, state.key)
         teacher_reward = jnp.zeros((num_envs,), jnp.float32)
         teacher_alpha, teacher_state = None, state.teacher
         if teacher_model is not None:
@@ -386,6 +384,9 @@ def make_train_parts(
             teacher_alpha=teacher_alpha,
             episode_step=state.env.step_count.astype(jnp.int32) if episode_replay else None,
         )
+        replay_state = replay.add(state.replay, transition)
+        if explore_goals is not None:  # new episodes may aim at a behaviour goal
+            env_state, _ = explore_goals(env_state, replay_state, state.key)
         episodes = state.episodes.record(
             env_state.done,
             env_state.is_success,
@@ -395,7 +396,7 @@ def make_train_parts(
         return state.replace(
             agent=agent_state,
             env=env_state,
-            replay=replay.add(state.replay, transition),
+            replay=replay_state,
             key=key,
             iteration=state.iteration + 1,
             env_steps=state.env_steps.add(num_envs),
