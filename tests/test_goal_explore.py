@@ -123,6 +123,22 @@ def test_new_episodes_aim_at_stored_achieved_goals():
         )
 
 
+def test_the_compiled_chunk_does_not_copy_the_buffer():
+    # Drawing from the buffer before the loop's in-place write of the iteration's
+    # transitions made XLA copy the whole buffer every iteration (2 copies of the
+    # [seeds, capacity, obs] arrays per chunk here; 1.5x slower per env step on the CPU).
+    import re
+
+    parts = program_lib.make_train_parts(EXPLORE_TINY, PointReach())
+    runs = sweep.make_runs(EXPLORE_TINY)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    state = program.init(sweep.run_keys(runs), _hparams(EXPLORE_TINY, runs))
+    text = program.train_chunk.lower(state).compile().as_text()
+    assert np.asarray(state.replay.data.next_obs).shape == (2, 256, 12)
+    copies = [line for line in text.splitlines() if re.search(r"= f32\[2,256,12\]\S* copy\(", line)]
+    assert not copies, copies[:2]
+
+
 def test_ratio_zero_is_the_run_without_exploration():
     plain = _run(tiny_train_config(seeds=2, her="future"), chunks=3)
     off = _run(EXPLORE_TINY.replace(explore_goal_ratio=0.0), chunks=3)
