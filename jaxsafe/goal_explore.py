@@ -22,8 +22,7 @@ the iteration's transitions are stored):
 * the log-density of each under a Gaussian kernel density estimate over ``R`` reference
   achieved goals, also drawn uniformly from the buffer, with distances in units of the
   reference goals' spread (:func:`log_density`) and bandwidth ``h``;
-* the candidate of the lowest density is the goal (a tournament of ``K``); with an
-  empty buffer the episode keeps the task's goal.
+* the candidate of the lowest density is the goal (a tournament of ``K``).
 
 A behaviour goal changes the episode's desired goal (observation, goal marker and the
 goal the env computes rewards and success for) and nothing else: the object, the
@@ -40,7 +39,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from jaxsafe.her import GOAL_DIM
+from jaxsafe.her import GOAL_DIM, goal_env_method
 
 CANDIDATES = 16
 """``K``: candidates per new episode (the tournament size)."""
@@ -104,7 +103,7 @@ def frontier_goals(
 
 
 def make_goal_explorer(config, env) -> Callable | None:
-    """``(env_state [E], replay_state, loop_key) -> (env_state, explored bool[E])``.
+    """``(env_state [E], replay_state, loop_key) -> env_state``.
 
     The loop calls it with the buffer that already holds the iteration's transitions: a
     read of the buffer before that in-place write made XLA copy the whole buffer every
@@ -119,14 +118,9 @@ def make_goal_explorer(config, env) -> Callable | None:
     replay_config = config.replay
     if replay_config.explore_goals == "none":
         return None
-    with_goal = getattr(env, "with_goal", None)
-    if not callable(with_goal):
-        name = getattr(env, "name", type(env).__name__)
-        raise ValueError(
-            f"--explore-goals {replay_config.explore_goals} needs the env's with_goal(state, "
-            f"goal); env {name!r} has none. Use --explore-goals none or a goal env "
-            "(FetchReach, FetchPush, FetchPushBarrier)"
-        )
+    with_goal = goal_env_method(
+        env, "with_goal", f"--explore-goals {replay_config.explore_goals}", "--explore-goals none"
+    )
     set_goal = jax.vmap(with_goal)
     num_envs = config.env.num_envs
     ratio = replay_config.explore_goal_ratio
@@ -134,16 +128,15 @@ def make_goal_explorer(config, env) -> Callable | None:
 
     def explore(env_state, replay_state, loop_key):
         key_share, key_goals = jax.random.split(jax.random.fold_in(loop_key, _KEY_SALT))
-        explored = (
-            env_state.done.astype(bool)
-            & (jax.random.uniform(key_share, (num_envs,)) < ratio)
-            & (replay_state.size > 0)
+        # The buffer already holds this iteration's transitions, so it is never empty.
+        explored = env_state.done.astype(bool) & (
+            jax.random.uniform(key_share, (num_envs,)) < ratio
         )
 
         goals = frontier_goals(
             key_goals, replay_state.data.next_obs, replay_state.size, num_envs, bandwidth
         )
         goals = jnp.where(explored[:, None], goals.astype(jnp.float32), env_state.goal)
-        return set_goal(env_state, goals), explored
+        return set_goal(env_state, goals)
 
     return explore

@@ -75,21 +75,31 @@ GOAL_DIM = 3
 """Size of the achieved and desired goals of the Fetch tasks (``flatten_obs``)."""
 
 
+def goal_env_method(env, method: str, needed_by: str, off: str) -> Callable:
+    """The goal env's ``method``, or a ValueError naming the env, who needs it
+    (``needed_by``) and the flag that turns that off (``off``)."""
+    found = getattr(env, method, None)
+    if not callable(found):
+        name = getattr(env, "name", type(env).__name__)
+        raise ValueError(
+            f"{needed_by} needs the env's {method}; env {name!r} has none. Use {off} or a "
+            "goal env (FetchReach, FetchPush, FetchPushBarrier)"
+        )
+    return found
+
+
 def env_reward_fn(env) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """The env's ``compute_reward(achieved_goal, desired_goal)`` (hindsight replay).
 
     Raises:
         ValueError: the env has none (naming it).
     """
-    compute_reward = getattr(env, "compute_reward", None)
-    if not callable(compute_reward):
-        name = getattr(env, "name", type(env).__name__)
-        raise ValueError(
-            f"hindsight replay needs the env's compute_reward(achieved_goal, desired_goal) "
-            f"to recompute rewards for relabelled goals; env {name!r} has none. Use --her none "
-            "or a goal env (FetchReach, FetchPush, FetchPushBarrier)"
-        )
-    return compute_reward
+    return goal_env_method(
+        env,
+        "compute_reward",
+        "hindsight replay (to recompute rewards for relabelled goals)",
+        "--her none",
+    )
 
 
 def make_goal_replay(

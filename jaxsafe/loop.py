@@ -386,7 +386,7 @@ def make_train_parts(
         )
         replay_state = replay.add(state.replay, transition)
         if explore_goals is not None:  # new episodes may aim at a behaviour goal
-            env_state, _ = explore_goals(env_state, replay_state, state.key)
+            env_state = explore_goals(env_state, replay_state, state.key)
         episodes = state.episodes.record(
             env_state.done,
             env_state.is_success,
