@@ -223,6 +223,18 @@ BARRIER_HER_WIDE = BARRIER_HER.replace(
     init_steps=153_600, save_best_actors=True, checkpoint_replay=True, **_HER_GPU_WIDTH
 )
 
+# BARRIER_HER_WIDE from the thesis' random start with behaviour goals at the frontier
+# (--explore-goals frontier, ratio 0.5) and 4 M env steps. Measured on one H200 with
+# --sweep.cost none safety_training (6 agents, the thesis' seeds; shared with another
+# program for the first 3 M steps; benchmarks/results/barrier_frontier_h200): periodic
+# success first above 0 at 1.3 to 1.8 M env steps; final 1000 episodes at 4.06 M: none
+# 0.636 (cost 22.5), safety_training 0.323 (cost 5.29). The same program without the
+# behaviour goals stayed at 0.000 for 2.03 M env steps (benchmarks/results/
+# barrier_her_wide_h100), with no achieved goal behind the barrier.
+BARRIER_HER_EXPLORE = BARRIER_HER_WIDE.replace(
+    init_policy="random", explore_goals="frontier", total_env_steps=4_000_000
+)
+
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
@@ -346,6 +358,7 @@ PRESETS: dict[str, TrainConfig] = {
     "push_her_wide": PUSH_HER_WIDE,
     "barrier_her": BARRIER_HER,
     "barrier_her_wide": BARRIER_HER_WIDE,
+    "barrier_her_explore": BARRIER_HER_EXPLORE,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),
