@@ -368,6 +368,16 @@ def _resolved_run_map(config):
                 max_train_seconds=200.0,  # the last of its three calls
             ),
         ),
+        (
+            "barrier_her_explore",
+            "benchmarks/results/barrier_frontier_h200",
+            dict(
+                cost="none",
+                sweep=SweepConfig(cost=("none", "safety_training")),
+                max_train_seconds=250.0,  # the last of its four calls
+                eval_at_time_limit=False,  # given in the first call; --resume keeps it
+            ),
+        ),
     ],
 )
 def test_a_measured_preset_is_the_configuration_of_its_recorded_run(preset, run_dir, flags):
