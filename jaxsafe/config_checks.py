@@ -279,6 +279,7 @@ _LAGRANGE_RANGES = {
     "lagrange_kp": ("must be >= 0", lambda v: v >= 0.0),
     "lagrange_kd": ("must be >= 0", lambda v: v >= 0.0),
     "lagrange_ema": ("must be in [0, 1)", lambda v: 0.0 <= v < 1.0),
+    "lagrange_start": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
 }
 
 

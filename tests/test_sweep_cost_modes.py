@@ -115,6 +115,7 @@ def test_run_hyperparams_follow_each_runs_cost_mode():
     np.testing.assert_array_equal(values.init_lagrange, [0, 0, 1, 0, 0.5])
     np.testing.assert_allclose(values.lagrange_lr, [0, 0, 0, 0, 0.05])
     np.testing.assert_allclose(values.lagrange_kp, [0, 0, 0, 0, 0])  # fixed modes' multiplier stays
+    np.testing.assert_allclose(values.lagrange_start, [0, 0, 0, 0, 0])
     np.testing.assert_allclose(values.reward_weight, [0.7] * 5)  # only the reward run reads it
 
 
@@ -138,6 +139,9 @@ def test_bad_combinations_give_clear_errors(tmp_path, capsys):
     pid = TINY.replace(sweep=SweepConfig(cost=("reward", "lagrangian"), lagrange_kp=(0.0, 1.0)))
     with pytest.raises(ValueError, match="--sweep.lagrange-kp cannot be combined"):
         _hparams(pid)
+    delay = TINY.replace(sweep=SweepConfig(cost=("none", "lagrangian"), lagrange_start=(0.0, 9.0)))
+    with pytest.raises(ValueError, match="--sweep.lagrange-start cannot be combined"):
+        _hparams(delay)
     # The pixel agents train several cost modes in one program too; an agent registered
     # without per-mode hyper-parameters is refused, naming the modes it can train one by one.
     pixel = MIXED.replace(pixels=True)

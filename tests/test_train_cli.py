@@ -233,11 +233,14 @@ def test_pr_alpha_is_traced_and_old_config_json_moves_it_into_hparams():
 
 def test_lagrange_pid_gains_parse_sweep_and_reject_bad_values():
     args = train.parse_args(["--cost", "lagrangian", "--hparams.lagrange-kp", "2",
-                             "--sweep.lagrange-kd", "0", "10", "--hparams.lagrange-ema", "0.9"])  # fmt: skip
+                             "--sweep.lagrange-kd", "0", "10", "--hparams.lagrange-ema", "0.9",
+                             "--hparams.lagrange-start", "5000"])  # fmt: skip
     assert (args.config.hparams.lagrange_kp, args.config.sweep.lagrange_kd) == (2.0, (0.0, 10.0))
+    assert args.config.hparams.lagrange_start == 5000.0
     for bad, shown in ((["--hparams.lagrange-kp", "-1"], "--hparams.lagrange-kp -1: lagrange_kp must be >= 0"),
                        (["--sweep.lagrange-ema", "0.5", "1"], "--sweep.lagrange-ema 1: lagrange_ema must be in \\[0, 1\\)"),
-                       (["--hparams.lagrange-lr", "nan"], "--hparams.lagrange-lr nan: lagrange_lr must be >= 0")):  # fmt: skip
+                       (["--hparams.lagrange-lr", "nan"], "--hparams.lagrange-lr nan: lagrange_lr must be >= 0"),
+                       (["--sweep.lagrange-start", "0", "-5"], "--sweep.lagrange-start -5: lagrange_start must be >= 0")):  # fmt: skip
         with pytest.raises(ValueError, match=shown):
             train.parse_args(bad)
 

@@ -252,6 +252,10 @@ def apply_actor_step(
             kd=hparams.lagrange_kd,
             ema=hparams.lagrange_ema,
         )
+        # The controller starts after lagrange_start updates (lambda held at its initial
+        # value while, for instance, a cost critic still learning overestimates).
+        started = state.update_step >= hparams.lagrange_start
+        lagrange = select(started, lagrange, state.lagrange)
     if use_cost_critic:
         metrics["train/cost_q_pi_mean"] = jnp.mean(actor_aux.cost_q_pi)
 

@@ -104,6 +104,11 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "the proportional and derivative terms read, in [0, 1).",
     ),
     Hyperparameter(
+        "lagrange_start", 0.0, "Gradient updates before the Lagrange multiplier's controller "
+        "starts: until then lambda stays at init_lagrange and the controller's memory is "
+        "not updated (0: from the first update).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),
@@ -117,9 +122,9 @@ PER_RUN_HYPERPARAMS = tuple(h.name for h in HYPERPARAMETERS if h.derived)
 
 # What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
 # weight s, the Lagrange multiplier (fixed when its gains lagrange_lr, lagrange_kp and
-# lagrange_kd are 0) and the eval selector. Values not listed (``lagrangian``'s
+# lagrange_kd are 0; lagrange_start is then moot and pinned at 0) and the eval selector. Values not listed (``lagrangian``'s
 # ``init_lagrange`` and gains) are the run's own.
-_FIXED = {"lagrange_lr": 0.0, "lagrange_kp": 0.0, "lagrange_kd": 0.0}
+_FIXED = {"lagrange_lr": 0.0, "lagrange_kp": 0.0, "lagrange_kd": 0.0, "lagrange_start": 0.0}
 COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
     mode: {"cost_shaping": shaping, **multiplier, "safety_selector": selector}
     for mode, shaping, multiplier, selector in (

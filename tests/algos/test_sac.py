@@ -561,6 +561,27 @@ def test_lagrange_multiplier_moves_with_the_constraint(
         assert value == 0.0
 
 
+def test_lagrange_start_holds_the_multiplier_for_its_first_updates(
+    init_jit, update_jit, batch, hp
+):
+    # lagrange_start 2: updates 0 and 1 leave the whole controller state as it was; update 2
+    # moves it, by the same step as a run without the delay takes at its first update.
+    base = hp.replace(init_lagrange=jnp.float32(0.5), cost_limit=jnp.float32(-100.0))
+    delayed = base.replace(lagrange_start=jnp.float32(2.0))
+    state = init_jit(jax.random.PRNGKey(0), delayed)
+    initial = state.lagrange
+    for i in range(2):
+        state, metrics = update_jit(state, batch, delayed, jax.random.PRNGKey(30 + i))
+        for got, want in zip(jax.tree.leaves(state.lagrange), jax.tree.leaves(initial), strict=True):
+            np.testing.assert_array_equal(got, want)
+        np.testing.assert_allclose(metrics["train/lagrange_multiplier"], 0.5)
+    held = state
+    state, _ = update_jit(held, batch, delayed, jax.random.PRNGKey(40))
+    undelayed, _ = update_jit(held, batch, base, jax.random.PRNGKey(40))
+    assert float(state.lagrange.multiplier) > 0.5 + 1.0
+    np.testing.assert_allclose(state.lagrange.multiplier, undelayed.lagrange.multiplier)
+
+
 def test_vmap_over_seeds_and_hyperparameters_matches_single_runs(agent, init_jit, update_jit):
     seeds = 2
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
