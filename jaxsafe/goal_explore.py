@@ -103,7 +103,8 @@ def frontier_goals(
 
 
 def make_goal_explorer(config, env) -> Callable | None:
-    """``(env_state [E], replay_state, loop_key) -> env_state``.
+    """``(env_state [E], replay_state, loop_key) -> (env_state, explored bool[E])``, where
+    ``explored`` marks the envs whose new episode got a behaviour goal.
 
     The loop calls it with the buffer that already holds the iteration's transitions: a
     read of the buffer before that in-place write made XLA copy the whole buffer every
@@ -137,6 +138,6 @@ def make_goal_explorer(config, env) -> Callable | None:
             key_goals, replay_state.data.next_obs, replay_state.size, num_envs, bandwidth
         )
         goals = jnp.where(explored[:, None], goals.astype(jnp.float32), env_state.goal)
-        return set_goal(env_state, goals)
+        return set_goal(env_state, goals), explored
 
     return explore

@@ -283,7 +283,9 @@ def make_train_parts(
             key=key,
             iteration=jnp.zeros((), jnp.int32),
             env_steps=StepCounter.zero(),
-            episodes=EpisodeWindow.empty(),
+            episodes=EpisodeWindow.empty(
+                num_envs=None if explore_goals is None else num_envs
+            ),
             teacher=None if teacher_model is None else init_teacher_state(hparams),
         )
 
@@ -385,14 +387,16 @@ def make_train_parts(
             episode_step=state.env.step_count.astype(jnp.int32) if episode_replay else None,
         )
         replay_state = replay.add(state.replay, transition)
-        if explore_goals is not None:  # new episodes may aim at a behaviour goal
-            env_state = explore_goals(env_state, replay_state, state.key)
         episodes = state.episodes.record(
             env_state.done,
             env_state.is_success,
             env_state.episode.return_,
             env_state.episode.cost_return,
         )
+        if explore_goals is not None:  # new episodes may aim at a behaviour goal
+            env_state, explored = explore_goals(env_state, replay_state, state.key)
+            done = env_state.done.astype(bool)
+            episodes = episodes.replace(behaviour=jnp.where(done, explored, episodes.behaviour))
         return state.replace(
             agent=agent_state,
             env=env_state,

@@ -59,6 +59,10 @@ class EpisodeWindow:
         cost: float32[W], episode sum of costs.
         position: int32[], next slot to write.
         count: int32[], valid slots (<= W); slots ``[0, count)`` are valid.
+        task: float32[W], 1 where the episode aimed at the task's own goal, 0 where at a
+            behaviour goal (``--explore-goals``); None without behaviour goals.
+        behaviour: bool[E], whether each env's running episode aims at a behaviour goal
+            (set by :mod:`jaxsafe.goal_explore`); None without behaviour goals.
     """
 
     success: jax.Array
@@ -66,9 +70,13 @@ class EpisodeWindow:
     cost: jax.Array
     position: jax.Array
     count: jax.Array
+    task: jax.Array | None = None
+    behaviour: jax.Array | None = None
 
     @classmethod
-    def empty(cls, size: int = EPISODE_WINDOW) -> EpisodeWindow:
+    def empty(cls, size: int = EPISODE_WINDOW, num_envs: int | None = None) -> EpisodeWindow:
+        """An empty window; with ``num_envs`` it also tells task episodes from behaviour-goal
+        ones (``task``, ``behaviour``)."""
         zeros = jnp.zeros((size,), jnp.float32)
         return cls(
             success=zeros,
@@ -76,10 +84,16 @@ class EpisodeWindow:
             cost=zeros,
             position=jnp.zeros((), jnp.int32),
             count=jnp.zeros((), jnp.int32),
+            task=None if num_envs is None else zeros,
+            behaviour=None if num_envs is None else jnp.zeros((num_envs,), bool),
         )
 
     def record(self, done, success, return_, cost) -> EpisodeWindow:
-        """Writes the episodes that ended (``done`` bool[E]); keeps the newest W if E > W."""
+        """Writes the episodes that ended (``done`` bool[E]); keeps the newest W if E > W.
+
+        With ``behaviour``, an ended episode counts as a task episode unless its env's
+        flag is set (the flag is the ended episode's: the explorer sets the next one's
+        after this call)."""
         size = self.success.shape[0]
         done = done.astype(jnp.int32)
         rank = jnp.cumsum(done) - 1
@@ -90,12 +104,14 @@ class EpisodeWindow:
         def write(buffer, values):
             return buffer.at[index].set(values.astype(jnp.float32), mode="drop")
 
-        return EpisodeWindow(
+        task = None if self.task is None else write(self.task, ~self.behaviour)
+        return self.replace(
             success=write(self.success, success),
             return_=write(self.return_, return_),
             cost=write(self.cost, cost),
             position=(self.position + total) % size,
             count=jnp.minimum(self.count + total, size),
+            task=task,
         )
 
     def means(self) -> Metrics:
@@ -106,12 +122,19 @@ class EpisodeWindow:
         def mean(values):
             return jnp.sum(values * valid) / denominator
 
-        return {
+        metrics = {
             "train/success_rate": mean(self.success),
             "train/episode_return": mean(self.return_),
             "train/episode_cost": mean(self.cost),
             "train/episodes_in_window": self.count.astype(jnp.float32),
         }
+        if self.task is not None:  # the episodes that aimed at the task's own goals
+            task = self.task * valid
+            metrics["train/task_success_rate"] = jnp.sum(self.success * task) / jnp.maximum(
+                jnp.sum(task), 1.0
+            )
+            metrics["train/task_episodes_in_window"] = jnp.sum(task)
+        return metrics
 
 
 @struct.dataclass

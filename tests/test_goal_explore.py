@@ -142,7 +142,46 @@ def test_the_compiled_chunk_does_not_copy_the_buffer():
 def test_ratio_zero_is_the_run_without_exploration():
     plain = _run(tiny_train_config(seeds=2, her="future"), chunks=3)
     off = _run(EXPLORE_TINY.replace(explore_goal_ratio=0.0), chunks=3)
+    # Only the window's task bookkeeping is extra: every episode aimed at the task's goal.
+    valid = np.arange(100) < np.asarray(off.episodes.count)[:, None]
+    assert valid.sum() > 0 and (np.asarray(off.episodes.task)[valid] == 1).all()
+    assert not np.asarray(off.episodes.behaviour).any()
+    off = off.replace(episodes=off.episodes.replace(task=None, behaviour=None))
     assert_trees_close(off, plain, rtol=0, atol=0)
+
+
+def test_episode_window_tells_task_episodes_from_behaviour_goal_ones():
+    from jaxsafe.train_state import EpisodeWindow
+
+    window = EpisodeWindow.empty(size=3, num_envs=3).replace(behaviour=jnp.array([False, True, False]))
+    window = window.record(jnp.array([True, True, False]), jnp.array([1.0, 1.0, 0.0]),
+                           jnp.array([-1.0, -2.0, 0.0]), jnp.zeros(3))  # fmt: skip
+    window = window.record(jnp.array([False, True, True]), jnp.array([0.0, 1.0, 0.0]),
+                           jnp.array([0.0, -4.0, -8.0]), jnp.zeros(3))  # fmt: skip
+    # Slots: env 0 (task, success), env 1 (behaviour, success); then the wrap: env 1 again
+    # (behaviour, success) over slot 2 and env 2 (task, failure) over slot 0.
+    np.testing.assert_array_equal(window.task, [1, 0, 0])
+    np.testing.assert_array_equal(window.success, [0, 1, 1])
+    metrics = jax.tree.map(float, window.means())
+    assert metrics["train/success_rate"] == pytest.approx(2 / 3)
+    assert metrics["train/task_success_rate"] == 0.0
+    assert metrics["train/task_episodes_in_window"] == 1.0
+    assert "train/task_success_rate" not in EpisodeWindow.empty().means()
+
+
+def test_training_success_of_task_episodes_leaves_out_behaviour_goals():
+    # 24 iterations, episodes of 10 steps: each env's first episode (task goal) ended at
+    # iteration 9, its second (a behaviour goal, ratio 1) at iteration 19.
+    state = _run(EXPLORE_TINY, chunks=6)
+    for run in range(2):
+        window = jax.tree.map(lambda x, run=run: np.asarray(x)[run], state.episodes)
+        assert window.count == 8
+        np.testing.assert_array_equal(window.task[:8], [1, 1, 1, 1, 0, 0, 0, 0])
+        assert window.behaviour.all()  # the third episodes aim at behaviour goals too
+        metrics = jax.tree.map(float, type(state.episodes).means(window))
+        assert metrics["train/task_episodes_in_window"] == 4
+        np.testing.assert_allclose(metrics["train/task_success_rate"], window.success[:4].mean())
+        np.testing.assert_allclose(metrics["train/success_rate"], window.success[:8].mean())
 
 
 @pytest.mark.parametrize(
