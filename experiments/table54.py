@@ -66,6 +66,7 @@ ROWS: dict[str, tuple[str, str, str]] = {
     "Safety Evaluation activated": ("safety_evaluation", "eval", ""),
     "Safety Training": ("safety_training", "eval", ""),
     "Lagrangian (not in the thesis)": ("lagrangian", "eval", ""),
+    "No cost, r alone (not in the thesis)": ("none", "eval", ""),
 }
 
 

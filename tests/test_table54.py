@@ -1,6 +1,7 @@
 """experiments/table54.py: Table 5.4/5.5 rows are the right means of the right fields."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -65,6 +66,17 @@ def test_rows_are_seed_means_with_the_thesis_reward_convention(tmp_path):
     out = tmp_path / "t.json"
     assert table54.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     assert json.loads(out.read_text())["table_5_4"][0]["row"] == "Reward Based"
+
+
+def test_runs_without_cost_get_the_last_row_without_thesis_numbers():
+    final = _final([_run(0, 1, "none", 0.5, -90.0, 20.0), _run(1, 1, "safety_training", 0.3,
+                    -110.0, 5.0), _run(2, 2, "none", 0.7, -70.0, 24.0)])  # fmt: skip
+    rows = table54.table_5_4([final])
+    assert [r["row"] for r in rows] == ["Safety Training", "No cost, r alone (not in the thesis)"]
+    plain = rows[1]
+    assert plain["cost_mode"] == "none" and plain["thesis"] is None
+    assert plain["success"] == pytest.approx(0.6) and plain["cost"] == 22.0
+    assert plain["reward"] == -80.0 and plain["per_seed_success"] == [0.5, 0.7]
 
 
 def test_grid_keeps_one_n1_row_and_reads_the_selector_group():
@@ -189,3 +201,15 @@ def test_grid_rows_of_several_evaluation_files_come_in_table_order(tmp_path, cap
     ]  # fmt: skip
     printed = capsys.readouterr().out
     assert "| 1 | – | 0.900 (0.550) | -1.000 (-15.608) | 1.000 (21.177) | 1000 |" in printed
+
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED_TABLES = sorted(ROOT.glob("benchmarks/results/*/table54.json"))
+
+
+@pytest.mark.parametrize("written", COMMITTED_TABLES, ids=lambda p: p.parent.name)
+def test_the_committed_tables_are_what_the_printer_makes_of_their_runs(written, tmp_path):
+    # docs/results.md quotes these files: their rows must still come from the committed runs.
+    out = tmp_path / "table54.json"
+    assert table54.main([str(written.parent), "--out", str(out)]) == 0
+    assert json.loads(out.read_text()) == json.loads(written.read_text())
