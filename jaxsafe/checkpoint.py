@@ -110,6 +110,47 @@ def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: An
     return {path: values[path] for path in values if path in current and path not in saved}
 
 
+# The PID multiplier's memory (LagrangeState.integral, .cost_ema) came after checkpoints
+# that hold only the multiplier: their integral is that multiplier (with zero gains the
+# controller is the old projected ascent) and their cost average starts at 0.
+_LAGRANGE_MEMORY = (".lagrange.integral", ".lagrange.cost_ema")
+
+
+def _added_lagrange_memory(saved: dict[str, list], current: dict[str, list], target) -> dict:
+    """Target paths of the multiplier's memory that a checkpoint with the multiplier alone
+    lacks, with zeros in the target's shape (the integral is set after the restore)."""
+    leaves = {
+        jax.tree_util.keystr(path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(target)[0]
+    }
+    added = {}
+    for path in current:
+        for suffix in _LAGRANGE_MEMORY:
+            multiplier = path.removesuffix(suffix) + ".lagrange.multiplier"
+            if path.endswith(suffix) and path not in saved and multiplier in saved:
+                added[path] = jnp.zeros(leaves[path].shape, leaves[path].dtype)
+    return added
+
+
+def _integral_from_multiplier(state, added: dict[str, Any]):
+    """``state`` with each added ``.lagrange.integral`` set to its restored multiplier."""
+    integrals = {path for path in added if path.endswith(_LAGRANGE_MEMORY[0])}
+    if not integrals:
+        return state
+    flat = {
+        jax.tree_util.keystr(path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]
+    }
+
+    def fill(path, leaf):
+        key = jax.tree_util.keystr(path)
+        if key in integrals:
+            return flat[key.removesuffix(_LAGRANGE_MEMORY[0]) + ".lagrange.multiplier"]
+        return leaf
+
+    return jax.tree_util.tree_map_with_path(fill, state)
+
+
 def _placed(target):
     """``target`` with this process's first device for leaves that name no sharding (a
     checkpoint saved by several processes names theirs, which orbax would refuse)."""
@@ -329,6 +370,8 @@ class Checkpointer:
         saved = meta.get("layout", {})
         current = layout(target)
         added = _added_hparams(saved, current, hparams)
+        memory = _added_lagrange_memory(saved, current, target)
+        added.update(memory)
         problems = _diff_layouts(saved, {k: v for k, v in current.items() if k not in added})
         if problems:
             message = [f"checkpoint {self.step_path(step)} does not match the current setup:"]
@@ -339,11 +382,19 @@ class Checkpointer:
                     message.append("config fields that differ:")
                     message += [f"  {d}" for d in differences]
             raise CheckpointMismatchError("\n".join(message))
-        if added:
+        new_hparams = [p.removeprefix(".hparams.") for p in added if p not in memory]
+        if new_hparams:
             print(
                 f"note: checkpoint {self.step_path(step)} was written before "
-                f"{', '.join(p.removeprefix('.hparams.') for p in added)} became a "
-                "hyper-parameter; it takes the run's configured value",
+                f"{', '.join(new_hparams)} became a hyper-parameter; it takes the run's "
+                "configured value",
+                file=sys.stderr,
+            )
+        if memory:
+            print(
+                f"note: checkpoint {self.step_path(step)} was written before the PID "
+                "multiplier; its integral starts at the saved multiplier, its cost average "
+                "at 0",
                 file=sys.stderr,
             )
         try:
@@ -416,7 +467,7 @@ class Checkpointer:
             )
         finally:
             reader.close()
-        return _fill_empty(restored["state"], target, added)
+        return _integral_from_multiplier(_fill_empty(restored["state"], target, added), added)
 
     def close(self) -> None:
         self._manager.close()

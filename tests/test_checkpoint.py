@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from typing import Any
 
 import flax.struct
 import jax
@@ -242,4 +243,44 @@ def test_a_hyperparameter_the_checkpoint_predates_takes_the_configured_value(
     else:
         np.testing.assert_array_equal(state.replay, old.replay)
     assert "written before pr_alpha became a hyper-parameter" in capsys.readouterr().err
+    checkpointer.close()
+
+
+# --- the PID multiplier's memory added after the checkpoint was written ---
+
+
+@flax.struct.dataclass
+class _OldLagrange:
+    multiplier: jax.Array
+
+
+@flax.struct.dataclass
+class _Agent:
+    weights: jax.Array
+    lagrange: Any
+
+
+@flax.struct.dataclass
+class _WithAgent:
+    agent: _Agent
+    replay: jax.Array | None = None
+
+
+def test_a_multiplier_checkpoint_resumes_with_its_integral_and_a_zero_cost_average(
+    tmp_path, capsys
+):
+    from jaxsafe.algos.safety import LagrangeState
+
+    old = _WithAgent(_Agent(jnp.arange(3.0), _OldLagrange(jnp.array([2.5, 0.0]))), jnp.ones(4))
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    checkpointer.save(8, old, {"host": {}})
+    new = _Agent(jnp.zeros(3), LagrangeState(*(jnp.zeros(2),) * 3))
+    target = jax.eval_shape(lambda: _WithAgent(new, jnp.zeros(4)))
+    state, _ = checkpointer.restore(target)
+    np.testing.assert_array_equal(state.agent.lagrange.multiplier, [2.5, 0.0])
+    np.testing.assert_array_equal(state.agent.lagrange.integral, [2.5, 0.0])
+    np.testing.assert_array_equal(state.agent.lagrange.cost_ema, [0.0, 0.0])
+    np.testing.assert_array_equal(state.agent.weights, old.agent.weights)
+    np.testing.assert_array_equal(state.replay, old.replay)
+    assert "written before the PID multiplier" in capsys.readouterr().err
     checkpointer.close()
