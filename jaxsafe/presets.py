@@ -230,7 +230,7 @@ BARRIER_HER_WIDE = BARRIER_HER.replace(
 # success first above 0 at 1.3 to 1.8 M env steps; final 1000 episodes at 4.06 M: none
 # 0.636 (cost 22.5), safety_training 0.323 (cost 5.29). The same program without the
 # behaviour goals stayed at 0.000 for 2.03 M env steps (benchmarks/results/
-# barrier_her_wide_h100), with no achieved goal behind the barrier.
+# barrier_her_wide_h100).
 BARRIER_HER_EXPLORE = BARRIER_HER_WIDE.replace(
     init_policy="random", explore_goals="frontier", total_env_steps=4_000_000
 )

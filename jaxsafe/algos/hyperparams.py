@@ -122,8 +122,8 @@ PER_RUN_HYPERPARAMS = tuple(h.name for h in HYPERPARAMETERS if h.derived)
 
 # What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
 # weight s, the Lagrange multiplier (fixed when its gains lagrange_lr, lagrange_kp and
-# lagrange_kd are 0; lagrange_start is then moot and pinned at 0) and the eval selector. Values not listed (``lagrangian``'s
-# ``init_lagrange`` and gains) are the run's own.
+# lagrange_kd are 0; lagrange_start is then moot and pinned at 0) and the eval selector.
+# Values not listed (``lagrangian``'s ``init_lagrange`` and gains) are the run's own.
 _FIXED = {"lagrange_lr": 0.0, "lagrange_kp": 0.0, "lagrange_kd": 0.0, "lagrange_start": 0.0}
 COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
     mode: {"cost_shaping": shaping, **multiplier, "safety_selector": selector}
