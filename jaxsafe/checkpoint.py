@@ -116,19 +116,15 @@ def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: An
 _LAGRANGE_MEMORY = (".lagrange.integral", ".lagrange.cost_ema")
 
 
-def _added_lagrange_memory(saved: dict[str, list], current: dict[str, list], target) -> dict:
-    """Target paths of the multiplier's memory that a checkpoint with the multiplier alone
-    lacks, with zeros in the target's shape (the integral is set after the restore)."""
-    leaves = {
-        jax.tree_util.keystr(path): leaf
-        for path, leaf in jax.tree_util.tree_flatten_with_path(target)[0]
-    }
+def _added_lagrange_memory(saved: dict[str, list], current: dict[str, list]) -> dict:
+    """Target (layout ``current``) paths of the multiplier's memory that a checkpoint with
+    the multiplier alone lacks, with zeros (the integral is set after the restore)."""
     added = {}
-    for path in current:
+    for path, (shape, dtype) in current.items():
         for suffix in _LAGRANGE_MEMORY:
             multiplier = path.removesuffix(suffix) + ".lagrange.multiplier"
             if path.endswith(suffix) and path not in saved and multiplier in saved:
-                added[path] = jnp.zeros(leaves[path].shape, leaves[path].dtype)
+                added[path] = jnp.zeros(shape, dtype)
     return added
 
 
@@ -370,7 +366,7 @@ class Checkpointer:
         saved = meta.get("layout", {})
         current = layout(target)
         added = _added_hparams(saved, current, hparams)
-        memory = _added_lagrange_memory(saved, current, target)
+        memory = _added_lagrange_memory(saved, current)
         added.update(memory)
         problems = _diff_layouts(saved, {k: v for k, v in current.items() if k not in added})
         if problems:

@@ -395,8 +395,7 @@ def make_train_parts(
         )
         if explore_goals is not None:  # new episodes may aim at a behaviour goal
             env_state, explored = explore_goals(env_state, replay_state, state.key)
-            done = env_state.done.astype(bool)
-            episodes = episodes.replace(behaviour=jnp.where(done, explored, episodes.behaviour))
+            episodes = episodes.begin(env_state.done.astype(bool), explored)
         return state.replace(
             agent=agent_state,
             env=env_state,

@@ -114,6 +114,11 @@ class EpisodeWindow:
             task=task,
         )
 
+    def begin(self, done, behaviour) -> EpisodeWindow:
+        """Sets the flag of the episodes that start (``done`` bool[E]): ``behaviour``
+        bool[E] marks those with a behaviour goal; running episodes keep theirs."""
+        return self.replace(behaviour=jnp.where(done, behaviour, self.behaviour))
+
     def means(self) -> Metrics:
         """Means over the valid slots (0 while no episode has finished)."""
         valid = (jnp.arange(self.success.shape[0]) < self.count).astype(jnp.float32)
