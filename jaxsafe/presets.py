@@ -227,7 +227,7 @@ BARRIER_HER_WIDE = BARRIER_HER.replace(
 # (--explore-goals frontier, ratio 0.5) and 4 M env steps. Measured on one H200 with
 # --sweep.cost none safety_training (6 agents, the thesis' seeds; shared with another
 # program for the first 3 M steps; benchmarks/results/barrier_frontier_h200): periodic
-# success first above 0 at 1.3 to 1.8 M env steps; final 1000 episodes at 4.06 M: none
+# success first above 0 at 1.3 to 2.1 M env steps; final 1000 episodes at 4.06 M: none
 # 0.636 (cost 22.5), safety_training 0.323 (cost 5.29). The same program without the
 # behaviour goals stayed at 0.000 for 2.03 M env steps (benchmarks/results/
 # barrier_her_wide_h100).

@@ -1,0 +1,33 @@
+"""experiments/run_trace.py: peaks, finals, values at steps and segment rates of a run."""
+
+import json
+
+from experiments import run_trace
+
+
+def test_trace_of_a_hand_written_run(tmp_path):
+    records = [
+        {"env_steps": 10, "env_steps_per_s": 4.0, "per_run": {"m": [0.0, 1.0]}},
+        {"env_steps": 20, "env_steps_per_s": 6.0, "per_run": {"m": [2.0, 0.5]}},
+        {"env_steps": 30, "env_steps_per_s": 9.0, "per_run": {}},
+        {"env_steps": 40, "env_steps_per_s": 1.0, "per_run": {"m": [1.0, 3.0]}},
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (tmp_path / "final.json").write_text(json.dumps({"runs": [{"name": "a"}, {"name": "b"}]}))
+    out = tmp_path / "trace.json"
+    argv = [str(tmp_path), "--metrics", "m", "--at", "15", "35", "5", "--above", "0.75",
+            "--segments", "0", "20", "40", "--out", str(out)]  # fmt: skip
+    assert run_trace.main(argv) == 0
+    got = json.loads(out.read_text())
+    assert got["runs"] == ["a", "b"]
+    a, b = got["metrics"]["m"]["a"], got["metrics"]["m"]["b"]
+    assert a == {"peak": [20, 2.0], "final": [40, 1.0],
+                 "at": {"15": 0.0, "35": 2.0, "5": None}, "first_above": 20}  # fmt: skip
+    assert b["peak"] == [40, 3.0] and b["at"]["35"] == 0.5 and b["first_above"] == 10
+    assert [s["median_env_steps_per_s"] for s in got["segments"]] == [5.0, 5.0]
+
+
+def test_a_metric_no_record_holds_is_an_error(tmp_path, capsys):
+    (tmp_path / "metrics.jsonl").write_text(json.dumps({"env_steps": 1, "per_run": {}}) + "\n")
+    assert run_trace.main([str(tmp_path), "--metrics", "nope"]) == 1
+    assert "no record holds per_run 'nope'" in capsys.readouterr().err
