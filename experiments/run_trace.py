@@ -5,11 +5,11 @@ chosen env steps, the first step above a level, and the median training rate per
         --at 1048576 2097152 --above 0 --segments 0 1048576 2228224 --out RUN/trace.json
 
 For every metric and run (``per_run`` values; the run names of ``final.json`` when it
-exists, else ``run0``, ``run1``, ...): ``peak`` (value, env step), ``final`` (value, env
-step), ``at`` (the value of the last record at or before each ``--at`` step) and, with
-``--above``, ``first_above`` (the first env step whose value exceeds it, or None).
-``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per agent) of the records
-in each ``(B_i, B_i+1]``. Reads files only.
+holds them, else of ``config.json``, else ``run0``, ``run1``, ...): ``peak`` (value, env
+step), ``final`` (value, env step), ``at`` (the value of the last record at or before each
+``--at`` step) and, with ``--above``, ``first_above`` (the first env step whose value
+exceeds it, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
+agent) of the records in each ``(B_i, B_i+1]``. Reads files only.
 """
 
 from __future__ import annotations
@@ -28,12 +28,14 @@ from experiments.rundirs import load_json, read_metrics  # noqa: E402
 
 
 def run_names(run_dir: str, count: int) -> list[str]:
-    """The run names of ``final.json`` (``seed211755,cost=none``), else ``run<i>``."""
-    path = os.path.join(run_dir, "final.json")
-    if os.path.exists(path):
-        runs = load_json(path).get("runs", [])
-        if len(runs) == count:
-            return [run["name"] for run in runs]
+    """The run names (``seed211755,cost=none``) of ``final.json``, else of ``config.json``
+    (a paused run's ``final.json`` has none), else ``run<i>``."""
+    for name in ("final.json", "config.json"):
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            runs = load_json(path).get("runs", [])
+            if len(runs) == count:
+                return [run["name"] for run in runs]
     return [f"run{i}" for i in range(count)]
 
 

@@ -65,8 +65,16 @@ def log_density(points: jax.Array, references: jax.Array, bandwidth) -> jax.Arra
         float32[...]: ``logsumexp_r(-|x - y_r|^2 / (2 h^2)) - log R``.
     """
     scale = jnp.maximum(jnp.sqrt(jnp.mean(jnp.var(references, axis=0))), 1e-6)
-    diff = (points[..., None, :] - references) / scale
-    sq = jnp.sum(jnp.square(diff), axis=-1) / (2.0 * jnp.square(bandwidth))
+    # One [..., R] term per axis rather than a [..., R, G] difference summed over its
+    # size-3 last axis. At 12 agents x 1024 envs that tensor held 604 M floats; the
+    # program using it compiled for 1031 s on an H100 (16 min in one XLA reduce fusion,
+    # most likely this one) and the density ran several times slower on the CPU
+    # (benchmarks/explore_density.py). The same sums; float rounding may differ.
+    sq = sum(
+        jnp.square((points[..., axis, None] - references[:, axis]) / scale)
+        for axis in range(points.shape[-1])
+    )
+    sq = sq / (2.0 * jnp.square(bandwidth))
     return jax.nn.logsumexp(-sq, axis=-1) - jnp.log(references.shape[0])
 
 

@@ -31,3 +31,13 @@ def test_a_metric_no_record_holds_is_an_error(tmp_path, capsys):
     (tmp_path / "metrics.jsonl").write_text(json.dumps({"env_steps": 1, "per_run": {}}) + "\n")
     assert run_trace.main([str(tmp_path), "--metrics", "nope"]) == 1
     assert "no record holds per_run 'nope'" in capsys.readouterr().err
+
+
+def test_a_paused_run_takes_its_names_from_config_json(tmp_path):
+    record = {"env_steps": 8, "per_run": {"m": [0.0, 1.0]}}
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(record) + "\n")
+    (tmp_path / "final.json").write_text(json.dumps({"status": "paused"}))
+    runs = [{"name": "seed1,cost=reward"}, {"name": "seed1,cost=lagrangian"}]
+    (tmp_path / "config.json").write_text(json.dumps({"runs": runs}))
+    assert run_trace.run_names(str(tmp_path), 2) == ["seed1,cost=reward", "seed1,cost=lagrangian"]
+    assert run_trace.run_names(str(tmp_path), 3) == ["run0", "run1", "run2"]
