@@ -98,16 +98,28 @@ def _fill_empty(restored, target, added: dict[str, Any] | None = None):
     return jax.tree.unflatten(treedef, filled)
 
 
+# Hyper-parameters whose default differs in some run from what checkpoints written before
+# them computed: those checkpoints resume with this value, not the run's configured one
+# (the cost target held the whole entropy term before cost_entropy, in every cost mode).
+_VALUE_BEFORE = {"cost_entropy": 1.0}
+
+
 def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: Any) -> dict:
     """Target (layout ``current``) hyper-parameters that a checkpoint of layout ``saved``
-    lacks (written before they were ones), with their values in ``hparams``."""
+    lacks (written before they were ones), with their values in ``hparams`` (those of
+    ``_VALUE_BEFORE``: that value)."""
     if hparams is None:
         return {}
     values = {
         ".hparams" + jax.tree_util.keystr(path): leaf
         for path, leaf in jax.tree_util.tree_flatten_with_path(hparams)[0]
     }
-    return {path: values[path] for path in values if path in current and path not in saved}
+    added = {path: values[path] for path in values if path in current and path not in saved}
+    for path, leaf in added.items():
+        name = path.removeprefix(".hparams.")
+        if name in _VALUE_BEFORE:
+            added[path] = jnp.full_like(leaf, _VALUE_BEFORE[name])
+    return added
 
 
 # The PID multiplier's memory (LagrangeState.integral, .cost_ema) came after checkpoints
@@ -380,10 +392,12 @@ class Checkpointer:
             raise CheckpointMismatchError("\n".join(message))
         new_hparams = [p.removeprefix(".hparams.") for p in added if p not in memory]
         if new_hparams:
+            kept = [f"{n}={_VALUE_BEFORE[n]:g}" for n in new_hparams if n in _VALUE_BEFORE]
             print(
                 f"note: checkpoint {self.step_path(step)} was written before "
                 f"{', '.join(new_hparams)} became a hyper-parameter; it takes the run's "
-                "configured value",
+                "configured value"
+                + (f", except {', '.join(kept)}, what the run computed" if kept else ""),
                 file=sys.stderr,
             )
         if memory:

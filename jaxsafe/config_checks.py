@@ -280,12 +280,13 @@ _LAGRANGE_RANGES = {
     "lagrange_kd": ("must be >= 0", lambda v: v >= 0.0),
     "lagrange_ema": ("must be in [0, 1)", lambda v: 0.0 <= v < 1.0),
     "lagrange_start": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
+    "cost_entropy": ("must be in [0, 1] (the entropy term's weight)", lambda v: 0.0 <= v <= 1.0),
 }
 
 
 def _validate_lagrange(config: SimpleNamespace) -> None:
-    """The multiplier's gains and averaging decay, in ``--hparams`` and ``--sweep`` (NaN
-    fails every range)."""
+    """The multiplier's gains, averaging decay and start, and the cost target's entropy
+    weight, in ``--hparams`` and ``--sweep`` (NaN fails every range)."""
     for name, (allowed, ok) in _LAGRANGE_RANGES.items():
         single = getattr(config.hparams, name)
         flag = name.replace("_", "-")

@@ -43,6 +43,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxsafe import distributed
 from jaxsafe.algos.common import AlgoSpec
+from jaxsafe.algos.hyperparams import cost_mode_defaults
 from jaxsafe.config import TrainConfig
 from jaxsafe.config_checks import RUN_MAPS
 from jaxsafe.train_state import TrainState
@@ -108,7 +109,8 @@ def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
     """Stacked traced hyper-parameters ``[S]`` (float32, not weak-typed).
 
     A run's values are, by precedence: its cost mode's fixed values (swept cost only),
-    its grid point, ``config.hparams``, the agent's defaults.
+    its grid point, ``config.hparams``, its cost mode's defaults
+    (:data:`jaxsafe.algos.hyperparams.COST_MODE_DEFAULTS`), the agent's defaults.
 
     Args:
         config: gives the base values (``config.hparams``).
@@ -130,7 +132,7 @@ def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
         )
     per_run = []
     for run in runs:
-        values = {**config.hparams.overrides(), **run.grid}
+        values = {**cost_mode_defaults(run.cost), **config.hparams.overrides(), **run.grid}
         if run.cost_swept:
             fixed = cost_mode_hyperparams(run.cost)
             clash = sorted(set(run.grid) & set(fixed))

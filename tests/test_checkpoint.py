@@ -246,6 +246,27 @@ def test_a_hyperparameter_the_checkpoint_predates_takes_the_configured_value(
     checkpointer.close()
 
 
+@flax.struct.dataclass
+class _WithCostEntropy:
+    lr: jax.Array
+    cost_entropy: jax.Array
+
+
+def test_cost_entropy_the_checkpoint_predates_keeps_the_whole_entropy_term(tmp_path, capsys):
+    """Checkpoints before cost_entropy held the whole term: a lagrangian run (configured
+    0 now) resumes with 1, what it computed."""
+    old = _WithHparams(jnp.arange(4.0), _OldHparams(lr=jnp.full((2,), 3e-4)))
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    checkpointer.save(16, old, {"host": {}})
+    configured = _WithCostEntropy(lr=jnp.full((2,), 1e-3), cost_entropy=jnp.array([1.0, 0.0]))
+    target = jax.eval_shape(lambda: old.replace(hparams=configured))
+    state, _ = checkpointer.restore(target, hparams=configured)
+    np.testing.assert_array_equal(state.hparams.cost_entropy, [1.0, 1.0])
+    np.testing.assert_array_equal(state.hparams.lr, old.hparams.lr)
+    assert "except cost_entropy=1, what the run computed" in capsys.readouterr().err
+    checkpointer.close()
+
+
 # --- the PID multiplier's memory added after the checkpoint was written ---
 
 

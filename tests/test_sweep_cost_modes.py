@@ -7,6 +7,7 @@ env, replay, metrics) and its evaluation.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -117,6 +118,20 @@ def test_run_hyperparams_follow_each_runs_cost_mode():
     np.testing.assert_allclose(values.lagrange_kp, [0, 0, 0, 0, 0])  # fixed modes' multiplier stays
     np.testing.assert_allclose(values.lagrange_start, [0, 0, 0, 0, 0])
     np.testing.assert_allclose(values.reward_weight, [0.7] * 5)  # only the reward run reads it
+    np.testing.assert_array_equal(values.cost_entropy, [1, 1, 1, 1, 0])  # a lagrangian default
+
+
+def test_the_lagrangian_default_of_cost_entropy_yields_to_the_users_value():
+    single = jax.tree.map(np.asarray, _hparams(TINY.replace(cost="lagrangian"))[1])
+    np.testing.assert_array_equal(single.cost_entropy, [0])  # single-mode programs too
+    set_ = MIXED.replace(hparams=dataclasses.replace(TINY.hparams, cost_entropy=1.0))
+    np.testing.assert_array_equal(np.asarray(_hparams(set_)[1].cost_entropy), [1] * 5)
+    swept = TINY.replace(sweep=SweepConfig(cost=("safety_training", "lagrangian"), cost_entropy=(0.0, 1.0)))
+    runs, values = _hparams(swept)
+    assert [(r.cost, r.grid["cost_entropy"]) for r in runs] == [
+        ("safety_training", 0.0), ("safety_training", 1.0), ("lagrangian", 0.0), ("lagrangian", 1.0)
+    ]
+    np.testing.assert_array_equal(np.asarray(values.cost_entropy), [0, 1, 0, 1])
 
 
 def test_bad_combinations_give_clear_errors(tmp_path, capsys):

@@ -240,9 +240,11 @@ def test_lagrange_pid_gains_parse_sweep_and_reject_bad_values():
     for bad, shown in ((["--hparams.lagrange-kp", "-1"], "--hparams.lagrange-kp -1: lagrange_kp must be >= 0"),
                        (["--sweep.lagrange-ema", "0.5", "1"], "--sweep.lagrange-ema 1: lagrange_ema must be in \\[0, 1\\)"),
                        (["--hparams.lagrange-lr", "nan"], "--hparams.lagrange-lr nan: lagrange_lr must be >= 0"),
-                       (["--sweep.lagrange-start", "0", "-5"], "--sweep.lagrange-start -5: lagrange_start must be >= 0")):  # fmt: skip
+                       (["--sweep.lagrange-start", "0", "-5"], "--sweep.lagrange-start -5: lagrange_start must be >= 0"),
+                       (["--hparams.cost-entropy", "2"], "--hparams.cost-entropy 2: cost_entropy must be in \\[0, 1\\]")):  # fmt: skip
         with pytest.raises(ValueError, match=shown):
             train.parse_args(bad)
+    assert train.parse_args(["--sweep.cost-entropy", "0", "1"]).config.sweep.cost_entropy == (0.0, 1.0)
 
 
 def test_presets_construct_and_parse():

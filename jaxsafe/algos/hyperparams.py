@@ -109,6 +109,12 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "not updated (0: from the first update).",
     ),
     Hyperparameter(
+        "cost_entropy", 1.0, "Weight of the entropy term -alpha log pi in the cost-critic "
+        "target (with entropy_in_cost_target on): 1 is the original's target (SPEC C.3; Q_C "
+        "is then partly an entropy value), 0 a pure discounted cost value. Default 1, and 0 "
+        "for lagrangian runs, whose cost_limit bounds the cost value (COST_MODE_DEFAULTS).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),
@@ -136,6 +142,20 @@ COST_MODE_HYPERPARAMS: dict[str, dict[str, float]] = {
     )
 }
 """Run cost mode -> the traced hyper-parameters it fixes in a ``per_run`` program."""
+
+
+COST_MODE_DEFAULTS: dict[str, dict[str, float]] = {"lagrangian": {"cost_entropy": 0.0}}
+"""Run cost mode -> the defaults it changes, in every program (single mode or ``per_run``);
+unlike :data:`COST_MODE_HYPERPARAMS` the user's ``--hparams`` / ``--sweep`` values win.
+The Lagrangian bounds the cost critic's value by ``cost_limit``: with the original's
+entropy term in the target that value was mostly entropy (E[Q_C] 17 to 36 where the
+discounted cost was 0.8 to 1.7; results.md, Table 5.4 from random actions), and the
+multiplier rose without bound. ``--hparams.cost-entropy 1`` restores the term."""
+
+
+def cost_mode_defaults(cost_mode: str) -> dict[str, float]:
+    """The defaults of :data:`COST_MODE_DEFAULTS` for ``cost_mode`` (a copy; {} if none)."""
+    return dict(COST_MODE_DEFAULTS.get(cost_mode, {}))
 
 
 def cost_mode_hyperparams(cost_mode: str) -> dict[str, float]:

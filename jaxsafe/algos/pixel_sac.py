@@ -326,7 +326,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
                     state.critic.params,
                     state.critic_target,
                     state.actor.params,
-                    alpha,
+                    alpha * hparams.cost_entropy,  # the entropy term's weight
                     obs_views,
                     next_views,
                     action,

@@ -308,7 +308,7 @@ def make_sac(config: SACConfig) -> Agent:
                     (
                         state.cost_critic_target,
                         state.actor.params,
-                        alpha,
+                        alpha * hparams.cost_entropy,  # the entropy term's weight
                         batch,
                         gamma,
                         key_cost_critic,

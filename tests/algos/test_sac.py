@@ -528,6 +528,19 @@ def test_update_order_and_wiring(agent, update_jit, state, batch, hp):
         assert metrics[name].shape == () and metrics[name].dtype == jnp.float32, name
 
 
+def test_the_cost_target_weighs_the_entropy_term_by_cost_entropy(agent, update_jit, state, batch, hp):
+    key = jax.random.PRNGKey(21)
+    key_cost = jax.random.split(key, 3)[0]
+    _, metrics = update_jit(state, batch, hp.replace(cost_entropy=jnp.float32(0.5)), key)
+
+    def cost_loss(alpha):
+        args = (state.cost_critic_target, state.actor.params, alpha, batch, hp.gamma, key_cost)
+        return agent.losses.cost_critic(state.cost_critic.params, *args)[0]
+
+    np.testing.assert_allclose(metrics["loss/cost_critic"], cost_loss(state.alpha * 0.5), rtol=1e-5)
+    assert abs(float(cost_loss(state.alpha)) - float(cost_loss(state.alpha * 0.5))) > 1e-6
+
+
 def test_learning_rates_come_from_hparams(update_jit, state, batch, hp):
     frozen_actor = hp.replace(actor_lr=jnp.float32(0.0), alpha_lr=jnp.float32(0.0))
     new, _ = update_jit(state, batch, frozen_actor, jax.random.PRNGKey(22))
