@@ -245,7 +245,7 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
                 }
             )
     return {
-        "run": os.path.abspath(args.run),
+        "run": os.path.normpath(args.run),  # as given: no machine's absolute path
         "checkpoint_step": None if best_only else restored.step,
         "best_actors": best_meta,
         "env_steps": env_steps,

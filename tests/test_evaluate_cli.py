@@ -32,11 +32,13 @@ def _metrics(run: dict) -> dict:
     return {k: v for k, v in run.items() if k.startswith("eval")}
 
 
-def test_reevaluation_equals_the_final_evaluation(trained):
+def test_reevaluation_equals_the_final_evaluation(trained, monkeypatch):
     out, final = trained
-    assert evaluate.main([out]) == 0
+    monkeypatch.chdir(os.path.dirname(out))  # a relative run path is recorded as given
+    assert evaluate.main([os.path.basename(out)]) == 0
     with open(os.path.join(out, "evaluation.json")) as f:
         result = json.load(f)
+    assert result["run"] == os.path.basename(out)
     assert result["env_steps"] == final["env_steps"] == 96
     (setting,) = result["settings"]
     assert setting["episodes"] == final["episodes"]
