@@ -755,6 +755,61 @@ def test_learns_a_one_step_bandit_and_a_state_cost():
     assert np.all(np.isfinite(np.asarray(metrics["loss/critic"])))
 
 
+@pytest.mark.parametrize("weight", [0.0, 1.0])
+def test_the_cost_critic_learns_the_discounted_entropy_only_with_its_weight(weight):
+    """Cost 0 everywhere, never terminal, actor and temperature frozen: the cost target's
+    fixed point is gamma W alpha E[H] / (1 - gamma), so Q_C learns 0 with W = 0 and the
+    entropy value with W = 1 (what held the Lagrangian's multiplier up, docs/results.md)."""
+    obs_dim, action_dim, num, batch_size, steps, gamma, alpha = 3, 2, 256, 128, 1500, 0.5, 0.5
+    config = SACConfig(obs_dim=obs_dim, action_dim=action_dim, feature_dim=8,
+                       hidden_dims=(32,), cost_mode="safety_evaluation", network="modern")  # fmt: skip
+    agent = make_sac(config)
+    hparams = default_hyperparams(actor_lr=0.0, alpha_lr=0.0, critic_lr=3e-3, gamma=gamma,
+                                  init_temperature=alpha, critic_tau=0.1, encoder_tau=0.1,
+                                  cost_entropy=weight)  # fmt: skip
+    k_obs, k_next, k_act, k_train, k_h = jax.random.split(jax.random.PRNGKey(4), 5)
+    obs = jax.random.normal(k_obs, (num, obs_dim))
+    data = Transition(
+        obs=obs,
+        action=jax.random.uniform(k_act, (num, action_dim), minval=-1.0, maxval=1.0),
+        reward=jnp.zeros(num),
+        cost=jnp.zeros(num),
+        teacher_reward=jnp.zeros(num),
+        terminated=jnp.zeros(num, bool),
+        truncated=jnp.zeros(num, bool),
+        next_obs=jax.random.normal(k_next, (num, obs_dim)),
+    )
+
+    @jit
+    def train(key):
+        key_init, key_steps = jax.random.split(key)
+        state = agent.init(key_init, hparams)
+
+        def step(state, key):
+            key_sample, key_update = jax.random.split(key)
+            idx = jax.random.randint(key_sample, (batch_size,), 0, num)
+            batch = jax.tree.map(lambda x: x[idx], data)
+            return agent.update(state, batch, hparams, key_update)[0], None
+
+        state, _ = jax.lax.scan(step, state, jax.random.split(key_steps, steps))
+        cost_q = jnp.max(agent.networks.critic.apply(state.cost_critic.params, obs, data.action), 0)
+        return state, cost_q
+
+    state, cost_q = train(k_train)
+    log_probs = [  # the agent's own log pi(a'|s'), as the cost target reads it
+        agent.losses.actor(state.actor.params, state.critic.params, state.cost_critic.params,
+                           jnp.float32(alpha), jnp.float32(0.0), data.next_obs, k)[1].log_prob
+        for k in jax.random.split(k_h, 8)
+    ]  # fmt: skip
+    entropy = -float(np.mean(np.asarray(log_probs)))
+    expected = gamma * weight * alpha * entropy / (1 - gamma)
+    assert abs(alpha * entropy) > 0.2, entropy  # the frozen policy's term is not ~0
+    # Within a quarter of the term: the max over the twin heads biases Q_C upwards (0.46
+    # against 0.41 here), while the two weights are a whole term apart.
+    assert abs(float(jnp.mean(cost_q)) - expected) < 0.25 * abs(alpha * entropy), (
+        float(jnp.mean(cost_q)), expected, entropy)  # fmt: skip
+
+
 # --- configuration ----------------------------------------------------------------------
 
 
