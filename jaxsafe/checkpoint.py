@@ -44,6 +44,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxsafe import distributed, quiet
+from jaxsafe.algos.hyperparams import RESUME_VALUES
 
 quiet.silence_orbax_read_only()
 
@@ -98,16 +99,10 @@ def _fill_empty(restored, target, added: dict[str, Any] | None = None):
     return jax.tree.unflatten(treedef, filled)
 
 
-# Hyper-parameters whose default differs in some run from what checkpoints written before
-# them computed: those checkpoints resume with this value, not the run's configured one
-# (the cost target held the whole entropy term before cost_entropy, in every cost mode).
-_VALUE_BEFORE = {"cost_entropy": 1.0}
-
-
 def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: Any) -> dict:
     """Target (layout ``current``) hyper-parameters that a checkpoint of layout ``saved``
     lacks (written before they were ones), with their values in ``hparams`` (those of
-    ``_VALUE_BEFORE``: that value)."""
+    ``RESUME_VALUES``: that value)."""
     if hparams is None:
         return {}
     values = {
@@ -117,8 +112,8 @@ def _added_hparams(saved: dict[str, list], current: dict[str, list], hparams: An
     added = {path: values[path] for path in values if path in current and path not in saved}
     for path, leaf in added.items():
         name = path.removeprefix(".hparams.")
-        if name in _VALUE_BEFORE:
-            added[path] = jnp.full_like(leaf, _VALUE_BEFORE[name])
+        if name in RESUME_VALUES:
+            added[path] = jnp.full_like(leaf, RESUME_VALUES[name])
     return added
 
 
@@ -392,7 +387,7 @@ class Checkpointer:
             raise CheckpointMismatchError("\n".join(message))
         new_hparams = [p.removeprefix(".hparams.") for p in added if p not in memory]
         if new_hparams:
-            kept = [f"{n}={_VALUE_BEFORE[n]:g}" for n in new_hparams if n in _VALUE_BEFORE]
+            kept = [f"{n}={RESUME_VALUES[n]:g}" for n in new_hparams if n in RESUME_VALUES]
             print(
                 f"note: checkpoint {self.step_path(step)} was written before "
                 f"{', '.join(new_hparams)} became a hyper-parameter; it takes the run's "

@@ -192,7 +192,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
             f"unknown cnn_dtype {config.cnn_dtype!r}; expected 'float32' or 'bfloat16'"
         )
     _validate_pr_alpha(config)
-    _validate_lagrange(config)
+    _validate_ranges(config)
     if config.pr_reward_min >= 0.0:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
@@ -274,7 +274,7 @@ def _validate_pr_alpha(config: SimpleNamespace) -> None:
         )
 
 
-_LAGRANGE_RANGES = {
+_HPARAM_RANGES = {
     "lagrange_lr": ("must be >= 0", lambda v: v >= 0.0),
     "lagrange_kp": ("must be >= 0", lambda v: v >= 0.0),
     "lagrange_kd": ("must be >= 0", lambda v: v >= 0.0),
@@ -284,10 +284,11 @@ _LAGRANGE_RANGES = {
 }
 
 
-def _validate_lagrange(config: SimpleNamespace) -> None:
-    """The multiplier's gains, averaging decay and start, and the cost target's entropy
-    weight, in ``--hparams`` and ``--sweep`` (NaN fails every range)."""
-    for name, (allowed, ok) in _LAGRANGE_RANGES.items():
+def _validate_ranges(config: SimpleNamespace) -> None:
+    """The ranges of ``_HPARAM_RANGES`` (the multiplier's gains, averaging decay and start,
+    the cost target's entropy weight), in ``--hparams`` and ``--sweep`` (NaN fails every
+    range)."""
+    for name, (allowed, ok) in _HPARAM_RANGES.items():
         single = getattr(config.hparams, name)
         flag = name.replace("_", "-")
         for prefix, values in (

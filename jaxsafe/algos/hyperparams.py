@@ -54,6 +54,9 @@ class Hyperparameter(NamedTuple):
         pixel_only: only the pixel agents have it (:class:`PixelSACHyperparams`).
         derived: set from each run's cost mode (``per_run``), not by the user; not in
             ``--hparams`` / ``--sweep``.
+        resume_value: what a checkpoint written before this hyper-parameter existed
+            computed with, where some run's default now differs from it (None: such a
+            checkpoint takes the run's configured value).
     """
 
     name: str
@@ -62,6 +65,7 @@ class Hyperparameter(NamedTuple):
     pixel_default: float | None = None
     pixel_only: bool = False
     derived: bool = False
+    resume_value: float | None = None
 
 
 HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
@@ -113,6 +117,7 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "target (with entropy_in_cost_target on): 1 is the original's target (SPEC C.3; Q_C "
         "is then partly an entropy value), 0 a pure discounted cost value. Default 1, and 0 "
         "for lagrangian runs, whose cost_limit bounds the cost value (COST_MODE_DEFAULTS).",
+        resume_value=1.0,  # before it, the target held the whole term in every cost mode
     ),
     Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
@@ -125,6 +130,8 @@ USER_HYPERPARAMETERS = tuple(h for h in HYPERPARAMETERS if not h.derived)
 """The ones ``--hparams.*`` and ``--sweep.*`` set."""
 PER_RUN_HYPERPARAMS = tuple(h.name for h in HYPERPARAMETERS if h.derived)
 """Traced fields that only the ``per_run`` cost mode reads (derived from each run's mode)."""
+RESUME_VALUES = {h.name: h.resume_value for h in HYPERPARAMETERS if h.resume_value is not None}
+"""Name -> the value that checkpoints written before the hyper-parameter resume with."""
 
 # What a run of the ``per_run`` program needs to behave like each cost mode: the shaping
 # weight s, the Lagrange multiplier (fixed when its gains lagrange_lr, lagrange_kp and
