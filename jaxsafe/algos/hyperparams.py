@@ -156,8 +156,8 @@ COST_MODE_DEFAULTS: dict[str, dict[str, float]] = {"lagrangian": {"cost_entropy"
 unlike :data:`COST_MODE_HYPERPARAMS` the user's ``--hparams`` / ``--sweep`` values win.
 The Lagrangian bounds the cost critic's value by ``cost_limit``: with the original's
 entropy term in the target that value was mostly entropy (E[Q_C] 12 to 36 where the
-discounted cost of the sampled steps was 0.8 to 2.0; docs/results.md, "Why the Lagrangian
-rows failed"), and the multiplier rose to 5 to 28 while the cost was below the limit.
+discounted cost of the sampled steps was 0.7 to 2.0; docs/results.md, "Why the Lagrangian
+rows failed"), and the multiplier rose to 4.5 to 28 while the cost was below the limit.
 ``--hparams.cost-entropy 1`` restores the term."""
 
 
