@@ -4,8 +4,9 @@ chosen env steps, the first step above a level, and the median training rate per
     python experiments/run_trace.py RUN --metrics eval/success_rate train/alpha \
         --at 1048576 2097152 --above 0 --segments 0 1048576 2228224 --out RUN/trace.json
 
-For every metric and run (``per_run`` values; the run names of ``final.json`` when it
-holds them, else of ``config.json``, else ``run0``, ``run1``, ...): ``peak`` (value, env
+For every metric and run (``per_run`` values, or the logged means of a one-run program;
+the run names of ``final.json`` when it holds them, else of ``config.json``, else
+``run0``, ``run1``, ...): ``peak`` (value, env
 step), ``final`` (value, env step), ``at`` (the value of the last record at or before each
 ``--at`` step) and, with ``--above``, ``first_above`` (the first env step whose value
 exceeds it, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
@@ -41,8 +42,11 @@ def run_names(run_dir: str, count: int) -> list[str]:
 
 def trace(records: list[dict[str, Any]], metric: str, at=(), above=None) -> list[dict]:
     """Per run: peak, final, values at ``at`` and the first step above ``above``."""
-    points = [(r["env_steps"], r["per_run"][metric]) for r in records
-              if metric in r.get("per_run", {})]  # fmt: skip
+    if any("per_run" in r for r in records):
+        points = [(r["env_steps"], r["per_run"][metric]) for r in records
+                  if metric in r.get("per_run", {})]  # fmt: skip
+    else:  # a program of one run logs no per_run values: its means are its run's
+        points = [(r["env_steps"], [r[metric]]) for r in records if metric in r]
     if not points:
         raise ValueError(f"no record holds per_run {metric!r}")
     out = []

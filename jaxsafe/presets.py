@@ -217,7 +217,9 @@ BARRIER_HER = PUSH_HER.replace(
 # 3 M env steps each, 5.1k to 5.4k env steps/s per agent, about 12 minutes of training;
 # benchmarks/results/barrier_her_scripted_all_h200): final success Safety Training 0.964
 # (cost 2.06), reward 0.955 (3.01), safety_evaluation 0.944 (4.65), lagrangian 0.000 (it
-# holds its cost value at the default limit 1.0; a solving policy's is about 3.6). From
+# holds its cost value at the default limit 1.0; a solving policy's is about 3.6). The
+# lagrangian at limit 3 with the pure cost target (cost_entropy 0, its default since):
+# 0.851 at cost 8.02 (benchmarks/results/barrier_her_wide_lag_w0_h100). From
 # random actions (--init-policy random) this width stayed at 0.000 for 2.03 M env steps.
 BARRIER_HER_WIDE = BARRIER_HER.replace(
     init_steps=153_600, save_best_actors=True, checkpoint_replay=True, **_HER_GPU_WIDTH

@@ -27,6 +27,13 @@ def test_trace_of_a_hand_written_run(tmp_path):
     assert [s["median_env_steps_per_s"] for s in got["segments"]] == [5.0, 5.0]
 
 
+def test_a_one_run_program_traces_its_logged_means(tmp_path):
+    records = [{"env_steps": 10, "m": 1.0}, {"env_steps": 20, "m": 3.0}, {"env_steps": 30}]
+    assert run_trace.trace(records, "m", at=(25,)) == [
+        {"peak": [20, 3.0], "final": [20, 3.0], "at": {"25": 3.0}}
+    ]
+
+
 def test_a_metric_no_record_holds_is_an_error(tmp_path, capsys):
     (tmp_path / "metrics.jsonl").write_text(json.dumps({"env_steps": 1, "per_run": {}}) + "\n")
     assert run_trace.main([str(tmp_path), "--metrics", "nope"]) == 1

@@ -158,6 +158,8 @@ The Lagrangian bounds the cost critic's value by ``cost_limit``: with the origin
 entropy term in the target that value was mostly entropy (E[Q_C] 12 to 36 where the
 discounted cost of the sampled steps was 0.7 to 2.0; docs/results.md, "Why the Lagrangian
 rows failed"), and the multiplier rose to 4.5 to 28 while the cost was below the limit.
+With 0, the barrier_her_wide Lagrangian at limit 3 reached success 0.851 where the term
+gave 0.000 (docs/results.md, "The Lagrangian with the pure cost target").
 ``--hparams.cost-entropy 1`` restores the term."""
 
 
