@@ -24,6 +24,7 @@ if __package__ in (None, ""):  # run as a script: python experiments/cost_value.
 
 from experiments.run_trace import run_names, trace  # noqa: E402
 from experiments.rundirs import load_json, read_metrics  # noqa: E402
+from jaxsafe.algos.hyperparams import RESUME_VALUES  # noqa: E402
 
 METRICS = ("train/cost_mean", "train/alpha", "train/entropy", "train/cost_q_pi_mean",
            "train/lagrange_multiplier", "train/episode_cost")  # fmt: skip
@@ -41,7 +42,8 @@ def cost_value(run_dir: str, steps: list[int]) -> dict:
             at = {m: values[m][i]["at"][step] for m in METRICS}
             horizon = 1.0 / (1.0 - h["gamma"])
             cost = at["train/cost_mean"] * horizon
-            entropy = h.get("cost_entropy", 1.0) * at["train/alpha"] * at["train/entropy"] * horizon
+            weight = h.get("cost_entropy", RESUME_VALUES["cost_entropy"])  # runs recorded before W
+            entropy = weight * at["train/alpha"] * at["train/entropy"] * horizon
             rows[name] = {"cost_value": cost, "entropy_value": entropy, "sum": cost + entropy,
                           "cost_q_pi_mean": at["train/cost_q_pi_mean"],
                           "lagrange_multiplier": at["train/lagrange_multiplier"],

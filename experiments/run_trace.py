@@ -6,10 +6,9 @@ chosen env steps, the first step above a level, and the median training rate per
 
 For every metric and run (``per_run`` values, or the logged means of a one-run program;
 the run names of ``final.json`` when it holds them, else of ``config.json``, else
-``run0``, ``run1``, ...): ``peak`` (value, env
-step), ``final`` (value, env step), ``at`` (the value of the last record at or before each
-``--at`` step) and, with ``--above``, ``first_above`` (the first env step whose value
-exceeds it, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
+``run0``, ``run1``, ...): ``peak`` (value, env step), ``final`` (value, env step), ``at``
+(the value of the last record at or before each ``--at`` step) and, with ``--above``,
+``first_above`` (the first env step whose value exceeds it, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
 agent) of the records in each ``(B_i, B_i+1]``. Reads files only.
 """
 

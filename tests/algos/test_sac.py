@@ -792,7 +792,7 @@ def test_the_cost_critic_learns_the_discounted_entropy_only_with_its_weight(weig
             return agent.update(state, batch, hparams, key_update)[0], None
 
         state, _ = jax.lax.scan(step, state, jax.random.split(key_steps, steps))
-        cost_q = jnp.max(agent.networks.critic.apply(state.cost_critic.params, obs, data.action), 0)
+        cost_q = jnp.max(agent.networks.cost_critic.apply(state.cost_critic.params, obs, data.action), 0)
         return state, cost_q
 
     state, cost_q = train(k_train)
