@@ -47,7 +47,8 @@ def trace(records: list[dict[str, Any]], metric: str, at=(), above=None) -> list
     else:  # a program of one run logs no per_run values: its means are its run's
         points = [(r["env_steps"], [r[metric]]) for r in records if metric in r]
     if not points:
-        raise ValueError(f"no record holds per_run {metric!r}")
+        what = "per_run values of " if any("per_run" in r for r in records) else ""
+        raise ValueError(f"no record holds {what}{metric!r}")
     out = []
     for i in range(len(points[0][1])):
         series = [(step, float(values[i])) for step, values in points]
@@ -80,11 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--segments", nargs="*", type=int, default=[], help="env-step bounds")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
+    path = os.path.join(args.run, "metrics.jsonl")
     try:
-        records = read_metrics(os.path.join(args.run, "metrics.jsonl"))
+        records = read_metrics(path)
         metrics = {m: trace(records, m, args.at, args.above) for m in args.metrics}
     except (FileNotFoundError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {path}: {error}", file=sys.stderr)
         return 1
     names = run_names(args.run, len(next(iter(metrics.values()))))
     result = {

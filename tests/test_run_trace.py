@@ -35,9 +35,13 @@ def test_a_one_run_program_traces_its_logged_means(tmp_path):
 
 
 def test_a_metric_no_record_holds_is_an_error(tmp_path, capsys):
-    (tmp_path / "metrics.jsonl").write_text(json.dumps({"env_steps": 1, "per_run": {}}) + "\n")
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(json.dumps({"env_steps": 1, "per_run": {}}) + "\n")
     assert run_trace.main([str(tmp_path), "--metrics", "nope"]) == 1
-    assert "no record holds per_run 'nope'" in capsys.readouterr().err
+    assert f"{path}: no record holds per_run values of 'nope'" in capsys.readouterr().err
+    path.write_text(json.dumps({"env_steps": 1, "m": 0.5}) + "\n")  # a one-run program
+    assert run_trace.main([str(tmp_path), "--metrics", "nope"]) == 1
+    assert f"{path}: no record holds 'nope'" in capsys.readouterr().err
 
 
 def test_a_paused_run_takes_its_names_from_config_json(tmp_path):
