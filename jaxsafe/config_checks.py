@@ -250,18 +250,7 @@ def _validate_physics_impl(config: SimpleNamespace) -> None:
 
 
 def _validate_pr_alpha(config: SimpleNamespace) -> None:
-    """``--hparams.pr-alpha`` and every ``--sweep.pr-alpha`` value in [0, 1] (also NaN)."""
-    single = config.hparams.pr_alpha
-    for flag, values in (
-        ("--hparams.pr-alpha", () if single is None else (single,)),
-        ("--sweep.pr-alpha", config.sweep.pr_alpha),
-    ):
-        bad = [v for v in values if not 0.0 <= v <= 1.0]
-        if bad:
-            raise ValueError(
-                f"{flag} {' '.join(f'{v:g}' for v in bad)}: the Preference-Reward alpha "
-                "must be in [0, 1]"
-            )
+    """What ``--sweep.pr-alpha`` needs (its range is in ``_HPARAM_RANGES``)."""
     if config.sweep.pr_alpha and config.teacher is None:
         raise ValueError(
             f"--sweep.pr-alpha {' '.join(f'{v:g}' for v in config.sweep.pr_alpha)} needs "
@@ -281,13 +270,14 @@ _HPARAM_RANGES = {
     "lagrange_ema": ("must be in [0, 1)", lambda v: 0.0 <= v < 1.0),
     "lagrange_start": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
     "cost_entropy": ("must be in [0, 1] (the entropy term's weight)", lambda v: 0.0 <= v <= 1.0),
+    "pr_alpha": ("must be in [0, 1] (the Preference-Reward alpha)", lambda v: 0.0 <= v <= 1.0),
 }
 
 
 def _validate_ranges(config: SimpleNamespace) -> None:
     """The ranges of ``_HPARAM_RANGES`` (the multiplier's gains, averaging decay and start,
-    the cost target's entropy weight), in ``--hparams`` and ``--sweep`` (NaN fails every
-    range)."""
+    the cost target's entropy weight, the Preference-Reward alpha), in ``--hparams`` and
+    ``--sweep`` (NaN fails every range)."""
     for name, (allowed, ok) in _HPARAM_RANGES.items():
         single = getattr(config.hparams, name)
         flag = name.replace("_", "-")
