@@ -50,10 +50,13 @@ the preset says so, not yet measured.
   64 128, 2 M env steps, eval seed 121320, 3 seeds): adaptive alpha (reward_based,
   R_min -20) as one program, and ``--sweep.pr-alpha 0 0.5 1`` (the no-teacher row and
   constant alpha 0.5 and 1.0) as another.
-- 5.4 (and 5.5): ``barrier_her_wide --sweep.cost reward safety_training safety_evaluation
-  lagrangian`` (12 agents in one program; the hindsight recipe with a scripted warm-up,
-  measured: about 12 minutes of training on one H200), then the (n, delta) grid of Table
-  5.5 with ``jaxsafe.evaluate`` on the dense reward (the thesis' returns are dense).
+- 5.4 (and 5.5): ``barrier_her_explore --sweep.cost reward safety_training
+  safety_evaluation lagrangian`` with the Lagrangian at cost limit 3 from 31,250 updates,
+  to 6 M env steps (12 agents in one program; from random actions, as in the thesis, with
+  behaviour goals at the frontier; measured: 5.64 M env steps per agent in 27 minutes on
+  one H200), then the (n, delta) grid of Table 5.5 with ``jaxsafe.evaluate`` on the dense
+  reward (the thesis' returns are dense). ``barrier_her_wide`` in its place is the
+  scripted warm-up diagnostic (3 M env steps in about 12 minutes on one H200).
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
   runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``.
@@ -139,6 +142,12 @@ TEACHER_SEEDS = {
 }
 THESIS_COST_MODES = "reward safety_training safety_evaluation"  # Table 5.4's rows
 FAST_COST_MODES = THESIS_COST_MODES + " lagrangian"  # and jaxsafe's extension
+# The fast Table 5.4 program's flags (docs/results.md, "The Table 5.4 program from random
+# actions"): the multiplier starts where the random-start agents begin to succeed (2 M).
+FAST_TABLE54 = (
+    f"--sweep.cost {FAST_COST_MODES} --hparams.cost-limit 3 --hparams.lagrange-start 31250 "
+    "--total-env-steps 6000000"
+)
 TABLE_5_5_GRID = "--safety-eval-samples 1 2 5 10 --safety-threshold 0.0 0.05 0.1 0.2 0.5"
 # reach_pixels_drq moved to Push / Barrier: the thesis' robot encoder of those tasks, their
 # 2 M env steps and final evaluation seeds.
@@ -276,7 +285,7 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
             *_push_students("reach_pixels_drq", FAST_PUSH, "", fast=True, paired=True),
         ),
         "5.4": (
-            Train("table54", "barrier_her_wide", f"--sweep.cost {FAST_COST_MODES}"),
+            Train("table54", "barrier_her_explore", FAST_TABLE54),
             Evaluate("table54", f"{TABLE_5_5_GRID} --reward-type dense"),
         ),
         "5.6": (
