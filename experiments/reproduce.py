@@ -142,9 +142,7 @@ TEACHER_SEEDS = {
 }
 THESIS_COST_MODES = "reward safety_training safety_evaluation"  # Table 5.4's rows
 FAST_COST_MODES = THESIS_COST_MODES + " lagrangian"  # and jaxsafe's extension
-# The fast Table 5.4 program's flags (docs/results.md, "The Table 5.4 program from random
-# actions"): the multiplier starts where the random-start agents begin to succeed (2 M).
-FAST_TABLE54 = (
+FAST_TABLE54 = (  # the measured program; its multiplier starts at 2 M env steps
     f"--sweep.cost {FAST_COST_MODES} --hparams.cost-limit 3 --hparams.lagrange-start 31250 "
     "--total-env-steps 6000000"
 )
