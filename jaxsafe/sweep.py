@@ -38,7 +38,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import Mesh, NamedSharding, SingleDeviceSharding
 from jax.sharding import PartitionSpec as P
 
 from jaxsafe import distributed
@@ -347,11 +347,16 @@ def make_sweep(
         return jax.eval_shape(init_many, keys, hparams)
 
     if devices is None or len(devices) <= 1:
+        # The state is committed to its device whether fresh or restored: a checkpoint's
+        # arrays come back committed, and a program lowered for uncommitted ones differs
+        # (no sharding annotations), so a resumed run missed the compilation cache of its
+        # fresh start and compiled again.
+        one = SingleDeviceSharding(devices[0] if devices else jax.local_devices()[0])
         return Sweep(
-            init=jax.jit(init_many),
+            init=jax.jit(init_many, out_shardings=one),
             train_chunk=jax.jit(chunk_many, donate_argnums=0),
             abstract_state=abstract,
-            place=lambda state: state,
+            place=lambda state: jax.device_put(state, one),
             map_runs=lambda fn: jax.jit(map_many(fn)),
         )
 
@@ -380,9 +385,16 @@ def make_sweep(
         )
     )
 
+    def place(state):
+        shardings = per_leaf(lambda spec, _: NamedSharding(mesh, spec), state)
+        return jax.device_put(state, shardings)
+
     def init_split(keys, hparams):
         split_check(keys)
-        return sharded_init(keys, hparams)
+        # Through place, as a restored state goes: shard_map leaves a zero-size leaf
+        # (MJX's actuator activations ``act``, [S, E, 0]) replicated, place splits it
+        # by runs, and the two would lower to different programs.
+        return place(sharded_init(keys, hparams))
 
     def abstract_split(keys, hparams):
         split_check(keys)
@@ -392,10 +404,6 @@ def make_sweep(
             ),
             abstract(keys, hparams),
         )
-
-    def place(state):
-        shardings = per_leaf(lambda spec, _: NamedSharding(mesh, spec), state)
-        return jax.device_put(state, shardings)
 
     def map_runs(fn: Callable) -> Callable:
         split = jax.jit(
