@@ -385,22 +385,24 @@ def make_sweep(
         )
     )
 
+    def sharding(spec: P, leaf) -> NamedSharding:
+        # shard_map returns a zero-size leaf (MJX's actuator activations ``act``,
+        # [S, E, 0]) replicated; a restored or placed state matches it, so that fresh,
+        # restored and trained states all lower to the one compiled program.
+        return NamedSharding(mesh, P() if 0 in leaf.shape else spec)
+
     def place(state):
-        shardings = per_leaf(lambda spec, _: NamedSharding(mesh, spec), state)
-        return jax.device_put(state, shardings)
+        return jax.device_put(state, per_leaf(sharding, state))
 
     def init_split(keys, hparams):
         split_check(keys)
-        # Through place, as a restored state goes: shard_map leaves a zero-size leaf
-        # (MJX's actuator activations ``act``, [S, E, 0]) replicated, place splits it
-        # by runs, and the two would lower to different programs.
-        return place(sharded_init(keys, hparams))
+        return sharded_init(keys, hparams)
 
     def abstract_split(keys, hparams):
         split_check(keys)
         return per_leaf(
             lambda spec, leaf: jax.ShapeDtypeStruct(
-                leaf.shape, leaf.dtype, sharding=NamedSharding(mesh, spec)
+                leaf.shape, leaf.dtype, sharding=sharding(spec, leaf)
             ),
             abstract(keys, hparams),
         )

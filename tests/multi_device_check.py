@@ -60,6 +60,10 @@ def program_check() -> dict:
         parts = program_lib.make_train_parts(config, env, replay=replay)
         swept = sweep.make_sweep(parts.init, parts.train_chunk, devices=sweep.local_devices(count))
         state = swept.init(keys, hparams)
+        if count == 2:  # a restored state (the restore target's layout) lowers the same
+            lowered = [swept.train_chunk.lower(s).as_text()
+                       for s in (state, swept.abstract_state(keys, hparams))]  # fmt: skip
+            fresh_is_restored = lowered[0] == lowered[1]
         for _ in range(3):
             state, metrics = swept.train_chunk(state)
         if count == 2:
@@ -74,6 +78,7 @@ def program_check() -> dict:
                 "iteration_replicated": bool(state.iteration.sharding.is_fully_replicated),
                 "iteration": int(state.iteration),
                 "iterations_per_chunk": int(config.iterations_per_chunk),
+                "fresh_lowers_as_restored": fresh_is_restored,
             }
             # map_runs on all runs (split) and on 3 of them (not splittable over 2).
             # Per-run values (runs of one seed share the key, hence the index).
@@ -91,7 +96,8 @@ def cli_check(root: str) -> dict:
     one, two = os.path.join(root, "one"), os.path.join(root, "two")
     codes = [
         train.main([*ARGS, "--total-env-steps", "96", "--devices", "1", "--out", one]),
-        train.main([*ARGS, "--total-env-steps", "64", "--devices", "2", "--out", two]),
+        # Resumed for two chunks: the second runs on the first's output layout.
+        train.main([*ARGS, "--total-env-steps", "32", "--devices", "2", "--out", two]),
         train.main(
             [*ARGS, "--total-env-steps", "96", "--devices", "2", "--resume", "--out", two]
         ),

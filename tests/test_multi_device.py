@@ -44,6 +44,7 @@ def test_split_program_equals_one_device_program(result):
     assert layout["agent_shard_rows"] == [2, 2] and layout["replay_shard_rows"] == [2, 2]
     assert layout["iteration_replicated"]
     assert layout["iteration"] == 3 * layout["iterations_per_chunk"] > 0
+    assert layout["fresh_lowers_as_restored"]  # a resumed run finds its compiled program
     words = np.asarray(layout["words"])
     assert len(set(words.tolist())) == 4  # the runs' keys differ, so the order is checked
     np.testing.assert_allclose(layout["map_all"], 2 * words)
@@ -56,7 +57,8 @@ def test_cli_on_two_devices_with_resume_matches_one_device(result):
     cli = result["cli"]
     assert cli["codes"] == [0, 0, 0, 0, 0, 0]
     assert cli["num_devices"] == [1, 2] and cli["env_steps"] == [96, 96]
-    # Trained 64 steps, checkpointed, resumed to 96 on 2 devices == 96 straight on 1.
+    # Trained 32 steps, checkpointed, resumed to 96 (two chunks, a periodic evaluation
+    # between them) on 2 devices == 96 straight on 1.
     np.testing.assert_allclose(cli["loss_two"], cli["loss_one"], rtol=1e-4, atol=1e-6)
     one = np.array(cli["final_one"], dtype=float)
     two = np.array(cli["final_two"], dtype=float)
