@@ -55,8 +55,10 @@ def free_port() -> int:
 def launch(
     module: str, args: list[str], root: str, name: str, *, env=None, extra=None, hung=None
 ):
-    """Runs ``python -m module args`` as processes 0 and 1 of one job; returns per process
-    its exit status, the seconds until it exited and the tail of its stderr.
+    """Runs ``python -m module args`` as processes 0 and 1 of one job (through
+    :mod:`tests.every_process_caches`, so that process 1 also finds its programs in the
+    compilation cache); returns per process its exit status, the seconds until it exited
+    and the tail of its stderr.
 
     ``hung``: the id of a process that is expected to stop itself; once the other has
     exited, it is killed (and its ``seconds`` are None). Every process's ``failed_at``:
@@ -68,7 +70,8 @@ def launch(
     for pid in range(2):
         log = open(os.path.join(root, f"{name}.{pid}.log"), "w")  # noqa: SIM115
         command = [
-            sys.executable, "-m", module, *args, *(extra or {}).get(pid, []),
+            sys.executable, "-m", "tests.every_process_caches", module, *args,
+            *(extra or {}).get(pid, []),
             "--coordinator-address", f"127.0.0.1:{port}", "--num-processes", "2",
             "--process-id", str(pid),
         ]  # fmt: skip
