@@ -304,10 +304,11 @@ def test_sac_learns_probe_env(tmp_path):
 
 @pytest.mark.slow
 def test_sac_learns_fetch_reach(tmp_path):
-    """SAC on FetchReach state (the reach_fast default): >= 0.9 eval success, a few minutes on CPU."""
+    """SAC on FetchReach state (the reach_fast default) at half its 8,064 env steps: >= 0.9
+    eval success (4,032 steps, 200 final episodes: seeds 0, 1, 2 gave 1.0, 0.98, 1.0)."""
     from jaxsafe.train import run
 
-    config = TrainConfig.from_flat(eval_interval=0, final_eval_episodes=200)
+    config = TrainConfig.from_flat(eval_interval=0, final_eval_episodes=200, total_env_steps=4032)
     final = run(config, str(tmp_path), tensorboard=False, progress=False)
     assert final["mean"]["eval/success_rate"] >= 0.9, final["mean"]
 
