@@ -301,12 +301,20 @@ def test_sac_critic_targets_use_the_batch_discount():
 HER_TINY = tiny_train_config(seeds=2, her="future", n_step=2)
 
 
-def test_loop_stores_episode_steps_and_relabels_with_the_env_reward():
-    env = PointReach()
-    parts = program_lib.make_train_parts(HER_TINY, env)
+@pytest.fixture(scope="module")
+def her_program():
+    """HER_TINY's parts, swept program, run keys and hyper-parameters (compiled once for
+    the loop and resume tests)."""
+    parts = program_lib.make_train_parts(HER_TINY, PointReach())
     runs = sweep.make_runs(HER_TINY)
     program = sweep.make_sweep(parts.init, parts.train_chunk)
-    state = program.init(sweep.run_keys(runs), _hparams(HER_TINY, runs))
+    return parts, program, sweep.run_keys(runs), _hparams(HER_TINY, runs)
+
+
+def test_loop_stores_episode_steps_and_relabels_with_the_env_reward(her_program):
+    env = PointReach()
+    parts, program, keys, hparams = her_program
+    state = program.init(keys, hparams)
     for _ in range(4):  # 64 env steps per agent: 6.4 episodes of 10 steps in 4 envs
         state, metrics = program.train_chunk(state)
     assert float(np.asarray(metrics["train/updates"]).min()) > 0
@@ -335,11 +343,8 @@ def test_loop_stores_episode_steps_and_relabels_with_the_env_reward():
     assert (distance.min(axis=1) == 0).all()
 
 
-def test_resume_with_her_equals_uninterrupted(tmp_path):
-    parts = program_lib.make_train_parts(HER_TINY, PointReach())
-    runs = sweep.make_runs(HER_TINY)
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
-    keys, hparams = sweep.run_keys(runs), _hparams(HER_TINY, runs)
+def test_resume_with_her_equals_uninterrupted(her_program, tmp_path):
+    _, program, keys, hparams = her_program
     straight = program.init(keys, hparams)
     for _ in range(5):
         straight, straight_metrics = program.train_chunk(straight)
