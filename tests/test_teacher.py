@@ -6,6 +6,7 @@ jaxsafe run acting as that run's agents."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 import jax
@@ -208,7 +209,10 @@ def test_load_teacher_refuses_bad_members_and_another_env(teacher_run):
 # The teacher inside the compiled training loop.
 
 
+@functools.cache
 def _one_run(config, env):
+    """Run 0 of ``config`` on ``env`` for two chunks (deterministic: tests asking for the
+    same frozen config and env share one program and result)."""
     from jaxsafe import sweep
 
     parts = program_lib.make_train_parts(config, env)
