@@ -14,6 +14,19 @@ test's own keyword arguments win; ``cost_geometry`` only reaches FetchPushBarrie
 from __future__ import annotations
 
 import functools
+import os
+import sys
+
+# The tests' compilation cache keeps every program, not only those compiling for >= 1 s
+# (JAX's default): the suite compiles many sub-second programs, which then load instead
+# of compiling again on the next run. Subprocesses (the CLI and multi-process tests)
+# inherit the variable; the programs themselves are unchanged.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+if "jax" in sys.modules:
+    sys.modules["jax"].config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
 
 
 def pytest_addoption(parser):

@@ -211,8 +211,7 @@ def test_load_teacher_refuses_bad_members_and_another_env(teacher_run):
 
 @functools.cache
 def _one_run(config, env):
-    """Run 0 of ``config`` on ``env`` for two chunks (deterministic: tests asking for the
-    same frozen config and env share one program and result)."""
+    """Run 0 of ``config`` on ``env``, two chunks (deterministic, so cached per config)."""
     from jaxsafe import sweep
 
     parts = program_lib.make_train_parts(config, env)
