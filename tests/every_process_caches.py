@@ -12,6 +12,7 @@ processes other than 0 compile as before.
 
 from __future__ import annotations
 
+import inspect
 import runpy
 import sys
 import warnings
@@ -21,6 +22,10 @@ import jax
 CACHE_DIR = "/tmp/jaxsafe_test_jax_cache"
 
 
+def _parameters(function) -> tuple[str, ...]:
+    return tuple(inspect.signature(function).parameters)
+
+
 def write_from_every_process() -> bool:
     """Lets processes other than 0 write their cache entries; False if JAX has no hook."""
     try:
@@ -28,7 +33,13 @@ def write_from_every_process() -> bool:
     except ImportError:
         return False
     original = getattr(compiler, "_cache_write", None)
-    if original is None or not hasattr(compilation_cache, "put_executable_and_time"):
+    put = getattr(compilation_cache, "put_executable_and_time", None)
+    # Only the signatures this wrapper was written against (another JAX: no patch).
+    if original is None or put is None or (_parameters(original), _parameters(put)) != (
+        ("cache_key", "compile_time_secs", "module_name", "backend", "executable",
+         "host_callbacks"),
+        ("cache_key", "module_name", "executable", "backend", "compile_time"),
+    ):  # fmt: skip
         return False
 
     def cache_write(cache_key, compile_time_secs, module_name, backend, executable, callbacks):
