@@ -305,3 +305,20 @@ def test_a_multiplier_checkpoint_resumes_with_its_integral_and_a_zero_cost_avera
     np.testing.assert_array_equal(state.replay, old.replay)
     assert "written before the PID multiplier" in capsys.readouterr().err
     checkpointer.close()
+
+
+def test_a_restored_state_lowers_to_the_fresh_program(program, tmp_path):
+    """A resumed run finds the program of its fresh start in the compilation cache: a
+    fresh state of uncommitted arrays lowered to another program than a checkpoint's
+    committed ones, and every first resume compiled again."""
+    program_sweep, keys, hparams = program["sweep"], program["keys"], program["hparams"]
+    fresh = program_sweep.init(keys, hparams)
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    checkpointer.save(0, fresh, {})
+    restored, _ = checkpointer.restore(program_sweep.abstract_state(keys, hparams))
+    # What the trainer resumes with: the restored state, hparams from the current flags.
+    resumed = program_sweep.place(restored.replace(hparams=hparams))
+    lowered = [program_sweep.train_chunk.lower(s).as_text() for s in (fresh, resumed)]
+    assert lowered[0] == lowered[1]
+    # Placing a fresh state (as the trainer does with a host-made field) changes nothing.
+    assert program_sweep.train_chunk.lower(program_sweep.place(fresh)).as_text() == lowered[0]
