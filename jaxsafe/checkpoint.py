@@ -31,6 +31,7 @@ older step and says so on stderr.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -211,6 +212,12 @@ class Checkpointer:
         max_to_keep: checkpoints kept (oldest deleted first).
         include_replay: save the replay buffer with the state.
         read_only: only read (evaluation): the directory is not created.
+        background: :meth:`save` returns once the arrays are copied to host memory and
+            writes the files in a background thread (orbax's async checkpointing), so the
+            next chunk computes while they are written. The state may then be donated or
+            deleted; every read of the directory (and the next save, and :meth:`close`)
+            waits for the write first, and a write cut short leaves only orbax's
+            temporary directory, which no step lists.
     """
 
     def __init__(
@@ -220,9 +227,11 @@ class Checkpointer:
         max_to_keep: int = 2,
         include_replay: bool = True,
         read_only: bool = False,
+        background: bool = False,
     ):
         self.directory = os.path.abspath(directory)
         self.include_replay = include_replay
+        self.background = background and not read_only
         self.restored_step: int | None = None
         self.unreadable_steps: list[int] = []
         self._manager = ocp.CheckpointManager(
@@ -232,7 +241,7 @@ class Checkpointer:
                 save_interval_steps=0 if read_only else 1,
                 create=not read_only,
                 read_only=read_only,
-                enable_async_checkpointing=False,
+                enable_async_checkpointing=self.background,
             ),
             item_names=("state", "meta"),
         )
@@ -241,15 +250,24 @@ class Checkpointer:
         return state if self.include_replay else state.replace(replay=None)
 
     def latest_step(self) -> int | None:
+        self.wait()
         return self._manager.latest_step()
 
     def all_steps(self) -> list[int]:
+        self.wait()
         return list(self._manager.all_steps())
 
+    def wait(self) -> None:
+        """Returns once the latest save is on disk (at once without a background save)."""
+        self._manager.wait_until_finished()
+
     def save(self, step: int, state, meta: dict[str, Any]) -> None:
-        """Writes checkpoint ``step`` (blocking). ``meta`` must be JSON-serialisable."""
+        """Writes checkpoint ``step``; ``meta`` must be JSON-serialisable. Blocking, or
+        with ``background`` until the arrays are on the host (:meth:`wait` for the files)."""
         state = self._strip(state)
-        meta = {**meta, "layout": layout(state), "include_replay": self.include_replay}
+        # A copy: the background write must not see later changes of the caller's dicts.
+        meta = json.loads(json.dumps(meta))
+        meta |= {"layout": layout(state), "include_replay": self.include_replay}
         self._manager.save(
             int(step),
             args=ocp.args.Composite(
@@ -257,7 +275,8 @@ class Checkpointer:
             ),
             force=True,
         )
-        self._manager.wait_until_finished()
+        if not self.background:
+            self._manager.wait_until_finished()
 
     def step_path(self, step: int) -> str:
         """The directory of checkpoint ``step``."""

@@ -347,6 +347,10 @@ class CheckpointConfig:
     buffers; a resumed run then refills an empty buffer before updating."""
     keep_checkpoints: int = 2
     """How many checkpoints to keep."""
+    checkpoint_background: bool = True
+    """Write checkpoints in a background thread: training goes on once the state is copied
+    to host memory (the files follow while the next chunks run). Off: every checkpoint
+    blocks until its files are written."""
     save_best_actors: bool = False
     """Keep each run's actor of its best periodic evaluation in out/best_actors/ (score:
     the return, minus the cost for cost mode reward): the original's best_model, which

@@ -145,6 +145,7 @@ class Trainer:
             os.path.join(out, "checkpoints"),
             max_to_keep=config.checkpoint.keep_checkpoints,
             include_replay=config.checkpoint.checkpoint_replay,
+            background=config.checkpoint.checkpoint_background,
         )
         self.writer: MetricsWriter | None = None
         self.bar: Progress | None = None
@@ -161,9 +162,10 @@ class Trainer:
             self.writer = None
         self.checkpointer.close()
 
-    def save(self, state) -> int:
+    def save(self, state, wait: bool = True) -> int:
         """A checkpoint of ``state``, labelled with the env step it holds (once per step;
-        every process calls it). Returns the step."""
+        every process calls it). Returns the step. ``wait=False``: a background write
+        may still be running on return (the periodic checkpoints)."""
         step = int(state.env_steps.value())
         if step not in self.checkpointer.all_steps():
             meta = {
@@ -172,6 +174,8 @@ class Trainer:
                 "runs": [r.name for r in self.runs],
             }
             self.checkpointer.save(step, state, meta)
+        if wait:
+            self.checkpointer.wait()
         self.schedule.saved(step)
         return step
 
@@ -359,7 +363,7 @@ class Trainer:
                     # Any process's clock or signal decides for all (they save together).
                     if distributed.any_process(self.schedule.due(env_steps, evaluated)):
                         save_start = time.perf_counter()
-                        self.save(state)
+                        self.save(state, wait=False)
                         checkpoint_s += time.perf_counter() - save_start
                     self.completed = env_steps
                     if self.bar is not None:

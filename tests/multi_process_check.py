@@ -167,7 +167,11 @@ def main(root: str) -> None:
     args = [*BASE, "--teacher", teacher, "--pr-alpha-schedule", "reward_based"]
     result["one_code"] = train.main([*args, "--out", one])
 
-    worker = [*args, "--out", two, "--heartbeat-timeout-seconds", str(HEARTBEAT_S)]
+    # The crash comes right after the chunk of step 64 and its checkpoint: blocking saves,
+    # so that checkpoint is complete when the process dies (a background write cut short
+    # leaves orbax's temporary directory, which no step lists: tests/test_checkpoint.py).
+    worker = [*args, "--out", two, "--heartbeat-timeout-seconds", str(HEARTBEAT_S),
+              "--no-checkpoint-background"]  # fmt: skip
     crash = launch(
         "tests.multi_process_worker", worker, root, "crash", env={"JAXSAFE_TEST_DIE_AT": "64"}
     )

@@ -73,6 +73,27 @@ def test_resume_equals_uninterrupted(program, tmp_path):
         np.testing.assert_array_equal(np.asarray(metrics[key]), np.asarray(straight_metrics[key]))
 
 
+def test_background_save_keeps_the_state_and_meta_it_was_given(program, tmp_path):
+    """A background save copies the arrays before returning: deleting them (as the next
+    donated chunk does) and changing the caller's meta afterwards change nothing saved."""
+    state = program["sweep"].init(program["keys"], program["hparams"])
+    state, _ = program["sweep"].train_chunk(state)
+    expected = jax.device_get(state)
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"), background=True)
+    meta = {"host": {"evals": 1}}
+    checkpointer.save(int(state.env_steps.value()), state, meta)
+    meta["host"]["evals"] = 2
+    for leaf in jax.tree.leaves(state):
+        if isinstance(leaf, jax.Array):
+            leaf.delete()
+    assert checkpointer.all_steps() == [int(expected.env_steps.value())]  # waits
+    target = program["sweep"].abstract_state(program["keys"], program["hparams"])
+    restored, saved_meta = checkpointer.restore(target)
+    assert saved_meta["host"] == {"evals": 1}
+    assert_trees_close(restored, expected, rtol=0, atol=0)
+    checkpointer.close()
+
+
 def test_other_config_gives_clear_error(program, tmp_path):
     state = program["sweep"].init(program["keys"], program["hparams"])
     checkpointer = Checkpointer(str(tmp_path / "ckpt"))
