@@ -275,3 +275,32 @@ def test_a_default_output_with_other_options_is_not_overwritten(tmp_path, capsys
     assert evaluate.main([out, "--reward-type", "sparse", "--out", other]) == 0
     with open(other) as f:
         assert json.load(f)["arguments"]["reward_type"] == "sparse"
+
+
+def test_an_export_without_the_replay_evaluates_as_the_run(trained, tmp_path, capsys):
+    from jaxsafe import export
+    from jaxsafe.checkpoint import Checkpointer
+
+    out, final = trained
+    copy = str(tmp_path / "export")
+    assert export.main([out, copy]) == 0
+    reader = Checkpointer(os.path.join(copy, "checkpoints"), read_only=True)
+    meta = reader.read_meta()
+    reader.close()
+    assert reader.all_steps() == [96] and meta["include_replay"] is False
+    original = Checkpointer(os.path.join(out, "checkpoints"), read_only=True).read_meta()
+    replay = {path for path in original["layout"] if path.startswith(".replay")}
+    assert replay and set(meta["layout"]) == set(original["layout"]) - replay
+    assert meta["host"] == original["host"] and meta["config"] == original["config"]
+    assert evaluate.main([copy]) == 0
+    with open(os.path.join(copy, "evaluation.json")) as f:
+        (setting,) = json.load(f)["settings"]
+    for again, first in zip(setting["runs"], final["runs"], strict=True):
+        assert _metrics(again) == _metrics(first)
+    # Never over another run; training goes on from it (an empty buffer, refilled).
+    capsys.readouterr()
+    assert export.main([out, copy]) == 1
+    assert "already holds a run" in capsys.readouterr().err
+    assert train.main(["--resume", "--out", copy, "--total-env-steps", "160"]) == 0
+    with open(os.path.join(copy, "final.json")) as f:
+        assert json.load(f)["env_steps"] == 160

@@ -110,7 +110,7 @@ def test_jaxsafe_modules_import_each_other_without_a_cycle():
 
 def test_no_module_imports_a_cli_and_the_loop_imports_no_agent():
     graph = import_graph()
-    clis = {"jaxsafe.train", "jaxsafe.evaluate", "jaxsafe.plot"}
+    clis = {"jaxsafe.train", "jaxsafe.evaluate", "jaxsafe.plot", "jaxsafe.export"}
     importers = {name for name, deps in graph.items() if deps & clis}
     assert not importers, importers
     agents = {"jaxsafe.algos.sac", "jaxsafe.algos.pixel_sac", "jaxsafe.algos.registry"}
