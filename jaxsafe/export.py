@@ -69,8 +69,7 @@ def export_run(run: str, out: str, step: int | None = None) -> int:
     finally:
         reader.close()
     os.makedirs(out, exist_ok=True)
-    names = sorted(os.listdir(run))
-    for name in names:
+    for name in sorted(os.listdir(run)):
         if name in COPIED_FILES or (name.startswith("evaluation") and name.endswith(".json")):
             shutil.copy2(os.path.join(run, name), os.path.join(out, name))
     if os.path.isdir(os.path.join(run, "best_actors")):
