@@ -14,6 +14,12 @@ history) of the original.
 does not read the buffer). ``jaxsafe.train --resume --out OUT`` continues training from an
 empty buffer, as a run trained with ``--no-checkpoint-replay`` does (not bit-identical to
 continuing ``RUN``). ``OUT`` must not hold a run; ``RUN`` is only read.
+
+``--evaluation-only`` writes no checkpoint but ``OUT/evaluation_state/``
+(:mod:`jaxsafe.eval_state`): the agents without optimiser states and target networks,
+and no envs. That is what ``jaxsafe.evaluate`` reads, so its results are the same; for
+the 12-agent FetchPushBarrier program it is 34 MB against 307 MB for the checkpoint without
+the replay (``benchmarks/state_sizes.py``). Training cannot continue from it.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import tyro
 from jaxsafe import program as program_lib
 from jaxsafe import rundir
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError, CheckpointReadError
+from jaxsafe.eval_state import EvaluationState
 
 COPIED_FILES = ("config.json", "metrics.jsonl", "final.json")
 """Files of a run directory copied as they are (with ``evaluation*.json`` and
@@ -45,9 +52,14 @@ class ExportArgs:
     """The new run directory (must not hold a run)."""
     step: int | None = None
     """Checkpoint to export (env steps); default: the newest readable one."""
+    evaluation_only: bool = False
+    """Keep only what jaxsafe.evaluate reads (jaxsafe.eval_state): no optimiser states,
+    target networks or envs; OUT cannot be resumed."""
 
 
-def export_run(run: str, out: str, step: int | None = None) -> int:
+def export_run(
+    run: str, out: str, step: int | None = None, evaluation_only: bool = False
+) -> int:
     """Writes ``out`` (see the module docstring); returns the exported checkpoint's step.
 
     Raises:
@@ -74,6 +86,9 @@ def export_run(run: str, out: str, step: int | None = None) -> int:
             shutil.copy2(os.path.join(run, name), os.path.join(out, name))
     if os.path.isdir(os.path.join(run, "best_actors")):
         shutil.copytree(os.path.join(run, "best_actors"), os.path.join(out, "best_actors"))
+    if evaluation_only:
+        EvaluationState(out).save(restored.step, restored.state, source=os.path.normpath(run))
+        return restored.step
     writer = Checkpointer(os.path.join(out, "checkpoints"), max_to_keep=1, include_replay=False)
     try:
         kept = {k: v for k, v in meta.items() if k not in ("layout", "include_replay")}
@@ -87,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point; returns the exit status (1 with a one-line message on bad input)."""
     args = tyro.cli(ExportArgs, args=argv)
     try:
-        step = export_run(args.run, args.out, args.step)
+        step = export_run(args.run, args.out, args.step, args.evaluation_only)
     except (
         ValueError,
         FileNotFoundError,
@@ -96,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     ) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out}: checkpoint at env step {step} without the replay", file=sys.stderr)
+    what = "the evaluation state" if args.evaluation_only else "checkpoint"
+    print(f"wrote {args.out}: {what} at env step {step} without the replay", file=sys.stderr)
     return 0
 
 

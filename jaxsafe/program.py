@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import envs, loop, sweep
+from jaxsafe import envs, loop, rundir, sweep
 from jaxsafe.algos import registry
 from jaxsafe.algos.common import AlgoSpec, policy_params
 from jaxsafe.best_actors import BestActors
@@ -39,6 +39,7 @@ from jaxsafe.checkpoint import Checkpointer
 from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.config_checks import resolve_run_map
 from jaxsafe.envs.pixels import PixelObsWrapper
+from jaxsafe.eval_state import EvaluationState
 from jaxsafe.evaluation import make_evaluate
 from jaxsafe.logging import RunFileError, read_json
 from jaxsafe.teacher import EnsembleTeacher, TeacherModel
@@ -310,6 +311,7 @@ def best_actors_only_run(
     overrides: dict[str, Any] | None = None,
     local: bool = False,
     concrete: bool = True,
+    require_best: bool = True,
 ) -> RestoredRun:
     """The program of a run kept as ``config.json`` + ``best_actors/`` only (host).
 
@@ -319,11 +321,14 @@ def best_actors_only_run(
     part is meant to be used, after :meth:`BestActors.restore` has filled it in; the
     critics are zeros, so the safety-evaluation selector cannot act from it.
 
+    ``require_best=False`` builds the zero state without best actors (for an
+    :class:`EvaluationState` to fill in).
+
     Raises:
-        FileNotFoundError: no config.json, or no best actors there.
+        FileNotFoundError: no config.json, or no best actors there (``require_best``).
     """
     config = load_run_config(run_dir).replace(**(overrides or {}))
-    if not BestActors(run_dir).exists():
+    if require_best and not BestActors(run_dir).exists():
         raise FileNotFoundError(
             f"{run_dir} has neither checkpoints/ nor best_actors/ (train with "
             "--save-best-actors to keep the best actors)"
@@ -345,9 +350,20 @@ def restore_for_actors(
     devices: int = 1,
     overrides: dict[str, Any] | None = None,
 ) -> RestoredRun:
-    """:func:`restore_run`, or, to act with the best actors of a run directory without
-    checkpoints (and no ``step``), :func:`best_actors_only_run` (its ``step`` is -1)."""
-    if best_actors and step is None and not has_checkpoint(run_dir):
+    """:func:`restore_run`; for a run directory without checkpoints, its
+    :class:`EvaluationState` (``jaxsafe.export --evaluation-only``) in a zero state, or,
+    to act with its best actors (no ``step``), :func:`best_actors_only_run` (step -1)."""
+    if not rundir.has_checkpoint(run_dir) and EvaluationState(run_dir).exists():
+        store = EvaluationState(run_dir)
+        if step is not None and step != store.step():
+            raise FileNotFoundError(
+                f"{run_dir} holds only the evaluation state of env step {store.step()}, "
+                f"not {step}"
+            )
+        zero = best_actors_only_run(run_dir, devices=devices, overrides=overrides, require_best=False)
+        state = zero.program.sweep.place(store.restore_into(zero.state))
+        return RestoredRun(zero.program, state, store.step())
+    if best_actors and step is None and not rundir.has_checkpoint(run_dir):
         return best_actors_only_run(run_dir, devices=devices, overrides=overrides)
     return restore_run(run_dir, step=step, devices=devices, overrides=overrides)
 
@@ -365,18 +381,6 @@ def check_selector_has_critics(
             "through the safety-evaluation selector, which needs the critics of a checkpoint; "
             "pass --policy deterministic to evaluate tanh(mu) of the best actors"
         )
-
-
-def has_checkpoint(run_dir: str) -> bool:
-    """Whether ``run_dir/checkpoints`` holds at least one step."""
-    directory = os.path.join(run_dir, "checkpoints")
-    if not os.path.isdir(directory):
-        return False
-    checkpointer = Checkpointer(directory, read_only=True)
-    try:
-        return bool(checkpointer.all_steps())
-    finally:
-        checkpointer.close()
 
 
 def load_teacher(
@@ -408,7 +412,7 @@ def load_teacher(
             or ``env`` differs from the teacher's.
         FileNotFoundError: no config.json or checkpoint.
     """
-    if checkpoint == "best" and step is None and not has_checkpoint(run_dir):
+    if checkpoint == "best" and step is None and not rundir.has_checkpoint(run_dir):
         # A teacher copied as config.json + best_actors/ only: the actors' layout comes
         # from the rebuilt program (abstract, nothing is initialised), no checkpoint is read.
         restored = best_actors_only_run(run_dir, local=True, concrete=False)

@@ -16,6 +16,9 @@ from __future__ import annotations
 import os
 import shutil
 
+from jaxsafe.checkpoint import Checkpointer
+from jaxsafe.eval_state import EVALUATION_STATE_DIR
+
 # The files and directories a training run writes into its --out (jaxsafe.train),
 # plus evaluation.json of jaxsafe.evaluate, which describes the run's checkpoints.
 RUN_FILES = (
@@ -26,9 +29,10 @@ RUN_FILES = (
     "tb",
     "best_actors",
     "evaluation.json",
+    EVALUATION_STATE_DIR,  # jaxsafe.export --evaluation-only
 )
 # Any one of these marks a directory as holding a run.
-RUN_MARKERS = ("config.json", "metrics.jsonl", "final.json", "checkpoints")
+RUN_MARKERS = ("config.json", "metrics.jsonl", "final.json", "checkpoints", EVALUATION_STATE_DIR)
 
 
 class RunDirError(ValueError):
@@ -53,6 +57,18 @@ def holds_run(out: str) -> bool:
     return bool(run_files(out))
 
 
+def has_checkpoint(run_dir: str) -> bool:
+    """Whether ``run_dir/checkpoints`` holds at least one step."""
+    directory = os.path.join(run_dir, "checkpoints")
+    if not os.path.isdir(directory):
+        return False
+    checkpointer = Checkpointer(directory, read_only=True)
+    try:
+        return bool(checkpointer.all_steps())
+    finally:
+        checkpointer.close()
+
+
 def check_resume(out: str) -> str:
     """``out/config.json`` of the run to resume.
 
@@ -69,6 +85,18 @@ def check_resume(out: str) -> str:
         raise RunDirError(
             f"--resume: {out} holds no run (no config.json); give the --out of the run "
             "to continue (without --resume a new run starts there)"
+        )
+    # Without a checkpoint, --resume starts the run again from env step 0 (one that
+    # stopped before its first); a finished or exported run would lose its files so.
+    kept = [
+        name for name in ("final.json", EVALUATION_STATE_DIR)
+        if os.path.exists(os.path.join(out, name))
+    ]  # fmt: skip
+    if kept and not has_checkpoint(out):
+        raise RunDirError(
+            f"--resume: {out} has no checkpoint to continue from but holds a finished or "
+            f"exported run ({', '.join(kept)}); starting it again would replace its files. "
+            "Train into a new --out, or replace it with --overwrite instead of --resume"
         )
     return config
 

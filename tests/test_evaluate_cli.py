@@ -28,6 +28,14 @@ def trained(tmp_path_factory):
         return out, json.load(f)
 
 
+def _disk_bytes(directory: str) -> int:
+    return sum(
+        os.path.getsize(os.path.join(root, name))
+        for root, _, files in os.walk(directory)
+        for name in files
+    )
+
+
 def _metrics(run: dict) -> dict:
     return {k: v for k, v in run.items() if k.startswith("eval")}
 
@@ -304,3 +312,65 @@ def test_an_export_without_the_replay_evaluates_as_the_run(trained, tmp_path, ca
     assert train.main(["--resume", "--out", copy, "--total-env-steps", "160"]) == 0
     with open(os.path.join(copy, "final.json")) as f:
         assert json.load(f)["env_steps"] == 160
+
+
+def test_an_evaluation_only_export_evaluates_as_the_run_and_cannot_resume(
+    trained, tmp_path, capsys
+):
+    from jaxsafe import export
+    from jaxsafe.eval_state import EVALUATION_STATE_DIR, EvaluationState
+
+    out, _ = trained
+    copy = str(tmp_path / "slim")
+    assert export.main([out, copy, "--evaluation-only"]) == 0
+    assert not os.path.exists(os.path.join(copy, "checkpoints"))
+    assert EvaluationState(copy).step() == 96
+    # Only parameters, multipliers and statistics: no optimiser moments, no targets, no envs.
+    with open(os.path.join(copy, EVALUATION_STATE_DIR, "meta.json")) as f:
+        fields = json.load(f)["agent_fields"]
+    assert "actor" in fields and "cost_critic" in fields
+    assert not any(name.endswith("_target") for name in fields)
+    full = str(tmp_path / "full")
+    assert export.main([out, full]) == 0
+    assert _disk_bytes(copy) < _disk_bytes(os.path.join(full, "checkpoints")) / 2
+    # The selector runs score candidates with the critics: the whole grid must agree.
+    grid = ["--safety-eval-samples", "1", "4", "--safety-threshold", "0.0", "100.0"]
+    assert evaluate.main([out, *grid, "--out", str(tmp_path / "run.json")]) == 0
+    assert evaluate.main([copy, *grid, "--out", str(tmp_path / "slim.json")]) == 0
+    results = []
+    for name in ("run.json", "slim.json"):
+        with open(tmp_path / name) as f:
+            results.append(json.load(f))
+    assert results[1]["env_steps"] == results[0]["env_steps"] == 96
+    for a, b in zip(results[0]["settings"], results[1]["settings"], strict=True):
+        assert (a["safety_eval_samples"], a["safety_threshold"]) == (
+            b["safety_eval_samples"], b["safety_threshold"]
+        )
+        for again, first in zip(b["runs"], a["runs"], strict=True):
+            assert _metrics(again) == _metrics(first)
+    capsys.readouterr()
+    assert evaluate.main([copy, "--step", "64"]) == 1
+    assert "only the evaluation state of env step 96" in capsys.readouterr().err
+    # Training cannot continue from it, and does not silently start it again.
+    before = sorted(os.listdir(copy))
+    assert train.main(["--resume", "--out", copy, "--total-env-steps", "160"]) == 1
+    err = capsys.readouterr().err
+    assert "has no checkpoint to continue from" in err and EVALUATION_STATE_DIR in err
+    assert sorted(os.listdir(copy)) == before
+
+
+def test_resume_of_a_finished_run_without_checkpoints_is_refused(trained, tmp_path, capsys):
+    import shutil
+
+    out, _ = trained
+    kept = str(tmp_path / "kept")  # as a teacher kept in benchmarks/results/: no checkpoints
+    os.makedirs(kept)
+    for name in ("config.json", "metrics.jsonl", "final.json"):
+        shutil.copy2(os.path.join(out, name), os.path.join(kept, name))
+    with open(os.path.join(kept, "metrics.jsonl")) as f:
+        metrics = f.read()
+    capsys.readouterr()
+    assert train.main(["--resume", "--out", kept, "--total-env-steps", "160"]) == 1
+    assert "final.json" in capsys.readouterr().err
+    with open(os.path.join(kept, "metrics.jsonl")) as f:
+        assert f.read() == metrics
