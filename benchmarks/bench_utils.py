@@ -9,7 +9,10 @@ from __future__ import annotations
 import json
 import os
 import resource
+import shlex
+import subprocess
 import sys
+import time
 from typing import Any
 
 import jax
@@ -33,3 +36,21 @@ def write_json(path: str, payload: dict[str, Any]) -> None:
     with open(path, "w") as f:
         json.dump({**payload, "command": " ".join(sys.argv)}, f, indent=2)
     print(f"wrote {path}")
+
+
+def train_subprocess(flags: list[str], out: str) -> tuple[dict[str, Any], float]:
+    """Runs ``python -m jaxsafe.train FLAGS --out OUT`` (no TensorBoard, no progress bar)
+    in a new process; returns its ``final.json`` and the call's wall-clock seconds.
+
+    Raises:
+        SystemExit: the run failed (its command and stderr).
+    """
+    command = [sys.executable, "-m", "jaxsafe.train", *flags, "--out", out,
+               "--no-tensorboard", "--no-progress"]  # fmt: skip
+    start = time.perf_counter()
+    done = subprocess.run(command, capture_output=True, text=True)
+    wall_s = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"{shlex.join(command)} failed ({done.returncode}):\n{done.stderr}")
+    with open(os.path.join(out, "final.json")) as f:
+        return json.load(f), wall_s

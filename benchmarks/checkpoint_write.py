@@ -20,12 +20,9 @@ import json
 import os
 import shlex
 import statistics
-import subprocess
-import sys
 import tempfile
-import time
 
-from bench_utils import device_info, write_json
+from bench_utils import device_info, train_subprocess, write_json
 
 # FetchReach with 64 envs, one update per iteration and a replay of 65,536 transitions
 # that is full from the second checkpoint on (orbax compresses the zeros of an empty one),
@@ -39,17 +36,9 @@ MODES = {"background": "--checkpoint-background", "blocking": "--no-checkpoint-b
 
 
 def _run(flags: list[str], mode: str, out: str) -> dict:
-    command = [sys.executable, "-m", "jaxsafe.train", *flags, MODES[mode], "--out", out,
-               "--no-tensorboard", "--no-progress"]  # fmt: skip
-    start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True)
-    wall_s = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"{shlex.join(command)} failed ({done.returncode}):\n{done.stderr}")
+    final, wall_s = train_subprocess([*flags, MODES[mode]], out)
     with open(os.path.join(out, "metrics.jsonl")) as f:
         records = [json.loads(line) for line in f if line.strip()]
-    with open(os.path.join(out, "final.json")) as f:
-        final = json.load(f)
     checkpoint_s = [r["time/checkpoint_s"] for r in records if r["time/checkpoint_s"] > 0]
     return {
         "mode": mode,

@@ -15,30 +15,20 @@ tracing and the cache read) and adds no entry; otherwise it compiles again.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
-import subprocess
-import sys
 import tempfile
-import time
 
-from bench_utils import device_info, write_json
+from bench_utils import device_info, train_subprocess, write_json
 
 DEFAULT_FLAGS = "--total-env-steps 8192"  # the CLI's FetchReach default, 16 envs
 
 
 def _call(flags: list[str], out: str, cache: str) -> dict:
-    command = [sys.executable, "-m", "jaxsafe.train", *flags, "--out", out,
-               "--compilation-cache", cache, "--max-train-seconds", "1",
-               "--no-eval-at-time-limit", "--no-tensorboard", "--no-progress"]  # fmt: skip
-    start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True)
-    wall_s = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"{shlex.join(command)} failed ({done.returncode}):\n{done.stderr}")
-    with open(os.path.join(out, "final.json")) as f:
-        final = json.load(f)
+    final, wall_s = train_subprocess(
+        [*flags, "--compilation-cache", cache, "--max-train-seconds", "1",
+         "--no-eval-at-time-limit"], out,
+    )  # fmt: skip
     return {"compile_s": final["compile_s"], "wall_s": wall_s, "env_steps": final["env_steps"],
             "cache_entries": len(os.listdir(cache))}  # fmt: skip
 
