@@ -349,6 +349,7 @@ def restore_for_actors(
     step: int | None = None,
     devices: int = 1,
     overrides: dict[str, Any] | None = None,
+    local: bool = False,
 ) -> RestoredRun:
     """:func:`restore_run`; for a run directory without checkpoints, its
     :class:`EvaluationState` (``jaxsafe.export --evaluation-only``) in a zero state, or,
@@ -360,12 +361,14 @@ def restore_for_actors(
                 f"{run_dir} holds only the evaluation state of env step {store.step()}, "
                 f"not {step}"
             )
-        zero = best_actors_only_run(run_dir, devices=devices, overrides=overrides, require_best=False)
+        zero = best_actors_only_run(
+            run_dir, devices=devices, overrides=overrides, local=local, require_best=False
+        )
         state = zero.program.sweep.place(store.restore_into(zero.state))
         return RestoredRun(zero.program, state, store.step())
     if best_actors and step is None and not rundir.has_checkpoint(run_dir):
-        return best_actors_only_run(run_dir, devices=devices, overrides=overrides)
-    return restore_run(run_dir, step=step, devices=devices, overrides=overrides)
+        return best_actors_only_run(run_dir, devices=devices, overrides=overrides, local=local)
+    return restore_run(run_dir, step=step, devices=devices, overrides=overrides, local=local)
 
 
 def check_selector_has_critics(
@@ -396,7 +399,8 @@ def load_teacher(
     Every run of the program (seed x setting) is a member unless ``members`` picks some.
 
     Args:
-        run_dir: the run's ``--out`` (config.json, checkpoints/).
+        run_dir: the run's ``--out`` (config.json, checkpoints/), or a copy written by
+            ``jaxsafe.export`` (with ``--evaluation-only`` too).
         members: run indices to use (default: all).
         step: checkpoint step (default: the latest).
         env: the student's env; if given, it must be the env the members were trained
@@ -416,8 +420,8 @@ def load_teacher(
         # A teacher copied as config.json + best_actors/ only: the actors' layout comes
         # from the rebuilt program (abstract, nothing is initialised), no checkpoint is read.
         restored = best_actors_only_run(run_dir, local=True, concrete=False)
-    else:
-        restored = restore_run(run_dir, step=step, local=True)  # each process holds it whole
+    else:  # a checkpoint, or an export's evaluation state; each process holds it whole
+        restored = restore_for_actors(run_dir, best_actors=False, step=step, local=True)
     config = restored.config
     if config.agent.algo != "sac" or config.pixels.enabled:
         raise ValueError(

@@ -597,3 +597,18 @@ def test_evaluate_best_actors_without_checkpoints_equals_the_full_run(teacher_ru
         json.dump(saved, f)
     with pytest.raises(ValueError, match="needs the critics of a checkpoint"):
         evaluate.evaluate_run(evaluate.EvaluateArgs(run=copy, best_actors=True))
+
+
+def test_latest_teacher_loads_from_an_evaluation_only_export(teacher_run, tmp_path):
+    from jaxsafe import export
+
+    copy = str(tmp_path / "evaluation_only")
+    assert export.main([teacher_run, copy, "--evaluation-only"]) == 0
+    _, full = program_lib.load_teacher(teacher_run, members=[1, 2])
+    _, slim = program_lib.load_teacher(copy, members=[1, 2])
+    for got, want in zip(
+        jax.tree.leaves(slim.actor_params), jax.tree.leaves(full.actor_params), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(FileNotFoundError, match="only the evaluation state"):
+        program_lib.load_teacher(copy, step=1)
