@@ -8,7 +8,10 @@ A training run owns the files :data:`RUN_FILES` in its ``--out``. Before trainin
 - ``--overwrite`` first removes the old run's files (only those of :data:`RUN_FILES`;
   other files in the directory stay);
 - ``--resume`` on a directory that holds no run (no ``config.json``) is an error naming
-  the path, so a typo does not silently train a default run.
+  the path, so a typo does not silently train a default run;
+- so is ``--resume`` of a finished or exported run without checkpoints (``final.json`` or
+  ``evaluation_state/``, e.g. a teacher kept in ``benchmarks/results/``), which would
+  otherwise start again from env step 0 over its files.
 """
 
 from __future__ import annotations
