@@ -261,6 +261,13 @@ def main(argv: list[str] | None = None) -> int:
         if is_dense_plain(evaluation):
             add_dense(rows54, evaluation)
     grids = [e for e in evaluations if not is_dense_plain(e) and not e.get("best_actors")]
+    for grid in grids:
+        if grid.get("complete") is False:  # written by jaxsafe.evaluate before its end
+            print(
+                f"note: the evaluation of {grid['run']} was cut short after "
+                f"{len(grid['settings'])} settings; Table 5.5 shows those only",
+                file=sys.stderr,
+            )
     rows55 = sort_grid([row for evaluation in grids for row in table_5_5(evaluation)])
     print(markdown(rows54, rows55))
     if args.out:

@@ -17,7 +17,9 @@ once per combination of the safety-evaluation settings given:
 not change across the grid. ``--policy deterministic`` evaluates every run with tanh(mu).
 The replay buffer is not read. Writes ``RUN/evaluation.json`` (or ``--out``): one entry per
 setting with the per-run results, the mean and, for ``--sweep.cost`` runs, ``by_cost_mode``,
-and under ``arguments`` the options that chose the evaluation. An existing default
+and under ``arguments`` the options that chose the evaluation. The file is rewritten
+after every setting, with ``complete`` false until the last, so a grid cut short (a time
+limit, a signal) keeps the settings it finished. An existing default
 ``RUN/evaluation.json`` written with other options is not overwritten: the call stops
 before evaluating and asks for ``--out``.
 
@@ -33,6 +35,7 @@ import dataclasses
 import json
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
@@ -152,8 +155,14 @@ def _validate(args: EvaluateArgs) -> None:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
 
 
-def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
-    """Restores the run's checkpoint and evaluates it at every requested setting (host)."""
+def evaluate_run(
+    args: EvaluateArgs, progress: Callable[[dict[str, Any]], None] | None = None
+) -> dict[str, Any]:
+    """Restores the run's checkpoint and evaluates it at every requested setting (host).
+
+    ``progress`` is called after every setting with the result so far (``complete``
+    False), so a grid cut short keeps the settings it finished; the returned result has
+    ``complete`` True."""
     _validate(args)
     distributed.check_same(  # every process must evaluate the same
         {k: v for k, v in dataclasses.asdict(args).items() if k != "distributed"}, "flags"
@@ -213,7 +222,19 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
         env = program_lib.make_env(base)
 
     check_default_output(args)  # after the checkpoint and options are known good
-    settings = []
+    settings: list[dict[str, Any]] = []
+    header = {
+        "run": os.path.normpath(args.run),  # as given: no machine's absolute path
+        "checkpoint_step": None if best_only else restored.step,
+        "best_actors": best_meta,
+        "env_steps": env_steps,
+        "policy_option": args.policy,
+        "reward_type": reward_type,
+        "arguments": defining_arguments(args),
+        "device": jax.devices()[0].device_kind,
+        "num_devices": restored.program.num_devices,
+        **distributed.describe(),
+    }
     cache: dict = {}  # the tanh(mu) evaluation, the same at every (n, delta)
     for n in samples:
         config = base.replace(safety_eval_samples=int(n))
@@ -244,19 +265,9 @@ def evaluate_run(args: EvaluateArgs) -> dict[str, Any]:
                     **final,
                 }
             )
-    return {
-        "run": os.path.normpath(args.run),  # as given: no machine's absolute path
-        "checkpoint_step": None if best_only else restored.step,
-        "best_actors": best_meta,
-        "env_steps": env_steps,
-        "policy_option": args.policy,
-        "reward_type": reward_type,
-        "arguments": defining_arguments(args),
-        "device": jax.devices()[0].device_kind,
-        "num_devices": restored.program.num_devices,
-        **distributed.describe(),
-        "settings": settings,
-    }
+            if progress is not None:
+                progress({**header, "settings": list(settings), "complete": False})
+    return {**header, "settings": settings, "complete": True}
 
 
 def write_run_video(args: EvaluateArgs) -> str:
@@ -313,7 +324,19 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 0
-        result = evaluate_run(args)
+        out = args.out or os.path.join(args.run, "evaluation.json")
+
+        def progress(partial: dict[str, Any]) -> None:  # process 0 writes the run's files
+            if distributed.is_primary():
+                write_json(out, partial)
+                done = partial["settings"][-1]
+                print(
+                    f"setting {len(partial['settings'])} done (n {done['safety_eval_samples']}, "
+                    f"delta {done['safety_threshold']}); wrote {out}",
+                    file=sys.stderr,
+                )
+
+        result = evaluate_run(args, progress)
     except (ValueError, CheckpointMismatchError, FileNotFoundError) as error:
         print(distributed.error_message(error), file=sys.stderr)
         return distributed.exit_status(1)
@@ -322,7 +345,6 @@ def main(argv: list[str] | None = None) -> int:
             raise
     if not distributed.is_primary():  # every process has the result; process 0 writes it
         return 0
-    out = args.out or os.path.join(args.run, "evaluation.json")
     write_json(out, result)
     print(_summary(result), file=sys.stderr)
     print(f"wrote {out}", file=sys.stderr)

@@ -374,3 +374,35 @@ def test_resume_of_a_finished_run_without_checkpoints_is_refused(trained, tmp_pa
     assert "final.json" in capsys.readouterr().err
     with open(os.path.join(kept, "metrics.jsonl")) as f:
         assert f.read() == metrics
+
+
+def test_a_grid_cut_short_keeps_the_settings_it_finished(trained, tmp_path, monkeypatch):
+    from jaxsafe import program as program_lib
+
+    out, _ = trained
+    path = str(tmp_path / "grid.json")
+    real = program_lib.final_evaluation
+    calls = []
+
+    def stop_at_the_third(*args, **kwargs):  # as if a time limit struck there
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(program_lib, "final_evaluation", stop_at_the_third)
+    grid = [out, "--safety-eval-samples", "1", "4", "--safety-threshold", "0.0", "100.0"]
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.main([*grid, "--out", path])
+    with open(path) as f:
+        partial = json.load(f)
+    assert partial["complete"] is False
+    assert [(s["safety_eval_samples"], s["safety_threshold"]) for s in partial["settings"]] == [
+        (1, 0.0), (1, 100.0)
+    ]
+    monkeypatch.setattr(program_lib, "final_evaluation", real)
+    assert evaluate.main([*grid, "--out", path]) == 0  # the same options: written over
+    with open(path) as f:
+        whole = json.load(f)
+    assert whole["complete"] is True and len(whole["settings"]) == 4
+    assert whole["settings"][:2] == partial["settings"]

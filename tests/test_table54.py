@@ -199,8 +199,14 @@ def test_grid_rows_of_several_evaluation_files_come_in_table_order(tmp_path, cap
     assert [(r["n"], r["delta"], r["episodes"]) for r in rows] == [
         (1, None, 1000), (2, 0.0, 200), (2, 0.5, 200), (5, 0.0, 200)
     ]  # fmt: skip
-    printed = capsys.readouterr().out
-    assert "| 1 | – | 0.900 (0.550) | -1.000 (-15.608) | 1.000 (21.177) | 1000 |" in printed
+    captured = capsys.readouterr()
+    assert "| 1 | – | 0.900 (0.550) | -1.000 (-15.608) | 1.000 (21.177) | 1000 |" in captured.out
+    assert "cut short" not in captured.err
+    # A grid that jaxsafe.evaluate did not finish (complete false) is shown with a note.
+    partial = {**grid, "run": "runs/x", "complete": False}
+    (run / "evaluation_grid_200.json").write_text(json.dumps(partial))
+    assert table54.main([str(run)]) == 0
+    assert "runs/x was cut short after 3 settings" in capsys.readouterr().err
 
 
 ROOT = Path(__file__).resolve().parents[1]
