@@ -76,6 +76,10 @@ class EvaluateArgs:
     """Selector candidates n to evaluate (each a separate compile); default: the run's."""
     safety_threshold: tuple[float, ...] = ()
     """Selector thresholds delta, set for every run; default: each run's own."""
+    runs: tuple[int, ...] = ()
+    """Evaluate only these runs (indices in config.json's run table); default: all. The
+    others' episodes are not played, e.g. Table 5.5's grid on the safety_evaluation runs
+    of a 12-run Table 5.4 program."""
     reward_type: Literal["dense", "sparse"] | None = None
     """Reward of the evaluation episodes (Fetch tasks); default: the run's. Only the
     reported return changes (observations, dynamics and success do not depend on it):
@@ -110,7 +114,7 @@ class EvaluateArgs:
 # The options that decide what an evaluation measures (not where or on how many devices).
 _DEFINING = (
     "step", "episodes", "eval_seed", "policy", "safety_eval_samples", "safety_threshold",
-    "reward_type", "best_actors",
+    "reward_type", "best_actors", "runs",
 )
 
 
@@ -155,6 +159,19 @@ def _validate(args: EvaluateArgs) -> None:
         raise ValueError(f"--safety-eval-samples must be >= 1, got {bad}")
 
 
+def _chosen_runs(args: EvaluateArgs, runs) -> list[int]:
+    """The run indices ``args.runs`` picks (all by default), checked against ``runs``."""
+    if not args.runs:
+        return list(range(len(runs)))
+    chosen = [int(i) for i in args.runs]
+    if len(set(chosen)) != len(chosen) or not all(0 <= i < len(runs) for i in chosen):
+        raise ValueError(
+            f"--runs {list(args.runs)} must be distinct run indices of {args.run}, which has "
+            f"runs 0..{len(runs) - 1}: " + ", ".join(f"{r.index}={r.name}" for r in runs)
+        )
+    return chosen
+
+
 def evaluate_run(
     args: EvaluateArgs, progress: Callable[[dict[str, Any]], None] | None = None
 ) -> dict[str, Any]:
@@ -184,6 +201,9 @@ def evaluate_run(
     )  # fmt: skip
     best_only = restored.step < 0
     base, runs, state = restored.config, restored.runs, restored.state
+    chosen = _chosen_runs(args, runs)
+    subset = None if len(chosen) == len(runs) and not args.runs else np.asarray(chosen)
+    runs = [runs[i] for i in chosen]
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
     if args.policy == "default":
         program_lib.check_selector_has_critics(args.run, restored, runs)
@@ -256,6 +276,11 @@ def evaluate_run(
                 run_state = program.place(
                     state.replace(hparams=state.hparams.replace(safety_threshold=threshold))
                 )
+            if subset is not None:  # the chosen rows of the placed state
+                agent, hparams = jax.tree.map(
+                    lambda x: x[subset], (run_state.agent, run_state.hparams)
+                )
+                run_state = run_state.replace(agent=agent, hparams=hparams)
             final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator, cache)
             final.pop("status", None)
             settings.append(

@@ -499,16 +499,16 @@ def _mean_over(per_run: list[dict[str, float]]) -> dict[str, float]:
 
 def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
     """``{key(run): {"runs", "seeds", "mean"}}``, in run order."""
-    members: dict[str, list[int]] = {}
-    for run in runs:
-        members.setdefault(key(run), []).append(run.index)
+    members: dict[str, list[int]] = {}  # positions in ``runs`` (a subset keeps its indices)
+    for position, run in enumerate(runs):
+        members.setdefault(key(run), []).append(position)
     return {
         name: {
-            "runs": indices,
-            "seeds": [runs[i].seed for i in indices],
-            "mean": _mean_over([per_run[i] for i in indices]),
+            "runs": [runs[p].index for p in positions],
+            "seeds": [runs[p].seed for p in positions],
+            "mean": _mean_over([per_run[p] for p in positions]),
         }
-        for name, indices in members.items()
+        for name, positions in members.items()
     }
 
 
@@ -527,7 +527,7 @@ def final_evaluation(
     Args:
         config: the run config (eval seed and episodes).
         state: the swept ``TrainState`` (``agent`` and ``hparams`` with the run axis).
-        runs: the run table.
+        runs: the run table, or the runs that ``state``'s rows are, in their order.
         policy: the program's policy (:func:`jaxsafe.evaluation.default_policy`).
         evaluator: :func:`make_evaluator` of the program.
         cache: a dict kept across calls on the same parameters (an evaluation grid):
@@ -544,7 +544,7 @@ def final_evaluation(
             state.agent, state.hparams, keys
         )
     )
-    selector_runs = [r.index for r in runs if r.cost == "safety_evaluation"]
+    selector_runs = [p for p, r in enumerate(runs) if r.cost == "safety_evaluation"]
     if policy == "safety" and selector_runs:
         agent_state, hparams = state.agent, state.hparams
         if len(selector_runs) < len(runs):

@@ -406,3 +406,30 @@ def test_a_grid_cut_short_keeps_the_settings_it_finished(trained, tmp_path, monk
         whole = json.load(f)
     assert whole["complete"] is True and len(whole["settings"]) == 4
     assert whole["settings"][:2] == partial["settings"]
+
+
+def test_a_subset_of_runs_evaluates_as_in_the_whole_program(trained, tmp_path, capsys):
+    out, final = trained
+    selector = [r["index"] for r in final["runs"] if r["cost_mode"] == "safety_evaluation"]
+    assert 0 < len(selector) < len(final["runs"])
+    grid = ["--safety-eval-samples", "1", "4", "--safety-threshold", "100.0"]
+    assert evaluate.main([out, *grid, "--out", str(tmp_path / "all.json")]) == 0
+    chosen = [str(i) for i in reversed(selector)]  # any order; the rows follow it
+    assert evaluate.main([out, *grid, "--runs", *chosen, "--out", str(tmp_path / "sub.json")]) == 0
+    results = [json.loads((tmp_path / name).read_text()) for name in ("all.json", "sub.json")]
+    assert results[1]["arguments"]["runs"] == [int(i) for i in chosen]
+    for whole, part in zip(results[0]["settings"], results[1]["settings"], strict=True):
+        rows = {r["index"]: r for r in whole["runs"]}
+        assert [r["index"] for r in part["runs"]] == [int(i) for i in chosen]
+        for row in part["runs"]:
+            assert _metrics(row) == pytest.approx(_metrics(rows[row["index"]]), abs=1e-5)
+        group = part["by_cost_mode"]["safety_evaluation"]
+        assert group["runs"] == [int(i) for i in chosen]
+        assert group["mean"] == pytest.approx(
+            whole["by_cost_mode"]["safety_evaluation"]["mean"], abs=1e-5
+        )
+    capsys.readouterr()
+    assert evaluate.main([out, "--runs", "0", "0", "--out", str(tmp_path / "bad.json")]) == 1
+    assert evaluate.main([out, "--runs", "9", "--out", str(tmp_path / "bad.json")]) == 1
+    err = capsys.readouterr().err
+    assert "--runs [9] must be distinct run indices" in err and "runs 0..3" in err
