@@ -3,7 +3,8 @@
 Runs ``python -m jaxsafe.train TRAIN_FLAGS`` until ``--max-train-seconds`` pauses it
 after its first chunk, then ``--resume`` of the same run directory, both with
 ``--compilation-cache`` in a new temporary directory. Reports each call's ``compile_s``
-(from its ``final.json``), its wall-clock and the cache's entries after it. When the
+and ``trace_s`` (its tracing and lowering part; from its ``final.json``), its wall-clock
+and the cache's entries after it. When the
 resumed program is the fresh one, the resume reads it from the cache (its compile is the
 tracing and the cache read) and adds no entry; otherwise it compiles again.
 
@@ -29,8 +30,8 @@ def _call(flags: list[str], out: str, cache: str) -> dict:
         [*flags, "--compilation-cache", cache, "--max-train-seconds", "1",
          "--no-eval-at-time-limit"], out,
     )  # fmt: skip
-    return {"compile_s": final["compile_s"], "wall_s": wall_s, "env_steps": final["env_steps"],
-            "cache_entries": len(os.listdir(cache))}  # fmt: skip
+    return {"compile_s": final["compile_s"], "trace_s": final.get("trace_s"), "wall_s": wall_s,
+            "env_steps": final["env_steps"], "cache_entries": len(os.listdir(cache))}  # fmt: skip
 
 
 def main() -> None:
@@ -45,7 +46,8 @@ def main() -> None:
         resumed = _call(["--resume"], out, cache)
     ratio = fresh["compile_s"] / resumed["compile_s"]
     for name, row in (("fresh", fresh), ("resumed", resumed)):
-        print(f"{name:>8}: compile {row['compile_s']:.1f} s, call {row['wall_s']:.1f} s, "
+        print(f"{name:>8}: compile {row['compile_s']:.1f} s ({row['trace_s']:.1f} s of it "
+              f"tracing and lowering), call {row['wall_s']:.1f} s, "
               f"{row['cache_entries']} cache entries after it")  # fmt: skip
     print(f"fresh / resumed compile: {ratio:.2f}x")
     if args.json:

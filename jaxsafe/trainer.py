@@ -150,6 +150,7 @@ class Trainer:
         self.writer: MetricsWriter | None = None
         self.bar: Progress | None = None
         self.compile_s = 0.0
+        self.trace_s = 0.0
         self.schedule: SaveSchedule | None = None  # set by start()
 
     def close(self) -> None:
@@ -294,10 +295,18 @@ class Trainer:
                 file=sys.stderr,
             )
         compile_start = time.perf_counter()
-        train_chunk = self.program.sweep.train_chunk.lower(state).compile()
+        lowered = self.program.sweep.train_chunk.lower(state)
+        # Tracing and lowering (Python, every process start) apart from XLA's compile or
+        # the compilation cache's read: a resumed run with a warm cache pays the first.
+        self.trace_s = time.perf_counter() - compile_start
+        train_chunk = lowered.compile()
         self.compile_s = time.perf_counter() - compile_start
         if distributed.is_primary():
-            print(f"  compiled in {self.compile_s:.1f} s", file=sys.stderr)
+            print(
+                f"  compiled in {self.compile_s:.1f} s ({self.trace_s:.1f} s of it tracing "
+                "and lowering)",
+                file=sys.stderr,
+            )
         return train_chunk
 
     def evaluate(self, state, env_steps: int) -> list[dict[str, float]]:
@@ -489,6 +498,7 @@ class Trainer:
             "env_steps": stop.env_steps,
             "wall_time_s": time.perf_counter() - self.start_time,
             "compile_s": self.compile_s,
+            "trace_s": self.trace_s,
             "device": jax.devices()[0].device_kind,
             "num_devices": self.program.num_devices,
             "run_map": self.program.run_map,

@@ -28,7 +28,7 @@ ARGS = [*TINY_CLI_ARGS, "--no-tensorboard", "--checkpoint-minutes", "0",
 STEPS = list(range(64, 1025, 64))
 # Fields that measure time, not what was trained.
 TIMING = ("env_steps_per_s", "total_env_steps_per_s", "time/elapsed_s", "time/compile_s",
-          "time/eval_s", "time/checkpoint_s", "wall_time_s", "compile_s", "seconds")
+          "time/eval_s", "time/checkpoint_s", "wall_time_s", "compile_s", "trace_s", "seconds")
 
 
 def _train(args, probe=None, timeout=600) -> subprocess.CompletedProcess:
