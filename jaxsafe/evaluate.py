@@ -138,9 +138,14 @@ def check_default_output(args: EvaluateArgs) -> None:
     except (OSError, ValueError):
         return
     current = defining_arguments(args)
-    if previous is not None and previous != current:
-        changed = sorted(k for k in current if previous.get(k) != current[k])
-        detail = ", ".join(f"{k}: {previous.get(k)!r} there, {current[k]!r} now" for k in changed)
+    if previous is None:
+        return
+    # An option added since that file was written had its default value there.
+    defaults = defining_arguments(EvaluateArgs(run=args.run))
+    previous = {k: previous.get(k, defaults[k]) for k in current}
+    if previous != current:
+        changed = sorted(k for k in current if previous[k] != current[k])
+        detail = ", ".join(f"{k}: {previous[k]!r} there, {current[k]!r} now" for k in changed)
         raise ValueError(
             f"{path} holds an evaluation with other options ({detail}); pass --out PATH "
             "to write this one elsewhere, or remove that file"

@@ -269,6 +269,11 @@ def test_a_default_output_with_other_options_is_not_overwritten(tmp_path, capsys
     _untrained_fetch_run(out, ("episode_length=10",))
     path = os.path.join(out, "evaluation.json")
     assert evaluate.main([out]) == 0
+    with open(path) as f:  # as if written before --runs existed: its default, so the same
+        older = json.load(f)
+    del older["arguments"]["runs"]
+    with open(path, "w") as f:
+        json.dump(older, f)
     assert evaluate.main([out]) == 0  # the same options again: rewritten
     with open(path) as f:
         first = f.read()
