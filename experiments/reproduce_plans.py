@@ -107,7 +107,12 @@ FAST_TABLE54 = (  # the measured program; its multiplier starts at 2 M env steps
     f"--sweep.cost {FAST_COST_MODES} --hparams.cost-limit 3 --hparams.lagrange-start 31250 "
     "--total-env-steps 6000000"
 )
-TABLE_5_5_GRID = "--safety-eval-samples 1 2 5 10 --safety-threshold 0.0 0.05 0.1 0.2 0.5"
+# Table 5.5's (n, delta) grid, played by the Safety Evaluation runs only (the others' numbers
+# do not change across it).
+TABLE_5_5_GRID = (
+    "--cost-modes safety_evaluation --safety-eval-samples 1 2 5 10 "
+    "--safety-threshold 0.0 0.05 0.1 0.2 0.5"
+)
 # reach_pixels_drq moved to Push / Barrier: the thesis' robot encoder of those tasks, their
 # 2 M env steps and final evaluation seeds.
 FAST_PUSH = (

@@ -80,6 +80,9 @@ class EvaluateArgs:
     """Evaluate only these runs (indices in config.json's run table); default: all. The
     others' episodes are not played, e.g. Table 5.5's grid on the safety_evaluation runs
     of a 12-run Table 5.4 program."""
+    cost_modes: tuple[str, ...] = ()
+    """Evaluate only the runs of these cost modes (instead of --runs), e.g.
+    safety_evaluation for Table 5.5's grid."""
     reward_type: Literal["dense", "sparse"] | None = None
     """Reward of the evaluation episodes (Fetch tasks); default: the run's. Only the
     reported return changes (observations, dynamics and success do not depend on it):
@@ -114,7 +117,7 @@ class EvaluateArgs:
 # The options that decide what an evaluation measures (not where or on how many devices).
 _DEFINING = (
     "step", "episodes", "eval_seed", "policy", "safety_eval_samples", "safety_threshold",
-    "reward_type", "best_actors", "runs",
+    "reward_type", "best_actors", "runs", "cost_modes",
 )
 
 
@@ -165,7 +168,18 @@ def _validate(args: EvaluateArgs) -> None:
 
 
 def _chosen_runs(args: EvaluateArgs, runs) -> list[int]:
-    """The run indices ``args.runs`` picks (all by default), checked against ``runs``."""
+    """The run indices ``args.runs`` or ``args.cost_modes`` pick (all by default),
+    checked against ``runs``."""
+    if args.runs and args.cost_modes:
+        raise ValueError("give --runs or --cost-modes, not both")
+    if args.cost_modes:
+        present = sorted({r.cost for r in runs})
+        unknown = [m for m in args.cost_modes if m not in present]
+        if unknown:
+            raise ValueError(
+                f"--cost-modes {unknown} not in {args.run}, whose runs have cost modes {present}"
+            )
+        return [i for i, r in enumerate(runs) if r.cost in args.cost_modes]
     if not args.runs:
         return list(range(len(runs)))
     chosen = [int(i) for i in args.runs]
@@ -207,7 +221,7 @@ def evaluate_run(
     best_only = restored.step < 0
     base, runs, state = restored.config, restored.runs, restored.state
     chosen = _chosen_runs(args, runs)
-    subset = None if len(chosen) == len(runs) and not args.runs else np.asarray(chosen)
+    subset = None if chosen == list(range(len(runs))) else np.asarray(chosen)
     runs = [runs[i] for i in chosen]
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
     if args.policy == "default":

@@ -433,8 +433,21 @@ def test_a_subset_of_runs_evaluates_as_in_the_whole_program(trained, tmp_path, c
         assert group["mean"] == pytest.approx(
             whole["by_cost_mode"]["safety_evaluation"]["mean"], abs=1e-5
         )
+    # By cost mode: the same runs, in run order.
+    by_mode = str(tmp_path / "mode.json")
+    assert evaluate.main([out, *grid, "--cost-modes", "safety_evaluation", "--out", by_mode]) == 0
+    with open(by_mode) as f:
+        for setting, part in zip(json.load(f)["settings"], results[1]["settings"], strict=True):
+            assert [r["index"] for r in setting["runs"]] == selector
+            rows = {r["index"]: r for r in part["runs"]}
+            assert all(_metrics(r) == _metrics(rows[r["index"]]) for r in setting["runs"])
     capsys.readouterr()
-    assert evaluate.main([out, "--runs", "0", "0", "--out", str(tmp_path / "bad.json")]) == 1
-    assert evaluate.main([out, "--runs", "9", "--out", str(tmp_path / "bad.json")]) == 1
+    bad = ["--out", str(tmp_path / "bad.json")]
+    assert evaluate.main([out, "--runs", "0", "0", *bad]) == 1
+    assert evaluate.main([out, "--runs", "9", *bad]) == 1
+    assert evaluate.main([out, "--cost-modes", "lagrangian", *bad]) == 1
+    assert evaluate.main([out, "--runs", "0", "--cost-modes", "reward", *bad]) == 1
     err = capsys.readouterr().err
     assert "--runs [9] must be distinct run indices" in err and "runs 0..3" in err
+    assert "--cost-modes ['lagrangian'] not in" in err and "'safety_evaluation'" in err
+    assert "not both" in err

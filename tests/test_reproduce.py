@@ -62,7 +62,8 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
         "safety_training safety_evaluation lagrangian --hparams.cost-limit 3 "
         "--hparams.lagrange-start 31250 --total-env-steps 6000000 "
         f"--out {out}/table54 --max-train-seconds 600",
-        f"python -m jaxsafe.evaluate {out}/table54 --safety-eval-samples 1 2 5 10 "
+        f"python -m jaxsafe.evaluate {out}/table54 --cost-modes safety_evaluation "
+        "--safety-eval-samples 1 2 5 10 "
         "--safety-threshold 0.0 0.05 0.1 0.2 0.5 --reward-type dense",
         f"python experiments/table54.py {out}/table54 --out {out}/table54.json",
     ]
