@@ -22,7 +22,7 @@ from bench_utils import device_info, write_json
 from flax import serialization
 
 from jaxsafe import program as program_lib
-from jaxsafe.eval_state import evaluation_tree
+from jaxsafe.eval_state import evaluation_tree, left_out
 
 
 def nbytes(tree) -> int:
@@ -34,10 +34,8 @@ def _agent_parts(agent) -> dict[str, int]:
     parts = {"params": 0, "optimiser": 0, "targets": 0}
 
     def walk(tree, key=""):
-        if key == "opt_state":
-            parts["optimiser"] += nbytes(tree)
-        elif key.endswith("_target"):
-            parts["targets"] += nbytes(tree)
+        if part := left_out(key):  # the evaluation state's own rule
+            parts[part] += nbytes(tree)
         elif isinstance(tree, dict):
             for k, v in tree.items():
                 walk(v, k)

@@ -30,13 +30,21 @@ from jaxsafe.logging import RunFileError, read_json, write_json
 EVALUATION_STATE_DIR = "evaluation_state"
 
 
+def left_out(key: str) -> str | None:
+    """What the agent-state field ``key`` is when the evaluation state leaves it out
+    (``"optimiser"`` or ``"targets"``), else None."""
+    if key == "opt_state":
+        return "optimiser"
+    return "targets" if key.endswith("_target") else None
+
+
 def _strip(tree: Any) -> Any:
     """The state dict ``tree`` without optimiser states, target networks and empty parts."""
     if not isinstance(tree, dict):
         return tree
     kept = {}
     for key, value in tree.items():
-        if key == "opt_state" or key.endswith("_target"):
+        if left_out(key):
             continue
         value = _strip(value)
         if value is None or (isinstance(value, dict) and not value):

@@ -75,11 +75,6 @@ def export_run(
             "name a new directory for the export"
         )
     restored = program_lib.restore_run(run, step=step)
-    reader = Checkpointer(os.path.join(run, "checkpoints"), read_only=True)
-    try:
-        meta = reader.read_meta(restored.step)
-    finally:
-        reader.close()
     os.makedirs(out, exist_ok=True)
     for name in sorted(os.listdir(run)):
         if name in COPIED_FILES or (name.startswith("evaluation") and name.endswith(".json")):
@@ -89,6 +84,11 @@ def export_run(
     if evaluation_only:
         EvaluationState(out).save(restored.step, restored.state, source=os.path.normpath(run))
         return restored.step
+    reader = Checkpointer(os.path.join(run, "checkpoints"), read_only=True)
+    try:  # the host metadata (evaluation history) goes with the checkpoint
+        meta = reader.read_meta(restored.step)
+    finally:
+        reader.close()
     writer = Checkpointer(os.path.join(out, "checkpoints"), max_to_keep=1, include_replay=False)
     try:
         kept = {k: v for k, v in meta.items() if k not in ("layout", "include_replay")}

@@ -354,19 +354,20 @@ def restore_for_actors(
     """:func:`restore_run`; for a run directory without checkpoints, its
     :class:`EvaluationState` (``jaxsafe.export --evaluation-only``) in a zero state, or,
     to act with its best actors (no ``step``), :func:`best_actors_only_run` (step -1)."""
-    if not rundir.has_checkpoint(run_dir) and EvaluationState(run_dir).exists():
-        store = EvaluationState(run_dir)
-        if step is not None and step != store.step():
+    checkpointed = rundir.has_checkpoint(run_dir)
+    store = EvaluationState(run_dir)
+    if not checkpointed and store.exists():
+        saved = store.step()
+        if step is not None and step != saved:
             raise FileNotFoundError(
-                f"{run_dir} holds only the evaluation state of env step {store.step()}, "
-                f"not {step}"
+                f"{run_dir} holds only the evaluation state of env step {saved}, not {step}"
             )
         zero = best_actors_only_run(
             run_dir, devices=devices, overrides=overrides, local=local, require_best=False
         )
         state = zero.program.sweep.place(store.restore_into(zero.state))
-        return RestoredRun(zero.program, state, store.step())
-    if best_actors and step is None and not rundir.has_checkpoint(run_dir):
+        return RestoredRun(zero.program, state, saved)
+    if best_actors and step is None and not checkpointed:
         return best_actors_only_run(run_dir, devices=devices, overrides=overrides, local=local)
     return restore_run(run_dir, step=step, devices=devices, overrides=overrides, local=local)
 
