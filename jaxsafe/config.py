@@ -86,8 +86,12 @@ FAST_REACH_HPARAMS = HyperparamsConfig(
 
 
 def _axes(self) -> dict[str, tuple[float, ...]]:
-    """The swept hyper-parameters and their values, in field order (not ``cost``)."""
-    return {k: tuple(v) for k, v in dataclasses.asdict(self).items() if k != "cost" and len(v) > 0}
+    """The swept hyper-parameters and their values, in field order (not ``cost``, ``zip``)."""
+    return {
+        k: tuple(v)
+        for k, v in dataclasses.asdict(self).items()
+        if k not in ("cost", "zip") and len(v) > 0
+    }
 
 
 _SWEEP_COST_HELP = """Cost modes trained side by side in one program (state and pixel
@@ -97,9 +101,17 @@ agents), e.g. ``reward safety_training safety_evaluation lagrangian``; replaces 
 ``safety_evaluation``: fixed at 0; ``lagrangian``: --hparams.init-lagrange/lagrange-lr),
 so those cannot be swept alongside. Empty: every run has ``--cost``."""
 
+_SWEEP_ZIP_HELP = """Pair the lists instead of crossing them: run i of the grid takes entry i of
+every list given (--sweep.cost included), so all of them must have the same length, and a
+cost mode may repeat. Example: --sweep.zip --sweep.cost reward reward lagrangian
+--sweep.cost-weight 2 4 1 --sweep.init-lagrange 0 0 2 trains 3 settings (x --seeds),
+where the crossed grid would train 12. A value that a run's cost mode fixes may be given
+as that fixed value (reward: init-lagrange 0)."""
+
 SweepConfig = dataclasses.make_dataclass(
     "SweepConfig",
     [("cost", Annotated[tuple[CostMode, ...], tyro.conf.arg(help=_SWEEP_COST_HELP)], field(default=()))]
+    + [("zip", Annotated[bool, tyro.conf.arg(help=_SWEEP_ZIP_HELP)], field(default=False))]
     + [
         (
             h.name,
@@ -116,7 +128,8 @@ SweepConfig = dataclasses.make_dataclass(
     Example: ``--sweep.critic-lr 1e-4 3e-4 --sweep.gamma 0.95 0.99`` with ``--seeds 3``
     trains 2 x 2 x 3 = 12 agents (seed-major: run index = seed_index * grid + grid_index).
     An empty list keeps the value of ``--hparams.*``. ``--sweep.cost`` is the grid's
-    first (slowest) axis.
+    first (slowest) axis. ``--sweep.zip`` pairs the lists instead (entry i of each is
+    setting i), for grids that are not a product.
     """,
         "axes": _axes,
     },

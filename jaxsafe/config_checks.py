@@ -117,13 +117,17 @@ def validate_flat(fields: dict[str, Any]) -> None:
             raise ValueError(
                 f"unknown cost mode(s) {unknown} in sweep.cost; choose from {list(COST_MODES)}"
             )
-        if len(set(config.sweep.cost)) != len(config.sweep.cost):
-            raise ValueError(f"sweep.cost lists a cost mode twice: {list(config.sweep.cost)}")
+        if len(set(config.sweep.cost)) != len(config.sweep.cost) and not config.sweep.zip:
+            raise ValueError(
+                f"sweep.cost lists a cost mode twice: {list(config.sweep.cost)} (with "
+                "--sweep.zip a mode may repeat, paired with other values)"
+            )
         if config.cost != "none":
             raise ValueError(
                 f"cost={config.cost!r} and sweep.cost={list(config.sweep.cost)} both set the "
                 "cost mode; give the modes with --sweep.cost only (leave --cost at none)"
             )
+    _validate_zip(config.sweep)
     positive = [
         "num_envs",
         "total_env_steps",
@@ -290,6 +294,31 @@ def _validate_ranges(config: SimpleNamespace) -> None:
                 raise ValueError(
                     f"{prefix}.{flag} {' '.join(f'{v:g}' for v in bad)}: {name} {allowed}"
                 )
+
+
+def _validate_zip(sweep) -> None:
+    """``--sweep.zip``: every list given (cost modes included) has one length, and no
+    setting appears twice."""
+    if not sweep.zip:
+        return
+    lists = {f"--sweep.{k.replace('_', '-')}": v for k, v in sweep.axes().items()}
+    if sweep.cost:
+        lists = {"--sweep.cost": sweep.cost, **lists}
+    if not lists:
+        raise ValueError("--sweep.zip pairs the --sweep.* lists, but none is given")
+    lengths = {name: len(values) for name, values in lists.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(
+            f"--sweep.zip pairs the lists entry by entry, so they need one length; got "
+            f"{', '.join(f'{name} {n}' for name, n in lengths.items())}"
+        )
+    settings = list(zip(*lists.values(), strict=True))
+    repeated = sorted({s for s in settings if settings.count(s) > 1})
+    if repeated:
+        raise ValueError(
+            f"--sweep.zip lists the setting {dict(zip(lists, repeated[0], strict=True))} "
+            "twice; each setting trains once per seed (--seeds for repeats)"
+        )
 
 
 def _validate_init_policy(config) -> None:

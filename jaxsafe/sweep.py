@@ -4,7 +4,8 @@ A run table is ``seeds x grid`` flattened seed-major (run ``r = seed_index * G +
 grid_index``); every run gets the key ``PRNGKey(seed)`` (``TrainConfig.run_seeds``) (runs with
 the same seed index share it: common random numbers across the grid) and its own
 hyper-parameters. With ``--sweep.cost`` the grid is ``cost modes x hyper-parameter grid``
-(cost the slowest axis, ``grid_index = cost_index * G_h + h``); the agent then runs its
+(cost the slowest axis, ``grid_index = cost_index * G_h + h``; with ``--sweep.zip`` the
+lists are paired instead, :func:`grid_points`); the agent then runs its
 ``per_run`` cost mode, and each run's mode enters as the traced hyper-parameters of
 ``AlgoSpec.cost_mode_hyperparams`` (for the state and pixel agents:
 ``jaxsafe.algos.hyperparams.COST_MODE_HYPERPARAMS``). :func:`make_sweep` wraps ``init``/``train_chunk`` of
@@ -90,18 +91,36 @@ def setting_of(run_name: str) -> str:
     return run_name.partition(",")[2]
 
 
-def make_runs(config: TrainConfig) -> list[Run]:
-    """The run table of ``config`` (seeds x cost modes x grid, seed-major)."""
+def grid_points(config: TrainConfig) -> list[tuple[str, dict[str, float]]]:
+    """The settings of one seed, in run order: ``(cost mode, swept values)`` each.
+
+    Crossed (the default): cost modes x the product of the hyper-parameter lists, cost the
+    slowest axis. With ``--sweep.zip``: entry i of every list is setting i (the lengths are
+    checked by :func:`jaxsafe.config_checks.validate_flat`).
+    """
     axes = config.sweep.axes()
     names = list(axes)
-    grid = [dict(zip(names, values, strict=True)) for values in itertools.product(*axes.values())]
     swept = bool(config.sweep.cost)
+    if config.sweep.zip:
+        length = len(config.sweep.cost) if swept else len(next(iter(axes.values())))
+        costs = config.sweep.cost if swept else (config.agent.cost,) * length
+        columns = list(zip(*axes.values(), strict=True)) if axes else [()] * length
+        return [
+            (cost, dict(zip(names, values, strict=True)))
+            for cost, values in zip(costs, columns, strict=True)
+        ]
+    grid = [dict(zip(names, values, strict=True)) for values in itertools.product(*axes.values())]
     costs = config.sweep.cost if swept else (config.agent.cost,)
+    return [(cost, point) for cost in costs for point in grid]
+
+
+def make_runs(config: TrainConfig) -> list[Run]:
+    """The run table of ``config`` (seeds x settings of :func:`grid_points`, seed-major)."""
+    swept = bool(config.sweep.cost)
     runs = []
     for seed_index, seed in enumerate(config.run_seeds):
-        for cost in costs:
-            for point in grid:
-                runs.append(Run(len(runs), seed, seed_index, point, cost, swept))
+        for cost, point in grid_points(config):
+            runs.append(Run(len(runs), seed, seed_index, point, cost, swept))
     return runs
 
 
@@ -109,7 +128,8 @@ def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
     """Stacked traced hyper-parameters ``[S]`` (float32, not weak-typed).
 
     A run's values are, by precedence: its cost mode's fixed values (swept cost only),
-    its grid point, ``config.hparams``, its cost mode's defaults
+    its grid point (which may repeat a fixed value, not change it), ``config.hparams``,
+    its cost mode's defaults
     (:data:`jaxsafe.algos.hyperparams.COST_MODE_DEFAULTS`), the agent's defaults.
 
     Args:
@@ -135,7 +155,7 @@ def make_run_hyperparams(config: TrainConfig, runs: list[Run], spec: AlgoSpec):
         values = {**cost_mode_defaults(run.cost), **config.hparams.overrides(), **run.grid}
         if run.cost_swept:
             fixed = cost_mode_hyperparams(run.cost)
-            clash = sorted(set(run.grid) & set(fixed))
+            clash = sorted(k for k in set(run.grid) & set(fixed) if run.grid[k] != fixed[k])
             if clash:
                 raise ValueError(
                     f"--sweep.{clash[0].replace('_', '-')} cannot be combined with "

@@ -291,7 +291,7 @@ def test_cost_modes_match_the_agent():
     assert fields == sac_fields + ["autoencoder_lr"]
     configured = [name for name in fields if name not in hp.PER_RUN_HYPERPARAMS]
     assert [f.name for f in dataclasses.fields(HyperparamsConfig)] == configured
-    assert [f.name for f in dataclasses.fields(SweepConfig)] == ["cost"] + configured
+    assert [f.name for f in dataclasses.fields(SweepConfig)] == ["cost", "zip"] + configured
 
 
 def test_module_entry_point_help():
