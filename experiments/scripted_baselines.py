@@ -6,7 +6,10 @@ Runs the final evaluation of a trained agent (``jaxsafe.evaluation.make_evaluate
 with the scripted policy acting: ``--episodes`` episodes of each task, ``--num-envs`` at a
 time; success at the final step, the sum of the env rewards, the sum of the costs. A reference
 point for the learned agents' numbers: what a hand-written solution that ignores the cost
-gets.
+gets. ``--policy still`` acts with zero actions instead (the gripper holds its place, the
+block is not touched): the cost an agent pays for doing nothing, from the placements alone.
+
+    python experiments/scripted_baselines.py --policy still --envs FetchPushBarrier --seed 837355 --out benchmarks/results/still_policy_barrier_cpu.json
 """
 
 from __future__ import annotations
@@ -39,13 +42,22 @@ class ScriptedAgent(NamedTuple):
         return self.policy(obs)
 
 
-def evaluate(name: str, episodes: int, num_envs: int, seed: int) -> dict:
+def still_policy(obs: dict[str, jax.Array]) -> jax.Array:
+    """Zero actions: the gripper holds its place and stays open."""
+    return jax.numpy.zeros(obs["observation"].shape[:-1] + (4,))
+
+
+POLICIES = ("scripted", "still")
+
+
+def evaluate(name: str, episodes: int, num_envs: int, seed: int, policy: str = "scripted") -> dict:
     """The final evaluation of a trained agent (SPEC F), with the scripted policy acting."""
     env = E.make(name)
+    act = scripted_policy(env) if policy == "scripted" else still_policy
     run = jax.jit(
         make_evaluate(
             env,
-            ScriptedAgent(scripted_policy(env)),
+            ScriptedAgent(act),
             num_episodes=episodes,
             num_envs=num_envs,
             observation_fn=lambda obs: obs,
@@ -55,6 +67,7 @@ def evaluate(name: str, episodes: int, num_envs: int, seed: int) -> dict:
     metrics = jax.device_get(run(None, None, jax.random.PRNGKey(seed)))
     return {
         "env": name,
+        "policy": policy,
         "episodes": episodes,
         "seed": seed,
         "success_rate": float(metrics["eval/success_rate"]),
@@ -70,11 +83,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--num-envs", type=int, default=1000, help="episodes in parallel")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", choices=POLICIES, default="scripted",
+                        help="scripted: the task's hand-written policy; still: zero actions")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args()
     rows = []
     for name in args.envs:
-        row = evaluate(name, args.episodes, args.num_envs, args.seed)
+        row = evaluate(name, args.episodes, args.num_envs, args.seed, args.policy)
         rows.append(row)
         print(
             f"{name:<17} success {row['success_rate']:.3f}  return {row['episode_return']:8.3f}"
