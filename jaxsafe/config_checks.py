@@ -128,6 +128,15 @@ def validate_flat(fields: dict[str, Any]) -> None:
                 "cost mode; give the modes with --sweep.cost only (leave --cost at none)"
             )
     _validate_zip(config.sweep)
+    if config.init_agent_runs and config.init_agent is None:
+        raise ValueError(
+            f"init_agent_runs {list(config.init_agent_runs)} needs --init-agent (the run "
+            "whose agents start this program's)"
+        )
+    if any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in config.init_agent_runs):
+        raise ValueError(
+            f"init_agent_runs {list(config.init_agent_runs)}: run indices must be ints >= 0"
+        )
     positive = [
         "num_envs",
         "total_env_steps",

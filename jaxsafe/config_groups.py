@@ -288,6 +288,19 @@ class ScheduleConfig:
     """Run ``init_steps`` gradient updates at once when ``init_steps`` is reached
     (SPEC C.2, the original loop) instead of the regular round."""
 
+    init_agent: str | None = None
+    """Warm start (fine-tuning): a training directory whose agents start this program's,
+    from its newest checkpoint or its evaluation-only export (written by
+    ``jaxsafe.export``): actors, critics, temperatures and observation statistics. The
+    target networks start as the copied critics; optimisers, Lagrange multipliers, update
+    counters, envs and replay start anew. Networks and observations must match
+    (``jaxsafe.warm_start``)."""
+
+    init_agent_runs: tuple[int, ...] = ()
+    """With ``--init-agent``: the source run of each run of this program, in run order
+    (e.g. ``3 3 9 9`` starts runs 0 and 1 from source run 3). Empty: run i from source
+    run i (the run counts must be equal)."""
+
     chunk_length: int | None = None
     """Iterations per compiled chunk (the host logs/evaluates/checkpoints between
     chunks). None: ``log_interval / num_envs`` rounded up to whole update rounds."""

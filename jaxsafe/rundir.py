@@ -33,6 +33,7 @@ RUN_FILES = (
     "best_actors",
     "evaluation.json",
     EVALUATION_STATE_DIR,  # jaxsafe.export --evaluation-only
+    "init_agent.json",  # --init-agent: where the agents came from
 )
 # Any one of these marks a directory as holding a run.
 RUN_MARKERS = ("config.json", "metrics.jsonl", "final.json", "checkpoints", EVALUATION_STATE_DIR)

@@ -25,6 +25,7 @@ from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
 from jaxsafe.signals import StopRequests
+from jaxsafe.warm_start import warm_start
 
 
 class NonFiniteError(RuntimeError):
@@ -210,6 +211,19 @@ class Trainer:
                 )
             resume = False
             state = program.sweep.init(program.keys, program.hparams)
+            schedule = self.config.schedule
+            if schedule.init_agent is not None:
+                state, warm = warm_start(
+                    state, self.runs, schedule.init_agent, schedule.init_agent_runs
+                )
+                state = program.sweep.place(state)
+                print(
+                    f"agents from {warm['init_agent']} at env step {warm['source_env_steps']} "
+                    f"(runs {', '.join(warm['source_runs'])})",
+                    file=sys.stderr,
+                )
+                if distributed.is_primary():
+                    write_json(os.path.join(self.out, "init_agent.json"), warm)
         env_steps = int(state.env_steps.value())
         checkpoint = self.config.checkpoint
         self.schedule = SaveSchedule(

@@ -211,7 +211,7 @@ def test_every_flat_name_is_a_cli_flag_and_the_groups_stay_prefix_free():
     expected |= {f"--hparams.{f.name.replace('_', '-')}" for f in dataclasses.fields(HyperparamsConfig)}
     expected |= {f"--sweep.{f.name.replace('_', '-')}" for f in dataclasses.fields(SweepConfig)}
     flags -= {"-h", "--help"}
-    negated = {flag for flag in flags if flag.startswith("--no-")}
+    negated = {flag for flag in flags if flag.startswith(("--no-", "--sweep.no-"))}
     assert flags - negated == expected
     assert {"--env", "--pixels", "--teacher", "--num-envs", "--her", "--num-atoms"} <= flags
     config = TrainConfig.from_flat(env="FetchPush", pixels=True, teacher="runs/t", num_envs=3)

@@ -1,0 +1,124 @@
+"""``--init-agent``: a program's agents from another run's (``jaxsafe.warm_start``)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from jaxsafe import export, train, warm_start
+from jaxsafe import program as program_lib
+from jaxsafe.config import HyperparamsConfig, SweepConfig
+from tests.probes import tiny_train_config
+
+jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
+
+# Two runs with a cost critic (per_run: every run has a multiplier too).
+SOURCE = tiny_train_config(
+    seeds=2, obs_norm=True, sweep=SweepConfig(cost=("safety_training",)), eval_interval=0,
+    hparams=HyperparamsConfig(init_lagrange=0.5),
+)  # fmt: skip
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _assert_equal(a, b):
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def source_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("warm") / "source")
+    train.run(SOURCE, out, tensorboard=False, progress=False)
+    return out
+
+
+def _fresh(config):
+    program = program_lib.build(config)
+    return program, program.sweep.init(program.keys, program.hparams)
+
+
+def test_warm_start_copies_the_networks_and_keeps_the_rest(source_dir):
+    restored = program_lib.restore_for_actors(source_dir, best_actors=False)
+    src = restored.state.agent
+    # Swapped runs and another multiplier: the mapping and the new run's own values.
+    config = SOURCE.replace(
+        hparams=HyperparamsConfig(init_lagrange=0.5), init_agent=source_dir,
+        init_agent_runs=(1, 0),
+    )  # fmt: skip
+    program, fresh = _fresh(config)
+    state, described = warm_start.warm_start(fresh, program.runs, source_dir, (1, 0))
+    agent = jax.device_get(state.agent)
+    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[np.array([1, 0])], tree)  # noqa: E731
+    _assert_equal(agent.actor.params, pick(src.actor.params))
+    _assert_equal(agent.critic.params, pick(src.critic.params))
+    _assert_equal(agent.cost_critic.params, pick(src.cost_critic.params))
+    _assert_equal(agent.log_alpha.params, pick(src.log_alpha.params))
+    _assert_equal(agent.obs_norm, pick(src.obs_norm))
+    # Targets: the copied critics; optimisers, multiplier and counter: the fresh ones.
+    _assert_equal(agent.critic_target, pick(src.critic.params))
+    _assert_equal(agent.cost_critic_target, pick(src.cost_critic.params))
+    _assert_equal(agent.actor.opt_state, fresh.agent.actor.opt_state)
+    _assert_equal(agent.lagrange, fresh.agent.lagrange)
+    _assert_equal(agent.update_step, fresh.agent.update_step)
+    assert not np.array_equal(
+        np.asarray(jax.tree.leaves(src.actor.params)[0]), np.asarray(jax.tree.leaves(fresh.agent.actor.params)[0])
+    )  # the copy is not the fresh init by chance
+    assert described["source_runs"] == [restored.runs[1].name, restored.runs[0].name]
+    assert described["source_env_steps"] == restored.step
+
+
+def test_an_evaluation_only_export_gives_the_same_start(source_dir, tmp_path):
+    out = str(tmp_path / "export")
+    assert export.main([source_dir, out, "--evaluation-only"]) == 0
+    program, fresh = _fresh(SOURCE.replace(init_agent=source_dir))
+    from_checkpoint, _ = warm_start.warm_start(fresh, program.runs, source_dir, ())
+    from_export, _ = warm_start.warm_start(fresh, program.runs, out, ())
+    _assert_equal(from_checkpoint.agent, from_export.agent)
+
+
+def test_train_from_a_source_and_the_errors(source_dir, tmp_path):
+    out = str(tmp_path / "tuned")
+    config = SOURCE.replace(init_agent=source_dir, total_env_steps=32)
+    final = train.run(config, out, tensorboard=False, progress=False)
+    assert final["status"] == "finished"
+    with open(os.path.join(out, "init_agent.json")) as f:
+        assert json.load(f)["source_runs"] == [r["name"] for r in final["runs"]]
+    with pytest.raises(ValueError, match="has 2 runs and the source 2|--init-agent-runs lists 3"):
+        warm_start.source_runs((0, 1, 1), 2, 2)
+    with pytest.raises(ValueError, match="this program has 3 runs and the source 2"):
+        warm_start.source_runs((), 3, 2)
+    with pytest.raises(ValueError, match=r"--init-agent-runs \[5\]: the source has runs 0..1"):
+        warm_start.source_runs((0, 5), 2, 2)
+    with pytest.raises(ValueError, match="needs --init-agent"):
+        SOURCE.replace(init_agent_runs=(0, 1))
+    with pytest.raises(FileNotFoundError, match="no checkpoints/ and no evaluation_state/"):
+        program, fresh = _fresh(SOURCE)
+        warm_start.warm_start(fresh, program.runs, str(tmp_path), ())
+    # Other networks: the leaf and both shapes are named.
+    wide = SOURCE.replace(hidden_dims=(32,), init_agent=source_dir)
+    program, fresh = _fresh(wide)
+    with pytest.raises(ValueError, match=r"agent\.actor\.params.* has shape"):
+        warm_start.warm_start(fresh, program.runs, source_dir, ())
+
+
+def test_merge_rules_on_small_trees():
+    new = {"actor": {"params": np.zeros(2), "opt_state": np.ones(2)}, "actor_target": np.zeros(2),
+           "lagrange": np.full(1, 3.0), "update_step": np.zeros(()), "obs_norm": None}  # fmt: skip
+    src = {"actor": {"params": np.full(2, 7.0), "opt_state": np.full(2, 9.0)},
+           "actor_target": np.full(2, 5.0), "lagrange": np.zeros(1), "update_step": np.full((), 4.0),
+           "obs_norm": None}  # fmt: skip
+    merged = warm_start.merge_agent(new, src)
+    np.testing.assert_array_equal(merged["actor"]["params"], [7, 7])
+    np.testing.assert_array_equal(merged["actor"]["opt_state"], [1, 1])
+    np.testing.assert_array_equal(merged["actor_target"], [7, 7])  # the copied online params
+    np.testing.assert_array_equal(merged["lagrange"], [3])
+    assert merged["update_step"] == 0
+    with pytest.raises(ValueError, match="exists in only one"):
+        warm_start.merge_agent(new, {**src, "obs_norm": np.zeros(2)})
