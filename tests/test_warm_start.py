@@ -122,3 +122,20 @@ def test_merge_rules_on_small_trees():
     assert merged["update_step"] == 0
     with pytest.raises(ValueError, match="exists in only one"):
         warm_start.merge_agent(new, {**src, "obs_norm": np.zeros(2)})
+
+
+def test_a_warm_start_without_updates_evaluates_as_its_source(tmp_path):
+    """No gradient update runs (every env step is a warm-up step), so the final evaluation
+    acts with the copied actors and equals the source's, run by run. (Without --obs-norm:
+    the statistics would move with the new run's observations.)"""
+    plain = SOURCE.replace(obs_norm=False)
+    source_dir = str(tmp_path / "plain")
+    source = train.run(plain, source_dir, tensorboard=False, progress=False)
+    config = plain.replace(init_agent=source_dir, total_env_steps=16, init_steps=64)
+    with pytest.raises(ValueError, match="obs_norm"):  # one side normalises its inputs
+        train.run(config.replace(obs_norm=True), str(tmp_path / "other"), tensorboard=False,
+                  progress=False)  # fmt: skip
+    final = train.run(config, str(tmp_path / "same"), tensorboard=False, progress=False)
+    for ours, theirs in zip(final["runs"], source["runs"], strict=True):
+        for key in ("eval/success_rate", "eval/episode_return", "eval/episode_cost"):
+            assert ours[key] == pytest.approx(theirs[key], rel=1e-6, abs=1e-6), key
