@@ -177,6 +177,12 @@ def run(
         {"config": to_dict(config), "out": out, "devices": devices, "resume": resume},  # fmt: skip
         "flags (config, --out, --devices, --resume)",
     )
+    init_agent = config.schedule.init_agent
+    if init_agent is not None and os.path.abspath(init_agent) == os.path.abspath(out):
+        raise rundir.RunDirError(
+            f"--init-agent {init_agent} is --out itself; the new run would replace its source "
+            "(write it to another directory)"
+        )
     # Before anything is built: a refused --out costs nothing (process 0 removes files).
     rundir.prepare(out, resume=resume, overwrite=overwrite, remove=distributed.is_primary())
     distributed.barrier("jaxsafe_run_directory_prepared")

@@ -12,6 +12,7 @@ import pytest
 from jaxsafe import export, train, warm_start
 from jaxsafe import program as program_lib
 from jaxsafe.config import HyperparamsConfig, SweepConfig
+from jaxsafe.rundir import RunDirError
 from tests.probes import tiny_train_config
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -90,6 +91,9 @@ def test_train_from_a_source_and_the_errors(source_dir, tmp_path):
     assert final["status"] == "finished"
     with open(os.path.join(out, "init_agent.json")) as f:
         assert json.load(f)["source_runs"] == [r["name"] for r in final["runs"]]
+    with pytest.raises(RunDirError, match="is --out itself"):
+        train.run(config, source_dir, overwrite=True, tensorboard=False, progress=False)
+    assert os.path.exists(os.path.join(source_dir, "final.json"))
     with pytest.raises(ValueError, match="has 2 runs and the source 2|--init-agent-runs lists 3"):
         warm_start.source_runs((0, 1, 1), 2, 2)
     with pytest.raises(ValueError, match="this program has 3 runs and the source 2"):
