@@ -99,3 +99,26 @@ def test_zip_flag_through_the_cli(tmp_path):
     from jaxsafe.config import from_dict, to_dict
 
     assert from_dict(to_dict(config)).sweep == config.sweep
+
+
+def test_a_zipped_program_trains_and_reports_each_setting(tmp_path):
+    config = TINY.replace(seeds=1, sweep=ZIPPED)
+    final = train.run(config, str(tmp_path / "zip"), tensorboard=False, progress=False)
+    assert [r["name"] for r in final["runs"]] == [r.name for r in sweep.make_runs(config)]
+    assert list(final["by_setting"]) == [
+        "cost=reward,cost_weight=2,init_lagrange=0",
+        "cost=reward,cost_weight=4,init_lagrange=0",
+        "cost=lagrangian,cost_weight=1,init_lagrange=2",
+        "cost=lagrangian,cost_weight=1,init_lagrange=4",
+    ]
+    assert set(final["by_cost_mode"]) == {"reward", "lagrangian"}
+    # Table 5.4 gets one row per setting of each mode.
+    from experiments import table54
+
+    rows = [row["row"] for row in table54.table_5_4([final])]
+    assert rows == [
+        "Reward Based, cost_weight=2,init_lagrange=0",
+        "Reward Based, cost_weight=4,init_lagrange=0",
+        "Lagrangian (not in the thesis), cost_weight=1,init_lagrange=2",
+        "Lagrangian (not in the thesis), cost_weight=1,init_lagrange=4",
+    ]
