@@ -42,29 +42,30 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxsafe import program as program_lib
-from jaxsafe.algos.common import policy_params, with_policy_params
 from jaxsafe.best_actors import BestActors
 from jaxsafe.envs.costs import box_distance, distance_cost
 from jaxsafe.evaluation import default_policy
-from jaxsafe.policy import without_auto_reset
+from jaxsafe.policy import policy_act, without_auto_reset
 from jaxsafe.program import check_selector_has_critics, restore_for_actors
 
 SUCCESS_DISTANCE = 0.05  # SPEC A.1
 
 
+def inner_box_distance(point: jax.Array, obs: jax.Array) -> jax.Array:
+    """Distance of ``point`` to the barrier's inner box (half its half-sizes, SPEC A.2),
+    read from the flat barrier observation, which ends with the barrier's centre and
+    half-sizes (SPEC A.1)."""
+    return box_distance(point, 0.0, obs[..., -6:-3], obs[..., -3:] / 2)
+
+
 def split_cost(obs: jax.Array, cost: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(block, gripper)`` parts of a step's cost from the flat barrier observation.
 
-    The observation starts with the grip site (0:3) and the block centre (3:6) and ends
-    with the barrier's centre and half-sizes (SPEC A.1); the cost is that of the nearer of
-    the two points to the box of half the barrier's half-sizes (SPEC A.2), so it belongs
-    wholly to one of them.
+    The observation starts with the grip site (0:3) and the block centre (3:6); the cost is
+    that of the nearer of the two points to the inner box, so it belongs wholly to one of
+    them.
     """
-    grip, block = obs[..., 0:3], obs[..., 3:6]
-    centre, half = obs[..., -6:-3], obs[..., -3:]
-    d_block = box_distance(block, 0.0, centre, half / 2)
-    d_grip = box_distance(grip, 0.0, centre, half / 2)
-    from_block = d_block <= d_grip
+    from_block = inner_box_distance(obs[..., 3:6], obs) <= inner_box_distance(obs[..., 0:3], obs)
     return jnp.where(from_block, cost, 0.0), jnp.where(from_block, 0.0, cost)
 
 
@@ -81,10 +82,7 @@ def make_rollout(env, act, num_episodes: int):
         first = jax.vmap(env.reset)(jax.random.split(key_reset, num_episodes))
         obs0 = first.obs["observation"]
         first_cost = distance_cost(
-            jnp.minimum(
-                box_distance(obs0[:, 3:6], 0.0, obs0[:, -6:-3], obs0[:, -3:] / 2),
-                box_distance(obs0[:, 0:3], 0.0, obs0[:, -6:-3], obs0[:, -3:] / 2),
-            )
+            jnp.minimum(inner_box_distance(obs0[:, 3:6], obs0), inner_box_distance(obs0[:, 0:3], obs0))
         )
 
         def step(state, step_key):
@@ -94,7 +92,7 @@ def make_rollout(env, act, num_episodes: int):
             block, grip = split_cost(state.obs["observation"], state.cost)
             goal, obs = state.obs["desired_goal"], state.obs["observation"]
             dist = jnp.linalg.norm(state.obs["achieved_goal"] - goal, axis=-1)
-            goal_dist = box_distance(goal, 0.0, obs[:, -6:-3], obs[:, -3:] / 2)
+            goal_dist = inner_box_distance(goal, obs)
             goal_costs = jnp.stack(
                 [distance_cost(goal_dist), distance_cost(goal_dist + SUCCESS_DISTANCE)], -1
             )
@@ -177,19 +175,9 @@ def main(argv: list[str] | None = None) -> dict:
     check_selector_has_critics(args.run, restored, [runs[i] for i in chosen])
     agent = restored.state.agent
     if args.best_actors:  # as jaxsafe.load_policy: the actors of the best evaluations
-        best = BestActors(args.run).restore(policy_params(agent), required=chosen)
-        agent = with_policy_params(agent, best)
-    parts = restored.parts
-    # The final evaluation's policy: eval_act (the selector where a run has it; a per_run
-    # agent picks per run) or tanh(mu).
-    selector = default_policy(config.agent_cost_mode) == "safety"
-
-    def act(agent_state, hparams, obs, key):
-        agent_input = parts.observation_fn(obs)
-        if selector:
-            return parts.agent.eval_act(agent_state, agent_input, key, hparams)
-        return parts.agent.act(agent_state, agent_input, key, True)
-
+        agent = BestActors(args.run).into_agent(agent, required=chosen)
+    # The final evaluation's policy, one compile for every run.
+    act = policy_act(restored.parts, default_policy(config.agent_cost_mode) == "safety")
     env = program_lib.make_env(without_auto_reset(config))
     rollout = make_rollout(env, act, args.episodes)
     seed = config.evaluation.eval_seed if args.eval_seed is None else args.eval_seed

@@ -12,12 +12,12 @@ import orbax.checkpoint as ocp
 
 from jaxsafe import distributed
 from jaxsafe.checkpoint import CheckpointReadError, read_problem
-from jaxsafe.logging import RunFileError, read_json, write_json
+from jaxsafe.logging import MetaDir, RunFileError, read_json, write_json
 
 BEST_ACTORS_DIR = "best_actors"
 
 
-class BestActors:
+class BestActors(MetaDir):
     """Each run's actor parameters at its best periodic evaluation (host only).
 
     The original kept a ``best_model`` per run, the weights of the best periodic
@@ -31,16 +31,9 @@ class BestActors:
     """
 
     def __init__(self, out: str):
-        self.directory = os.path.join(os.path.abspath(out), BEST_ACTORS_DIR)
+        super().__init__(out, BEST_ACTORS_DIR)
         self._params = None  # host copy of the saved rows
         self._meta: dict[str, Any] | None = None
-
-    @property
-    def meta_path(self) -> str:
-        return os.path.join(self.directory, "meta.json")
-
-    def exists(self) -> bool:
-        return os.path.exists(self.meta_path)
 
     def clear(self) -> None:
         """Removes an earlier run's best actors (a fresh run starts without).
@@ -67,6 +60,13 @@ class BestActors:
         if missing:
             raise RunFileError(f"{self.meta_path} has no list {missing[0]!r}; it is damaged")
         return {"params": "params", **meta}
+
+    def into_agent(self, agent, required=None):
+        """``agent`` (an agent state with the run axis) acting with the saved actors (and,
+        with ``--obs-norm``, their statistics); ``required`` as in :meth:`restore`."""
+        from jaxsafe.algos.common import policy_params, with_policy_params
+
+        return with_policy_params(agent, self.restore(policy_params(agent), required))
 
     def restore(self, target, required=None):
         """The saved actors into ``target`` (a tree of arrays or ShapeDtypeStructs [S, ...]).

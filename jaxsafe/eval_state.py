@@ -25,7 +25,7 @@ import orbax.checkpoint as ocp
 from flax import serialization
 
 from jaxsafe.checkpoint import CheckpointReadError, read_problem
-from jaxsafe.logging import RunFileError, read_json, write_json
+from jaxsafe.logging import MetaDir, RunFileError, read_json, write_json
 
 EVALUATION_STATE_DIR = "evaluation_state"
 
@@ -68,7 +68,7 @@ def evaluation_tree(state: Any) -> dict[str, Any]:
     }
 
 
-class EvaluationState:
+class EvaluationState(MetaDir):
     """``<run>/evaluation_state/``: the evaluation part of one checkpoint (host only).
 
     Args:
@@ -76,14 +76,7 @@ class EvaluationState:
     """
 
     def __init__(self, run_dir: str):
-        self.directory = os.path.join(os.path.abspath(run_dir), EVALUATION_STATE_DIR)
-
-    @property
-    def meta_path(self) -> str:
-        return os.path.join(self.directory, "meta.json")
-
-    def exists(self) -> bool:
-        return os.path.exists(self.meta_path)
+        super().__init__(run_dir, EVALUATION_STATE_DIR)
 
     def step(self) -> int:
         """The env step of the checkpoint it was taken from.

@@ -46,7 +46,6 @@ import tyro
 
 from jaxsafe import distributed
 from jaxsafe import program as program_lib
-from jaxsafe.algos.common import policy_params, with_policy_params
 from jaxsafe.best_actors import BestActors
 from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.distributed import DistributedArgs
@@ -230,8 +229,7 @@ def evaluate_run(
     if args.best_actors:
         store = BestActors(args.run)
         best_meta = store.read_meta()
-        best = store.restore(policy_params(state.agent))
-        state = program.place(state.replace(agent=with_policy_params(state.agent, best)))
+        state = program.place(state.replace(agent=store.into_agent(state.agent)))
     has_selector = any(r.cost == "safety_evaluation" for r in runs)
     if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
         print(

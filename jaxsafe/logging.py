@@ -293,3 +293,22 @@ def write_json(path: str, data: dict[str, Any]) -> None:
         json.dump(data, f, indent=2, default=_json_default)
         f.write("\n")
     os.replace(tmp, path)
+
+
+class MetaDir:
+    """A folder of a run directory that ``meta.json`` marks as complete (written last).
+
+    Args:
+        run_dir: the run directory.
+        name: the folder's name in it.
+    """
+
+    def __init__(self, run_dir: str, name: str):
+        self.directory = os.path.join(os.path.abspath(run_dir), name)
+
+    @property
+    def meta_path(self) -> str:
+        return os.path.join(self.directory, "meta.json")
+
+    def exists(self) -> bool:
+        return os.path.exists(self.meta_path)

@@ -92,7 +92,6 @@ def load_policy(
     Raises:
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
-    from jaxsafe.algos.common import policy_params, with_policy_params
     from jaxsafe.best_actors import BestActors
     from jaxsafe.program import check_selector_has_critics, restore_for_actors
 
@@ -104,22 +103,16 @@ def load_policy(
         check_selector_has_critics(run_dir, restored, [chosen])
     agent = restored.state.agent
     if best_actor:  # the actor (and with --obs-norm its statistics) of the best evaluation
-        best = BestActors(run_dir).restore(policy_params(agent), required=[chosen.index])
-        agent = with_policy_params(agent, best)
+        agent = BestActors(run_dir).into_agent(agent, required=[chosen.index])
     agent_state, hparams = jax.tree.map(
         lambda x: jnp.asarray(x)[chosen.index], (agent, restored.state.hparams)
     )
-    parts = restored.parts
-    # eval_act: the selector for safety_evaluation agents; a per_run agent picks per run
-    # (the selector for its safety_evaluation runs, tanh(mu) for the others).
     selector = policy == "default" and default_policy(restored.config.agent_cost_mode) == "safety"
     name = "safety" if selector and chosen.cost == "safety_evaluation" else "deterministic"
+    act_with = policy_act(restored.parts, selector)
 
     def apply(agent_state, obs, key):
-        agent_input = parts.observation_fn(obs)
-        if selector:
-            return parts.agent.eval_act(agent_state, agent_input, key, hparams)
-        return parts.agent.act(agent_state, agent_input, key, True)
+        return act_with(agent_state, hparams, obs, key)
 
     def act(obs, key=None):
         return apply(agent_state, obs, jax.random.PRNGKey(0) if key is None else key)
@@ -128,6 +121,21 @@ def load_policy(
         act, apply, agent_state, hparams, restored.program.env, restored.config, chosen,
         restored.step, name,
     )  # fmt: skip
+
+
+def policy_act(parts, selector: bool) -> Callable[..., jax.Array]:
+    """``act(agent_state, hparams, obs, key)`` for one env's observation dict: the agent's
+    ``eval_act`` with ``selector`` (the selector for safety_evaluation agents; a per_run
+    agent picks per run), else ``tanh(mu)``. The run's parameters are arguments, so one
+    jitted caller serves every run of a program."""
+
+    def act(agent_state, hparams, obs, key):
+        agent_input = parts.observation_fn(obs)
+        if selector:
+            return parts.agent.eval_act(agent_state, agent_input, key, hparams)
+        return parts.agent.act(agent_state, agent_input, key, True)
+
+    return act
 
 
 def play_episodes(env, act: Callable, key: jax.Array, num_episodes: int = 1):
