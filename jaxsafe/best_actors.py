@@ -11,7 +11,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxsafe import distributed
-from jaxsafe.checkpoint import CheckpointReadError, read_problem
+from jaxsafe.checkpoint import restore_tree
 from jaxsafe.logging import MetaDir, RunFileError, read_json, write_json
 
 BEST_ACTORS_DIR = "best_actors"
@@ -81,19 +81,10 @@ class BestActors(MetaDir):
         never = [i for i in runs if meta["score"][i] is None]
         if never:
             raise ValueError(f"runs {never} in {self.directory} have no evaluated best actor yet")
-        abstract = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
-            target,
-        )
-        checkpointer = ocp.StandardCheckpointer()
-        try:
-            params = checkpointer.restore(os.path.join(self.directory, meta["params"]), abstract)
-        except Exception as error:  # orbax/tensorstore: ValueError, OSError, ...
-            raise CheckpointReadError(
-                f"best actors {self.directory}/{meta['params']}: {read_problem(error)}"
-            ) from error
-        finally:
-            checkpointer.close()
+        params = restore_tree(
+            os.path.join(self.directory, meta["params"]), target,
+            f"best actors {self.directory}/{meta['params']}",
+        )  # fmt: skip
         self._params = distributed.to_host(params)
         self._meta = meta
         return params

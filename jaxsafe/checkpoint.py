@@ -72,6 +72,27 @@ def read_problem(error: BaseException) -> str:
     return f"{type(error).__name__}: {first}"
 
 
+def restore_tree(path: str, target: Any, what: str) -> Any:
+    """The orbax tree at ``path`` restored into the layout of ``target`` (arrays or
+    ShapeDtypeStructs; their shardings are kept), for a folder written with
+    ``ocp.StandardCheckpointer``.
+
+    Raises:
+        CheckpointReadError: ``what`` (named in the message) cannot be read or does not fit.
+    """
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+        target,
+    )
+    checkpointer = ocp.StandardCheckpointer()
+    try:
+        return checkpointer.restore(path, abstract)
+    except Exception as error:  # orbax/tensorstore: ValueError, OSError, ...
+        raise CheckpointReadError(f"{what}: {read_problem(error)}") from error
+    finally:
+        checkpointer.close()
+
+
 def _is_empty(leaf) -> bool:
     return int(np.prod(np.shape(leaf))) == 0
 

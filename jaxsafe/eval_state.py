@@ -20,11 +20,10 @@ from __future__ import annotations
 import os
 from typing import Any
 
-import jax
 import orbax.checkpoint as ocp
 from flax import serialization
 
-from jaxsafe.checkpoint import CheckpointReadError, read_problem
+from jaxsafe.checkpoint import restore_tree
 from jaxsafe.logging import MetaDir, RunFileError, read_json, write_json
 
 EVALUATION_STATE_DIR = "evaluation_state"
@@ -109,19 +108,10 @@ class EvaluationState(MetaDir):
         Raises:
             CheckpointReadError: the files cannot be read, or do not fit the layout.
         """
-        target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
-            evaluation_tree(state),
-        )
-        checkpointer = ocp.StandardCheckpointer()
-        try:
-            saved = checkpointer.restore(os.path.join(self.directory, "state"), target)
-        except Exception as error:  # orbax/tensorstore: ValueError, OSError, ...
-            raise CheckpointReadError(
-                f"evaluation state {self.directory}: {read_problem(error)}"
-            ) from error
-        finally:
-            checkpointer.close()
+        saved = restore_tree(
+            os.path.join(self.directory, "state"), evaluation_tree(state),
+            f"evaluation state {self.directory}",
+        )  # fmt: skip
         agent = serialization.from_state_dict(
             state.agent, _merge(serialization.to_state_dict(state.agent), saved["agent"])
         )
