@@ -7,8 +7,8 @@
   trained parameter set with an Adam whose learning rate is traced (sweepable).
 * :func:`polyak_update`, :func:`soft_update`: the soft target updates.
 * :func:`apply_critic_step`, :func:`apply_actor_step`, :func:`apply_target_step`,
-  :func:`actor_objective`, :func:`make_alpha_loss`, :func:`training_reward`: the steps of
-  one SAC update (SPEC C.2) that state and pixel SAC share; :func:`eval_action`, the
+  :func:`actor_objective`, :func:`make_alpha_loss`, :func:`training_reward`,
+  :func:`cost_scale_at`: the steps of one SAC update (SPEC C.2) that state and pixel SAC share; :func:`eval_action`, the
   choice of the evaluation action, and :func:`check_cost_mode`, the static cost-mode
   checks, are shared too (with them every agent supports every cost mode, ``per_run``
   included).
@@ -303,14 +303,15 @@ def apply_critic_step(
     return apply_gradients(tx, learner, grads, learning_rate)
 
 
-def training_reward(config, batch: Transition, hparams) -> jax.Array:
-    """The reward of the critic target for ``config.cost_mode`` (:func:`safety.compose_reward`)."""
+def training_reward(config, batch: Transition, hparams, cost_scale=1.0) -> jax.Array:
+    """The reward of the critic target for ``config.cost_mode`` (:func:`safety.compose_reward`),
+    with ``cost_weight`` times ``cost_scale`` (:func:`cost_scale_at`)."""
     return safety.compose_reward(
         batch.reward.astype(jnp.float32),
         batch.cost.astype(jnp.float32),
         batch.teacher_reward.astype(jnp.float32),
         reward_weight=hparams.reward_weight,
-        cost_weight=hparams.cost_weight,
+        cost_weight=hparams.cost_weight * cost_scale,
         cost_mode=config.cost_mode,
         use_teacher_reward=config.use_teacher_reward,
         cost_shaping=hparams.cost_shaping,
@@ -348,21 +349,32 @@ def apply_target_step(config, state, critic_target: Params, cost_critic, hparams
     return critic_target, cost_critic_target
 
 
-def actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier) -> jax.Array:
-    """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3).
+def actor_objective(
+    config, alpha, log_prob, q_pi, cost_q_pi, multiplier, cost_scale=1.0
+) -> jax.Array:
+    """``mean(a log pi - min Q (+ k max QC | + k lambda max QC))`` (SPEC C.2/C.3).
 
-    ``+ max QC`` for ``safety_training``; ``+ lambda max QC`` for ``lagrangian`` (over
-    ``1 + lambda`` with ``config.lagrange_normalize``) and ``per_run`` (never
-    normalised); shapes ``[B] -> []``.
+    ``+ k max QC`` for ``safety_training``; ``+ k lambda max QC`` for ``lagrangian`` (over
+    ``1 + k lambda`` with ``config.lagrange_normalize``) and ``per_run`` (never
+    normalised); ``k`` is :func:`cost_scale_at` (1 unless ``--hparams.cost-scale``);
+    shapes ``[B] -> []``.
     """
     per_sample = alpha * log_prob - q_pi
     if config.cost_mode == "safety_training":
-        per_sample = per_sample + cost_q_pi
+        per_sample = per_sample + cost_scale * cost_q_pi
     elif config.cost_mode in LAGRANGE_MODES:
-        per_sample = per_sample + multiplier * cost_q_pi
+        penalty = cost_scale * multiplier
+        per_sample = per_sample + penalty * cost_q_pi
         if config.lagrange_normalize:
-            per_sample = per_sample / (1.0 + multiplier)
+            per_sample = per_sample / (1.0 + penalty)
     return jnp.mean(per_sample)
+
+
+def cost_scale_at(hparams, update_step: jax.Array) -> jax.Array:
+    """The factor on the cost's training weight at this update: ``hparams.cost_scale``
+    from update ``hparams.cost_scale_start`` on, 1 before (float32[])."""
+    started = update_step >= hparams.cost_scale_start
+    return jnp.where(started, hparams.cost_scale, 1.0).astype(jnp.float32)
 
 
 def eval_action(

@@ -120,6 +120,17 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         resume_value=1.0,  # before it, the target held the whole term in every cost mode
     ),
     Hyperparameter(
+        "cost_scale", 1.0, "Factor on the cost's weight in training from update "
+        "cost_scale_start on: it multiplies cost_weight in the shaped reward (reward runs) "
+        "and the cost term of the actor loss (safety_training's max QC; the Lagrangian's "
+        "multiplier, which the controller still learns unscaled). 1: no change; a penalty "
+        "that grows once the task is found, e.g. 4 after 25000 updates.",
+    ),
+    Hyperparameter(
+        "cost_scale_start", 0.0, "Gradient updates before cost_scale applies (0: from the "
+        "first update).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),

@@ -83,6 +83,7 @@ from jaxsafe.algos.common import (
     apply_actor_step,
     apply_critic_step,
     apply_target_step,
+    cost_scale_at,
     eval_action,
     init_learner,
     make_adam,
@@ -209,7 +210,15 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         return drq.multi_view_twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(
-        actor_params, critic_params, cost_critic_params, alpha, multiplier, pixels, robot, key
+        actor_params,
+        critic_params,
+        cost_critic_params,
+        alpha,
+        multiplier,
+        cost_scale,
+        pixels,
+        robot,
+        key,
     ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` on detached features."""
         features, robot_features = jax.lax.stop_gradient(
@@ -224,7 +233,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             )
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
-        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier)
+        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier, cost_scale)
         aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
         return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
@@ -313,6 +322,9 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         not_done = 1.0 - batch.terminated.astype(jnp.float32)
         action = batch.action.astype(jnp.float32)
         metrics: dict[str, jax.Array] = {}
+        cost_scale = cost_scale_at(hparams, state.update_step)
+        if config.cost_mode != "none":
+            metrics["train/cost_scale"] = cost_scale
 
         # 1. Cost critic (reads the pre-update encoder, like the reward critic).
         cost_critic = state.cost_critic
@@ -342,7 +354,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             metrics["train/cost_mean"] = jnp.mean(batch.cost.astype(jnp.float32))
 
         # 2. Reward critic (trains the shared encoder).
-        reward = training_reward(config, batch, hparams)
+        reward = training_reward(config, batch, hparams, cost_scale)
         critic = apply_critic_step(
             critic_tx,
             state.critic,
@@ -375,6 +387,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             cost_critic.params if cost_critic is not None else None,
             alpha,
             jax.lax.stop_gradient(multiplier),
+            cost_scale,
             obs_views.pixels[0],
             None if obs_views.robot is None else obs_views.robot[0],
             key_actor,

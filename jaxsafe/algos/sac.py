@@ -84,6 +84,7 @@ from jaxsafe.algos.common import (
     apply_critic_step,
     apply_target_step,
     as_flat_obs,
+    cost_scale_at,
     eval_action,
     init_learner,
     make_adam,
@@ -197,11 +198,14 @@ def make_sac(config: SACConfig) -> Agent:
         cost_q = cost_critic_apply(cost_params, batch.obs, batch.action)
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
-    def actor_loss(actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key):
+    def actor_loss(
+        actor_params, critic_params, cost_critic_params, alpha, multiplier, cost_scale, obs, key
+    ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3).
 
         ``+ max QC`` for ``safety_training``, ``+ lambda max QC`` for ``lagrangian``
-        (optionally over ``1 + lambda``) and ``per_run`` (never normalised).
+        (optionally over ``1 + lambda``) and ``per_run`` (never normalised), the cost
+        term times ``cost_scale`` (:func:`cost_scale_at`).
         """
         action, log_prob = sample_action(actor_params, obs, key)
         q_pi = jnp.min(q_values(critic_params, obs, action), axis=0)
@@ -209,7 +213,7 @@ def make_sac(config: SACConfig) -> Agent:
             cost_q_pi = jnp.max(cost_critic_apply(cost_critic_params, obs, action), axis=0)
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
-        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier)
+        loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier, cost_scale)
         aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
         return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
@@ -294,6 +298,9 @@ def make_sac(config: SACConfig) -> Agent:
         key_cost_critic, key_critic, key_actor = jax.random.split(key, 3)
         alpha = jax.lax.stop_gradient(state.alpha)
         metrics: dict[str, jax.Array] = {}
+        cost_scale = cost_scale_at(hparams, state.update_step)
+        if config.cost_mode != "none":
+            metrics["train/cost_scale"] = cost_scale
         # n-step batches (jaxsafe.her) carry each sample's bootstrap discount gamma^n.
         gamma = hparams.gamma if batch.discount is None else batch.discount.astype(jnp.float32)
 
@@ -321,7 +328,7 @@ def make_sac(config: SACConfig) -> Agent:
 
         # 2. Reward critic.
         with jax.named_scope("critic_update"):
-            reward = training_reward(config, batch, hparams)
+            reward = training_reward(config, batch, hparams, cost_scale)
             critic = apply_critic_step(
                 critic_tx,
                 state.critic,
@@ -352,6 +359,7 @@ def make_sac(config: SACConfig) -> Agent:
                 cost_critic.params if cost_critic is not None else None,
                 alpha,
                 jax.lax.stop_gradient(multiplier),
+            cost_scale,
                 batch.obs,
                 key_actor,
             )

@@ -1,0 +1,119 @@
+"""``--hparams.cost-scale K --hparams.cost-scale-start N``: the cost's training weight times K
+from update N on, in the shaped reward and in the actor loss.
+
+Equivalences (same key, batches and update keys; tiny networks, XLA's cheap CPU pipeline):
+a reward agent with K = 4 from the start is the agent with ``cost_weight`` 4; a Lagrangian
+agent with a fixed multiplier 0.5 and K = 4 has the actor and critics of the one with
+multiplier 2; with N = 2 the first two updates are those of K = 1 and the later ones
+differ. The state SAC and the pixel agent (DrQ) share the step code and are both checked.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsafe import train
+from jaxsafe.algos.common import actor_objective, cost_scale_at
+from jaxsafe.algos.hyperparams import default_hyperparams, pixel_default_hyperparams
+from jaxsafe.algos.pixel_sac import PixelSACConfig, make_drq
+from jaxsafe.algos.sac import SACConfig, make_sac
+from tests.per_run_checks import BASE_VALUES, jit, make_inputs, make_program
+
+OBS, A, B, UPDATES = 3, 2, 8, 4
+TINY = {"obs_dim": OBS, "action_dim": A, "feature_dim": 4, "hidden_dims": (8,)}
+INPUTS = make_inputs(
+    lambda key, lead: jax.random.normal(key, lead + (OBS,)), B, A, UPDATES, eval_obs=5
+)
+BASE = default_hyperparams(**BASE_VALUES)
+
+
+def _run(agent, hparams, inputs=INPUTS):
+    key, batches, update_keys, obs, eval_key = inputs
+    return jit(make_program(agent))(key, hparams, batches, update_keys, obs, eval_key)
+
+
+def _assert_same(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _f(**values):
+    return {k: jnp.float32(v) for k, v in values.items()}
+
+
+def test_scale_from_the_first_update_is_the_weight_times_the_scale():
+    reward = make_sac(SACConfig(**TINY, cost_mode="reward"))
+    scaled, metrics, *_ = _run(reward, BASE.replace(**_f(cost_weight=1.0, cost_scale=4.0)))
+    weighted, _, *_ = _run(reward, BASE.replace(**_f(cost_weight=4.0)))
+    _assert_same(scaled, weighted)
+    np.testing.assert_array_equal(metrics["train/cost_scale"], [4.0] * UPDATES)
+
+    lagrangian = make_sac(SACConfig(**TINY, cost_mode="lagrangian"))
+    fixed = _f(lagrange_lr=0.0)
+    scaled, *_ = _run(lagrangian, BASE.replace(**fixed, **_f(init_lagrange=0.5, cost_scale=4.0)))
+    heavier, *_ = _run(lagrangian, BASE.replace(**fixed, **_f(init_lagrange=2.0)))
+    for field in ("actor", "critic", "cost_critic", "log_alpha"):
+        _assert_same(getattr(scaled, field), getattr(heavier, field))
+    assert float(scaled.lagrange.multiplier) == 0.5  # the multiplier itself is not scaled
+
+
+def test_scale_starts_after_its_update_count():
+    agent = make_sac(SACConfig(**TINY, cost_mode="reward"))
+    _, plain, *_ = _run(agent, BASE)
+    _, late, *_ = _run(agent, BASE.replace(**_f(cost_scale=4.0, cost_scale_start=2.0)))
+    np.testing.assert_array_equal(late["train/cost_scale"], [1.0, 1.0, 4.0, 4.0])
+    for name in ("loss/critic", "loss/actor", "train/reward_mean"):
+        np.testing.assert_array_equal(late[name][:2], plain[name][:2])
+        assert not np.allclose(late[name][2:], plain[name][2:]), name
+
+
+def test_pixel_agent_scale_is_the_weight_times_the_scale():
+    image, robot = (12, 12, 6), 3
+    config = PixelSACConfig.drq(image, A, image_pad=2, robot_dim=robot, feature_dim=4,
+                                hidden_dims=(8,), robot_hidden_dims=(4,), cnn_layers=2,
+                                cnn_filters=4, cost_mode="reward")  # fmt: skip
+
+    def obs(key, lead):
+        key_pixels, key_robot = jax.random.split(key)
+        pixels = jax.random.randint(key_pixels, lead + image, 0, 256).astype(jnp.uint8)
+        return {"pixels": pixels, "robot": jax.random.normal(key_robot, lead + (robot,))}
+
+    inputs = make_inputs(obs, 5, A, 2, eval_obs=3)
+    base = pixel_default_hyperparams(**BASE_VALUES)
+    agent = make_drq(config)
+    scaled, *_ = _run(agent, base.replace(**_f(cost_weight=1.0, cost_scale=4.0)), inputs)
+    weighted, *_ = _run(agent, base.replace(**_f(cost_weight=4.0)), inputs)
+    _assert_same(scaled, weighted)
+
+
+def test_actor_objective_scales_the_cost_term():
+    log_prob, q_pi, cost_q_pi = (jnp.array(v) for v in ([0.5, -1.0], [2.0, 3.0], [1.0, 4.0]))
+    alpha = jnp.float32(0.2)
+
+    def objective(mode, multiplier, scale, normalize=False):
+        config = SACConfig(**TINY, cost_mode=mode, lagrange_normalize=normalize)
+        return float(actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier, scale))
+
+    base = np.mean(0.2 * np.array([0.5, -1.0]) - np.array([2.0, 3.0]))
+    assert objective("safety_training", 0.0, 3.0) == pytest.approx(base + 3.0 * 2.5)
+    assert objective("lagrangian", 0.5, 4.0) == pytest.approx(base + 2.0 * 2.5)
+    assert objective("lagrangian", 0.5, 4.0, normalize=True) == pytest.approx((base + 5.0) / 3.0)
+    assert objective("reward", 7.0, 4.0) == pytest.approx(base)  # no cost term
+    hparams = BASE.replace(**_f(cost_scale=4.0, cost_scale_start=10.0))
+    assert [float(cost_scale_at(hparams, jnp.int32(t))) for t in (0, 9, 10, 11)] == [1, 1, 4, 4]
+
+
+def test_cli_parses_sweeps_and_rejects_bad_values():
+    args = train.parse_args(["--cost", "reward", "--sweep.cost-scale", "1", "4",
+                             "--hparams.cost-scale-start", "25000"])  # fmt: skip
+    assert args.config.sweep.cost_scale == (1.0, 4.0)
+    assert args.config.hparams.cost_scale_start == 25000.0
+    for bad, shown in (
+        (["--hparams.cost-scale", "-1"], "--hparams.cost-scale -1: cost_scale must be >= 0"),
+        (["--sweep.cost-scale-start", "0", "-2"], "--sweep.cost-scale-start -2: cost_scale_start must be >= 0"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=shown):
+            train.parse_args(bad)
