@@ -13,7 +13,8 @@ state (:func:`merge_agent`):
   start;
 - kept from the new program's own initialisation: the optimiser states (``opt_state``),
   the Lagrange multiplier (this run's ``--hparams.init-lagrange``) and the update counter
-  (so ``lagrange_start`` and the target-update schedule count this run's updates).
+  (so ``lagrange_start``, ``cost_scale_start`` and the target-update schedule count this
+  run's updates).
 
 The envs and the replay start empty, and the first ``--init-steps`` env steps act with
 ``--init-policy`` as in any run. A resumed run continues from its own checkpoints and

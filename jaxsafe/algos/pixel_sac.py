@@ -215,10 +215,10 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         cost_critic_params,
         alpha,
         multiplier,
-        cost_scale,
         pixels,
         robot,
         key,
+        cost_scale=1.0,
     ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` on detached features."""
         features, robot_features = jax.lax.stop_gradient(
@@ -387,10 +387,10 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             cost_critic.params if cost_critic is not None else None,
             alpha,
             jax.lax.stop_gradient(multiplier),
-            cost_scale,
             obs_views.pixels[0],
             None if obs_views.robot is None else obs_views.robot[0],
             key_actor,
+            cost_scale,
         )
         actor, log_alpha, lagrange = apply_actor_step(
             config,

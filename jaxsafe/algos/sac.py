@@ -199,7 +199,7 @@ def make_sac(config: SACConfig) -> Agent:
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(
-        actor_params, critic_params, cost_critic_params, alpha, multiplier, cost_scale, obs, key
+        actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key, cost_scale=1.0
     ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3).
 
@@ -359,9 +359,9 @@ def make_sac(config: SACConfig) -> Agent:
                 cost_critic.params if cost_critic is not None else None,
                 alpha,
                 jax.lax.stop_gradient(multiplier),
-            cost_scale,
                 batch.obs,
                 key_actor,
+                cost_scale,
             )
             actor, log_alpha, lagrange = apply_actor_step(
                 config,
