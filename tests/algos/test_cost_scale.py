@@ -28,11 +28,18 @@ INPUTS = make_inputs(
     lambda key, lead: jax.random.normal(key, lead + (OBS,)), B, A, UPDATES, eval_obs=5
 )
 BASE = default_hyperparams(**BASE_VALUES)
+REWARD = make_sac(SACConfig(**TINY, cost_mode="reward"))
+
+
+_PROGRAMS = {}
 
 
 def _run(agent, hparams, inputs=INPUTS):
+    """The agent's program (compiled once per agent: the hyper-parameters are traced)."""
+    if id(agent) not in _PROGRAMS:
+        _PROGRAMS[id(agent)] = (agent, jit(make_program(agent)))
     key, batches, update_keys, obs, eval_key = inputs
-    return jit(make_program(agent))(key, hparams, batches, update_keys, obs, eval_key)
+    return _PROGRAMS[id(agent)][1](key, hparams, batches, update_keys, obs, eval_key)
 
 
 def _assert_same(a, b):
@@ -45,9 +52,8 @@ def _f(**values):
 
 
 def test_scale_from_the_first_update_is_the_weight_times_the_scale():
-    reward = make_sac(SACConfig(**TINY, cost_mode="reward"))
-    scaled, metrics, *_ = _run(reward, BASE.replace(**_f(cost_weight=1.0, cost_scale=4.0)))
-    weighted, _, *_ = _run(reward, BASE.replace(**_f(cost_weight=4.0)))
+    scaled, metrics, *_ = _run(REWARD, BASE.replace(**_f(cost_weight=1.0, cost_scale=4.0)))
+    weighted, _, *_ = _run(REWARD, BASE.replace(**_f(cost_weight=4.0)))
     _assert_same(scaled, weighted)
     np.testing.assert_array_equal(metrics["train/cost_scale"], [4.0] * UPDATES)
 
@@ -61,9 +67,8 @@ def test_scale_from_the_first_update_is_the_weight_times_the_scale():
 
 
 def test_scale_starts_after_its_update_count():
-    agent = make_sac(SACConfig(**TINY, cost_mode="reward"))
-    _, plain, *_ = _run(agent, BASE)
-    _, late, *_ = _run(agent, BASE.replace(**_f(cost_scale=4.0, cost_scale_start=2.0)))
+    _, plain, *_ = _run(REWARD, BASE)
+    _, late, *_ = _run(REWARD, BASE.replace(**_f(cost_scale=4.0, cost_scale_start=2.0)))
     np.testing.assert_array_equal(late["train/cost_scale"], [1.0, 1.0, 4.0, 4.0])
     for name in ("loss/critic", "loss/actor", "train/reward_mean"):
         np.testing.assert_array_equal(late[name][:2], plain[name][:2])
