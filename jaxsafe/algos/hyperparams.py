@@ -124,7 +124,7 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "cost_scale_start on: it multiplies cost_weight in the shaped reward (reward runs) "
         "and the cost term of the actor loss (safety_training's max QC; the Lagrangian's "
         "multiplier, which the controller still learns unscaled). 1: no change; a penalty "
-        "that grows once the task is found, e.g. 4 after 25000 updates.",
+        "that grows once the task is found, e.g. 4 after 47000 updates.",
     ),
     Hyperparameter(
         "cost_scale_start", 0.0, "Gradient updates before cost_scale applies (0: from the "
