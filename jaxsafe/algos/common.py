@@ -9,9 +9,9 @@
 * :func:`apply_critic_step`, :func:`apply_actor_step`, :func:`apply_target_step`,
   :func:`actor_objective`, :func:`make_alpha_loss`, :func:`training_reward`,
   :func:`cost_scale_at`: the steps of one SAC update (SPEC C.2) that state and pixel SAC
-  share; :func:`eval_action`, the choice of the evaluation action, and :func:`check_cost_mode`, the static cost-mode
-  checks, are shared too (with them every agent supports every cost mode, ``per_run``
-  included).
+  share; :func:`eval_action`, the choice of the evaluation action, and
+  :func:`check_cost_mode`, the static cost-mode checks, are shared too (with them every
+  agent supports every cost mode, ``per_run`` included).
 * :func:`pixel_observation`, :func:`obs_pixels`, :func:`obs_robot`: the pixel agents'
   observation dicts.
 
