@@ -89,8 +89,8 @@ def make_rollout(env, act, num_episodes: int):
             keys = jax.random.split(step_key, num_episodes)
             action = jax.vmap(lambda o, k: act(agent_state, hparams, o, k))(state.obs, keys)
             state = jax.vmap(env.step)(state, jnp.clip(action, -1.0, 1.0))
-            block, grip = split_cost(state.obs["observation"], state.cost)
             goal, obs = state.obs["desired_goal"], state.obs["observation"]
+            block, grip = split_cost(obs, state.cost)
             dist = jnp.linalg.norm(state.obs["achieved_goal"] - goal, axis=-1)
             goal_dist = inner_box_distance(goal, obs)
             goal_costs = jnp.stack(

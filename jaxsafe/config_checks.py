@@ -292,8 +292,7 @@ _HPARAM_RANGES = {
 def _validate_ranges(config: SimpleNamespace) -> None:
     """The ranges of ``_HPARAM_RANGES`` (the multiplier's gains, averaging decay and start,
     the cost's scale and its start, the cost target's entropy weight, the Preference-Reward
-    alpha), in ``--hparams`` and
-    ``--sweep`` (NaN fails every range)."""
+    alpha), in ``--hparams`` and ``--sweep`` (NaN fails every range)."""
     for name, (allowed, ok) in _HPARAM_RANGES.items():
         single = getattr(config.hparams, name)
         flag = name.replace("_", "-")

@@ -219,7 +219,7 @@ class Trainer:
                 state = program.sweep.place(state)
                 print(
                     f"agents from {warm['init_agent']} at env step {warm['source_env_steps']} "
-                    f"(runs {', '.join(warm['source_runs'])})",
+                    f"(source runs {', '.join(dict.fromkeys(warm['source_runs']))})",
                     file=sys.stderr,
                 )
                 if distributed.is_primary():
