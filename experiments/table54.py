@@ -96,12 +96,17 @@ def table_5_4(finals: list[dict[str, Any]]) -> list[dict[str, Any]]:
     steps = sorted({int(final["env_steps"]) for final in finals})
     rows = []
     for line, (mode, prefix, reward_key) in ROWS.items():
-        for setting, group in _groups(runs, mode):
-            rows.append(_row_5_4(line, setting, group, prefix, reward_key, steps))
+        groups = _groups(runs, mode)
+        for setting, group in groups:
+            # The thesis' numbers go beside a mode's only row (a --sweep.zip gives each
+            # mode one setting); several settings of one mode get none, as no one of
+            # them is the thesis' row.
+            thesis = THESIS_TABLE_5_4.get(line) if len(groups) == 1 else None
+            rows.append(_row_5_4(line, setting, group, prefix, reward_key, steps, thesis))
     return rows
 
 
-def _row_5_4(line, setting, group, prefix, reward_key, steps) -> dict[str, Any]:
+def _row_5_4(line, setting, group, prefix, reward_key, steps, thesis) -> dict[str, Any]:
     """The row of Table 5.4 line ``line`` for the runs ``group`` of one swept setting."""
     reward_key = reward_key or f"{prefix}/episode_return"
 
@@ -120,7 +125,7 @@ def _row_5_4(line, setting, group, prefix, reward_key, steps) -> dict[str, Any]:
         "cost": mean(f"{prefix}/episode_cost"),
         "per_seed_success": [float(run[f"{prefix}/success_rate"]) for run in group],
         "per_seed_cost": [float(run[f"{prefix}/episode_cost"]) for run in group],
-        "thesis": None if setting else THESIS_TABLE_5_4.get(line),
+        "thesis": thesis,
     }
 
 

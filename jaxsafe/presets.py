@@ -225,6 +225,22 @@ BARRIER_HER_WIDE = BARRIER_HER.replace(
     init_steps=153_600, save_best_actors=True, checkpoint_replay=True, **_HER_GPU_WIDTH
 )
 
+# BARRIER_HER_WIDE with the cost's weight times 4 once the agents push (from update 47,000,
+# about 3.0 M env steps after the warm-up; --hparams.cost-scale), to 5.6 M env steps.
+# Measured on one H200 in one program (12 agents, 5,260 to 5,360 env steps/s each, 21
+# minutes of training in three chained calls; benchmarks/results/barrier_costscale_h200)
+# with --sweep.zip --sweep.cost reward safety_training safety_evaluation lagrangian
+# --sweep.cost-scale 4 4 1 1 and the Lagrangian's learnt multiplier from update 47,000 at
+# limit 0.5 (--sweep.init-lagrange 0 1 0 1 --sweep.lagrange-lr 0 0 0 0.001
+# --sweep.lagrange-start 0 0 0 47000 --sweep.cost-limit 1 1 1 0.5): final success / cost
+# Safety Training 0.968 / 0.644, Reward Based 0.951 / 0.690, Lagrangian 0.947 / 1.006,
+# Safety Evaluation 0.954 / 11.0. The scripted warm-up is BARRIER_HER_WIDE's diagnostic.
+BARRIER_HER_SCALED = BARRIER_HER_WIDE.replace(
+    total_env_steps=5_600_000,
+    eval_interval=1_048_576,
+    hparams=dataclasses.replace(BARRIER_HER_WIDE.hparams, cost_scale=4.0, cost_scale_start=47_000),
+)
+
 # BARRIER_HER_WIDE from the thesis' random start with behaviour goals at the frontier
 # (--explore-goals frontier, ratio 0.5) and 4 M env steps. Measured on one H200 with
 # --sweep.cost none safety_training (6 agents, the thesis' seeds; shared with another
@@ -360,6 +376,7 @@ PRESETS: dict[str, TrainConfig] = {
     "push_her_wide": PUSH_HER_WIDE,
     "barrier_her": BARRIER_HER,
     "barrier_her_wide": BARRIER_HER_WIDE,
+    "barrier_her_scaled": BARRIER_HER_SCALED,
     "barrier_her_explore": BARRIER_HER_EXPLORE,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),

@@ -170,10 +170,25 @@ def test_a_swept_setting_of_one_cost_mode_gets_its_own_row_and_dense_column():
     two, three = rows
     assert two["cost"] == 2.0 and two["seeds"] == [1, 2] and two["per_seed_cost"] == [1.0, 3.0]
     assert abs(three["success"] - 0.3) < 1e-12 and three["cost"] == 3.0
-    assert two["thesis"] is None
+    assert two["thesis"] is None  # two settings of the mode: neither is the thesis' row
     dense = [{**run, "eval/episode_return": -50.0 - run["index"]} for run in runs]
     table54.add_dense(rows, {"settings": [{"runs": dense}], "env_steps": 3_000_000})
     assert two["dense"] == [0.0, -51.0, 2.0] and three["dense"] == pytest.approx([0.3, -52.0, 3.0])
+
+
+def test_a_cost_modes_only_setting_gets_the_thesis_numbers():
+    # --sweep.zip gives each cost mode one setting (here: the cost scale per mode).
+    runs = [
+        {**_run(i, seed, mode, 0.9, -25.0, 0.7), "grid": {"cost_scale": scale}}
+        for i, (seed, mode, scale) in enumerate(
+            [(1, "reward", 4.0), (1, "safety_training", 2.0), (2, "reward", 4.0),
+             (2, "safety_training", 2.0)]
+        )
+    ]  # fmt: skip
+    rows = {r["line"]: r for r in table54.table_5_4([_final(runs)])}
+    assert rows["Reward Based"]["row"] == "Reward Based, cost_scale=4"
+    assert rows["Reward Based"]["thesis"] == (0.675, -16.466, 3.115)
+    assert rows["Safety Training"]["thesis"] == (0.680, -13.278, 1.757)
 
 
 def test_grid_rows_of_several_evaluation_files_come_in_table_order(tmp_path, capsys):

@@ -16,6 +16,7 @@ import pytest
 
 from jaxsafe import train
 from jaxsafe.config import SweepConfig, TrainConfig, from_dict
+from jaxsafe.presets import BARRIER_HER_SCALED
 from tests.probes import CACHE_ARGS, TINY_CLI_ARGS
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
@@ -371,6 +372,27 @@ def _resolved_run_map(config):
                     cost=("reward", "safety_training", "safety_evaluation", "lagrangian")
                 ),
                 max_train_seconds=200.0,  # the last of its three calls
+            ),
+        ),
+        (
+            "barrier_her_scaled",
+            "benchmarks/results/barrier_costscale_h200",
+            dict(
+                cost="none",
+                sweep=SweepConfig(
+                    cost=("reward", "safety_training", "safety_evaluation", "lagrangian"),
+                    zip=True,
+                    cost_scale=(4.0, 4.0, 1.0, 1.0),
+                    init_lagrange=(0.0, 1.0, 0.0, 1.0),
+                    lagrange_lr=(0.0, 0.0, 0.0, 0.001),
+                    lagrange_start=(0.0, 0.0, 0.0, 47000.0),
+                    cost_limit=(1.0, 1.0, 1.0, 0.5),
+                ),
+                checkpoint_at_eval=False,  # chained calls: one checkpoint per call
+                checkpoint_minutes=0.0,
+                # The recorded command gave the scale per mode (--sweep.cost-scale) only.
+                hparams=dataclasses.replace(BARRIER_HER_SCALED.hparams, cost_scale=None),
+                max_train_seconds=330.0,  # the last of its three calls
             ),
         ),
         (
