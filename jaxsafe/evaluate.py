@@ -74,7 +74,8 @@ class EvaluateArgs:
     safety_eval_samples: tuple[int, ...] = ()
     """Selector candidates n to evaluate (each a separate compile); default: the run's."""
     safety_threshold: tuple[float, ...] = ()
-    """Selector thresholds delta, set for every run; default: each run's own."""
+    """Selector thresholds delta, set for every run; default: each run's own. n = 1 is
+    played at the first one only (one candidate: delta cannot change the choice)."""
     runs: tuple[int, ...] = ()
     """Evaluate only these runs (indices in config.json's run table); default: all. The
     others' episodes are not played, e.g. Table 5.5's grid on the safety_evaluation runs
@@ -239,6 +240,12 @@ def evaluate_run(
         )
     samples = args.safety_eval_samples or (base.agent.safety_eval_samples,)
     thresholds: tuple[float | None, ...] = args.safety_threshold or (None,)
+    if 1 in samples and len(thresholds) > 1:
+        print(
+            f"note: n = 1 has one candidate, which the selector takes whatever delta is; "
+            f"n = 1 is played once, at delta {thresholds[0]}",
+            file=sys.stderr,
+        )
 
     # Without a checkpoint the run's length is the newest best actor's step.
     env_steps = (
@@ -286,7 +293,7 @@ def evaluate_run(
         else:
             policy = default_policy(config.agent_cost_mode)
         evaluator = program_lib.make_evaluator(config, env, parts_n, program.map_runs)
-        for delta in thresholds:
+        for delta in thresholds[:1] if n == 1 else thresholds:
             run_state = state
             if delta is not None:
                 threshold = jnp.full_like(state.hparams.safety_threshold, float(delta))

@@ -64,8 +64,9 @@ def test_threshold_grid_changes_only_the_selector_runs(trained, tmp_path):
     assert evaluate.main(args) == 0
     with open(path) as f:
         settings = json.load(f)["settings"]
+    # n = 1 once: its one candidate is taken whatever delta is (checked below).
     assert [(s["safety_eval_samples"], s["safety_threshold"]) for s in settings] == [
-        (1, 0.0), (1, 100.0), (4, 0.0), (4, 100.0)
+        (1, 0.0), (4, 0.0), (4, 100.0)
     ]
     selector = [r["index"] for r in final["runs"] if r["cost_mode"] == "safety_evaluation"]
     others = [r["index"] for r in final["runs"] if r["cost_mode"] != "safety_evaluation"]
@@ -82,6 +83,14 @@ def test_threshold_grid_changes_only_the_selector_runs(trained, tmp_path):
         for s in settings
     }
     assert returns[(1, 0.0)] != returns[(4, 0.0)]
+    assert returns[(4, 0.0)] != returns[(4, 100.0)]  # delta matters with several candidates
+    one = str(tmp_path / "one.json")
+    assert evaluate.main([out, "--safety-eval-samples", "1", "--safety-threshold", "100.0",
+                          "--out", one]) == 0  # fmt: skip
+    with open(one) as f:
+        (at_100,) = json.load(f)["settings"]
+    for i in selector:  # the n = 1 row that the grid skipped equals the one it played
+        assert _metrics(at_100["runs"][i]) == _metrics(settings[0]["runs"][i])
     # tanh(mu) of the selector runs is the same at every setting, as in final.json.
     for setting in settings:
         for i in selector:
@@ -101,7 +110,7 @@ def test_a_grid_evaluates_tanh_mu_once(trained, tmp_path, monkeypatch):
     args = [out, "--safety-eval-samples", "1", "4", "--safety-threshold", "0.0", "0.5",
             "--out", str(tmp_path / "g.json")]
     assert evaluate.main(args) == 0
-    assert len(calls) == 4 + 1
+    assert len(calls) == 3 + 1  # (1, 0.0), (4, 0.0), (4, 0.5); then tanh(mu)
 
 
 def test_a_threshold_grid_compiles_each_evaluation_once(trained, tmp_path, monkeypatch):
@@ -403,13 +412,13 @@ def test_a_grid_cut_short_keeps_the_settings_it_finished(trained, tmp_path, monk
         partial = json.load(f)
     assert partial["complete"] is False
     assert [(s["safety_eval_samples"], s["safety_threshold"]) for s in partial["settings"]] == [
-        (1, 0.0), (1, 100.0)
+        (1, 0.0), (4, 0.0)
     ]
     monkeypatch.setattr(program_lib, "final_evaluation", real)
     assert evaluate.main([*grid, "--out", path]) == 0  # the same options: written over
     with open(path) as f:
         whole = json.load(f)
-    assert whole["complete"] is True and len(whole["settings"]) == 4
+    assert whole["complete"] is True and len(whole["settings"]) == 3
     assert whole["settings"][:2] == partial["settings"]
 
 
