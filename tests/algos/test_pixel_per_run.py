@@ -59,7 +59,11 @@ def _obs(key, lead):
 
 
 INPUTS = make_inputs(_obs, B, A, UPDATES, eval_obs=4)
-TOLERANCES = dict(single_tol=(1e-6, 1e-7), vmap_tol=(1e-4, 1e-5))
+# The vmapped program batches the convolutions, which round differently from the CPU's
+# unbatched ones (by 2.5e-5 on an actor weight of -0.094 in a tensor reaching 65, on one
+# 2-core machine of 2026-12-24): an absolute 1e-4 on parameters of that scale. The modes
+# themselves differ by far more (test_the_drq_modes_really_differ).
+TOLERANCES = dict(single_tol=(1e-6, 1e-7), vmap_tol=(1e-4, 1e-4))
 
 PER_RUN_DRQ = make_drq(PixelSACConfig.drq(IMAGE, A, image_pad=2, cost_mode=PER_RUN, **TINY))
 
