@@ -73,3 +73,30 @@ def test_the_committed_push_teacher_still_pushes():
     success = jax.jit(jax.vmap(jax.vmap(episode, (None, 0)), (0, None)))(members, keys)
     per_member = np.asarray(success, np.float32).mean(axis=1)
     assert np.all(per_member >= 10 / 16), per_member
+
+
+def test_the_scaled_programs_reward_based_members_load_as_a_teacher():
+    """The Reward Based runs (0, 4, 8) of the 12-run ``barrier_her_scaled`` Table 5.4
+    program, picked with ``--teacher-members``: 3 members of the barrier task (1000
+    dense-reward episodes of their best actors: 0.945 / -11.319 / 1.373,
+    ``table51_reward_members.json``). An index past the program's 12 runs is refused."""
+    import json
+
+    import jaxsafe.envs as envs
+    from jaxsafe import teacher as teacher_lib
+    from jaxsafe.envs.base import flatten_obs
+
+    run = os.path.join(RESULTS, "barrier_costscale_h200")
+    with open(os.path.join(run, "config.json")) as f:
+        modes = [r["cost"] for r in json.load(f)["runs"]]
+    assert [modes[i] for i in (0, 4, 8)] == ["reward"] * 3
+    model, ensemble = program_lib.load_teacher(
+        run, members=(0, 4, 8), checkpoint="best", env="FetchPushBarrier"
+    )
+    assert model.num_members == 3 and model.action_dim == 4
+    obs = flatten_obs(jax.jit(envs.make("FetchPushBarrier").reset)(jax.random.PRNGKey(0)).obs)
+    actions = np.asarray(teacher_lib.member_actions(model, ensemble, obs))
+    assert actions.shape == (3, 4) and np.all(np.abs(actions) <= 1.0)
+    assert not np.allclose(actions[0], actions[1])
+    with pytest.raises(ValueError):
+        program_lib.load_teacher(run, members=(0, 12), checkpoint="best")
