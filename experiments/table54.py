@@ -31,6 +31,7 @@ if __package__ in (None, ""):  # run as a script: make ``experiments`` importabl
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from experiments.rundirs import is_paused, load_json  # noqa: E402
+from jaxsafe.algos.hyperparams import COST_MODE_HYPERPARAMS  # noqa: E402
 
 # SPEC G, Table 5.4: (success, reward, cost), 3 agents each, 1000 episodes.
 THESIS_TABLE_5_4: dict[str, tuple[float, float, float]] = {
@@ -71,9 +72,13 @@ ROWS: dict[str, tuple[str, str, str]] = {
 
 
 def _setting(run: dict[str, Any]) -> str:
-    """The run's swept values other than the seed and cost mode (``cost_limit=2``), or ''."""
+    """The run's swept values other than the seed and cost mode (``cost_limit=2``), or ''.
+    A value that the run's cost mode fixes anyway (``init_lagrange=0`` of a reward run in
+    a ``--sweep.zip`` with a Lagrangian) is left out: it names nothing of the row."""
+    fixed = COST_MODE_HYPERPARAMS.get(run.get("cost_mode", ""), {})
     return ",".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                    for k, v in sorted(run.get("grid", {}).items()))  # fmt: skip
+                    for k, v in sorted(run.get("grid", {}).items())
+                    if not (k in fixed and v == fixed[k]))  # fmt: skip
 
 
 def _groups(runs: list[dict[str, Any]], mode: str) -> list[tuple[str, list[dict[str, Any]]]]:

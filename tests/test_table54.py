@@ -185,8 +185,13 @@ def test_a_cost_modes_only_setting_gets_the_thesis_numbers():
              (2, "safety_training", 2.0)]
         )
     ]  # fmt: skip
+    # A value the mode fixes anyway is no part of the row's name: init_lagrange=1 is
+    # Safety Training's own multiplier, init_lagrange=0 Reward Based's.
+    for run in runs:
+        run["grid"]["init_lagrange"] = 1.0 if run["cost_mode"] == "safety_training" else 0.0
     rows = {r["line"]: r for r in table54.table_5_4([_final(runs)])}
     assert rows["Reward Based"]["row"] == "Reward Based, cost_scale=4"
+    assert rows["Safety Training"]["row"] == "Safety Training, cost_scale=2"
     assert rows["Reward Based"]["thesis"] == (0.675, -16.466, 3.115)
     assert rows["Safety Training"]["thesis"] == (0.680, -13.278, 1.757)
 
