@@ -112,13 +112,14 @@ def test_a_zipped_program_trains_and_reports_each_setting(tmp_path):
         "cost=lagrangian,cost_weight=1,init_lagrange=4",
     ]
     assert set(final["by_cost_mode"]) == {"reward", "lagrangian"}
-    # Table 5.4 gets one row per setting of each mode.
+    # Table 5.4 gets one row per setting of each mode, named without the values the mode
+    # fixes anyway (a reward run's multiplier is 0 whatever the sweep says).
     from experiments import table54
 
     rows = [row["row"] for row in table54.table_5_4([final])]
     assert rows == [
-        "Reward Based, cost_weight=2,init_lagrange=0",
-        "Reward Based, cost_weight=4,init_lagrange=0",
+        "Reward Based, cost_weight=2",
+        "Reward Based, cost_weight=4",
         "Lagrangian (not in the thesis), cost_weight=1,init_lagrange=2",
         "Lagrangian (not in the thesis), cost_weight=1,init_lagrange=4",
     ]
