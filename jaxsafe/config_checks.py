@@ -33,6 +33,12 @@ task's; ``frontier``, a share of them sparse achieved goals from the replay."""
 the relabelled goal comes from in the sample's episode)."""
 
 
+BestActorScore = Literal["thesis", "return_minus_cost"]
+BEST_ACTOR_SCORES: tuple[str, ...] = get_args(BestActorScore)
+"""What picks a run's best actor (``--best-actor-score``): thesis, the return, minus the
+cost for cost mode ``reward`` (the original's best_model); return_minus_cost, the return
+minus the cost for every run (a teacher chosen for its safety too)."""
+
 RunMap = Literal["vmap", "sequential"]
 RUN_MAPS: tuple[str, ...] = get_args(RunMap)
 """How a program maps its runs (:func:`jaxsafe.sweep.make_sweep`): vmap (one batched
@@ -210,6 +216,11 @@ def validate_flat(fields: dict[str, Any]) -> None:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
         raise ValueError("save_best_actors needs periodic evaluations; set eval_interval > 0")
+    if config.best_actor_score not in BEST_ACTOR_SCORES:
+        raise ValueError(
+            f"unknown best_actor_score {config.best_actor_score!r}; "
+            f"choose one of {list(BEST_ACTOR_SCORES)}"
+        )
     if config.teacher_members and config.teacher is None:
         raise ValueError(
             f"teacher_members={list(config.teacher_members)} needs --teacher (a run directory)"

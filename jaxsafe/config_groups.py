@@ -12,7 +12,13 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from jaxsafe.algos.hyperparams import CostMode
-from jaxsafe.config_checks import ExploreGoals, HerStrategy, InitPolicy, parse_env_options
+from jaxsafe.config_checks import (
+    BestActorScore,
+    ExploreGoals,
+    HerStrategy,
+    InitPolicy,
+    parse_env_options,
+)
 from jaxsafe.envs.physics import PhysicsImpl
 
 
@@ -366,5 +372,9 @@ class CheckpointConfig:
     blocks until its files are written."""
     save_best_actors: bool = False
     """Keep each run's actor of its best periodic evaluation in out/best_actors/ (score:
-    the return, minus the cost for cost mode reward): the original's best_model, which
-    the thesis' teachers are (--teacher-checkpoint best)."""
+    --best-actor-score): the original's best_model, which the thesis' teachers are
+    (--teacher-checkpoint best)."""
+    best_actor_score: BestActorScore = "thesis"
+    """What makes an evaluation the best: thesis, the return, minus the cost for cost mode
+    reward (the original's eval reward of those runs); return_minus_cost, the return minus
+    the cost for every run, so that a Safety Training teacher is picked for its cost too."""

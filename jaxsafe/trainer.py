@@ -332,7 +332,9 @@ class Trainer:
         self.host["evals"] += 1
         if self.best_actors is not None:
             self.best_actors.update(
-                policy_params(state.agent), eval_scores(eval_metrics, self.runs), env_steps
+                policy_params(state.agent),
+                eval_scores(eval_metrics, self.runs, self.config.checkpoint.best_actor_score),
+                env_steps,
             )
         return eval_metrics
 
@@ -532,12 +534,12 @@ def _evals_after(env_steps: int, config: TrainConfig) -> int:
     return config.schedule.total_env_steps // interval - env_steps // interval
 
 
-def eval_scores(eval_metrics: list[dict[str, Any]], runs) -> list[float]:
+def eval_scores(eval_metrics: list[dict[str, Any]], runs, rule: str = "thesis") -> list[float]:
     """Per run, the score of a periodic evaluation for ``--save-best-actors``: the mean
-    return, minus the mean cost for cost mode ``reward`` (the original's eval reward of
-    those runs is r - c, SPEC F)."""
+    return, minus the mean cost for cost mode ``reward`` (rule ``thesis``: the original's
+    eval reward of those runs is r - c, SPEC F) or for every run (``return_minus_cost``)."""
     return [
         float(m["eval/episode_return"])
-        - (float(m["eval/episode_cost"]) if run.cost == "reward" else 0.0)
+        - (float(m["eval/episode_cost"]) if rule != "thesis" or run.cost == "reward" else 0.0)
         for m, run in zip(eval_metrics, runs, strict=True)
     ]

@@ -612,3 +612,22 @@ def test_latest_teacher_loads_from_an_evaluation_only_export(teacher_run, tmp_pa
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     with pytest.raises(FileNotFoundError, match="only the evaluation state"):
         program_lib.load_teacher(copy, step=1)
+
+
+def test_the_best_actor_score_rules():
+    # thesis: the original's best_model, r - c for reward runs and r for the others;
+    # return_minus_cost: r - c for every run (a teacher picked for its cost too).
+    from types import SimpleNamespace
+
+    from jaxsafe.config import TrainConfig
+    from jaxsafe.trainer import eval_scores
+
+    runs = [SimpleNamespace(cost="reward"), SimpleNamespace(cost="safety_training")]
+    metrics = [{"eval/episode_return": -10.0, "eval/episode_cost": 2.0},
+               {"eval/episode_return": -8.0, "eval/episode_cost": 3.0}]  # fmt: skip
+    assert eval_scores(metrics, runs) == [-12.0, -8.0]
+    assert eval_scores(metrics, runs, "return_minus_cost") == [-12.0, -11.0]
+    config = TrainConfig.from_flat(save_best_actors=True, best_actor_score="return_minus_cost")
+    assert config.checkpoint.best_actor_score == "return_minus_cost"
+    with pytest.raises(ValueError, match=r"unknown best_actor_score 'r'; choose one of \['thesis'"):
+        TrainConfig.from_flat(best_actor_score="r")
