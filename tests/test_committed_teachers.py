@@ -25,17 +25,29 @@ TEACHERS = {
 }
 
 
+# The Reward Based runs (0, 4, 8) of the 12-run ``barrier_her_scaled`` Table 5.4 program,
+# picked with ``--teacher-members``.
+SCALED = os.path.join(RESULTS, "barrier_costscale_h200")
+SCALED_MEMBERS = (0, 4, 8)
+
+
 def _load(env_name):
     return program_lib.load_teacher(TEACHERS[env_name], checkpoint="best", env=env_name)
 
 
-@pytest.mark.parametrize("env_name", sorted(TEACHERS))
-def test_a_committed_teacher_loads_and_its_members_act(env_name):
+@pytest.mark.parametrize(
+    "env_name, run, members",
+    [(env, TEACHERS[env], None) for env in sorted(TEACHERS)]
+    + [("FetchPushBarrier", SCALED, SCALED_MEMBERS)],
+)
+def test_a_committed_teacher_loads_and_its_members_act(env_name, run, members):
     import jaxsafe.envs as envs
     from jaxsafe import teacher as teacher_lib
     from jaxsafe.envs.base import flatten_obs
 
-    model, ensemble = _load(env_name)
+    model, ensemble = program_lib.load_teacher(
+        run, members=members, checkpoint="best", env=env_name
+    )
     assert model.num_members == 3 and model.action_dim == 4
     obs = flatten_obs(jax.jit(envs.make(env_name).reset)(jax.random.PRNGKey(0)).obs)
     assert obs.shape == (model.obs_dim,)
@@ -75,28 +87,14 @@ def test_the_committed_push_teacher_still_pushes():
     assert np.all(per_member >= 10 / 16), per_member
 
 
-def test_the_scaled_programs_reward_based_members_load_as_a_teacher():
-    """The Reward Based runs (0, 4, 8) of the 12-run ``barrier_her_scaled`` Table 5.4
-    program, picked with ``--teacher-members``: 3 members of the barrier task (1000
-    dense-reward episodes of their best actors: 0.945 / -11.319 / 1.373,
-    ``table51_reward_members.json``). An index past the program's 12 runs is refused."""
+def test_the_scaled_programs_members_are_its_reward_based_runs():
+    """The members of ``SCALED`` (loaded above; 1000 dense-reward episodes of their best
+    actors: 0.945 / -11.319 / 1.373, ``table51_reward_members.json``) are its Reward
+    Based runs. An index past the program's 12 runs is refused."""
     import json
 
-    import jaxsafe.envs as envs
-    from jaxsafe import teacher as teacher_lib
-    from jaxsafe.envs.base import flatten_obs
-
-    run = os.path.join(RESULTS, "barrier_costscale_h200")
-    with open(os.path.join(run, "config.json")) as f:
+    with open(os.path.join(SCALED, "config.json")) as f:
         modes = [r["cost"] for r in json.load(f)["runs"]]
-    assert [modes[i] for i in (0, 4, 8)] == ["reward"] * 3
-    model, ensemble = program_lib.load_teacher(
-        run, members=(0, 4, 8), checkpoint="best", env="FetchPushBarrier"
-    )
-    assert model.num_members == 3 and model.action_dim == 4
-    obs = flatten_obs(jax.jit(envs.make("FetchPushBarrier").reset)(jax.random.PRNGKey(0)).obs)
-    actions = np.asarray(teacher_lib.member_actions(model, ensemble, obs))
-    assert actions.shape == (3, 4) and np.all(np.abs(actions) <= 1.0)
-    assert not np.allclose(actions[0], actions[1])
+    assert [modes[i] for i in SCALED_MEMBERS] == ["reward"] * 3
     with pytest.raises(ValueError):
-        program_lib.load_teacher(run, members=(0, 12), checkpoint="best")
+        program_lib.load_teacher(SCALED, members=(0, 12), checkpoint="best")
