@@ -16,6 +16,11 @@ Example (one GPU, FetchPush)::
 2-core CPU, leave ``big_batch`` out); ``--only full no_her`` runs some variants;
 ``--dry-run`` prints the commands; ``--print-only`` prints the table of what exists. A
 stopped variant is continued with ``--resume``.
+
+``--jobs N`` runs N variants at once on the same device (each logs to
+``OUT/VARIANT.log`` and gets ``1/N`` of the GPU memory). They then share the device, so
+their seconds are not comparable with one run alone: give them an env-step budget in
+``--base`` (``--total-env-steps``) and read the env steps to the target.
 """
 
 from __future__ import annotations
@@ -127,6 +132,29 @@ def table(rows: list[dict[str, Any]], target: float) -> str:
     return "\n".join(lines)
 
 
+def run_all(commands: dict[str, list[str]], out: str, jobs: int) -> None:
+    """Runs the variants' commands, ``jobs`` at a time (one after the other for 1)."""
+    if jobs == 1:
+        for name, cmd in commands.items():
+            report(name, rundirs.execute(cmd, "ablation"))
+        return
+    os.makedirs(out, exist_ok=True)
+    memory = {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
+    pending, running = list(commands.items()), {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            name, cmd = pending.pop(0)
+            log = os.path.join(out, f"{name}.log")
+            running[name] = rundirs.start(cmd, log, **memory)
+        name = next(iter(running))
+        report(name, rundirs.wait(running.pop(name), "ablation"))
+
+
+def report(name: str, status: int) -> None:
+    if status != 0:
+        print(f"ablation: {name} exited with {status}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="directory of the variants' run directories")
@@ -140,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help=f"ingredients to ablate (default: all of {', '.join(INGREDIENTS)})",
     )
+    ap.add_argument(
+        "--jobs", type=int, default=1, help="variants run at once (sharing the device)"
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
@@ -147,18 +178,20 @@ def main(argv: list[str] | None = None) -> int:
         plan = variants(args.only, args.ingredients)
     except ValueError as err:
         ap.error(str(err))
+    if args.jobs < 1:
+        ap.error(f"--jobs {args.jobs}: must be at least 1")
     if not args.print_only:
-        for name, flags in plan.items():
-            cmd = command(
+        commands = {
+            name: command(
                 args.base, flags, os.path.join(args.out, name), args.budget_seconds, args.target
             )
+            for name, flags in plan.items()
+        }
+        for cmd in commands.values():
             print("$", shlex.join(cmd[1:]), flush=True)
-            if not args.dry_run:
-                status = rundirs.execute(cmd, "ablation")
-                if status != 0:
-                    print(f"ablation: {name} exited with {status}", file=sys.stderr)
         if args.dry_run:
             return 0
+        run_all(commands, args.out, args.jobs)
     rows = [row(name, os.path.join(args.out, name)) for name in plan]
     print(table(rows, args.target))
     os.makedirs(args.out, exist_ok=True)
@@ -167,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "base": args.base,
                 "target": args.target,
+                "jobs": args.jobs,
                 "ingredients": list(args.ingredients or INGREDIENTS),
                 "rows": rows,
             },

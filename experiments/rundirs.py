@@ -382,9 +382,24 @@ def execute(argv: list[str], name: str = "experiments") -> int:
     Ctrl-C reaches the child too (same process group): the trainer then saves a checkpoint
     and exits with 130, which this waits for instead of killing it.
     """
-    env = dict(os.environ)
+    return wait(start(argv), name)
+
+
+def start(argv: list[str], log: str | None = None, **env_extra: str) -> subprocess.Popen:
+    """Starts ``argv`` as :func:`execute` does, without waiting; ``log``: a file that gets
+    its stdout and stderr; ``env_extra``: environment variables set for it only."""
+    env = dict(os.environ) | env_extra
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
-    process = subprocess.Popen([sys.executable, *argv[1:]], env=env)
+    if log is None:
+        return subprocess.Popen([sys.executable, *argv[1:]], env=env)
+    with open(log, "w") as out:  # the child keeps its own handle
+        return subprocess.Popen(
+            [sys.executable, *argv[1:]], env=env, stdout=out, stderr=subprocess.STDOUT
+        )
+
+
+def wait(process: subprocess.Popen, name: str = "experiments") -> int:
+    """The exit status of ``process``; Ctrl-C here waits for the child to save and exit."""
     while True:
         try:
             return process.wait()

@@ -66,3 +66,28 @@ def test_a_subset_of_ingredients_leaves_the_others_to_the_base(capsys):
     with pytest.raises(SystemExit):
         ablation.main(["--out", "x", "--ingredients", "magic", "--dry-run"])
     assert "unknown ingredient(s) ['magic']" in capsys.readouterr().err
+
+
+def test_jobs_run_variants_at_once_with_a_share_of_the_memory(tmp_path, capsys):
+    # Each child marks itself, then waits for the other's mark: one after the other, the
+    # first would time out (exit 3); at once, both see the other and exit 0.
+    def child(me, other):
+        code = (
+            "import os, sys, time\n"
+            f"open({str(tmp_path / me)!r}, 'w').write(os.environ['XLA_PYTHON_CLIENT_MEM_FRACTION'])\n"
+            "deadline = time.time() + 20\n"
+            f"while not os.path.exists({str(tmp_path / other)!r}):\n"
+            "    if time.time() > deadline: sys.exit(3)\n"
+            "    time.sleep(0.05)\n"
+            "print('saw', " + repr(other) + ")\n"
+        )
+        return ["python", "-c", code]
+
+    commands = {"a": child("a", "b"), "b": child("b", "a")}
+    ablation.run_all(commands, str(tmp_path / "out"), jobs=2)
+    assert "exited" not in capsys.readouterr().err
+    assert (tmp_path / "a").read_text() == (tmp_path / "b").read_text() == "0.450"
+    assert (tmp_path / "out" / "a.log").read_text().strip() == "saw b"
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", str(tmp_path / "x"), "--jobs", "0", "--dry-run"])
+    assert "--jobs 0: must be at least 1" in capsys.readouterr().err
