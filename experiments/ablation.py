@@ -50,7 +50,9 @@ INGREDIENTS: dict[str, tuple[list[str], list[str]]] = {
 
 
 def variants(
-    only: list[str] | None = None, ingredients: list[str] | None = None
+    only: list[str] | None = None,
+    ingredients: list[str] | None = None,
+    batch: tuple[int, int] | None = None,
 ) -> dict[str, list[str]]:
     """``{variant: recipe flags}``: ``full`` and ``no_<ingredient>`` for each ingredient.
 
@@ -58,6 +60,7 @@ def variants(
         only: the variants to keep (default: all).
         ingredients: the ingredients to ablate (default: all of ``INGREDIENTS``); the
             others get no flags, so they stay as the base flags set them.
+        batch: ``big_batch``'s (full, removed) batch sizes instead of (2048, 256).
 
     Raises:
         ValueError: an ``only`` name that is no variant, or an ingredient that is not in
@@ -68,6 +71,11 @@ def variants(
     if unknown:
         raise ValueError(f"unknown ingredient(s) {unknown}; choose from {list(INGREDIENTS)}")
     chosen = {n: INGREDIENTS[n] for n in INGREDIENTS if n in names}
+    if batch is not None and "big_batch" in chosen:
+        big, small = batch
+        if not 0 < small < big:
+            raise ValueError(f"--batch {big} {small}: needs 0 < SMALL < BIG")
+        chosen["big_batch"] = (["--batch-size", str(big)], ["--batch-size", str(small)])
     table = {"full": [f for on, _ in chosen.values() for f in on]}
     for name in chosen:
         table[f"no_{name}"] = [
@@ -169,13 +177,21 @@ def main(argv: list[str] | None = None) -> int:
         help=f"ingredients to ablate (default: all of {', '.join(INGREDIENTS)})",
     )
     ap.add_argument(
+        "--batch",
+        type=int,
+        nargs=2,
+        metavar=("BIG", "SMALL"),
+        default=None,
+        help="big_batch's batch sizes with and without it (default: 2048 256)",
+    )
+    ap.add_argument(
         "--jobs", type=int, default=1, help="variants run at once (sharing the device)"
     )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     try:
-        plan = variants(args.only, args.ingredients)
+        plan = variants(args.only, args.ingredients, args.batch)
     except ValueError as err:
         ap.error(str(err))
     if args.jobs < 1:
@@ -201,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                 "base": args.base,
                 "target": args.target,
                 "jobs": args.jobs,
+                "batch": args.batch,
                 "ingredients": list(args.ingredients or INGREDIENTS),
                 "rows": rows,
             },

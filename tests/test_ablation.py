@@ -91,3 +91,10 @@ def test_jobs_run_variants_at_once_with_a_share_of_the_memory(tmp_path, capsys):
     with pytest.raises(SystemExit):
         ablation.main(["--out", str(tmp_path / "x"), "--jobs", "0", "--dry-run"])
     assert "--jobs 0: must be at least 1" in capsys.readouterr().err
+
+
+def test_batch_sets_the_big_batch_ingredient(capsys):
+    table = ablation.variants(ingredients=["big_batch"], batch=(8192, 512))
+    assert table == {"full": ["--batch-size", "8192"], "no_big_batch": ["--batch-size", "512"]}
+    with pytest.raises(ValueError, match=r"--batch 256 512: needs 0 < SMALL < BIG"):
+        ablation.variants(batch=(256, 512))
