@@ -8,7 +8,9 @@ For every metric and run (``per_run`` values, or the logged means of a one-run p
 the run names of ``final.json`` when it holds them, else of ``config.json``, else
 ``run0``, ``run1``, ...): ``peak`` (value, env step), ``final`` (value, env step), ``at``
 (the value of the last record at or before each ``--at`` step) and, with ``--above``,
-``first_above`` (the first env step whose value exceeds it, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
+``first_above`` (the first env step whose value exceeds it, or None); with ``--reach``,
+``first_reaching`` (``[env step, time/elapsed_s]`` of the first record at or above it,
+as ``--target-success`` decides, or None). ``--segments B0 B1 ...`` gives the median ``env_steps_per_s`` (per
 agent) of the records in each ``(B_i, B_i+1]``. Reads files only.
 """
 
@@ -39,24 +41,36 @@ def run_names(run_dir: str, count: int) -> list[str]:
     return [f"run{i}" for i in range(count)]
 
 
-def trace(records: list[dict[str, Any]], metric: str, at=(), above=None) -> list[dict]:
-    """Per run: peak, final, values at ``at`` and the first step above ``above``."""
+def trace(
+    records: list[dict[str, Any]], metric: str, at=(), above=None, reach=None
+) -> list[dict]:
+    """Per run: peak, final, values at ``at``, the first step above ``above`` and the
+    first record at or above ``reach`` (``[env step, elapsed s]``, the trainer's
+    ``--target-success`` test)."""
     if any("per_run" in r for r in records):
-        points = [(r["env_steps"], r["per_run"][metric]) for r in records
-                  if metric in r.get("per_run", {})]  # fmt: skip
+        points = [(r["env_steps"], r["per_run"][metric], r.get("time/elapsed_s"))
+                  for r in records if metric in r.get("per_run", {})]  # fmt: skip
     else:  # a program of one run logs no per_run values: its means are its run's
-        points = [(r["env_steps"], [r[metric]]) for r in records if metric in r]
+        points = [(r["env_steps"], [r[metric]], r.get("time/elapsed_s"))
+                  for r in records if metric in r]  # fmt: skip
     if not points:
         what = "per_run values of " if any("per_run" in r for r in records) else ""
         raise ValueError(f"no record holds {what}{metric!r}")
+    if reach is not None:
+        from jaxsafe.trainer import reaches_target  # jax only when asked
     out = []
     for i in range(len(points[0][1])):
-        series = [(step, float(values[i])) for step, values in points]
+        series = [(step, float(values[i])) for step, values, _ in points]
         peak = max(series, key=lambda p: p[1])
         row = {"peak": list(peak), "final": list(series[-1])}
         row["at"] = {str(s): next((v for t, v in reversed(series) if t <= s), None) for s in at}
         if above is not None:
             row["first_above"] = next((t for t, v in series if v > above), None)
+        if reach is not None:
+            row["first_reaching"] = next(
+                ([t, e] for t, values, e in points if reaches_target(float(values[i]), reach)),
+                None,
+            )
         out.append(row)
     return out
 
@@ -78,13 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--metrics", nargs="+", required=True)
     parser.add_argument("--at", nargs="*", type=int, default=[], help="env steps")
     parser.add_argument("--above", type=float, default=None, help="level for first_above")
+    parser.add_argument(
+        "--reach", type=float, default=None, help="level for first_reaching (>=, with seconds)"
+    )
     parser.add_argument("--segments", nargs="*", type=int, default=[], help="env-step bounds")
     parser.add_argument("--out", default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
     path = os.path.join(args.run, "metrics.jsonl")
     try:
         records = read_metrics(path)
-        metrics = {m: trace(records, m, args.at, args.above) for m in args.metrics}
+        metrics = {m: trace(records, m, args.at, args.above, args.reach) for m in args.metrics}
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {path}: {error}", file=sys.stderr)
         return 1

@@ -52,3 +52,14 @@ def test_a_paused_run_takes_its_names_from_config_json(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"runs": runs}))
     assert run_trace.run_names(str(tmp_path), 2) == ["seed1,cost=reward", "seed1,cost=lagrangian"]
     assert run_trace.run_names(str(tmp_path), 3) == ["run0", "run1", "run2"]
+
+
+def test_reach_gives_the_first_record_at_the_level_with_its_seconds():
+    records = [
+        {"env_steps": 10, "time/elapsed_s": 5.0, "m": 0.5},
+        {"env_steps": 20, "time/elapsed_s": 9.0, "m": 0.89999998},  # float32 0.9: reaches
+        {"env_steps": 30, "time/elapsed_s": 12.0, "m": 0.95},
+    ]
+    (row,) = run_trace.trace(records, "m", reach=0.9)
+    assert row["first_reaching"] == [20, 9.0]
+    assert run_trace.trace(records, "m", reach=0.99)[0]["first_reaching"] is None
