@@ -44,6 +44,11 @@ RUN_MAPS: tuple[str, ...] = get_args(RunMap)
 """How a program maps its runs (:func:`jaxsafe.sweep.make_sweep`): vmap (one batched
 program) or sequential (each run's own program in turn, in one loop)."""
 
+EvalPrecompile = Literal["auto", "on", "off"]
+EVAL_PRECOMPILES: tuple[str, ...] = get_args(EvalPrecompile)
+"""``--eval-precompile``: compile the evaluations in a background thread while training
+chunks run (:mod:`jaxsafe.precompile`); auto, on except on the CPU backend."""
+
 RunMapChoice = Literal["auto", "vmap", "sequential"]
 RUN_MAP_CHOICES: tuple[str, ...] = get_args(RunMapChoice)
 """``--run-map``: one of :data:`RUN_MAPS`, or auto (:func:`resolve_run_map`)."""
@@ -216,6 +221,11 @@ def validate_flat(fields: dict[str, Any]) -> None:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
         raise ValueError("save_best_actors needs periodic evaluations; set eval_interval > 0")
+    if config.eval_precompile not in EVAL_PRECOMPILES:
+        raise ValueError(
+            f"unknown eval_precompile {config.eval_precompile!r}; "
+            f"choose one of {list(EVAL_PRECOMPILES)}"
+        )
     if config.best_actor_score not in BEST_ACTOR_SCORES:
         raise ValueError(
             f"unknown best_actor_score {config.best_actor_score!r}; "

@@ -14,6 +14,7 @@ import tyro
 from jaxsafe.algos.hyperparams import CostMode
 from jaxsafe.config_checks import (
     BestActorScore,
+    EvalPrecompile,
     ExploreGoals,
     HerStrategy,
     InitPolicy,
@@ -348,6 +349,12 @@ class EvaluationConfig:
 
     eval_seed: int = 865110
     """Seed of the final evaluation's env resets (SPEC F, Reach: 865110)."""
+
+    eval_precompile: EvalPrecompile = "auto"
+    """Compile the periodic and the final evaluation in a background thread while the
+    first training chunks run, so that their compile is not inside the training loop:
+    on, off, or auto (on except on the CPU backend, where it would take the cores of the
+    training). The programs and results are the same either way."""
 
 
 
