@@ -44,6 +44,11 @@ def default_policy(cost_mode: str) -> Policy:
     return "safety" if cost_mode in SELECTOR_MODES else "deterministic"
 
 
+def final_eval_keys(eval_seed: int, num_runs: int) -> jax.Array:
+    """uint32[S, 2]: the final evaluation's keys, ``PRNGKey(eval_seed)`` for every run."""
+    return jnp.stack([jax.random.PRNGKey(eval_seed)] * num_runs)
+
+
 def make_evaluate(
     env,
     agent,

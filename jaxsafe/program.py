@@ -40,7 +40,7 @@ from jaxsafe.config import TrainConfig, from_dict, to_dict
 from jaxsafe.config_checks import resolve_run_map
 from jaxsafe.envs.pixels import PixelObsWrapper
 from jaxsafe.eval_state import EvaluationState
-from jaxsafe.evaluation import make_evaluate
+from jaxsafe.evaluation import final_eval_keys, make_evaluate
 from jaxsafe.logging import RunFileError, read_json
 from jaxsafe.teacher import EnsembleTeacher, TeacherModel
 from jaxsafe.train_state import TrainState
@@ -538,8 +538,7 @@ def final_evaluation(
     Returns:
         The ``final.json`` dict (without the training's timings).
     """
-    key = jax.random.PRNGKey(config.evaluation.eval_seed)
-    keys = jnp.stack([key] * len(runs))
+    keys = final_eval_keys(config.evaluation.eval_seed, len(runs))
     per_run = sweep.per_run_metrics(
         evaluator(config.evaluation.final_eval_episodes, policy, "eval")(
             state.agent, state.hparams, keys

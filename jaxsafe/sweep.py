@@ -435,10 +435,14 @@ def make_sweep(
         )
         whole = jax.jit(map_many(fn))  # a subset of the runs that does not split evenly
 
-        def mapped(*args):
+        def choose(args) -> Callable:
             size = int(jax.tree.leaves(args)[0].shape[0])
-            return (split if size % len(devices) == 0 else whole)(*args)
+            return split if size % len(devices) == 0 else whole
 
+        def mapped(*args):
+            return choose(args)(*args)
+
+        mapped.lower = lambda *args: choose(args).lower(*args)  # jaxsafe.precompile
         return mapped
 
     return Sweep(

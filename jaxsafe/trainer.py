@@ -16,13 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import distributed, sweep
+from jaxsafe import distributed, precompile, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params
 from jaxsafe.best_actors import BestActors
 from jaxsafe.checkpoint import Checkpointer, SaveSchedule
 from jaxsafe.config import TrainConfig, to_dict
-from jaxsafe.evaluation import default_policy
+from jaxsafe.evaluation import default_policy, final_eval_keys
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
 from jaxsafe.signals import StopRequests
 from jaxsafe.warm_start import warm_start
@@ -140,6 +140,9 @@ class Trainer:
             if config.evaluation.eval_interval
             else None
         )
+        # --eval-precompile: the evaluations compile while the first chunks run.
+        on = precompile.enabled(config.evaluation.eval_precompile)
+        self.precompiler = precompile.Precompiler() if on else None
         self.nonfinite = make_nonfinite_check()
         os.makedirs(out, exist_ok=True)
         self.checkpointer = Checkpointer(
@@ -321,13 +324,37 @@ class Trainer:
                 "and lowering)",
                 file=sys.stderr,
             )
+        self._precompile_evaluations(state)
         return train_chunk
+
+    def _precompile_evaluations(self, state) -> None:
+        """Starts compiling the periodic and the final evaluation in the background, for
+        arguments like those of their calls (made abstract now: the chunks donate
+        ``state``'s buffers)."""
+        if self.precompiler is None:
+            return
+        final_episodes = self.config.evaluation.final_eval_episodes
+        args = (state.agent, state.hparams)
+        if self.periodic_eval is not None:
+            keys = self._eval_keys(self.host["evals"] + 1)
+            self.precompiler.submit(self.periodic_eval, "periodic evaluation", *args, keys)
+        self.precompiler.submit(
+            self.evaluator(final_episodes, self.policy, "eval"),
+            "final evaluation",
+            *args,
+            final_eval_keys(self.config.evaluation.eval_seed, len(self.runs)),
+        )
+        self.precompiler.start()
+
+    def _eval_keys(self, evaluation: int):
+        """The keys of periodic evaluation number ``evaluation`` (1, 2, ...)."""
+        return jax.vmap(jax.random.fold_in, in_axes=(0, None))(self.program.keys, evaluation)
 
     def evaluate(self, state, env_steps: int) -> list[dict[str, float]]:
         """A periodic evaluation of every run (updates the best actors)."""
-        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(
-            self.program.keys, self.host["evals"] + 1
-        )
+        keys = self._eval_keys(self.host["evals"] + 1)
+        if self.precompiler is not None:
+            self.precompiler.wait(self.periodic_eval)
         eval_metrics = sweep.per_run_metrics(self.periodic_eval(state.agent, state.hparams, keys))
         self.host["evals"] += 1
         if self.best_actors is not None:
@@ -503,6 +530,9 @@ class Trainer:
                 f"{len(self.runs)} run(s))"
             )
             eval_start = time.perf_counter()
+            if self.precompiler is not None:
+                episodes = evaluation.final_eval_episodes
+                self.precompiler.wait(self.evaluator(episodes, self.policy, "eval"))
             final = program_lib.final_evaluation(
                 self.config, stop.state, self.runs, self.policy, self.evaluator
             )
