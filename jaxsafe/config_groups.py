@@ -350,12 +350,12 @@ class EvaluationConfig:
     eval_seed: int = 865110
     """Seed of the final evaluation's env resets (SPEC F, Reach: 865110)."""
 
-    eval_precompile: EvalPrecompile = "auto"
-    """Compile the periodic and the final evaluation in a background thread while the
-    first training chunks run, so that their compile is not inside the training loop:
+    eval_precompile: EvalPrecompile = "off"
+    """Compile the periodic and the final evaluation in a background thread beside the
+    training chunk's compile, so that their compile is not inside the training loop:
     on, off, or auto (on except on the CPU backend, where it would take the cores of the
-    training). The programs and results are the same either way."""
-
+    training). The programs and results are the same either way. Off by default until
+    a GPU measurement shows the gain (docs/performance.md, "Evaluation compiles")."""
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
-"""Compiles jitted programs in a background thread while training chunks run
-(``--eval-precompile``): the periodic and final evaluations are then compiled when the
-trainer first calls them, instead of inside the timed training loop.
+"""Compiles jitted programs in a background thread (``--eval-precompile``): the periodic
+and final evaluations compile beside the training chunk's compile, and are compiled when
+the trainer first calls them instead of inside the timed training loop.
 
 The arguments are abstract (:func:`abstract`: shape, dtype, weak type and, for committed
 arrays, sharding), built in the calling thread before the training chunk donates the

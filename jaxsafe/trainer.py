@@ -140,7 +140,7 @@ class Trainer:
             if config.evaluation.eval_interval
             else None
         )
-        # --eval-precompile: the evaluations compile while the first chunks run.
+        # --eval-precompile: the evaluations compile beside the training chunk.
         on = precompile.enabled(config.evaluation.eval_precompile)
         self.precompiler = precompile.Precompiler() if on else None
         self.nonfinite = make_nonfinite_check()
@@ -316,6 +316,10 @@ class Trainer:
         # Tracing and lowering (Python, every process start) apart from XLA's compile or
         # the compilation cache's read: a resumed run with a warm cache pays the first.
         self.trace_s = time.perf_counter() - compile_start
+        # Before the chunk's XLA compile: the evaluations compile beside it, not beside
+        # the first chunks (in one cold pair on one H200, a run compiling them during its
+        # first chunks trained 17 % fewer env steps in the same 95 s).
+        self._precompile_evaluations(state)
         train_chunk = lowered.compile()
         self.compile_s = time.perf_counter() - compile_start
         if distributed.is_primary():
@@ -324,13 +328,12 @@ class Trainer:
                 "and lowering)",
                 file=sys.stderr,
             )
-        self._precompile_evaluations(state)
         return train_chunk
 
     def _precompile_evaluations(self, state) -> None:
-        """Starts compiling the periodic and the final evaluation in the background, for
-        arguments like those of their calls (made abstract now: the chunks donate
-        ``state``'s buffers)."""
+        """Starts compiling the periodic and the final evaluation in the background, while
+        the training chunk compiles, for arguments like those of their calls (made
+        abstract now: the chunks donate ``state``'s buffers)."""
         if self.precompiler is None:
             return
         final_episodes = self.config.evaluation.final_eval_episodes
