@@ -30,6 +30,7 @@ import json
 import os
 import shlex
 import sys
+import time
 from typing import Any
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -154,8 +155,19 @@ def run_all(commands: dict[str, list[str]], out: str, jobs: int) -> None:
             name, cmd = pending.pop(0)
             log = os.path.join(out, f"{name}.log")
             running[name] = rundirs.start(cmd, log, **memory)
-        name = next(iter(running))
-        report(name, rundirs.wait(running.pop(name), "ablation"))
+        finished = [name for name, process in running.items() if process.poll() is not None]
+        for name in finished:
+            report(name, running.pop(name).returncode)
+        if finished:
+            continue
+        try:
+            time.sleep(0.2)
+        except KeyboardInterrupt:  # the variants got it too: they save; none starts now
+            print("ablation: interrupted; waiting for the running variants", file=sys.stderr)
+            pending.clear()
+            for name, process in running.items():
+                report(name, rundirs.wait(process, "ablation"))
+            running.clear()
 
 
 def report(name: str, status: int) -> None:

@@ -46,8 +46,8 @@ program) or sequential (each run's own program in turn, in one loop)."""
 
 EvalPrecompile = Literal["auto", "on", "off"]
 EVAL_PRECOMPILES: tuple[str, ...] = get_args(EvalPrecompile)
-"""``--eval-precompile``: compile the evaluations in a background thread while training
-chunks run (:mod:`jaxsafe.precompile`); auto, on except on the CPU backend."""
+"""``--eval-precompile``: compile the evaluations in a background thread beside the
+training chunk's compile (:mod:`jaxsafe.precompile`); auto, on except on the CPU backend."""
 
 RunMapChoice = Literal["auto", "vmap", "sequential"]
 RUN_MAP_CHOICES: tuple[str, ...] = get_args(RunMapChoice)

@@ -98,3 +98,15 @@ def test_batch_sets_the_big_batch_ingredient(capsys):
     assert table == {"full": ["--batch-size", "8192"], "no_big_batch": ["--batch-size", "512"]}
     with pytest.raises(ValueError, match=r"--batch 256 512: needs 0 < SMALL < BIG"):
         ablation.variants(batch=(256, 512))
+
+
+def test_a_freed_job_slot_starts_the_next_variant_at_once(tmp_path):
+    # Two slots: "slow" holds one for 3 s; "quick" frees the other, so "next" starts then.
+    def write_time(name, sleep=0.0):
+        code = f"import time; time.sleep({sleep}); open({str(tmp_path / name)!r}, 'w').write(repr(time.time()))"
+        return ["python", "-c", code]
+
+    commands = {"slow": write_time("slow", 3.0), "quick": write_time("quick"),
+                "next": write_time("next")}  # fmt: skip
+    ablation.run_all(commands, str(tmp_path / "out"), jobs=2)
+    assert float((tmp_path / "next").read_text()) < float((tmp_path / "slow").read_text())
