@@ -30,6 +30,7 @@ On the CPU backend the cross-process collectives are gloo's (``--cpu-collectives
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -148,15 +149,32 @@ def is_primary() -> bool:
     return jax.process_index() == 0
 
 
+RECORDED_PACKAGES = ("jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "orbax-checkpoint")
+"""The packages whose versions :func:`device_info` records (besides jax)."""
+
+
+def package_versions() -> dict[str, str | None]:
+    """``{package: version}`` of :data:`RECORDED_PACKAGES` (None: not installed)."""
+    versions: dict[str, str | None] = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def device_info() -> dict[str, Any]:
     """The default JAX device and the software around it: platform, device kind, device
-    count, CPU count, jax and Python versions, ``XLA_FLAGS`` (for every results file)."""
+    count, CPU count, jax, Python and package versions, ``XLA_FLAGS`` (for every results
+    file)."""
     device = jax.devices()[0]
     return {
         "platform": device.platform,
         "device_kind": device.device_kind,
         "num_devices": jax.device_count(),
         "jax": jax.__version__,
+        "packages": package_versions(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),

@@ -108,3 +108,14 @@ def test_clis_take_the_flags(tmp_path):
         code = train.main(["--num-processes", "2", "--out", str(tmp_path / "x")])
     assert code == 1
     assert "needs --coordinator-address, --process-id as well" in stderr.getvalue()
+
+
+def test_device_info_records_the_package_versions(monkeypatch):
+    import importlib.metadata
+
+    info = distributed.device_info()
+    assert info["jax"] == jax.__version__
+    assert info["packages"]["mujoco-mjx"] == importlib.metadata.version("mujoco-mjx")
+    assert set(info["packages"]) == set(distributed.RECORDED_PACKAGES)
+    monkeypatch.setattr(distributed, "RECORDED_PACKAGES", ("no-such-package-jaxsafe",))
+    assert distributed.package_versions() == {"no-such-package-jaxsafe": None}
