@@ -29,7 +29,6 @@ import jax.numpy as jnp
 
 from jaxsafe.algos.hyperparams import SELECTOR_MODES
 from jaxsafe.envs.base import flatten_obs
-from jaxsafe.envs.wrappers import batched_reset, batched_step
 from jaxsafe.types import Metrics, PRNGKey
 
 Policy = Literal["deterministic", "safety"]
@@ -82,8 +81,8 @@ def make_evaluate(
     num_envs = min(num_envs, num_episodes)
     num_batches = math.ceil(num_episodes / num_envs)
     episode_length = env.episode_length
-    reset_envs = batched_reset(env)
-    step_envs = batched_step(env)
+    reset_envs = jax.vmap(env.reset)
+    step_envs = jax.vmap(env.step)
 
     def act(agent_state, hparams, obs, key):
         keys = jax.random.split(key, num_envs)

@@ -66,7 +66,6 @@ from jaxsafe.algos import safety
 from jaxsafe.algos.common import AlgoSpec
 from jaxsafe.config import TrainConfig
 from jaxsafe.envs.base import EnvState, flatten_obs
-from jaxsafe.envs.wrappers import batched_reset, batched_step
 from jaxsafe.goal_explore import make_goal_explorer
 from jaxsafe.pixel_replay import make_pixel_replay
 from jaxsafe.replay import make_replay
@@ -268,8 +267,8 @@ def make_train_parts(
     random_iterations = math.ceil(config.schedule.init_steps / num_envs)
     learn_iterations = math.ceil(max(config.schedule.init_steps, batch_size) / num_envs)
 
-    reset_envs = batched_reset(env)
-    step_envs = batched_step(env)
+    reset_envs = jax.vmap(env.reset)
+    step_envs = jax.vmap(env.step)
     warmup_actions = _warmup_policy(config, env)
     observe = getattr(agent, "observe", None)  # running obs statistics (--obs-norm)
     explore_goals = make_goal_explorer(config, env)  # --explore-goals (None: off)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import weakref
-from collections.abc import Callable
-
 import jax
 
 from jaxsafe.envs.base import EnvState
@@ -42,30 +39,3 @@ class VmapEnv:
 def vmap_env(env) -> VmapEnv:
     """Wraps a single-env task for batches of envs."""
     return VmapEnv(env)
-
-
-_JITTED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _batched(env, method: str) -> Callable:
-    jitted = _JITTED.setdefault(env, {})
-    if method not in jitted:
-        jitted[method] = jax.jit(getattr(env, method))
-    return jax.vmap(jitted[method])
-
-
-def batched_step(env) -> Callable:
-    """``jax.vmap`` of ``env.step`` through one ``jax.jit`` per env object.
-
-    The programs of a run (the training chunk, the periodic and the final evaluation)
-    each step the env. Through the same jitted single-env step, the env's trace is made
-    once and reused, and its batched form once per batch size
-    (``benchmarks/trace_time.py``); XLA inlines the inner jit.
-    """
-    return _batched(env, "step")
-
-
-def batched_reset(env) -> Callable:
-    """``jax.vmap`` of ``env.reset`` through one ``jax.jit`` per env object (as
-    :func:`batched_step`)."""
-    return _batched(env, "reset")
