@@ -70,6 +70,15 @@ def resolve_run_map(run_map: str, pixels: bool, runs_per_device: int) -> str:
     return "sequential" if pixels and runs_per_device > 1 else "vmap"
 
 
+def check_eval_precompile(choice: str) -> None:
+    """Raises ValueError for a ``--eval-precompile`` that is not one of
+    :data:`EVAL_PRECOMPILES`."""
+    if choice not in EVAL_PRECOMPILES:
+        raise ValueError(
+            f"unknown eval_precompile {choice!r}; choose one of {list(EVAL_PRECOMPILES)}"
+        )
+
+
 def check_goal_replay_options(her: str, her_ratio: float, n_step: int) -> None:
     """Raises ValueError for a bad hindsight strategy, relabel ratio or n-step length."""
     if her not in HER_STRATEGIES:
@@ -221,11 +230,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
         raise ValueError(f"pr_reward_min must be < 0 (R_max is 0), got {config.pr_reward_min}")
     if config.save_best_actors and config.eval_interval <= 0:
         raise ValueError("save_best_actors needs periodic evaluations; set eval_interval > 0")
-    if config.eval_precompile not in EVAL_PRECOMPILES:
-        raise ValueError(
-            f"unknown eval_precompile {config.eval_precompile!r}; "
-            f"choose one of {list(EVAL_PRECOMPILES)}"
-        )
+    check_eval_precompile(config.eval_precompile)
     if config.best_actor_score not in BEST_ACTOR_SCORES:
         raise ValueError(
             f"unknown best_actor_score {config.best_actor_score!r}; "

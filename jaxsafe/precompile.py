@@ -18,16 +18,13 @@ from typing import Any
 
 import jax
 
-from jaxsafe.config_checks import EVAL_PRECOMPILES
+from jaxsafe.config_checks import check_eval_precompile
 
 
 def enabled(choice: str) -> bool:
     """Whether ``--eval-precompile`` ``choice`` compiles in the background: ``auto`` is
     on except on the CPU backend, where the compile would take cores from training."""
-    if choice not in EVAL_PRECOMPILES:
-        raise ValueError(
-            f"unknown eval_precompile {choice!r}; choose one of {list(EVAL_PRECOMPILES)}"
-        )
+    check_eval_precompile(choice)
     if choice == "auto":
         return jax.default_backend() != "cpu"
     return choice == "on"
