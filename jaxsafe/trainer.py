@@ -140,9 +140,9 @@ class Trainer:
             if config.evaluation.eval_interval
             else None
         )
-        # --eval-precompile: the evaluations compile beside the training chunk.
-        on = precompile.enabled(config.evaluation.eval_precompile)
-        self.precompiler = precompile.Precompiler() if on else None
+        # --eval-precompile: the evaluations compile beside the training chunk (nothing
+        # is submitted when off, and waiting then returns at once).
+        self.precompiler = precompile.Precompiler()
         self.nonfinite = make_nonfinite_check()
         os.makedirs(out, exist_ok=True)
         self.checkpointer = Checkpointer(
@@ -334,7 +334,7 @@ class Trainer:
         """Starts compiling the periodic and the final evaluation in the background, while
         the training chunk compiles, for arguments like those of their calls (made
         abstract now: the chunks donate ``state``'s buffers)."""
-        if self.precompiler is None:
+        if not precompile.enabled(self.config.evaluation.eval_precompile):
             return
         final_episodes = self.config.evaluation.final_eval_episodes
         args = (state.agent, state.hparams)
@@ -356,8 +356,7 @@ class Trainer:
     def evaluate(self, state, env_steps: int) -> list[dict[str, float]]:
         """A periodic evaluation of every run (updates the best actors)."""
         keys = self._eval_keys(self.host["evals"] + 1)
-        if self.precompiler is not None:
-            self.precompiler.wait(self.periodic_eval)
+        self.precompiler.wait(self.periodic_eval)
         eval_metrics = sweep.per_run_metrics(self.periodic_eval(state.agent, state.hparams, keys))
         self.host["evals"] += 1
         if self.best_actors is not None:
@@ -533,9 +532,8 @@ class Trainer:
                 f"{len(self.runs)} run(s))"
             )
             eval_start = time.perf_counter()
-            if self.precompiler is not None:
-                episodes = evaluation.final_eval_episodes
-                self.precompiler.wait(self.evaluator(episodes, self.policy, "eval"))
+            episodes = evaluation.final_eval_episodes
+            self.precompiler.wait(self.evaluator(episodes, self.policy, "eval"))
             final = program_lib.final_evaluation(
                 self.config, stop.state, self.runs, self.policy, self.evaluator
             )
