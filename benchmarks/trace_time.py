@@ -16,7 +16,6 @@ import time
 from bench_utils import device_info, write_json
 
 from jaxsafe import program as program_lib
-from jaxsafe.evaluation import final_eval_keys
 from jaxsafe.train import parse_args
 from jaxsafe.trainer import Trainer
 
@@ -29,18 +28,10 @@ def main() -> None:
     config = parse_args(shlex.split(args.train_flags)).config
     trainer = Trainer(program_lib.build(config), tempfile.mkdtemp(), time.perf_counter())
     state, _ = trainer.start(False, False)
-    evaluation = config.evaluation
-    programs = {
-        "train_chunk": (trainer.program.sweep.train_chunk, (state,)),
-        "periodic_eval": (
-            trainer.periodic_eval,
-            (state.agent, state.hparams, trainer._eval_keys(1)),
-        ),
-        "final_eval": (
-            trainer.evaluator(evaluation.final_eval_episodes, trainer.policy, "eval"),
-            (state.agent, state.hparams, final_eval_keys(evaluation.eval_seed, len(trainer.runs))),
-        ),
-    }
+    programs = {"train_chunk": (trainer.program.sweep.train_chunk, (state,))}
+    calls = trainer.evaluation_calls(state)
+    programs["periodic_eval"] = calls["periodic evaluation"]
+    programs["final_eval"] = calls["final evaluation"]
     seconds = {}
     for name, (fn, fn_args) in programs.items():
         start = time.perf_counter()

@@ -330,23 +330,29 @@ class Trainer:
             )
         return train_chunk
 
-    def _precompile_evaluations(self, state) -> None:
-        """Starts compiling the periodic and the final evaluation in the background, while
-        the training chunk compiles, for arguments like those of their calls (made
-        abstract now: the chunks donate ``state``'s buffers)."""
-        if not precompile.enabled(self.config.evaluation.eval_precompile):
-            return
-        final_episodes = self.config.evaluation.final_eval_episodes
+    def evaluation_calls(self, state) -> dict[str, tuple[Callable, tuple]]:
+        """``{name: (function, arguments)}`` of the next periodic evaluation (when there
+        are periodic evaluations) and of the final evaluation's main program, for
+        ``state``'s agents."""
         args = (state.agent, state.hparams)
+        calls = {}
         if self.periodic_eval is not None:
             keys = self._eval_keys(self.host["evals"] + 1)
-            self.precompiler.submit(self.periodic_eval, "periodic evaluation", *args, keys)
-        self.precompiler.submit(
-            self.evaluator(final_episodes, self.policy, "eval"),
-            "final evaluation",
-            *args,
-            final_eval_keys(self.config.evaluation.eval_seed, len(self.runs)),
-        )
+            calls["periodic evaluation"] = (self.periodic_eval, (*args, keys))
+        evaluation = self.config.evaluation
+        final = self.evaluator(evaluation.final_eval_episodes, self.policy, "eval")
+        keys = final_eval_keys(evaluation.eval_seed, len(self.runs))
+        calls["final evaluation"] = (final, (*args, keys))
+        return calls
+
+    def _precompile_evaluations(self, state) -> None:
+        """Starts compiling the evaluations of :meth:`evaluation_calls` in the background,
+        while the training chunk compiles (their arguments made abstract now: the chunks
+        donate ``state``'s buffers)."""
+        if not precompile.enabled(self.config.evaluation.eval_precompile):
+            return
+        for name, (fn, args) in self.evaluation_calls(state).items():
+            self.precompiler.submit(fn, name, *args)
         self.precompiler.start()
 
     def _eval_keys(self, evaluation: int):
