@@ -3,9 +3,9 @@
 Every variant is one ``python -m jaxsafe.train`` run with the same base flags, budget and
 machine; the full recipe's flags are the base plus one flag group per ingredient, and a
 variant replaces one group by its "off" value. The table gives each variant's time and
-env steps to ``--target`` (periodic evaluation, ``--target-success``), its final success
-and wall-clock, read from the run directories; the curves go to one figure with
-``jaxsafe.plot``.
+env steps to ``--target`` (periodic evaluation, ``--target-success``), its final success,
+wall-clock and median training rate (env steps/s per agent), read from the run
+directories; the curves go to one figure with ``jaxsafe.plot``.
 
 Example (one GPU, FetchPush)::
 
@@ -15,7 +15,9 @@ Example (one GPU, FetchPush)::
 ``--ingredients her obs_norm`` ablates a subset (the others keep the base's flags: on a
 2-core CPU, leave ``big_batch`` out); ``--only full no_her`` runs some variants;
 ``--dry-run`` prints the commands; ``--print-only`` prints the table of what exists. A
-stopped variant is continued with ``--resume``.
+stopped variant is continued with ``--resume``. ``--variant NAME FLAGS`` adds a variant
+made of the full recipe and FLAGS (for example ``--variant u4_b16k "--batch-size 16384
+--updates-per-iteration 4"``), so that settings around the recipe run in the same table.
 
 ``--jobs N`` runs N variants at once on the same device (each logs to
 ``OUT/VARIANT.log`` and gets ``1/N`` of the GPU memory). They then share the device, so
@@ -28,7 +30,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
+import statistics
 import sys
 import time
 from typing import Any
@@ -54,6 +58,7 @@ def variants(
     only: list[str] | None = None,
     ingredients: list[str] | None = None,
     batch: tuple[int, int] | None = None,
+    extra: list[tuple[str, str]] | None = None,
 ) -> dict[str, list[str]]:
     """``{variant: recipe flags}``: ``full`` and ``no_<ingredient>`` for each ingredient.
 
@@ -62,10 +67,13 @@ def variants(
         ingredients: the ingredients to ablate (default: all of ``INGREDIENTS``); the
             others get no flags, so they stay as the base flags set them.
         batch: ``big_batch``'s (full, removed) batch sizes instead of (2048, 256).
+        extra: ``(name, flags)`` pairs: more variants, each the full recipe followed by its
+            own flags (which override the recipe's), such as a grid of widths around it.
 
     Raises:
-        ValueError: an ``only`` name that is no variant, or an ingredient that is not in
-            ``INGREDIENTS`` (the message lists the allowed names).
+        ValueError: an ``only`` name that is no variant, an ingredient that is not in
+            ``INGREDIENTS`` (the message lists the allowed names), or an extra variant
+            whose name is taken or not usable as a directory name.
     """
     names = list(INGREDIENTS) if ingredients is None else list(ingredients)
     unknown = [n for n in names if n not in INGREDIENTS]
@@ -82,6 +90,11 @@ def variants(
         table[f"no_{name}"] = [
             f for other, (on, off) in chosen.items() for f in (off if other == name else on)
         ]
+    for name, flags in extra or []:
+        if name in table or not re.fullmatch(r"[A-Za-z0-9][\w.\-]*", name):
+            taken = "is taken" if name in table else "is not a plain directory name"
+            raise ValueError(f"--variant {name!r}: the name {taken}; variants: {list(table)}")
+        table[name] = table["full"] + shlex.split(flags)
     if only:
         unknown = [v for v in only if v not in table]
         if unknown:
@@ -107,6 +120,7 @@ def row(name: str, path: str) -> dict[str, Any]:
     timing = rundirs.timing(run)
     final = run.final or {}
     reached = final.get("target_reached") or {}
+    rates = [r["env_steps_per_s"] for r in run.metrics if "env_steps_per_s" in r]
     return {
         "variant": name,
         "status": rundirs.status(run),
@@ -115,6 +129,7 @@ def row(name: str, path: str) -> dict[str, Any]:
         "final_success": (final.get("mean") or {}).get("eval/success_rate"),
         "env_steps": timing["env_steps"],
         "wall_clock_s": timing["wall_clock_s"],
+        "env_steps_per_s": statistics.median(rates) if rates else None,
         "device": timing["device"],
     }
 
@@ -126,17 +141,18 @@ def _fmt(value, spec: str) -> str:
 def table(rows: list[dict[str, Any]], target: float) -> str:
     lines = [
         f"| variant | s to {target} | env steps to {target} | final success | env steps | "
-        "wall-clock s | device |",
-        "|---|---|---|---|---|---|---|",
+        "wall-clock s | env steps/s | device |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r["status"] == "missing":
-            lines.append(f"| {r['variant']} | missing | | | | | |")
+            lines.append(f"| {r['variant']} | missing | | | | | | |")
             continue
         lines.append(
             f"| {r['variant']} | {_fmt(r['seconds_to_target'], '.0f')} | "
             f"{_fmt(r['env_steps_to_target'], ',')} | {_fmt(r['final_success'], '.3f')} | "
-            f"{_fmt(r['env_steps'], ',')} | {_fmt(r['wall_clock_s'], '.0f')} | {r['device']} |"
+            f"{_fmt(r['env_steps'], ',')} | {_fmt(r['wall_clock_s'], '.0f')} | "
+            f"{_fmt(r['env_steps_per_s'], ',.0f')} | {r['device']} |"
         )
     return "\n".join(lines)
 
@@ -197,13 +213,21 @@ def main(argv: list[str] | None = None) -> int:
         help="big_batch's batch sizes with and without it (default: 2048 256)",
     )
     ap.add_argument(
+        "--variant",
+        nargs=2,
+        action="append",
+        metavar=("NAME", "FLAGS"),
+        default=None,
+        help="one more variant: the full recipe plus FLAGS (repeatable)",
+    )
+    ap.add_argument(
         "--jobs", type=int, default=1, help="variants run at once (sharing the device)"
     )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
     try:
-        plan = variants(args.only, args.ingredients, args.batch)
+        plan = variants(args.only, args.ingredients, args.batch, args.variant)
     except ValueError as err:
         ap.error(str(err))
     if args.jobs < 1:
@@ -230,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                 "target": args.target,
                 "jobs": args.jobs,
                 "batch": args.batch,
+                "variants": {name: shlex.join(flags) for name, flags in plan.items()},
                 "ingredients": list(args.ingredients or INGREDIENTS),
                 "rows": rows,
             },

@@ -8,7 +8,7 @@ import os
 import pytest
 
 from experiments import ablation
-from tests.table_runs import write_run
+from tests.table_runs import H100, write_run
 
 
 def test_each_variant_removes_exactly_one_ingredient():
@@ -110,3 +110,36 @@ def test_a_freed_job_slot_starts_the_next_variant_at_once(tmp_path):
                 "next": write_time("next")}  # fmt: skip
     ablation.run_all(commands, str(tmp_path / "out"), jobs=2)
     assert float((tmp_path / "next").read_text()) < float((tmp_path / "slow").read_text())
+
+
+def test_extra_variants_are_the_full_recipe_plus_their_flags(tmp_path, capsys):
+    extra = [("u4_b16k", "--batch-size 16384 --updates-per-iteration 4")]
+    table = ablation.variants(ingredients=["her", "big_batch"], batch=(4096, 256), extra=extra)
+    assert table["u4_b16k"] == table["full"] + [
+        "--batch-size", "16384", "--updates-per-iteration", "4"
+    ]  # fmt: skip
+    assert table["full"] == ["--her", "future", "--batch-size", "4096"]
+    only = ablation.variants(only=["u4_b16k"], ingredients=["her"], extra=extra)
+    assert only == {"u4_b16k": ["--her", "future", "--batch-size", "16384",
+                                "--updates-per-iteration", "4"]}  # fmt: skip
+    with pytest.raises(ValueError, match=r"--variant 'full': the name is taken"):
+        ablation.variants(extra=[("full", "--n-step 5")])
+    with pytest.raises(ValueError, match=r"--variant '../x': the name is not a plain directory"):
+        ablation.variants(extra=[("../x", "--n-step 5")])
+    out = tmp_path / "abl"
+    argv = ["--out", str(out), "--ingredients", "her", "--variant", "n5", "--n-step 5",
+            "--dry-run"]  # fmt: skip
+    assert ablation.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "--her future --n-step 5 --target-success" in printed
+
+
+def test_table_gives_the_median_training_rate(tmp_path, capsys):
+    out = tmp_path / "abl"
+    path = write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.5, -9.0, 0.0)])
+    metrics = os.path.join(path, "metrics.jsonl")
+    with open(metrics, "a") as f:
+        for steps, rate in ((1000, 10.0), (2000, 30.0), (3000, 20.0)):
+            f.write(json.dumps({"env_steps": steps, "env_steps_per_s": rate}) + "\n")
+    assert ablation.main(["--out", str(out), "--only", "full", "--print-only"]) == 0
+    assert f"| 20 | {H100} |" in capsys.readouterr().out
