@@ -170,11 +170,13 @@ class TrainConfig:
     seed_list: tuple[int, ...] = ()
     """Explicit seeds (overrides --seed/--seeds), e.g. the thesis' 211755 368011 771143."""
     run_map: RunMapChoice = "auto"
-    """How the program maps its runs (seeds x sweep grid): vmap, one batched program; or
+    """How the program maps its runs (seeds x sweep grid): vmap, one batched program;
     sequential, a loop that trains each run's own unbatched chunk in turn (no batched
     convolutions, one run's working memory at a time; for pixel agents, whose
-    convolutions lose speed when batched over runs); auto: sequential for pixel programs of
-    several runs per device, vmap otherwise. The results agree up to float rounding."""
+    convolutions lose speed when batched over runs); single, one run per device, the
+    single-agent program itself (no batching to trace); auto: single for one run per
+    device, sequential for pixel programs of several, vmap otherwise. The results agree
+    up to float rounding."""
 
     hparams: HyperparamsConfig = field(default_factory=lambda: FAST_REACH_HPARAMS)
     """Traced hyper-parameters (default: the fast FetchReach values; unset fields take

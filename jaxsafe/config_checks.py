@@ -39,35 +39,46 @@ BEST_ACTOR_SCORES: tuple[str, ...] = get_args(BestActorScore)
 cost for cost mode ``reward`` (the original's best_model); return_minus_cost, the return
 minus the cost for every run (a teacher chosen for its safety too)."""
 
-RunMap = Literal["vmap", "sequential"]
+RunMap = Literal["vmap", "sequential", "single"]
 RUN_MAPS: tuple[str, ...] = get_args(RunMap)
 """How a program maps its runs (:func:`jaxsafe.sweep.make_sweep`): vmap (one batched
-program) or sequential (each run's own program in turn, in one loop)."""
+program), sequential (each run's own program in turn, in one loop) or single (one run per
+device: the single-agent program itself, its run axis squeezed out and put back)."""
 
 EvalPrecompile = Literal["auto", "on", "off"]
 EVAL_PRECOMPILES: tuple[str, ...] = get_args(EvalPrecompile)
 """``--eval-precompile``: compile the evaluations in a background thread beside the
 training chunk's compile (:mod:`jaxsafe.precompile`); auto, on except on the CPU backend."""
 
-RunMapChoice = Literal["auto", "vmap", "sequential"]
+RunMapChoice = Literal["auto", "vmap", "sequential", "single"]
 RUN_MAP_CHOICES: tuple[str, ...] = get_args(RunMapChoice)
 """``--run-map``: one of :data:`RUN_MAPS`, or auto (:func:`resolve_run_map`)."""
 
 
 def resolve_run_map(run_map: str, pixels: bool, runs_per_device: int) -> str:
-    """The run map a program uses: ``auto`` is sequential for a pixel program of several
-    runs per device and vmap otherwise.
+    """The run map a program uses: ``auto`` is single for one run per device, sequential
+    for a pixel program of several runs per device and vmap otherwise.
 
     Measured (benchmarks/results/pixel_update_run_map_h200.json, one H200): the DrQ update
     of 3 agents runs at 59.5 updates/s per agent in turn against 42.1 vmapped, whose
     convolutions become grouped ones; state agents have no convolutions and are faster
-    vmapped (benchmarks/results/train_throughput_cpu_run_map.json). One run needs no loop
-    (and sequential would count its replay twice in the memory check)."""
+    vmapped (benchmarks/results/train_throughput_cpu_run_map.json). One run needs neither
+    a loop (sequential would count its replay twice in the memory check) nor the batching:
+    vmapping a one-run program makes JAX batch every scan and loop of the env and the
+    update, which took 1.66x the tracing and lowering time of the single program (median)
+    (benchmarks/results/trace_time_cpu_run_map/)."""
     if run_map not in RUN_MAP_CHOICES:
         raise ValueError(f"unknown run_map {run_map!r}; choose one of {list(RUN_MAP_CHOICES)}")
+    if run_map == "single" and runs_per_device != 1:
+        raise ValueError(
+            f"run_map 'single' maps one run per device, but this program has "
+            f"{runs_per_device} runs per device; choose auto, vmap or sequential"
+        )
     if run_map != "auto":
         return run_map
-    return "sequential" if pixels and runs_per_device > 1 else "vmap"
+    if runs_per_device == 1:
+        return "single"
+    return "sequential" if pixels else "vmap"
 
 
 def check_eval_precompile(choice: str) -> None:

@@ -335,6 +335,54 @@ def sequential_map(fn: Callable) -> Callable:
     return lambda *args: jax.lax.map(lambda one: fn(*one), args)
 
 
+def _squeeze(tree: Any) -> Any:
+    return jax.tree.map(lambda x: x[0], tree)
+
+
+def _unsqueeze(tree: Any) -> Any:
+    return jax.tree.map(lambda x: x[None], tree)
+
+
+def single_chunk(train_chunk: Callable) -> Callable:
+    """``train_chunk`` of the one run of a ``TrainState[1]``: the run axis is squeezed out
+    of every leaf but the counters, and put back on the new state and the metrics.
+
+    The program is the single-agent one (no operation batched, no loop over runs); a
+    leading axis of size 1 is only a reshape, so the donated state is still updated in
+    place. It raises ValueError for a state of several runs.
+    """
+
+    def chunk_one(state: TrainState):
+        counters = {"iteration": state.iteration, "env_steps": state.env_steps}
+        rows = state.replace(iteration=None, env_steps=None)
+        _check_one_run(rows)
+        new, metrics = train_chunk(_squeeze(rows).replace(**counters))
+        rows = _unsqueeze(new.replace(iteration=None, env_steps=None))
+        return rows.replace(iteration=new.iteration, env_steps=new.env_steps), _unsqueeze(
+            metrics
+        )
+
+    return chunk_one
+
+
+def single_map(fn: Callable) -> Callable:
+    """``fn`` on the one run of arguments with a leading (run) axis of size 1 (vmapped
+    over arguments of several runs, such as a table of several runs' actors)."""
+
+    def mapped(*args):
+        if {int(x.shape[0]) for x in jax.tree.leaves(args)} == {1}:
+            return _unsqueeze(fn(*_squeeze(args)))
+        return jax.vmap(fn)(*args)
+
+    return mapped
+
+
+def _check_one_run(tree: Any) -> None:
+    sizes = {int(x.shape[0]) for x in jax.tree.leaves(tree)}
+    if sizes != {1}:
+        raise ValueError(f"run_map 'single' maps one run per device; got run axes of {sizes}")
+
+
 def make_sweep(
     init: Callable,
     train_chunk: Callable,
@@ -349,9 +397,10 @@ def make_sweep(
         train_chunk: single-agent ``TrainState -> (TrainState, metrics)``.
         devices: split the runs over these devices (:func:`run_devices`, those of every
             process); None or one device: everything on the default device.
-        run_map: ``vmap`` (one batched program) or ``sequential``: ``train_chunk`` and
-            ``map_runs`` go through the runs one at a time (:func:`sequential_chunk`);
-            ``init`` is vmapped either way (it runs once).
+        run_map: ``vmap`` (one batched program), ``sequential``: ``train_chunk`` and
+            ``map_runs`` go through the runs one at a time (:func:`sequential_chunk`), or
+            ``single``: one run per device, the single-agent programs themselves
+            (:func:`single_chunk`); ``init`` is vmapped in every case (it runs once).
     """
     if run_map not in RUN_MAPS:
         raise ValueError(f"unknown run_map {run_map!r}; choose one of {list(RUN_MAPS)}")
@@ -359,6 +408,8 @@ def make_sweep(
     init_many = jax.vmap(init, in_axes=(0, 0), out_axes=axes)
     if run_map == "sequential":
         chunk_many, map_many = sequential_chunk(train_chunk), sequential_map
+    elif run_map == "single":
+        chunk_many, map_many = single_chunk(train_chunk), single_map
     else:
         chunk_many = jax.vmap(train_chunk, in_axes=(axes,), out_axes=(axes, 0))
         map_many = jax.vmap

@@ -300,7 +300,9 @@ class Trainer:
         self.say(
             f"compiling the training program ({len(self.runs)} run(s) x {config.env.num_envs} "
             f"envs, {config.env_steps_per_chunk} env steps per chunk"
-            + (", runs in turn)" if self.program.run_map == "sequential" else ")")
+            + {"sequential": ", runs in turn)", "single": ", one run per device)"}.get(
+                self.program.run_map, ")"
+            )
         )
         planned = config.num_chunks * config.env_steps_per_chunk
         if planned != config.schedule.total_env_steps and distributed.is_primary():

@@ -158,6 +158,28 @@ def test_sequential_run_map_equals_single_run(single):
         sweep.make_sweep(init, train_chunk, run_map="scan")
 
 
+def test_single_run_map_is_the_single_agent_program(single):
+    """``run_map="single"`` (auto's choice for one run per device): the unbatched program
+    with the run axis squeezed out, so its state after two chunks is the single-agent
+    program's bit for bit; the vmapped program of the same run agrees to rounding."""
+    runs = sweep.make_runs(TINY)
+    one = TINY.replace(seeds=1, seed=runs[1].seed)
+    assert [r.seed for r in sweep.make_runs(one)] == [runs[1].seed]
+    states = {}
+    for run_map in ("auto", "vmap"):
+        program, state, metrics = _two_chunks(one.replace(run_map=run_map))
+        states[program.run_map] = state
+        assert metrics["loss/critic"].shape == (1,) and state.iteration.shape == ()
+    assert set(states) == {"single", "vmap"}
+    assert_trees_close(sweep.select_run(states["single"], 0), single["state2"], rtol=0, atol=0)
+    assert_trees_close(states["single"], states["vmap"], rtol=1e-4, atol=1e-5)
+    init, train_chunk = program_lib.make_train(TINY, PointReach())
+    program = sweep.make_sweep(init, train_chunk, run_map="single")
+    doubled = program.map_runs(lambda x, y: x * y + 1.0)
+    np.testing.assert_array_equal(doubled(jnp.arange(1.0, 2.0), jnp.full(1, 2.0)), [3.0])
+    np.testing.assert_array_equal(doubled(jnp.arange(3.0), jnp.full(3, 2.0)), [1.0, 3.0, 5.0])
+
+
 def test_sequential_program_evaluates_as_the_vmapped_one():
     """The whole program (chunks, then the final evaluation through ``map_runs``)."""
     config = TINY.replace(seeds=3, final_eval_episodes=8, num_eval_envs=4)
@@ -182,13 +204,17 @@ def test_auto_run_map_loops_over_pixel_runs_only():
     per device, vmap for state programs and single runs; an older config.json (no
     ``run_map``) reads as the vmap it trained with."""
     assert TrainConfig().run_map == "auto"
-    cases = {(True, 3): "sequential", (True, 1): "vmap", (False, 3): "vmap"}
+    cases = {(True, 3): "sequential", (True, 1): "single", (False, 3): "vmap",
+             (False, 1): "single"}  # fmt: skip
     for (pixels, runs), want in cases.items():
         assert resolve_run_map("auto", pixels, runs) == want, (pixels, runs)
     assert resolve_run_map("vmap", True, 3) == "vmap"
     assert program_lib.build(TINY).run_map == "vmap"
     assert program_lib.build(PIXEL_PROBE.replace(seeds=2)).run_map == "sequential"
-    assert program_lib.build(PIXEL_PROBE).run_map == "vmap"
+    assert program_lib.build(PIXEL_PROBE).run_map == "single"
+    with pytest.raises(ValueError, match=r"run_map 'single' maps one run per device, but this "
+                       r"program has 3 runs per device; choose auto, vmap or sequential"):  # fmt: skip
+        resolve_run_map("single", False, 3)
     with pytest.raises(ValueError, match=r"unknown run_map 'scan'; choose one of \['auto'"):
         TINY.replace(run_map="scan")
     written_before = to_dict(TINY)
