@@ -168,6 +168,24 @@ def _launching_ops(hlo: str) -> tuple[list[tuple[str, str, str, str]], set[str] 
     return ops, _loop_computations(hlo, computations)
 
 
+def inner_loops(hlo: str) -> dict[str, int]:
+    """The while loops that one iteration of the timed scan runs (the scan's own loop not
+    counted), split by whether XLA knows their trip count. On XLA:GPU a loop with a known
+    trip count runs its body that many times; one without makes the host read the
+    condition's result back from the device on every trip (a synchronisation, unless CUDA
+    graphs run the loop), which adds latency that no kernel count shows."""
+    computations = _entry_computations(hlo)
+    loop = _loop_computations(hlo, computations)
+    counts = {"known_trip_count": 0, "dynamic": 0}
+    for name, lines in computations.items():
+        if loop is not None and name not in loop:
+            continue
+        for line in lines:
+            if " while(" in line:
+                counts["known_trip_count" if "known_trip_count" in line else "dynamic"] += 1
+    return counts
+
+
 def _in_iteration(ops, loop: set[str] | None) -> list[tuple[str, str, str]]:
     return [op[1:] for op in ops if loop is None or op[0] in loop]
 
@@ -192,7 +210,8 @@ def update_phase(op_name: str) -> str:
 
 
 def count_kernels(compiled, phase_of=None) -> dict:
-    every, loop = _launching_ops(compiled.as_text())
+    hlo = compiled.as_text()
+    every, loop = _launching_ops(hlo)
     ops = _in_iteration(every, loop)
     outside = len(every) - len(ops)
     by_kind = collections.Counter(
@@ -201,7 +220,7 @@ def count_kernels(compiled, phase_of=None) -> dict:
     )
     by_opcode = collections.Counter(op for _, op, _ in ops if op != "fusion")
     result = {"kernels": len(ops), "by_kind": dict(by_kind), "by_opcode": dict(by_opcode),
-              "kernels_outside_loop": outside}  # fmt: skip
+              "kernels_outside_loop": outside, "inner_loops": inner_loops(hlo)}  # fmt: skip
     if phase_of is not None:
         result["by_phase"] = dict(collections.Counter(phase_of(name) for _, _, name in ops))
     return result, {instr: phase_of(name) if phase_of else "all" for instr, _, name in ops}

@@ -62,6 +62,7 @@ def test_count_kernels_splits_by_kind_opcode_and_phase(tmp_path):
         "by_kind": {"other": 1, "fusion": 1},
         "by_opcode": {"copy": 1},
         "kernels_outside_loop": 1,
+        "inner_loops": {"known_trip_count": 0, "dynamic": 0},
         "by_phase": {"other": 1, "actor_update": 1},
     }
     assert phase_of["fusion.1"] == "actor_update"
@@ -76,3 +77,43 @@ def test_a_compiled_scan_has_at_least_its_fusions_counted():
     assert seconds > 0 and counts["kernels"] >= 1
     assert sum(counts["by_kind"].values()) == counts["kernels"]
     assert jax.devices()[0].platform == "cpu"
+
+
+NESTED = """HloModule m
+
+%inner_body (c: f32[4]) -> f32[4] {
+  %c = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%c)
+}
+
+%inner_cond (c: f32[4]) -> pred[] {
+  %c = f32[4]{0} parameter(0)
+  ROOT %t = pred[] constant(true)
+}
+
+%body (c: f32[4]) -> f32[4] {
+  %c = f32[4]{0} parameter(0)
+  %fixed = f32[4]{0} while(%c), condition=%inner_cond, body=%inner_body, backend_config={"known_trip_count":{"n":"20"}}
+  ROOT %open = f32[4]{0} while(%fixed), condition=%inner_cond, body=%inner_body
+}
+
+%cond (c: f32[4]) -> pred[] {
+  %c = f32[4]{0} parameter(0)
+  ROOT %lt = pred[] constant(true)
+}
+
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  ROOT %w = f32[4]{0} while(%x), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"3"}}
+}
+"""
+
+
+def test_inner_loops_split_by_known_trip_count():
+    # The timed scan's own loop (in the entry) is not counted; of the two loops in its
+    # body, one has a known trip count and one does not.
+    assert profile_phases.inner_loops(NESTED) == {"known_trip_count": 1, "dynamic": 1}
+    assert profile_phases.inner_loops(HLO) == {"known_trip_count": 0, "dynamic": 0}
+    step = jax.jit(lambda x: jax.lax.while_loop(lambda c: c[0] < 5.0, lambda c: c + 1.0, x))
+    _, compiled, _ = profile_phases.time_scan(step, jnp.zeros(2), 2)
+    assert profile_phases.count_kernels(compiled)[0]["inner_loops"]["dynamic"] == 1
