@@ -19,6 +19,11 @@ stopped variant is continued with ``--resume``. ``--variant NAME FLAGS`` adds a 
 made of the full recipe and FLAGS (for example ``--variant u4_b16k "--batch-size 16384
 --updates-per-iteration 4"``), so that settings around the recipe run in the same table.
 
+``--warm-cache-jobs N`` first compiles every new variant's programs into the compilation
+cache (``jaxsafe.train --compile-only``, N at a time, logs ``OUT/VARIANT.compile.log``), so
+that the variants then start with a warm cache and their seconds to the target leave
+XLA's compile out, as a repeated run's would (with ``--jobs 1``: each alone).
+
 ``--jobs N`` runs N variants at once on the same device (each logs to
 ``OUT/VARIANT.log`` and gets ``1/N`` of the GPU memory). They then share the device, so
 their seconds are not comparable with one run alone: give them an env-step budget in
@@ -223,6 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--jobs", type=int, default=1, help="variants run at once (sharing the device)"
     )
+    ap.add_argument(
+        "--warm-cache-jobs",
+        type=int,
+        default=0,
+        help="first compile the new variants' programs into the compilation cache "
+        "(--compile-only), this many at once, so that their runs start warm (0: no)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
@@ -232,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(err))
     if args.jobs < 1:
         ap.error(f"--jobs {args.jobs}: must be at least 1")
+    if args.warm_cache_jobs < 0:
+        ap.error(f"--warm-cache-jobs {args.warm_cache_jobs}: must be 0 (off) or more")
     if not args.print_only:
         commands = {
             name: command(
@@ -239,10 +253,17 @@ def main(argv: list[str] | None = None) -> int:
             )
             for name, flags in plan.items()
         }
-        for cmd in commands.values():
+        warm = {
+            f"{name}.compile": [*cmd, "--compile-only"]
+            for name, cmd in commands.items()
+            if args.warm_cache_jobs and "--resume" not in cmd
+        }
+        for cmd in [*warm.values(), *commands.values()]:
             print("$", shlex.join(cmd[1:]), flush=True)
         if args.dry_run:
             return 0
+        if warm:
+            run_all(warm, args.out, args.warm_cache_jobs)
         run_all(commands, args.out, args.jobs)
     rows = [row(name, os.path.join(args.out, name)) for name in plan]
     print(table(rows, args.target))

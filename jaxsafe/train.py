@@ -57,6 +57,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -65,7 +66,7 @@ from typing import Annotated, Any
 import jax
 import tyro
 
-from jaxsafe import distributed, presets, rundir, sweep
+from jaxsafe import distributed, precompile, presets, rundir, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
@@ -89,6 +90,7 @@ __all__ = [
     "ReplayOverflowError",
     "check_finite",
     "check_replay",
+    "compile_only",
     "eval_scores",
     "main",
     "make_nonfinite_check",
@@ -126,10 +128,46 @@ class Args:
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
+    compile_only: bool = False
+    """Compile the run's programs (the training chunk, the periodic and the final
+    evaluation) into the compilation cache, then exit: nothing is trained and --out is
+    not touched. A later run of the same flags on the same kind of machine reads them
+    from the cache (to warm it before timed runs, or several variants' at once)."""
     distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
         default_factory=DistributedArgs
     )
     """Several processes (hosts) in one program (jaxsafe.distributed)."""
+
+
+def compile_only(config: TrainConfig, *, devices: int = 1) -> dict[str, Any]:
+    """Compiles ``config``'s training chunk and evaluations as a run of it would, from a
+    fresh state, and trains nothing (``--compile-only``). The programs go to the
+    persistent compilation cache when one is set; no run directory is written (the
+    trainer works in a temporary directory). Returns ``{"status": "compiled",
+    "compile_s", "evaluations_s"}`` (seconds: the training chunk with its tracing, then
+    the evaluations)."""
+    start_time = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="jaxsafe_compile_only_") as scratch:
+        trainer = Trainer(program_lib.build(config, devices=devices), scratch, start_time)
+        try:
+            state, _ = trainer.start(False, False)
+            trainer.compile(state)
+            evaluations_start = time.perf_counter()
+            background = precompile.enabled(config.evaluation.eval_precompile)
+            for fn, args in trainer.evaluation_calls(state).values():
+                if background:  # trainer.compile started them
+                    trainer.precompiler.wait(fn)
+                else:
+                    fn.lower(*args).compile()
+            evaluations_s = time.perf_counter() - evaluations_start
+        finally:
+            trainer.close()
+    print(
+        f"compiled the training chunk in {trainer.compile_s:.1f} s and the evaluations in "
+        f"{evaluations_s:.1f} s; nothing trained",
+        file=sys.stderr,
+    )
+    return {"status": "compiled", "compile_s": trainer.compile_s, "evaluations_s": evaluations_s}
 
 
 def run(
@@ -278,6 +316,19 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
 
 
+def _check_compile_only(args: Args) -> None:
+    if args.resume or args.overwrite:
+        raise ValueError(
+            "--compile-only trains nothing and leaves --out alone; drop --resume and "
+            "--overwrite"
+        )
+    if not args.compilation_cache:
+        raise ValueError(
+            "--compile-only needs --compilation-cache: without a cache its programs are "
+            "lost when it exits"
+        )
+
+
 def _flag_given(argv: list[str], flag: str) -> bool:
     return any(arg == flag or arg.startswith(flag + "=") for arg in argv)
 
@@ -287,11 +338,16 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
     what is wrong), 130 after Ctrl-C, 143 after SIGTERM. ``on_chunk``: see :func:`run`."""
     try:
         args = parse_args(argv)
+        if args.compile_only:
+            _check_compile_only(args)
         distributed.initialize(args.distributed)  # before JAX starts its backend
         if args.compilation_cache:
             jax.config.update(
                 "jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache)
             )
+        if args.compile_only:
+            compile_only(args.config, devices=args.devices)
+            return 0
         result = run(
             args.config,
             args.out,

@@ -143,3 +143,17 @@ def test_table_gives_the_median_training_rate(tmp_path, capsys):
             f.write(json.dumps({"env_steps": steps, "env_steps_per_s": rate}) + "\n")
     assert ablation.main(["--out", str(out), "--only", "full", "--print-only"]) == 0
     assert f"| 20 | {H100} |" in capsys.readouterr().out
+
+
+def test_warm_cache_jobs_compile_the_new_variants_first(tmp_path, capsys):
+    out = tmp_path / "abl"
+    write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.5, -9.0, 0.0)])
+    argv = ["--out", str(out), "--ingredients", "her", "--warm-cache-jobs", "2", "--dry-run"]
+    assert ablation.main(argv) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("$")]
+    # full exists (it resumes, nothing to warm); no_her compiles first, then both run.
+    assert len(lines) == 3 and lines[0].endswith("no_her --compile-only")
+    assert lines[1].endswith("--resume") and lines[2].endswith(str(out / "no_her"))
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", str(out), "--warm-cache-jobs", "-1", "--dry-run"])
+    assert "--warm-cache-jobs -1: must be 0 (off) or more" in capsys.readouterr().err

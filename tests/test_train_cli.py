@@ -420,3 +420,34 @@ def test_a_measured_preset_is_the_configuration_of_its_recorded_run(preset, run_
     # presets' "auto" resolves to for a one-device program of state agents.
     got, want = _resolved_run_map(recorded).to_flat(), _resolved_run_map(expected).to_flat()
     assert {k: got[k] for k in want if got[k] != want[k]} == {}
+
+
+def test_compile_only_fills_the_cache_that_the_run_then_reads(tmp_path, capsys):
+    # Subprocesses, each with its own cache directory (this process's cache is set once).
+    cache, out = str(tmp_path / "cache"), str(tmp_path / "run")
+    flags = [a for a in TINY_ARGS if a not in CACHE_ARGS]
+    flags += ["--seeds", "1", "--final-eval-episodes", "12", "--no-tensorboard",
+              "--compilation-cache", cache]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=REPO, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+
+    def train_cli(*extra):
+        result = subprocess.run([sys.executable, "-m", "jaxsafe.train", *flags, "--out", out,
+                                 *extra], cwd=REPO, env=env, capture_output=True, text=True,
+                                timeout=600)  # fmt: skip
+        assert result.returncode == 0, result.stderr[-2000:]
+        return result.stderr
+
+    log = train_cli("--compile-only")
+    assert "nothing trained" in log and not os.path.exists(out)
+    entries = set(os.listdir(cache))
+    # The training chunk (one run: the single map's chunk_one) and both evaluations.
+    assert sum(e.startswith("jit_chunk_one-") for e in entries) == 1
+    assert sum(e.startswith("jit_mapped-") for e in entries) == 2
+    train_cli()
+    assert os.path.exists(os.path.join(out, "final.json"))
+    new = {e for e in set(os.listdir(cache)) - entries if e.startswith(("jit_chunk", "jit_mapped"))}
+    assert not new, f"the run compiled {new} again"
+    for bad, message in ((["--resume"], "drop --resume"),
+                         (["--compilation-cache", "None"], "needs --compilation-cache")):  # fmt: skip
+        assert train.main([*flags, "--out", out, "--compile-only", *bad]) == 1
+        assert message in capsys.readouterr().err
