@@ -162,11 +162,12 @@ def compile_only(config: TrainConfig, *, devices: int = 1) -> dict[str, Any]:
             evaluations_s = time.perf_counter() - evaluations_start
         finally:
             trainer.close()
-    print(
-        f"compiled the training chunk in {trainer.compile_s:.1f} s and the evaluations in "
-        f"{evaluations_s:.1f} s; nothing trained",
-        file=sys.stderr,
-    )
+    if distributed.is_primary():
+        print(
+            f"compiled the training chunk in {trainer.compile_s:.1f} s and the evaluations "
+            f"in {evaluations_s:.1f} s; nothing trained",
+            file=sys.stderr,
+        )
     return {"status": "compiled", "compile_s": trainer.compile_s, "evaluations_s": evaluations_s}
 
 
