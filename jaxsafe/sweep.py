@@ -297,6 +297,12 @@ class Sweep(NamedTuple):
     map_runs: Callable
 
 
+def _rows_and_counters(state: TrainState) -> tuple[TrainState, dict[str, Any]]:
+    """``state`` without its shared counters (the per-run rows), and the counters."""
+    counters = {"iteration": state.iteration, "env_steps": state.env_steps}
+    return state.replace(iteration=None, env_steps=None), counters
+
+
 def sequential_chunk(train_chunk: Callable) -> Callable:
     """``train_chunk`` of every run in turn: ``TrainState[S] -> (TrainState[S], metrics [S])``.
 
@@ -309,13 +315,12 @@ def sequential_chunk(train_chunk: Callable) -> Callable:
     """
 
     def chunk_all(state: TrainState):
-        counters = {"iteration": state.iteration, "env_steps": state.env_steps}
-        stacked = state.replace(iteration=None, env_steps=None)
+        stacked, counters = _rows_and_counters(state)
 
         def body(stacked, i):
             run = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, 0, False), stacked)
             new, metrics = train_chunk(run.replace(**counters))
-            rows = new.replace(iteration=None, env_steps=None)
+            rows, _ = _rows_and_counters(new)
             stacked = jax.tree.map(
                 lambda all_rows, row: jax.lax.dynamic_update_index_in_dim(all_rows, row, i, 0),
                 stacked,
@@ -353,14 +358,14 @@ def single_chunk(train_chunk: Callable) -> Callable:
     """
 
     def chunk_one(state: TrainState):
-        counters = {"iteration": state.iteration, "env_steps": state.env_steps}
-        rows = state.replace(iteration=None, env_steps=None)
-        _check_one_run(rows)
+        rows, counters = _rows_and_counters(state)
+        if _run_sizes(rows) != {1}:
+            raise ValueError(
+                f"run_map 'single' maps one run per device; got run axes of {_run_sizes(rows)}"
+            )
         new, metrics = train_chunk(_squeeze(rows).replace(**counters))
-        rows = _unsqueeze(new.replace(iteration=None, env_steps=None))
-        return rows.replace(iteration=new.iteration, env_steps=new.env_steps), _unsqueeze(
-            metrics
-        )
+        rows, counters = _rows_and_counters(new)
+        return _unsqueeze(rows).replace(**counters), _unsqueeze(metrics)
 
     return chunk_one
 
@@ -370,17 +375,16 @@ def single_map(fn: Callable) -> Callable:
     over arguments of several runs, such as a table of several runs' actors)."""
 
     def mapped(*args):
-        if {int(x.shape[0]) for x in jax.tree.leaves(args)} == {1}:
+        if _run_sizes(args) == {1}:
             return _unsqueeze(fn(*_squeeze(args)))
         return jax.vmap(fn)(*args)
 
     return mapped
 
 
-def _check_one_run(tree: Any) -> None:
-    sizes = {int(x.shape[0]) for x in jax.tree.leaves(tree)}
-    if sizes != {1}:
-        raise ValueError(f"run_map 'single' maps one run per device; got run axes of {sizes}")
+def _run_sizes(tree: Any) -> set[int]:
+    """The sizes of the leading (run) axis of ``tree``'s leaves."""
+    return {int(x.shape[0]) for x in jax.tree.leaves(tree)}
 
 
 def make_sweep(

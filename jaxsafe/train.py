@@ -66,7 +66,7 @@ from typing import Annotated, Any
 import jax
 import tyro
 
-from jaxsafe import distributed, precompile, presets, rundir, sweep
+from jaxsafe import distributed, presets, rundir, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
@@ -153,12 +153,11 @@ def compile_only(config: TrainConfig, *, devices: int = 1) -> dict[str, Any]:
             state, _ = trainer.start(False, False)
             trainer.compile(state)
             evaluations_start = time.perf_counter()
-            background = precompile.enabled(config.evaluation.eval_precompile)
             for fn, args in trainer.evaluation_calls(state).values():
-                if background:  # trainer.compile started them
-                    trainer.precompiler.wait(fn)
-                else:
-                    fn.lower(*args).compile()
+                # After its background compile (--eval-precompile; at once when off) the
+                # compile reads the cache; a failure is raised here, not only noted.
+                trainer.precompiler.wait(fn)
+                fn.lower(*args).compile()
             evaluations_s = time.perf_counter() - evaluations_start
         finally:
             trainer.close()
