@@ -23,6 +23,8 @@ made of the full recipe and FLAGS (for example ``--variant u4_b16k "--batch-size
 cache (``jaxsafe.train --compile-only``, N at a time, logs ``OUT/VARIANT.compile.log``), so
 that the variants then start with a warm cache and their seconds to the target leave
 XLA's compile out, as a repeated run's would (with ``--jobs 1``: each alone).
+``--compile-only`` stops after that phase, so that an ablation longer than one job of a
+GPU machine compiles everything at once and then runs its variants in parts (``--only``).
 
 ``--jobs N`` runs N variants at once on the same device (each logs to
 ``OUT/VARIANT.log`` and gets ``1/N`` of the GPU memory). They then share the device, so
@@ -235,6 +237,13 @@ def main(argv: list[str] | None = None) -> int:
         help="first compile the new variants' programs into the compilation cache "
         "(--compile-only), this many at once, so that their runs start warm (0: no)",
     )
+    ap.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="only the compile phase: compile the new variants' programs into the cache "
+        "(--warm-cache-jobs at once, 1 if 0) and exit, so that later calls with --only "
+        "run parts of the ablation warm",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--print-only", action="store_true", help="print the table only")
     args = ap.parse_args(argv)
@@ -246,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--jobs {args.jobs}: must be at least 1")
     if args.warm_cache_jobs < 0:
         ap.error(f"--warm-cache-jobs {args.warm_cache_jobs}: must be 0 (off) or more")
+    if args.compile_only and args.print_only:
+        ap.error("--compile-only and --print-only: choose one")
     if not args.print_only:
         commands = {
             name: command(
@@ -256,14 +267,17 @@ def main(argv: list[str] | None = None) -> int:
         warm = {
             f"{name}.compile": [*cmd, "--compile-only"]
             for name, cmd in commands.items()
-            if args.warm_cache_jobs and "--resume" not in cmd
+            if (args.warm_cache_jobs or args.compile_only) and "--resume" not in cmd
         }
-        for cmd in [*warm.values(), *commands.values()]:
+        shown = [*warm.values()] if args.compile_only else [*warm.values(), *commands.values()]
+        for cmd in shown:
             print("$", shlex.join(cmd[1:]), flush=True)
         if args.dry_run:
             return 0
         if warm:
-            run_all(warm, args.out, args.warm_cache_jobs)
+            run_all(warm, args.out, max(args.warm_cache_jobs, 1))
+        if args.compile_only:
+            return 0
         run_all(commands, args.out, args.jobs)
     rows = [row(name, os.path.join(args.out, name)) for name in plan]
     print(table(rows, args.target))

@@ -157,3 +157,19 @@ def test_warm_cache_jobs_compile_the_new_variants_first(tmp_path, capsys):
     with pytest.raises(SystemExit):
         ablation.main(["--out", str(out), "--warm-cache-jobs", "-1", "--dry-run"])
     assert "--warm-cache-jobs -1: must be 0 (off) or more" in capsys.readouterr().err
+
+
+def test_compile_only_compiles_the_new_variants_and_runs_none(tmp_path, capsys):
+    out = tmp_path / "abl"
+    write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.5, -9.0, 0.0)])
+    argv = ["--out", str(out), "--ingredients", "her", "n_step", "--compile-only", "--dry-run"]
+    assert ablation.main(argv) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("$")]
+    # full exists: nothing to compile; the two new variants compile, and no run follows.
+    assert [line.split("--out ")[1] for line in lines] == [
+        f"{out / 'no_her'} --compile-only",
+        f"{out / 'no_n_step'} --compile-only",
+    ]
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", str(out), "--compile-only", "--print-only"])
+    assert "--compile-only and --print-only: choose one" in capsys.readouterr().err
