@@ -61,6 +61,8 @@ def bench(
         finger_condim=finger_condim,
         solver_iterations=solver_iterations,
         physics_impl=physics_impl,
+        # MuJoCo Warp's contact list is one buffer for the whole batch: size it to it
+        **({"warp_max_worlds": num_envs} if physics_impl == "warp" else {}),
     )
 
     sharding = env_sharding(devices, num_envs)
