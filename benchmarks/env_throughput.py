@@ -14,6 +14,7 @@ machine and prints the ratio.
     python benchmarks/env_throughput.py --num-envs 1024 4096 16384 65536 --steps 100
     python benchmarks/env_throughput.py --envs FetchPushBarrier --finger-condim 3 4
     python benchmarks/env_throughput.py --envs FetchPush --physics-impl jax warp  # warp-lang
+    python benchmarks/env_throughput.py --envs FetchPush --solver-loop while fixed
     XLA_FLAGS=--xla_force_host_platform_device_count=2 \
         python benchmarks/env_throughput.py --envs FetchPush --num-envs 128 256 --devices 1 2
 
@@ -39,6 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import jaxsafe.envs as E
 from jaxsafe.envs.physics import PHYSICS_IMPLS
+from jaxsafe.envs.solver_loop import SOLVER_LOOPS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
@@ -54,6 +56,7 @@ def bench(
     solver_iterations: int = 4,
     physics_impl: str = "jax",
     devices: int = 1,
+    solver_loop: str = "while",
 ) -> dict:
     env = E.make(
         name,
@@ -61,6 +64,7 @@ def bench(
         finger_condim=finger_condim,
         solver_iterations=solver_iterations,
         physics_impl=physics_impl,
+        solver_loop=solver_loop,
         # MuJoCo Warp's contact list is one buffer for the whole batch: size it to it
         **({"warp_max_worlds": num_envs} if physics_impl == "warp" else {}),
     )
@@ -114,6 +118,7 @@ def bench(
         "finger_condim": finger_condim,
         "solver_iterations": solver_iterations,
         "physics_impl": physics_impl,
+        "solver_loop": solver_loop,
         "devices": devices,
         "steps_per_run": steps,
         "compile_s": compile_s,
@@ -189,6 +194,14 @@ def main() -> None:
         help="physics implementation(s) to time (jaxsafe.envs.physics; warp needs warp-lang)",
     )
     ap.add_argument(
+        "--solver-loop",
+        nargs="+",
+        default=[E.FetchConfig.solver_loop],
+        choices=list(SOLVER_LOOPS),
+        help="Newton loop(s) to time (FetchConfig.solver_loop; 'fixed' with the jax "
+        "implementation only: jaxsafe.envs.solver_loop)",
+    )
+    ap.add_argument(
         "--devices",
         nargs="+",
         type=int,
@@ -216,8 +229,11 @@ def main() -> None:
             args.finger_condim,
             args.solver_iterations,
             args.devices,
+            args.solver_loop,
         )
-        for impl, n_substeps, condim, iterations, devices in grid:
+        for impl, n_substeps, condim, iterations, devices, loop in grid:
+            if loop == "fixed" and impl != "jax":
+                continue  # MuJoCo Warp has its own solver loop
             for num_envs in sorted(args.num_envs):
                 if devices > 1 and num_envs % devices:
                     continue  # a batch that does not split evenly
@@ -232,6 +248,7 @@ def main() -> None:
                         iterations,
                         impl,
                         devices,
+                        loop,
                     )
                 except Exception as e:  # out of memory: record it and stop growing
                     msg = str(e).splitlines()[0][:200]
@@ -244,6 +261,7 @@ def main() -> None:
                             "finger_condim": condim,
                             "solver_iterations": iterations,
                             "physics_impl": impl,
+                            "solver_loop": loop,
                             "devices": devices,
                             "error": msg,
                         }
@@ -251,7 +269,7 @@ def main() -> None:
                     break
                 results.append(r)
                 print(
-                    f"{name:<17} {impl:<4} substeps {n_substeps:>2} condim {condim} "
+                    f"{name:<17} {impl:<4} {loop:<5} substeps {n_substeps:>2} condim {condim} "
                     f"iters {iterations} devices {devices} "
                     f"envs {num_envs:>6}: "
                     f"{r['env_steps_per_s']:>12,.0f} env steps/s  compile {r['compile_s']:5.1f} s"
@@ -274,6 +292,7 @@ def main() -> None:
                 and r["finger_condim"] == E.FetchConfig.finger_condim
                 and r["solver_iterations"] == E.FetchConfig.solver_iterations
                 and r["physics_impl"] == E.FetchConfig.physics_impl
+                and r["solver_loop"] == E.FetchConfig.solver_loop
             ]
             for devices in sorted({r["devices"] for r in ours}):
                 mine = [r for r in ours if r["devices"] == devices]
@@ -297,13 +316,13 @@ def main() -> None:
 
     print()
     print(
-        f"{'env':<17} {'impl':<4} {'substeps':>8} {'condim':>6} {'devices':>7} {'num_envs':>8} "
+        f"{'env':<17} {'impl':<4} {'loop':<5} {'substeps':>8} {'condim':>6} {'devices':>7} {'num_envs':>8} "
         f"{'env steps/s':>13} "
         f"{'compile s':>9} {'peak MiB':>9}"
     )
     for r in results:
         head = (
-            f"{r['env']:<17} {r['physics_impl']:<4} {r['n_substeps']:>8} "
+            f"{r['env']:<17} {r['physics_impl']:<4} {r['solver_loop']:<5} {r['n_substeps']:>8} "
             f"{r['finger_condim']:>6} {r['devices']:>7} {r['num_envs']:>8}"
         )
         if "error" in r:

@@ -3,7 +3,7 @@
 Names: ``FetchReach``, ``FetchPush``, ``FetchPushBarrier``. Options are the fields of
 :class:`jaxsafe.envs.fetch.FetchConfig` (``reward_type``, ``episode_length``,
 ``n_substeps``, ``auto_reset``, ``cost_geometry``, ``finger_condim``,
-``solver_iterations``, ``ls_iterations``); defaults per task
+``solver_iterations``, ``ls_iterations``, ``solver_loop``, ``physics_impl``); defaults per task
 follow SPEC A.1.
 """
 

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from jaxsafe import quiet
-from jaxsafe.envs import physics
+from jaxsafe.envs import physics, solver_loop
 from jaxsafe.envs.base import EnvState, EpisodeStats, Obs
 
 mjx = quiet.import_mjx()
@@ -147,6 +147,11 @@ class FetchConfig:
         solver_iterations: Newton iterations per substep (default 4; 2 shot a squeezed
             block off the table, see the module docstring).
         ls_iterations: line-search iterations per Newton iteration (default 4).
+        solver_loop: ``"while"`` (default, MJX's Newton loop, which ends when the cost
+            stops improving) or ``"fixed"`` (the same solver as a loop of exactly
+            ``solver_iterations`` trips, so that XLA:GPU need not read the loop's
+            condition back to the host on every trip; same physics, jax only); see
+            :mod:`jaxsafe.envs.solver_loop`.
         physics_impl: ``"jax"`` (default, MJX's JAX pipeline) or ``"warp"`` (MuJoCo Warp,
             needs ``warp-lang``); see :mod:`jaxsafe.envs.physics`.
         warp_max_worlds: warp only: the most envs one vmapped call steps (all vmap axes
@@ -163,6 +168,7 @@ class FetchConfig:
     finger_condim: int = 3
     solver_iterations: int = 4
     ls_iterations: int = 4
+    solver_loop: str = "while"
     physics_impl: str = "jax"
     warp_max_worlds: int = 1024
 
@@ -201,6 +207,7 @@ class FetchEnv:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{field}={value!r} must be an int >= 1.")
         physics.check_physics_impl(config.physics_impl)
+        solver_loop.check_solver_loop(config.solver_loop, config.physics_impl)
         self.config = config
         self.episode_length = config.episode_length
         self.mj_model = mujoco.MjModel.from_xml_string(
@@ -322,9 +329,10 @@ class FetchEnv:
         link_pos = data.xpos[self._gripper_body]
         mocap_pos = data.mocap_pos.at[0].set(link_pos + action[:3] * ACTION_SCALE)
         data = data.replace(mocap_pos=mocap_pos)
-        data = jax.lax.fori_loop(
-            0, self._n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data
-        )
+        with solver_loop.context(self.config.solver_loop, self.mj_model.opt.iterations):
+            data = jax.lax.fori_loop(
+                0, self._n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data
+            )
         # The original calls forward after the substeps, so positions are up to date.
         data = mjx.kinematics(self.mjx_model, data)
         obs = self._get_obs(data, state.goal)
