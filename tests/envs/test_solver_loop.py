@@ -45,9 +45,9 @@ def _rollout(loop: str):
 
 
 def test_fixed_loop_gives_the_while_loops_physics_without_a_dynamic_loop():
-    """Three vmapped FetchPush steps from the same start and actions: the same state with
-    either loop, and the fixed program has no while loop of unknown trip count left (each
-    Newton loop became one with a known count)."""
+    """Three vmapped FetchPush steps (the block rests on the table: contact rows) from the
+    same start and actions: the same state with either loop, and the fixed program has no
+    while loop of unknown trip count left (each Newton loop became one with a known count)."""
     plain, plain_loops = _rollout("while")
     fixed, fixed_loops = _rollout("fixed")
     assert plain_loops["dynamic"] >= 1, plain_loops  # MJX's Newton loop (one per substep)
