@@ -54,6 +54,7 @@ from jaxsafe import loop, sweep
 from jaxsafe import program as program_lib
 from jaxsafe.algos import registry
 from jaxsafe.config import TrainConfig
+from jaxsafe.envs import solver_loop
 from jaxsafe.types import Transition
 
 
@@ -63,6 +64,9 @@ class Args:
 
     env: str = "FetchPush"
     """Env name (state observations)."""
+    env_options: tuple[str, ...] = ()
+    """Env options of the env part, as ``--env-options`` of jaxsafe.train (e.g.
+    ``solver_loop=fixed``; the ``solver`` and ``mjx_step`` stages follow it too)."""
     num_envs: tuple[int, ...] = (1, 1024)
     """Batch sizes of the env part."""
     repeats: int = 20
@@ -295,10 +299,11 @@ ENV_STAGES = {
     "integrator": lambda m, d: forward.euler(m, d),
     "mjx_step": lambda m, d: mjx.step(m, d),
 }
+SOLVING_STAGES = ("solver", "mjx_step")  # the stages that run the Newton loop
 
 
 def profile_env(args: Args, num_envs: int) -> dict:
-    config = TrainConfig.from_flat(env=args.env, num_envs=num_envs)
+    config = TrainConfig.from_flat(env=args.env, num_envs=num_envs, env_options=args.env_options)
     env = program_lib.make_env(config)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
@@ -313,9 +318,12 @@ def profile_env(args: Args, num_envs: int) -> dict:
     rows["env_step"] = {"us": seconds * 1e6, **count_kernels(compiled)[0]}
     save_hlo(args.hlo_dir, f"env_step_{num_envs}", compiled)
     model = env.mjx_model
+    newton_loop, trips = env.config.solver_loop, env.mj_model.opt.iterations
     for name, stage in ENV_STAGES.items():
         fn = jax.vmap(lambda d, stage=stage: stage(model, d))
-        seconds, compiled, _ = time_scan(fn, state.data, args.repeats)
+        newton = name in SOLVING_STAGES
+        with solver_loop.context(newton_loop if newton else "while", trips):
+            seconds, compiled, _ = time_scan(fn, state.data, args.repeats)
         rows[name] = {"us": seconds * 1e6, **count_kernels(compiled)[0]}
         save_hlo(args.hlo_dir, f"{name}_{num_envs}", compiled)
     return {

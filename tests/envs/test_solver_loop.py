@@ -40,7 +40,8 @@ def _rollout(loop: str):
         return jax.lax.scan(body, state, keys)[0]
 
     state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
-    compiled = jax.jit(run).lower(state).compile()
+    # XLA's backend optimisations off: 5 s less of compile each; both loops alike
+    compiled = jax.jit(run).lower(state).compile({"xla_backend_optimization_level": 0})
     return compiled(state), _loops(compiled.as_text())
 
 
