@@ -61,12 +61,12 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import jax
 import tyro
 
-from jaxsafe import distributed, presets, rundir, sweep
+from jaxsafe import distributed, presets, rundir, sweep, trace_cache
 from jaxsafe import program as program_lib
 from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
@@ -128,6 +128,11 @@ class Args:
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
+    trace_cache: Literal["off", "on"] = "off"
+    """on: keep the training chunk exported (jax.export) in the compilation cache's
+    directory, so that a later run of the same program, code and packages skips tracing
+    it (jaxsafe.trace_cache; not with a teacher or several devices). Needs
+    --compilation-cache."""
     compile_only: bool = False
     """Compile the run's programs (the training chunk, the periodic and the final
     evaluation) into the compilation cache, then exit: nothing is trained and --out is
@@ -316,6 +321,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
 
 
+def _check_trace_cache(args: Args) -> None:
+    if args.trace_cache == "on" and not args.compilation_cache:
+        raise ValueError(
+            "--trace-cache on keeps its exported programs in the compilation cache's "
+            "directory: give --compilation-cache DIR too"
+        )
+
+
 def _check_compile_only(args: Args) -> None:
     if args.resume or args.overwrite:
         raise ValueError(
@@ -338,6 +351,7 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
     what is wrong), 130 after Ctrl-C, 143 after SIGTERM. ``on_chunk``: see :func:`run`."""
     try:
         args = parse_args(argv)
+        _check_trace_cache(args)
         if args.compile_only:
             _check_compile_only(args)
         distributed.initialize(args.distributed)  # before JAX starts its backend
@@ -345,6 +359,9 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
             jax.config.update(
                 "jax_compilation_cache_dir", os.path.expanduser(args.compilation_cache)
             )
+        trace_cache.configure(
+            os.path.expanduser(args.compilation_cache) if args.trace_cache == "on" else None
+        )
         if args.compile_only:
             compile_only(args.config, devices=args.devices)
             return 0

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import distributed, precompile, sweep
+from jaxsafe import distributed, precompile, sweep, trace_cache
 from jaxsafe import program as program_lib
 from jaxsafe.algos.common import policy_params
 from jaxsafe.best_actors import BestActors
@@ -26,6 +26,13 @@ from jaxsafe.evaluation import default_policy, final_eval_keys
 from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
 from jaxsafe.signals import StopRequests
 from jaxsafe.warm_start import warm_start
+
+# the compile line's note on the trace cache (jaxsafe.trace_cache's statuses)
+TRACE_CACHE_NOTES = {
+    "off": "",
+    "written": "; exported to the trace cache",
+    "read": ", read from the trace cache",
+}
 
 
 class NonFiniteError(RuntimeError):
@@ -155,6 +162,7 @@ class Trainer:
         self.bar: Progress | None = None
         self.compile_s = 0.0
         self.trace_s = 0.0
+        self.trace_cache_status = "off"
         self.schedule: SaveSchedule | None = None  # set by start()
 
     def close(self) -> None:
@@ -314,7 +322,10 @@ class Trainer:
                 file=sys.stderr,
             )
         compile_start = time.perf_counter()
-        lowered = self.program.sweep.train_chunk.lower(state)
+        lowered, self.trace_cache_status = trace_cache.lower(
+            self.program.sweep.train_chunk, (state,), name="train_chunk",
+            config=self.config_dict, donate=True,
+        )  # fmt: skip
         # Tracing and lowering (Python, every process start) apart from XLA's compile or
         # the compilation cache's read: a resumed run with a warm cache pays the first.
         self.trace_s = time.perf_counter() - compile_start
@@ -327,7 +338,7 @@ class Trainer:
         if distributed.is_primary():
             print(
                 f"  compiled in {self.compile_s:.1f} s ({self.trace_s:.1f} s of it tracing "
-                "and lowering)",
+                "and lowering" + TRACE_CACHE_NOTES[self.trace_cache_status] + ")",
                 file=sys.stderr,
             )
         return train_chunk
@@ -554,6 +565,7 @@ class Trainer:
             "wall_time_s": time.perf_counter() - self.start_time,
             "compile_s": self.compile_s,
             "trace_s": self.trace_s,
+            "trace_cache": self.trace_cache_status,
             "device": jax.devices()[0].device_kind,
             "num_devices": self.program.num_devices,
             "run_map": self.program.run_map,
