@@ -11,7 +11,8 @@ that read it compute the same. ``tests/test_trace_cache.py`` checks that, and ch
 the exported program computes what the traced one does.
 
 The key is a SHA-256 of everything the traced program depends on:
-- the run's config (``config.json``'s contents) and the state's shapes, dtypes and tree;
+- the run's config (``config.json``'s contents but the few fields that only the host
+  reads between chunks, :data:`HOST_ONLY`) and the state's shapes, dtypes and tree;
 - the source of every module of the ``jaxsafe`` package;
 - the versions of jax, jaxlib, mujoco, mujoco-mjx, flax and optax;
 - the backend and its device kind;
@@ -51,6 +52,14 @@ TRACE_CACHE_CHOICES = ("off", "on")
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax")
 JAX_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_default_prng_impl",
              "jax_threefry_partitionable")  # fmt: skip
+
+HOST_ONLY: dict[str, Any] = {
+    "schedule": ("max_train_seconds", "target_success", "eval_at_time_limit"),
+    "checkpoint": "*",
+}
+"""Config fields that no traced program reads (the trainer checks them between chunks),
+left out of the key, so that a chained ``--resume`` with another time budget reads the
+entry; ``"*"``: the whole group."""
 
 _directory: str | None = None
 
@@ -93,12 +102,21 @@ def key(name: str, config: dict[str, Any], args: tuple) -> str:
     return hashlib.sha256(_key_json(name, config, args).encode()).hexdigest()
 
 
+def traced_config(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` without what only steers the host between chunks (:data:`HOST_ONLY`)."""
+    kept = {k: v for k, v in config.items() if k not in HOST_ONLY or HOST_ONLY[k] != "*"}
+    for group, fields in HOST_ONLY.items():
+        if fields != "*" and isinstance(kept.get(group), dict):
+            kept[group] = {k: v for k, v in kept[group].items() if k not in fields}
+    return kept
+
+
 def _key_json(name: str, config: dict[str, Any], args: tuple) -> str:
     """What the key hashes (written beside each entry as ``KEY.json``)."""
     leaves, tree = jax.tree.flatten(args)
     parts = {
         "name": name,
-        "config": config,
+        "config": traced_config(config),
         "avals": [[list(np.shape(x)), str(jnp.result_type(x))] for x in leaves],
         # static parts of MJX's Data print as objects "at 0x...": the address differs
         # in every process; what they hold follows from the config and the source

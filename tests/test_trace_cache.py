@@ -81,6 +81,14 @@ def test_the_key_follows_config_and_shapes_but_not_addresses(cache_dir):
     assert trace_cache.key("step", {"a": 2}, args) != base
     assert trace_cache.key("other", {"a": 1}, args) != base
     assert trace_cache.key("step", {"a": 1}, (_Node(jnp.ones(4), _Opaque()), 2.0)) != base
+    # a time budget or checkpoint setting of a chained --resume: the same entry
+    config = {"schedule": {"total_env_steps": 8, "max_train_seconds": 60.0}, "seed": 0}
+    key = trace_cache.key("step", config, args)
+    later = {"schedule": {"total_env_steps": 8, "max_train_seconds": 500.0},
+             "checkpoint": {"checkpoint_minutes": 1.0}, "seed": 0}  # fmt: skip
+    assert trace_cache.key("step", later, args) == key
+    longer = {"schedule": {"total_env_steps": 9, "max_train_seconds": 60.0}, "seed": 0}
+    assert trace_cache.key("step", longer, args) != key
 
 
 def test_written_and_read_compute_the_traced_function(cache_dir, capsys):
@@ -119,3 +127,17 @@ def test_trace_cache_on_without_a_compilation_cache_is_refused(tmp_path, capsys)
     assert train.main(argv) == 1
     assert "--trace-cache on keeps its exported programs" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_the_host_only_fields_are_config_fields_that_no_traced_module_reads():
+    from jaxsafe.config import TrainConfig, to_dict
+
+    config = to_dict(TrainConfig())
+    root = os.path.dirname(trace_cache.__file__)
+    traced = ("loop.py", "sweep.py", "evaluation.py", "her.py", "replay.py", "teacher.py")
+    sources = "".join(open(os.path.join(root, name)).read() for name in traced)
+    for group, fields in trace_cache.HOST_ONLY.items():
+        assert isinstance(config[group], dict)
+        for field in config[group] if fields == "*" else fields:
+            assert field in config[group], (group, field)
+            assert field not in sources, (group, field)
