@@ -145,12 +145,17 @@ def test_table_gives_the_median_training_rate(tmp_path, capsys):
     assert f"| 20 | {H100} |" in capsys.readouterr().out
 
 
-def test_warm_cache_jobs_compile_the_new_variants_first(tmp_path, capsys):
+def _dry_run(tmp_path, capsys, *flags: str):
+    """The ``$`` command lines of a dry run where the full recipe's run exists."""
     out = tmp_path / "abl"
     write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.5, -9.0, 0.0)])
-    argv = ["--out", str(out), "--ingredients", "her", "--warm-cache-jobs", "2", "--dry-run"]
-    assert ablation.main(argv) == 0
+    assert ablation.main(["--out", str(out), *flags, "--dry-run"]) == 0
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("$")]
+    return out, lines
+
+
+def test_warm_cache_jobs_compile_the_new_variants_first(tmp_path, capsys):
+    out, lines = _dry_run(tmp_path, capsys, "--ingredients", "her", "--warm-cache-jobs", "2")
     # full exists (it resumes, nothing to warm); no_her compiles first, then both run.
     assert len(lines) == 3 and lines[0].endswith("no_her --compile-only")
     assert lines[1].endswith("--resume") and lines[2].endswith(str(out / "no_her"))
@@ -160,11 +165,7 @@ def test_warm_cache_jobs_compile_the_new_variants_first(tmp_path, capsys):
 
 
 def test_compile_only_compiles_the_new_variants_and_runs_none(tmp_path, capsys):
-    out = tmp_path / "abl"
-    write_run(str(out / "full"), {"env": "FetchPush", "cost": "none"}, [(0.5, -9.0, 0.0)])
-    argv = ["--out", str(out), "--ingredients", "her", "n_step", "--compile-only", "--dry-run"]
-    assert ablation.main(argv) == 0
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("$")]
+    out, lines = _dry_run(tmp_path, capsys, "--ingredients", "her", "n_step", "--compile-only")
     # full exists: nothing to compile; the two new variants compile, and no run follows.
     assert [line.split("--out ")[1] for line in lines] == [
         f"{out / 'no_her'} --compile-only",
