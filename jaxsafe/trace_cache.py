@@ -26,7 +26,8 @@ Not cached (traced as before):
   that the key does not cover;
 - a state spread over several devices or processes;
 - where ``jax.export`` cannot serialise (without the ``flatbuffers`` package, a
-  dependency of jaxsafe; one line says so).
+  dependency of jaxsafe), or cannot take the program (a host callback), or the entry
+  cannot be written: one line says so.
 """
 
 from __future__ import annotations
@@ -219,9 +220,13 @@ def lower(fn: Callable, args: tuple, *, name: str, config: dict[str, Any], donat
             print(f"  trace cache: {path} is unreadable ({error!r}); tracing", file=sys.stderr)
     status = "read"
     if exported is None:
-        exported, out_tree = _export(fn, args)
-        _write(path, pickle.dumps((exported.serialize(), out_tree)))
-        _write(path[: -len(".exported")] + ".json", described.encode())
+        try:
+            exported, out_tree = _export(fn, args)
+            _write(path, pickle.dumps((exported.serialize(), out_tree)))
+            _write(path[: -len(".exported")] + ".json", described.encode())
+        except Exception as error:  # a program jax.export cannot take, a full disk: trace
+            print(f"  trace cache: not exported ({error!r}); tracing", file=sys.stderr)
+            return fn.lower(*args), "off"
         status = "written"
     leaves = jax.tree.leaves(args)
     donated = tuple(range(len(leaves))) if donate else ()

@@ -112,6 +112,16 @@ def test_written_and_read_compute_the_traced_function(cache_dir, capsys):
     np.testing.assert_array_equal(lowered.compile()(*args)[0].x, expect[0].x)
 
 
+def test_a_program_that_cannot_be_exported_is_traced_as_before(cache_dir, capsys):
+    def with_callback(x):
+        return jax.pure_callback(lambda v: v * 2, jax.ShapeDtypeStruct((2,), jnp.float32), x)
+
+    fn, args = jax.jit(with_callback), (jnp.ones(2),)
+    lowered, status = trace_cache.lower(fn, args, name="cb", config={}, donate=False)
+    assert status == "off" and "not exported" in capsys.readouterr().err
+    np.testing.assert_array_equal(lowered.compile()(*args), [2.0, 2.0])
+
+
 def test_teacher_runs_and_an_unset_cache_are_not_cached(cache_dir):
     args = (jnp.ones(2),)
     assert trace_cache.eligible({"teacher": {"run": None}}, args)
