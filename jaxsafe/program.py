@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsafe import envs, loop, rundir, sweep
+from jaxsafe import envs, loop, rundir, sweep, trace_cache
 from jaxsafe.algos import registry
 from jaxsafe.algos.common import AlgoSpec, policy_params
 from jaxsafe.best_actors import BestActors
@@ -475,6 +475,7 @@ def make_evaluator(
     final evaluation after the periodic ones) compile once.
     """
     map_runs = map_runs or (lambda fn: jax.jit(jax.vmap(fn)))
+    config_dict = to_dict(config)
 
     @functools.cache
     def evaluator(episodes: int, policy: str, prefix: str):
@@ -487,7 +488,8 @@ def make_evaluator(
             observation_fn=parts.observation_fn,
             prefix=prefix,
         )
-        return map_runs(evaluate)
+        name = f"evaluate_{episodes}_{policy}_{prefix}"  # --trace-cache: one entry each
+        return trace_cache.cached(map_runs(evaluate), name, config_dict)
 
     return evaluator
 

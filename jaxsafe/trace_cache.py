@@ -3,8 +3,9 @@
 Every process start traces and lowers its training chunk in Python before XLA compiles it
 or reads it from the compilation cache. For ``push_her_wide`` on one H200 host that took
 10.9 to 13.5 s of a warm start's 14.6 to 18.0 s of compile (docs/performance.md,
-"Tracing on a warm start"). With ``--trace-cache on`` (and a ``--compilation-cache``), the first run of a
-program exports it with ``jax.export`` into ``CACHE/jaxsafe_traces/KEY.exported``. A
+"Tracing on a warm start"). With ``--trace-cache on`` (and a ``--compilation-cache``),
+the first run of a program exports it with ``jax.export`` into
+``CACHE/jaxsafe_traces/KEY.exported``. A
 later run with the same key deserialises it instead of tracing. The program is called
 through ``jax.jit(exported.call)`` in both runs, so a run that wrote the entry and one
 that read it compute the same. ``tests/test_trace_cache.py`` checks that, and checks that
@@ -20,6 +21,10 @@ The key is a SHA-256 of everything the traced program depends on:
 
 A change to any of them is a new entry. Old entries stay until the directory is
 deleted.
+
+The evaluation programs go through it too (:func:`cached`, in
+``jaxsafe.program.make_evaluator``): each compiles on its first call, from the entry when
+there is one; with the trace cache on, ``--eval-precompile`` has nothing to compile ahead.
 
 Not cached (traced as before):
 - a run with a teacher, whose weights are constants of the program read from files
@@ -232,3 +237,28 @@ def lower(fn: Callable, args: tuple, *, name: str, config: dict[str, Any], donat
     donated = tuple(range(len(leaves))) if donate else ()
     lowered = jax.jit(exported.call, donate_argnums=donated).lower(*leaves)
     return _Lowered(lowered, out_tree), status
+
+
+class Cached:
+    """``fn`` (a jitted function of pytrees) called through the trace cache: each shape
+    of its arguments is compiled once, from the cache's entry when it has one. Calls that
+    are not :func:`eligible` go to ``fn`` itself."""
+
+    def __init__(self, fn: Callable, name: str, config: dict[str, Any]):
+        self._fn, self._name, self._config = fn, name, config
+        self._compiled: dict[str, Callable] = {}
+
+    def __call__(self, *args):
+        if not eligible(self._config, args):
+            return self._fn(*args)
+        entry = key(self._name, self._config, args)
+        if entry not in self._compiled:
+            lowered, _ = lower(self._fn, args, name=self._name, config=self._config, donate=False)
+            self._compiled[entry] = lowered.compile()
+        return self._compiled[entry](*args)
+
+
+def cached(fn: Callable, name: str, config: dict[str, Any]) -> Callable:
+    """``fn`` through the trace cache when one is configured, else ``fn`` itself (which
+    keeps ``fn.lower`` for the evaluations' background compile)."""
+    return fn if _directory is None else Cached(fn, name, config)

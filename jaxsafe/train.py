@@ -129,10 +129,10 @@ class Args:
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
     trace_cache: Literal["off", "on"] = "off"
-    """on: keep the training chunk exported (jax.export) in the compilation cache's
-    directory, so that a later run of the same program, code and packages skips tracing
-    it (jaxsafe.trace_cache; not with a teacher or several devices). Needs
-    --compilation-cache."""
+    """on: keep the training chunk and the evaluations exported (jax.export) in the
+    compilation cache's directory, so that a later run of the same programs, code and
+    packages skips tracing them (jaxsafe.trace_cache; not with a teacher or several
+    devices). Needs --compilation-cache."""
     compile_only: bool = False
     """Compile the run's programs (the training chunk, the periodic and the final
     evaluation) into the compilation cache, then exit: nothing is trained and --out is

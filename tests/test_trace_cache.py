@@ -39,7 +39,11 @@ def test_runs_through_the_trace_cache_equal_a_traced_run(tmp_path, cache_dir):
     assert (plain["trace_cache"], first["trace_cache"], second["trace_cache"]) == (
         "off", "written", "read",
     )  # fmt: skip
-    assert sorted(os.path.splitext(n)[1] for n in os.listdir(cache_dir)) == [".exported", ".json"]
+    # the training chunk and the final evaluation, written by the first run, read by the second
+    names = sorted(os.listdir(cache_dir))
+    assert [os.path.splitext(n)[1] for n in names] == [".exported", ".json"] * 2
+    described = [json.load(open(cache_dir / n))["name"] for n in names if n.endswith(".json")]
+    assert sorted(described) == ["evaluate_4_deterministic_eval", "train_chunk"]
     assert _results(tmp_path / "plain") == _results(tmp_path / "first")
     assert _results(tmp_path / "first") == _results(tmp_path / "second")
     assert plain["mean"] == first["mean"] == second["mean"]
