@@ -23,8 +23,8 @@ A change to any of them is a new entry. Old entries stay until the directory is
 deleted.
 
 The evaluation programs go through it too (:func:`cached`, in
-``jaxsafe.program.make_evaluator``): each compiles on its first call, from the entry when
-there is one; with the trace cache on, ``--eval-precompile`` has nothing to compile ahead.
+``jaxsafe.program.make_evaluator``): each compiles on its first call (or ahead, in
+``--compile-only`` and ``--eval-precompile``), from the entry when there is one.
 
 Not cached (traced as before):
 - a run with a teacher, whose weights are constants of the program read from files
@@ -253,12 +253,28 @@ class Cached:
             return self._fn(*args)
         entry = key(self._name, self._config, args)
         if entry not in self._compiled:
-            lowered, _ = lower(self._fn, args, name=self._name, config=self._config, donate=False)
-            self._compiled[entry] = lowered.compile()
+            self.lower(*args).compile()
         return self._compiled[entry](*args)
+
+    def lower(self, *args):
+        """Like ``jax.jit``'s ``lower`` (arguments or their shapes): its ``compile()``
+        also keeps the program for the calls with arguments of these shapes (what
+        ``--compile-only`` and the background compile of ``--eval-precompile`` use)."""
+        if not eligible(self._config, args):
+            return self._fn.lower(*args)
+        lowered, _ = lower(self._fn, args, name=self._name, config=self._config, donate=False)
+        return _Kept(lowered, self._compiled, key(self._name, self._config, args))
+
+
+class _Kept:
+    def __init__(self, lowered, store: dict, entry: str):
+        self._lowered, self._store, self._entry = lowered, store, entry
+
+    def compile(self) -> Callable:
+        compiled = self._store[self._entry] = self._lowered.compile()
+        return compiled
 
 
 def cached(fn: Callable, name: str, config: dict[str, Any]) -> Callable:
-    """``fn`` through the trace cache when one is configured, else ``fn`` itself (which
-    keeps ``fn.lower`` for the evaluations' background compile)."""
+    """``fn`` through the trace cache when one is configured, else ``fn`` itself."""
     return fn if _directory is None else Cached(fn, name, config)

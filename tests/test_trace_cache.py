@@ -30,7 +30,9 @@ def _results(out) -> list[dict]:
 
 
 def test_runs_through_the_trace_cache_equal_a_traced_run(tmp_path, cache_dir):
-    config = tiny_train_config(final_eval_episodes=4)
+    # a periodic evaluation (compiled in the background) and the final one
+    config = tiny_train_config(eval_interval=32, eval_episodes=4, final_eval_episodes=8,
+                               eval_precompile="on")  # fmt: skip
     trace_cache.configure(None)
     plain = train.run(config, str(tmp_path / "plain"), progress=False, tensorboard=False)
     trace_cache.configure(str(tmp_path / "cache"))
@@ -39,11 +41,13 @@ def test_runs_through_the_trace_cache_equal_a_traced_run(tmp_path, cache_dir):
     assert (plain["trace_cache"], first["trace_cache"], second["trace_cache"]) == (
         "off", "written", "read",
     )  # fmt: skip
-    # the training chunk and the final evaluation, written by the first run, read by the second
+    # the training chunk and both evaluations, written by the first run, read by the second
     names = sorted(os.listdir(cache_dir))
-    assert [os.path.splitext(n)[1] for n in names] == [".exported", ".json"] * 2
+    assert [os.path.splitext(n)[1] for n in names] == [".exported", ".json"] * 3
     described = [json.load(open(cache_dir / n))["name"] for n in names if n.endswith(".json")]
-    assert sorted(described) == ["evaluate_4_deterministic_eval", "train_chunk"]
+    assert sorted(described) == [
+        "evaluate_4_deterministic_eval", "evaluate_8_deterministic_eval", "train_chunk",
+    ]  # fmt: skip
     assert _results(tmp_path / "plain") == _results(tmp_path / "first")
     assert _results(tmp_path / "first") == _results(tmp_path / "second")
     assert plain["mean"] == first["mean"] == second["mean"]
@@ -155,3 +159,15 @@ def test_the_host_only_fields_are_config_fields_that_no_traced_module_reads():
         for field in config[group] if fields == "*" else fields:
             assert field in config[group], (group, field)
             assert field not in sources, (group, field)
+
+
+def test_compile_only_and_the_background_compile_fill_and_read_the_trace_cache(tmp_path, cache_dir):
+    config = tiny_train_config(eval_interval=32, eval_episodes=4, final_eval_episodes=4,
+                               eval_precompile="on")  # fmt: skip
+    compiled = train.compile_only(config)
+    assert compiled["status"] == "compiled"
+    written = sorted(os.listdir(cache_dir))
+    # the chunk and one evaluation program (periodic and final share 4 episodes)
+    assert len(written) == 4
+    result = train.run(config, str(tmp_path / "run"), progress=False, tensorboard=False)
+    assert result["trace_cache"] == "read" and sorted(os.listdir(cache_dir)) == written
