@@ -47,14 +47,21 @@ import re
 import sys
 import tempfile
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 SUBDIR = "jaxsafe_traces"
-TRACE_CACHE_CHOICES = ("off", "on")
+TraceCache = Literal["off", "on"]
+"""``--trace-cache``'s values."""
+NOTES = {
+    "off": "",
+    "written": "; exported to the trace cache",
+    "read": ", read from the trace cache",
+}
+"""What the compile line adds for each status of :func:`lower`."""
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax")
 JAX_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_default_prng_impl",
              "jax_threefry_partitionable")  # fmt: skip
@@ -74,10 +81,6 @@ def configure(directory: str | None) -> None:
     """Sets where exported programs are kept (None: no trace cache)."""
     global _directory
     _directory = None if directory is None else os.path.join(directory, SUBDIR)
-
-
-def directory() -> str | None:
-    return _directory
 
 
 @functools.cache
@@ -170,11 +173,18 @@ class _Compiled:
 
 
 class _Lowered:
-    def __init__(self, lowered, out_tree):
-        self._lowered, self._out_tree = lowered, out_tree
+    """The lowered exported program; ``entry`` is its key. ``keep``: a dict in which
+    ``compile()`` also puts the compiled program under ``entry``."""
+
+    def __init__(self, lowered, out_tree, entry: str):
+        self._lowered, self._out_tree, self.entry = lowered, out_tree, entry
+        self.keep: dict[str, Callable] | None = None
 
     def compile(self) -> Callable:
-        return _Compiled(self._lowered.compile(), self._out_tree)
+        compiled = _Compiled(self._lowered.compile(), self._out_tree)
+        if self.keep is not None:
+            self.keep[self.entry] = compiled
+        return compiled
 
 
 def _write(path: str, payload: bytes) -> None:
@@ -236,7 +246,7 @@ def lower(fn: Callable, args: tuple, *, name: str, config: dict[str, Any], donat
     leaves = jax.tree.leaves(args)
     donated = tuple(range(len(leaves))) if donate else ()
     lowered = jax.jit(exported.call, donate_argnums=donated).lower(*leaves)
-    return _Lowered(lowered, out_tree), status
+    return _Lowered(lowered, out_tree, entry), status
 
 
 class Cached:
@@ -262,17 +272,10 @@ class Cached:
         ``--compile-only`` and the background compile of ``--eval-precompile`` use)."""
         if not eligible(self._config, args):
             return self._fn.lower(*args)
-        lowered, _ = lower(self._fn, args, name=self._name, config=self._config, donate=False)
-        return _Kept(lowered, self._compiled, key(self._name, self._config, args))
-
-
-class _Kept:
-    def __init__(self, lowered, store: dict, entry: str):
-        self._lowered, self._store, self._entry = lowered, store, entry
-
-    def compile(self) -> Callable:
-        compiled = self._store[self._entry] = self._lowered.compile()
-        return compiled
+        lowered, status = lower(self._fn, args, name=self._name, config=self._config, donate=False)
+        if status != "off":  # "off": not exportable, fn's own lowering
+            lowered.keep = self._compiled
+        return lowered
 
 
 def cached(fn: Callable, name: str, config: dict[str, Any]) -> Callable:

@@ -61,7 +61,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import jax
 import tyro
@@ -73,6 +73,7 @@ from jaxsafe.config import TrainConfig, to_dict
 from jaxsafe.distributed import DistributedArgs
 from jaxsafe.logging import Progress
 from jaxsafe.program import load_run_config
+from jaxsafe.trace_cache import TraceCache
 from jaxsafe.trainer import (  # re-exported: the CLI's errors and checks
     NonFiniteError,
     ReplayOverflowError,
@@ -128,7 +129,7 @@ class Args:
     compilation_cache: str | None = "~/.cache/jaxsafe/jax_compilation_cache"
     """JAX persistent compilation cache directory (repeat runs skip compiling); None
     disables it."""
-    trace_cache: Literal["off", "on"] = "off"
+    trace_cache: TraceCache = "off"
     """on: keep the training chunk and the evaluations exported (jax.export) in the
     compilation cache's directory, so that a later run of the same programs, code and
     packages skips tracing them (jaxsafe.trace_cache; not with a teacher or several
@@ -321,15 +322,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
 
 
-def _check_trace_cache(args: Args) -> None:
+def _check_cache_flags(args: Args) -> None:
+    """``--trace-cache`` and ``--compile-only`` against the other run flags."""
     if args.trace_cache == "on" and not args.compilation_cache:
         raise ValueError(
             "--trace-cache on keeps its exported programs in the compilation cache's "
             "directory: give --compilation-cache DIR too"
         )
-
-
-def _check_compile_only(args: Args) -> None:
+    if not args.compile_only:
+        return
     if args.resume or args.overwrite:
         raise ValueError(
             "--compile-only trains nothing and leaves --out alone; drop --resume and "
@@ -351,9 +352,7 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
     what is wrong), 130 after Ctrl-C, 143 after SIGTERM. ``on_chunk``: see :func:`run`."""
     try:
         args = parse_args(argv)
-        _check_trace_cache(args)
-        if args.compile_only:
-            _check_compile_only(args)
+        _check_cache_flags(args)
         distributed.initialize(args.distributed)  # before JAX starts its backend
         if args.compilation_cache:
             jax.config.update(

@@ -27,13 +27,6 @@ from jaxsafe.logging import MetricsWriter, Progress, summarize, write_json
 from jaxsafe.signals import StopRequests
 from jaxsafe.warm_start import warm_start
 
-# the compile line's note on the trace cache (jaxsafe.trace_cache's statuses)
-TRACE_CACHE_NOTES = {
-    "off": "",
-    "written": "; exported to the trace cache",
-    "read": ", read from the trace cache",
-}
-
 
 class NonFiniteError(RuntimeError):
     """A loss, metric or parameter became NaN/inf."""
@@ -338,7 +331,7 @@ class Trainer:
         if distributed.is_primary():
             print(
                 f"  compiled in {self.compile_s:.1f} s ({self.trace_s:.1f} s of it tracing "
-                "and lowering" + TRACE_CACHE_NOTES[self.trace_cache_status] + ")",
+                "and lowering" + trace_cache.NOTES[self.trace_cache_status] + ")",
                 file=sys.stderr,
             )
         return train_chunk

@@ -15,6 +15,7 @@ Both can be named on the CLI with ``--env tests.probes:PointReach``.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -208,3 +209,11 @@ def tiny_train_config(**overrides):
         eval_interval=0,
     )
     return TrainConfig.from_flat(**(base | overrides))
+
+
+def metrics_without_timings(out) -> list[dict]:
+    """A run directory's ``metrics.jsonl`` records without the timings (which differ
+    between equal runs)."""
+    with open(out / "metrics.jsonl") as f:
+        records = [json.loads(line) for line in f]
+    return [{k: v for k, v in r.items() if "time/" not in k and "per_s" not in k} for r in records]

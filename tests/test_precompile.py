@@ -4,7 +4,6 @@ chunks run, so that the trainer's calls of them compile nothing."""
 from __future__ import annotations
 
 import functools
-import json
 import os
 import threading
 
@@ -13,7 +12,7 @@ import pytest
 
 from jaxsafe import precompile, train
 from jaxsafe import program as program_lib
-from tests.probes import tiny_train_config
+from tests.probes import metrics_without_timings, tiny_train_config
 
 jax.config.update("jax_compilation_cache_dir", os.path.join("/tmp", "jaxsafe_test_jax_cache"))
 
@@ -71,13 +70,6 @@ def _tiny(choice: str):
     )  # fmt: skip
 
 
-def _results(out) -> list[dict]:
-    """The metrics records without the timings."""
-    with open(out / "metrics.jsonl") as f:
-        records = [json.loads(line) for line in f]
-    return [{k: v for k, v in r.items() if "time/" not in k and "per_s" not in k} for r in records]
-
-
 def test_precompiled_evaluations_compile_nothing_when_called(monkeypatch, tmp_path):
     calls = _counting_evaluators(monkeypatch)
     final_on = train.run(_tiny("on"), str(tmp_path / "on"), progress=False)
@@ -89,7 +81,7 @@ def test_precompiled_evaluations_compile_nothing_when_called(monkeypatch, tmp_pa
     (_, first), (_, second), (_, last) = calls
     assert first > 0 and second == 0 and last > 0
     assert final_on["runs"] == final_off["runs"]
-    assert _results(tmp_path / "on") == _results(tmp_path / "off")
+    assert metrics_without_timings(tmp_path / "on") == metrics_without_timings(tmp_path / "off")
 
 
 def test_auto_is_off_on_cpu_and_bad_values_are_named():

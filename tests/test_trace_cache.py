@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxsafe import trace_cache, train
-from tests.probes import tiny_train_config
+from tests.probes import metrics_without_timings, tiny_train_config
 
 
 @pytest.fixture
@@ -20,13 +20,6 @@ def cache_dir(tmp_path):
     trace_cache.configure(str(tmp_path / "cache"))
     yield tmp_path / "cache" / trace_cache.SUBDIR
     trace_cache.configure(None)
-
-
-def _results(out) -> list[dict]:
-    """The metrics records without the timings."""
-    with open(out / "metrics.jsonl") as f:
-        records = [json.loads(line) for line in f]
-    return [{k: v for k, v in r.items() if "time/" not in k and "per_s" not in k} for r in records]
 
 
 def test_runs_through_the_trace_cache_equal_a_traced_run(tmp_path, cache_dir):
@@ -48,8 +41,8 @@ def test_runs_through_the_trace_cache_equal_a_traced_run(tmp_path, cache_dir):
     assert sorted(described) == [
         "evaluate_4_deterministic_eval", "evaluate_8_deterministic_eval", "train_chunk",
     ]  # fmt: skip
-    assert _results(tmp_path / "plain") == _results(tmp_path / "first")
-    assert _results(tmp_path / "first") == _results(tmp_path / "second")
+    assert metrics_without_timings(tmp_path / "plain") == metrics_without_timings(tmp_path / "first")
+    assert metrics_without_timings(tmp_path / "first") == metrics_without_timings(tmp_path / "second")
     assert plain["mean"] == first["mean"] == second["mean"]
 
 

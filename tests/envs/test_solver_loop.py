@@ -1,5 +1,8 @@
 """``FetchConfig.solver_loop``: MJX's Newton loop as a fixed-trip loop (jaxsafe.envs.solver_loop)."""
 
+import os
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +10,9 @@ import pytest
 
 import jaxsafe.envs as E
 from jaxsafe.envs import solver_loop
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks"))
+import profile_phases  # noqa: E402  (its count of loops with and without a trip count)
 
 
 def test_masked_loop_is_the_while_loop_when_it_ends_in_time():
@@ -18,14 +24,6 @@ def test_masked_loop_is_the_while_loop_when_it_ends_in_time():
     assert int(solver_loop.masked_loop(cond, body, 0, 2)) == 6  # cut short: documented
     batched = jax.vmap(lambda x: solver_loop.masked_loop(cond, body, x, 5))
     np.testing.assert_array_equal(batched(jnp.array([0, 5, 10])), [12, 11, 10])
-
-
-def _loops(compiled_text: str) -> dict[str, int]:
-    counts = {"known": 0, "dynamic": 0}
-    for line in compiled_text.splitlines():
-        if " while(" in line:
-            counts["known" if "known_trip_count" in line else "dynamic"] += 1
-    return counts
 
 
 def _rollout(loop: str):
@@ -42,7 +40,7 @@ def _rollout(loop: str):
     state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
     # XLA's backend optimisations off: 5 s less of compile each; both loops alike
     compiled = jax.jit(run).lower(state).compile({"xla_backend_optimization_level": 0})
-    return compiled(state), _loops(compiled.as_text())
+    return compiled(state), profile_phases.inner_loops(compiled.as_text())
 
 
 def test_fixed_loop_gives_the_while_loops_physics_without_a_dynamic_loop():
@@ -53,7 +51,8 @@ def test_fixed_loop_gives_the_while_loops_physics_without_a_dynamic_loop():
     fixed, fixed_loops = _rollout("fixed")
     assert plain_loops["dynamic"] >= 1, plain_loops  # MJX's Newton loop (one per substep)
     assert fixed_loops["dynamic"] == 0, fixed_loops
-    assert fixed_loops["known"] == plain_loops["known"] + plain_loops["dynamic"]
+    known = "known_trip_count"
+    assert fixed_loops[known] == plain_loops[known] + plain_loops["dynamic"]
     # the same operations on the same values: bit for bit (measured on the CPU)
     for a, b in zip(jax.tree.leaves(fixed), jax.tree.leaves(plain), strict=True):
         np.testing.assert_array_equal(a, b)
