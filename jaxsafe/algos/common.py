@@ -372,9 +372,10 @@ def actor_objective(
 
 def cost_scale_at(hparams, update_step: jax.Array) -> jax.Array:
     """The factor on the cost's training weight at this update: ``hparams.cost_scale``
-    from update ``hparams.cost_scale_start`` on, 1 before (float32[])."""
+    from update ``hparams.cost_scale_start`` on, ``hparams.cost_scale_initial`` (1 unless
+    set) before (float32[])."""
     started = update_step >= hparams.cost_scale_start
-    return jnp.where(started, hparams.cost_scale, 1.0).astype(jnp.float32)
+    return jnp.where(started, hparams.cost_scale, hparams.cost_scale_initial).astype(jnp.float32)
 
 
 def eval_action(

@@ -131,6 +131,12 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "first update).",
     ),
     Hyperparameter(
+        "cost_scale_initial", 1.0, "Factor on the cost's weight before update "
+        "cost_scale_start (where cost_scale applies from then on). 1: the configured weight "
+        "(the thesis); 0: train on the reward alone until then, a curriculum that lets the "
+        "agents find the task before the cost counts.",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),

@@ -75,6 +75,20 @@ def test_scale_starts_after_its_update_count():
         assert not np.allclose(late[name][2:], plain[name][2:]), name
 
 
+def test_initial_factor_applies_before_the_start():
+    """``cost_scale_initial 0``: the reward alone until the start (the updates of a
+    ``cost_weight 0`` agent), then the scaled weight."""
+    curriculum = _f(cost_weight=1.0, cost_scale=4.0, cost_scale_start=2.0, cost_scale_initial=0.0)
+    _, late, *_ = _run(REWARD, BASE.replace(**curriculum))
+    _, free, *_ = _run(REWARD, BASE.replace(**_f(cost_weight=0.0)))
+    _, heavy, *_ = _run(REWARD, BASE.replace(**_f(cost_weight=4.0)))
+    np.testing.assert_array_equal(late["train/cost_scale"], [0.0, 0.0, 4.0, 4.0])
+    for name in ("loss/critic", "loss/actor", "train/reward_mean"):
+        np.testing.assert_array_equal(late[name][:2], free[name][:2])
+        assert not np.allclose(late[name][2:], free[name][2:]), name
+    np.testing.assert_array_equal(late["train/reward_mean"][2:], heavy["train/reward_mean"][2:])
+
+
 def test_pixel_agent_scale_is_the_weight_times_the_scale():
     image, robot = (12, 12, 6), 3
     config = PixelSACConfig.drq(image, A, image_pad=2, robot_dim=robot, feature_dim=4,
@@ -119,6 +133,7 @@ def test_cli_parses_sweeps_and_rejects_bad_values():
     for bad, shown in (
         (["--hparams.cost-scale", "-1"], "--hparams.cost-scale -1: cost_scale must be >= 0"),
         (["--sweep.cost-scale-start", "0", "-2"], "--sweep.cost-scale-start -2: cost_scale_start must be >= 0"),
+        (["--hparams.cost-scale-initial", "-0.5"], "--hparams.cost-scale-initial -0.5: cost_scale_initial must be >= 0"),
     ):  # fmt: skip
         with pytest.raises(ValueError, match=shown):
             train.parse_args(bad)
