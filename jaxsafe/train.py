@@ -74,6 +74,7 @@ from jaxsafe.distributed import DistributedArgs
 from jaxsafe.logging import Progress
 from jaxsafe.program import load_run_config
 from jaxsafe.trace_cache import TraceCache
+from jaxsafe.xla_options import GpuAutotune, apply_gpu_autotune
 from jaxsafe.trainer import (  # re-exported: the CLI's errors and checks
     NonFiniteError,
     ReplayOverflowError,
@@ -134,6 +135,11 @@ class Args:
     compilation cache's directory, so that a later run of the same programs, code and
     packages skips tracing them (jaxsafe.trace_cache; not with a teacher or several
     devices). Needs --compilation-cache."""
+    gpu_autotune: GpuAutotune = "auto"
+    """XLA:GPU's kernel autotuning while compiling: on (XLA's default), off
+    (--xla_gpu_autotune_level=0), auto (off with --explore-goals frontier, whose program
+    took over 10 minutes to compile on an H100 with it; on otherwise). See
+    jaxsafe.xla_options."""
     compile_only: bool = False
     """Compile the run's programs (the training chunk, the periodic and the final
     evaluation) into the compilation cache, then exit: nothing is trained and --out is
@@ -353,6 +359,9 @@ def main(argv: list[str] | None = None, on_chunk: Callable | None = None) -> int
     try:
         args = parse_args(argv)
         _check_cache_flags(args)
+        note = apply_gpu_autotune(args.gpu_autotune, args.config)  # before the backend
+        if note:
+            print(f"  note: {note}", file=sys.stderr)
         distributed.initialize(args.distributed)  # before JAX starts its backend
         if args.compilation_cache:
             jax.config.update(
