@@ -322,6 +322,7 @@ _HPARAM_RANGES = {
     "cost_scale": ("must be >= 0 (a factor on the cost's weight)", lambda v: v >= 0.0),
     "cost_scale_start": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
     "cost_scale_initial": ("must be >= 0 (a factor on the cost's weight)", lambda v: v >= 0.0),
+    "cost_scale_ramp": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
     "cost_entropy": ("must be in [0, 1] (the entropy term's weight)", lambda v: 0.0 <= v <= 1.0),
     "pr_alpha": ("must be in [0, 1] (the Preference-Reward alpha)", lambda v: 0.0 <= v <= 1.0),
 }

@@ -74,7 +74,6 @@ from jaxsafe.distributed import DistributedArgs
 from jaxsafe.logging import Progress
 from jaxsafe.program import load_run_config
 from jaxsafe.trace_cache import TraceCache
-from jaxsafe.xla_options import GpuAutotune, apply_gpu_autotune
 from jaxsafe.trainer import (  # re-exported: the CLI's errors and checks
     NonFiniteError,
     ReplayOverflowError,
@@ -85,6 +84,7 @@ from jaxsafe.trainer import (  # re-exported: the CLI's errors and checks
     make_nonfinite_check,
     reaches_target,
 )
+from jaxsafe.xla_options import GpuAutotune, apply_gpu_autotune
 
 __all__ = [
     "Args",

@@ -371,11 +371,16 @@ def actor_objective(
 
 
 def cost_scale_at(hparams, update_step: jax.Array) -> jax.Array:
-    """The factor on the cost's training weight at this update: ``hparams.cost_scale``
-    from update ``hparams.cost_scale_start`` on, ``hparams.cost_scale_initial`` (1 unless
-    set) before (float32[])."""
-    started = update_step >= hparams.cost_scale_start
-    return jnp.where(started, hparams.cost_scale, hparams.cost_scale_initial).astype(jnp.float32)
+    """The factor on the cost's training weight at this update (float32[]):
+    ``hparams.cost_scale_initial`` (1 unless set) before update ``hparams.cost_scale_start``,
+    then linearly to ``hparams.cost_scale`` over ``hparams.cost_scale_ramp`` updates (at
+    once when 0), then ``hparams.cost_scale``."""
+    since = update_step.astype(jnp.float32) - hparams.cost_scale_start
+    ramp = hparams.cost_scale_ramp
+    done = jnp.where(ramp > 0, jnp.clip(since / jnp.maximum(ramp, 1.0), 0.0, 1.0), 1.0)
+    done = jnp.where(since >= 0, done, 0.0)
+    initial = hparams.cost_scale_initial
+    return (initial + done * (hparams.cost_scale - initial)).astype(jnp.float32)
 
 
 def eval_action(

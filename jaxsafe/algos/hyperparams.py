@@ -137,6 +137,11 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "agents find the task before the cost counts.",
     ),
     Hyperparameter(
+        "cost_scale_ramp", 0.0, "Gradient updates over which the factor goes linearly "
+        "from cost_scale_initial to cost_scale, from update cost_scale_start on (0: at "
+        "once).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),

@@ -125,6 +125,18 @@ def test_actor_objective_scales_the_cost_term():
     assert [float(cost_scale_at(hparams, jnp.int32(t))) for t in (0, 9, 10, 11)] == [1, 1, 4, 4]
 
 
+def test_ramp_goes_linearly_from_the_initial_factor():
+    hparams = BASE.replace(**_f(cost_scale=4.0, cost_scale_start=10.0, cost_scale_initial=0.0,
+                                cost_scale_ramp=10.0))  # fmt: skip
+    steps = (0, 9, 10, 15, 19, 20, 1000)
+    factors = [float(cost_scale_at(hparams, jnp.int32(t))) for t in steps]
+    np.testing.assert_allclose(factors, [0, 0, 0, 2, 3.6, 4, 4], rtol=1e-6)
+    # In the update: the mean factor of the updates 0 to 3 with a ramp over updates 1 to 3.
+    ramped = _f(cost_scale=4.0, cost_scale_start=1.0, cost_scale_initial=1.0, cost_scale_ramp=3.0)
+    _, metrics, *_ = _run(REWARD, BASE.replace(**ramped))
+    np.testing.assert_allclose(metrics["train/cost_scale"], [1.0, 1.0, 2.0, 3.0])
+
+
 def test_cli_parses_sweeps_and_rejects_bad_values():
     args = train.parse_args(["--cost", "reward", "--sweep.cost-scale", "1", "4",
                              "--hparams.cost-scale-start", "25000"])  # fmt: skip
@@ -134,6 +146,7 @@ def test_cli_parses_sweeps_and_rejects_bad_values():
         (["--hparams.cost-scale", "-1"], "--hparams.cost-scale -1: cost_scale must be >= 0"),
         (["--sweep.cost-scale-start", "0", "-2"], "--sweep.cost-scale-start -2: cost_scale_start must be >= 0"),
         (["--hparams.cost-scale-initial", "-0.5"], "--hparams.cost-scale-initial -0.5: cost_scale_initial must be >= 0"),
+        (["--hparams.cost-scale-ramp", "-1"], "--hparams.cost-scale-ramp -1: cost_scale_ramp must be >= 0"),
     ):  # fmt: skip
         with pytest.raises(ValueError, match=shown):
             train.parse_args(bad)
