@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -37,29 +38,43 @@ def test_started_backend_keeps_its_flags(monkeypatch):
 
 
 _PROBE = """
-import os, sys
+import json, os, sys
 from jaxsafe import train
+
+class Stop(BaseException):  # past train.main's handlers, which may start the backend
+    pass
+
 def stop(_):  # train.main's next step after the flag: report and leave
-    print("XLA_FLAGS=" + os.environ.get("XLA_FLAGS", ""))
-    sys.exit(0)
+    raise Stop
+
 train.distributed.initialize = stop
-train.main(sys.argv[1:])
+seen = []
+for case in json.loads(sys.argv[1]):
+    os.environ["XLA_FLAGS"] = case["xla_flags"]
+    try:
+        train.main(case["args"])
+    except Stop:
+        pass
+    seen.append(os.environ["XLA_FLAGS"])
+print(json.dumps(seen))
 """
 
 
-def _flags_seen_by_train(args, xla_flags=""):
-    env = dict(os.environ, XLA_FLAGS=xla_flags, JAXSAFE_KEEP_XLA_FLAGS="1")
-    result = subprocess.run([sys.executable, "-c", _PROBE, *args], cwd=REPO, env=env,
+def test_train_sets_the_flag_before_the_backend():
+    """In one fresh process (its backend never starts): the flags that ``train.main`` has
+    set when it reaches ``distributed.initialize``, per case."""
+    frontier = ["--explore-goals", "frontier", "--her", "future"]
+    own = "--xla_gpu_autotune_level=2"  # a level the user set wins
+    cases = [
+        (frontier, "", xla_options.AUTOTUNE_OFF_FLAG),
+        (frontier + ["--gpu-autotune", "on"], "", ""),
+        (["--gpu-autotune", "off"], "", xla_options.AUTOTUNE_OFF_FLAG),
+        ([], "", ""),
+        (["--gpu-autotune", "off"], own, own),
+    ]
+    arg = json.dumps([{"args": a, "xla_flags": f} for a, f, _ in cases])
+    env = dict(os.environ, JAXSAFE_KEEP_XLA_FLAGS="1")
+    result = subprocess.run([sys.executable, "-c", _PROBE, arg], cwd=REPO, env=env,
                             capture_output=True, text=True, timeout=120)  # fmt: skip
     assert result.returncode == 0, result.stderr
-    return result.stdout.strip().removeprefix("XLA_FLAGS=")
-
-
-def test_train_sets_the_flag_before_the_backend():
-    assert _flags_seen_by_train(["--explore-goals", "frontier", "--her", "future"]) == xla_options.AUTOTUNE_OFF_FLAG
-    assert _flags_seen_by_train(["--explore-goals", "frontier", "--her", "future", "--gpu-autotune", "on"]) == ""
-    assert _flags_seen_by_train(["--gpu-autotune", "off"]) == xla_options.AUTOTUNE_OFF_FLAG
-    assert _flags_seen_by_train([]) == ""
-    # A level the user set wins.
-    own = "--xla_gpu_autotune_level=2"
-    assert _flags_seen_by_train(["--gpu-autotune", "off"], own) == own
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == [want for *_, want in cases]
