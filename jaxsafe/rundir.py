@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import shutil
 
-from jaxsafe.checkpoint import Checkpointer
 from jaxsafe.eval_state import EVALUATION_STATE_DIR
 
 # The files and directories a training run writes into its --out (jaxsafe.train),
@@ -62,15 +61,22 @@ def holds_run(out: str) -> bool:
 
 
 def has_checkpoint(run_dir: str) -> bool:
-    """Whether ``run_dir/checkpoints`` holds at least one step."""
+    """Whether ``run_dir/checkpoints`` holds at least one finished step.
+
+    Read from the directory names, as orbax names them on a local file system: a
+    finished step is a directory named by its step number, and one being written has a
+    temporary suffix until orbax renames it. Opening orbax's ``CheckpointManager``
+    instead would start JAX's backend (it asks for the process index), and ``train``
+    calls this while it parses its flags, before it may set ``XLA_FLAGS`` or start
+    ``jax.distributed``.
+    """
     directory = os.path.join(run_dir, "checkpoints")
     if not os.path.isdir(directory):
         return False
-    checkpointer = Checkpointer(directory, read_only=True)
-    try:
-        return bool(checkpointer.all_steps())
-    finally:
-        checkpointer.close()
+    return any(
+        name.isdigit() and os.path.isdir(os.path.join(directory, name))
+        for name in os.listdir(directory)
+    )
 
 
 def check_resume(out: str) -> str:

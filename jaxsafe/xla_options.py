@@ -6,7 +6,7 @@ second ``train.main`` call in one Python process, as the tests make) keeps its f
 gets a note instead.
 
 ``--gpu-autotune``: XLA:GPU autotunes its kernels while compiling (GEMM algorithms, and
-since 2025 a choice between its own and Triton's emitter for some fusions). On one H100
+in recent versions the emitter of some fusions). On one H100
 (2026-12-25) that autotuning is what made the ``barrier_her_explore`` program, whose
 behaviour-goal density is a reduction over ``[agents, envs, 16, 1024]``, compile for more
 than 10 minutes: the density alone at 6 agents x 1,024 envs did not compile within 100 s,

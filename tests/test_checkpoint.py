@@ -14,7 +14,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from jaxsafe import program as program_lib
-from jaxsafe import sweep
+from jaxsafe import rundir, sweep
 from jaxsafe.checkpoint import Checkpointer, CheckpointMismatchError, CheckpointReadError
 from jaxsafe.config import to_dict
 from tests.probes import PointReach
@@ -167,6 +167,22 @@ def test_a_save_cut_short_is_never_picked(tmp_path):
     state, meta = checkpointer.restore(_SMALL_TARGET)
     assert checkpointer.restored_step == 64 and meta["host"] == {"evals": 64}
     np.testing.assert_array_equal(state.weights, np.full((64,), 64.0))
+
+
+def test_has_checkpoint_reads_the_steps_that_orbax_lists(tmp_path):
+    """``rundir.has_checkpoint`` reads directory names (no orbax, no JAX backend): it
+    agrees with orbax's steps, and a save cut short alone is no checkpoint."""
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    assert not rundir.has_checkpoint(str(run)) and not rundir.has_checkpoint(str(tmp_path / "none"))
+    partial = run / "checkpoints" / "96.orbax-checkpoint-tmp-1765800000"
+    partial.mkdir()
+    assert not rundir.has_checkpoint(str(run))
+    checkpointer = _saved(tmp_path)
+    checkpointer.close()
+    shutil.move(str(tmp_path / "ckpt" / "32"), str(run / "checkpoints" / "32"))
+    assert Checkpointer(str(run / "checkpoints"), read_only=True).all_steps() == [32]
+    assert rundir.has_checkpoint(str(run))
 
 
 def test_truncated_newest_step_falls_back_to_the_previous_one(tmp_path, capsys):

@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from jaxsafe import xla_options
-from jaxsafe.config import TrainConfig
+from jaxsafe.config import TrainConfig, to_dict
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FRONTIER = TrainConfig.from_flat(explore_goals="frontier", her="future")
@@ -60,10 +60,22 @@ print(json.dumps(seen))
 """
 
 
-def test_train_sets_the_flag_before_the_backend():
+def _paused_run(path, config):
+    """A run directory as a paused run leaves it: config.json, final.json, a checkpoint."""
+    os.makedirs(os.path.join(path, "checkpoints", "512"))
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump({"config": to_dict(config)}, f)
+    with open(os.path.join(path, "final.json"), "w") as f:
+        json.dump({"status": "paused"}, f)
+    return str(path)
+
+
+def test_train_sets_the_flag_before_the_backend(tmp_path):
     """In one fresh process (its backend never starts): the flags that ``train.main`` has
-    set when it reaches ``distributed.initialize``, per case."""
+    set when it reaches ``distributed.initialize``, per case. The ``--resume`` of a paused
+    run reads its directory first; that must not start the backend either."""
     frontier = ["--explore-goals", "frontier", "--her", "future"]
+    paused = _paused_run(tmp_path / "paused", FRONTIER)
     own = "--xla_gpu_autotune_level=2"  # a level the user set wins
     cases = [
         (frontier, "", xla_options.AUTOTUNE_OFF_FLAG),
@@ -71,6 +83,7 @@ def test_train_sets_the_flag_before_the_backend():
         (["--gpu-autotune", "off"], "", xla_options.AUTOTUNE_OFF_FLAG),
         ([], "", ""),
         (["--gpu-autotune", "off"], own, own),
+        (["--out", paused, "--resume"], "", xla_options.AUTOTUNE_OFF_FLAG),
     ]
     arg = json.dumps([{"args": a, "xla_flags": f} for a, f, _ in cases])
     env = dict(os.environ, JAXSAFE_KEEP_XLA_FLAGS="1")
