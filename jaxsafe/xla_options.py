@@ -9,7 +9,7 @@ gets a note instead.
 in recent versions the emitter of some fusions). On one H100
 (2026-12-25) that autotuning is what made the ``barrier_her_explore`` program, whose
 behaviour-goal density is a reduction over ``[agents, envs, 16, 1024]``, compile for more
-than 10 minutes: the density alone at 6 agents x 1,024 envs did not compile within 100 s,
+than 10 minutes: the density alone at 6 agents x 1,024 envs printed nothing within 100 s,
 and with ``--xla_gpu_autotune_level=0`` it compiled in 0.32 s and the whole 6-agent
 program in 47.1 s (docs/performance.md, "Slow compiles on the H100").
 
