@@ -12,6 +12,11 @@ reference goals. ``--forms`` picks the implementations:
 For each form and shape: compile time (``lower().compile()``), then the best and median
 of ``--repeats`` calls, and the largest difference from the first form's output.
 
+``--autotune on off`` measures each setting of XLA:GPU's autotuning in a process of its
+own (``off``: ``--xla_gpu_autotune_level=0``, as ``python -m jaxsafe.train --gpu-autotune
+off`` sets it), stopped after ``--timeout`` seconds; on one H100 the ``on`` process did not
+print within 100 s at 6 agents x 1,024 envs (benchmarks/results/slow_compile_h100/).
+
     python benchmarks/explore_density.py --agents 12 --envs 256 1024 \
         --json benchmarks/results/explore_density_cpu.json
 """
@@ -19,6 +24,11 @@ of ``--repeats`` calls, and the largest difference from the first form's output.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
@@ -27,6 +37,7 @@ import numpy as np
 from bench_utils import device_info, write_json
 
 from jaxsafe import goal_explore
+from jaxsafe.xla_options import AUTOTUNE_OFF_FLAG
 
 
 def broadcast_log_density(points, references, bandwidth):
@@ -65,7 +76,16 @@ def main() -> None:
     parser.add_argument("--forms", nargs="+", choices=sorted(FORMS), default=["axes", "broadcast"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument("--autotune", nargs="+", choices=["on", "off"], default=None,
+                        help="each setting of XLA:GPU's autotuning in its own process")  # fmt: skip
+    parser.add_argument("--timeout", type=float, default=120.0,
+                        help="seconds before an --autotune process is stopped")  # fmt: skip
     args = parser.parse_args()
+    if args.autotune:
+        rows = [row for setting in args.autotune for row in _in_child(setting, args)]
+        if args.json:
+            write_json(args.json, {"device": device_info(), "results": rows})
+        return
     rows = []
     for agents in args.agents:
         for envs in args.envs:
@@ -82,6 +102,27 @@ def main() -> None:
                       f"max |diff| {row['max_abs_diff_from_first']:.2e}")  # fmt: skip
     if args.json:
         write_json(args.json, {"device": device_info(), "results": rows})
+
+
+def _in_child(setting: str, args) -> list[dict]:
+    """This script's rows for one autotuning setting, measured by a child process (XLA
+    reads ``XLA_FLAGS`` when the backend starts); one ``timed_out`` row if it overruns."""
+    env = dict(os.environ)
+    if setting == "off":
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {AUTOTUNE_OFF_FLAG}".strip()
+    with tempfile.TemporaryDirectory() as scratch:
+        out = os.path.join(scratch, "rows.json")
+        command = [sys.executable, os.path.abspath(__file__), "--agents", *map(str, args.agents),
+                   "--envs", *map(str, args.envs), "--forms", *args.forms,
+                   "--repeats", str(args.repeats), "--json", out]  # fmt: skip
+        try:
+            subprocess.run(command, env=env, check=True, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            print(f"autotune {setting}: nothing within {args.timeout:g} s")
+            return [{"autotune": setting, "timed_out": True, "timeout_s": args.timeout}]
+        with open(out) as f:
+            rows = json.load(f)["results"]
+    return [row | {"autotune": setting} for row in rows]
 
 
 if __name__ == "__main__":

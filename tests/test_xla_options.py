@@ -91,3 +91,21 @@ def test_train_sets_the_flag_before_the_backend(tmp_path):
                             capture_output=True, text=True, timeout=120)  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout.strip().splitlines()[-1]) == [want for *_, want in cases]
+
+
+def test_density_benchmark_measures_each_setting_in_its_own_process(tmp_path):
+    """``benchmarks/explore_density.py --autotune on off``: one child per setting, its rows
+    tagged; a child past ``--timeout`` gives a ``timed_out`` row instead of hanging."""
+    script = os.path.join(REPO, "benchmarks", "explore_density.py")
+    base = [sys.executable, script, "--agents", "1", "--envs", "2", "--forms", "axes",
+            "--repeats", "1"]  # fmt: skip
+    out = tmp_path / "rows.json"
+    subprocess.run([*base, "--autotune", "on", "off", "--json", str(out)], cwd=REPO,
+                   check=True, capture_output=True, timeout=300)  # fmt: skip
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["autotune"], r["form"], r["agents"], r["envs"]) for r in rows] == [
+        ("on", "axes", 1, 2), ("off", "axes", 1, 2)]  # fmt: skip
+    subprocess.run([*base, "--autotune", "off", "--timeout", "0.01", "--json", str(out)],
+                   cwd=REPO, check=True, capture_output=True, timeout=300)  # fmt: skip
+    assert json.loads(out.read_text())["results"] == [
+        {"autotune": "off", "timed_out": True, "timeout_s": 0.01}]  # fmt: skip
