@@ -40,7 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import jaxsafe.envs as E
 from jaxsafe.envs.physics import PHYSICS_IMPLS
-from jaxsafe.envs.solver_loop import SOLVER_LOOPS
+from jaxsafe.envs.solver_loop import SOLVER_LOOPS, check_solver_loop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE_PYTHON = os.path.join(ROOT, ".refvenv", "bin", "python")
@@ -232,8 +232,10 @@ def main() -> None:
             args.solver_loop,
         )
         for impl, n_substeps, condim, iterations, devices, loop in grid:
-            if loop == "fixed" and impl != "jax":
-                continue  # MuJoCo Warp has its own solver loop
+            try:
+                check_solver_loop(loop, impl)
+            except ValueError:
+                continue  # a pair the env refuses (fixed: MJX's JAX solver only)
             for num_envs in sorted(args.num_envs):
                 if devices > 1 and num_envs % devices:
                     continue  # a batch that does not split evenly

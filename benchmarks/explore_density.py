@@ -37,7 +37,7 @@ import numpy as np
 from bench_utils import device_info, write_json
 
 from jaxsafe import goal_explore
-from jaxsafe.xla_options import AUTOTUNE_OFF_FLAG
+from jaxsafe.xla_options import AUTOTUNE_OFF_FLAG, add_flag
 
 
 def broadcast_log_density(points, references, bandwidth):
@@ -109,7 +109,7 @@ def _in_child(setting: str, args) -> list[dict]:
     reads ``XLA_FLAGS`` when the backend starts); one ``timed_out`` row if it overruns."""
     env = dict(os.environ)
     if setting == "off":
-        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {AUTOTUNE_OFF_FLAG}".strip()
+        env["XLA_FLAGS"] = add_flag(env.get("XLA_FLAGS", ""), AUTOTUNE_OFF_FLAG)
     with tempfile.TemporaryDirectory() as scratch:
         out = os.path.join(scratch, "rows.json")
         command = [sys.executable, os.path.abspath(__file__), "--agents", *map(str, args.agents),

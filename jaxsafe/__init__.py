@@ -27,10 +27,10 @@ __version__ = "0.1.0"
 # the flag when the CPU backend starts, so it only applies if jaxsafe is imported before
 # the first JAX computation; set JAXSAFE_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone.
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-if not os.environ.get("JAXSAFE_KEEP_XLA_FLAGS") and "concurrency_optimized_scheduler" not in (
-    os.environ.get("XLA_FLAGS", "")
-):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CPU_SCHEDULER_FLAG}".strip()
+if not os.environ.get("JAXSAFE_KEEP_XLA_FLAGS"):
+    from jaxsafe.xla_options import add_flag  # no JAX import
+
+    os.environ["XLA_FLAGS"] = add_flag(os.environ.get("XLA_FLAGS", ""), CPU_SCHEDULER_FLAG)
 
 _EXPORTS = {
     "make_env": ("jaxsafe.envs", "make"),

@@ -99,6 +99,7 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+@functools.cache
 def _version(package: str) -> str | None:
     try:
         return importlib.metadata.version(package)

@@ -27,12 +27,17 @@ from __future__ import annotations
 import os
 from typing import Literal, get_args
 
-from jax._src import xla_bridge
-
 GpuAutotune = Literal["auto", "on", "off"]
 GPU_AUTOTUNE_CHOICES: tuple[str, ...] = get_args(GpuAutotune)
 AUTOTUNE_OFF_FLAG = "--xla_gpu_autotune_level=0"
-_AUTOTUNE_FLAG = "--xla_gpu_autotune_level"
+
+
+def add_flag(flags: str, flag: str) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with ``--name=value`` added, unless it already
+    sets ``--name`` (the user's own setting wins)."""
+    if flag.split("=", 1)[0] in flags:
+        return flags
+    return f"{flags} {flag}".strip()
 
 
 def autotune_off(choice: str, config) -> bool:
@@ -54,13 +59,15 @@ def apply_gpu_autotune(choice: str, config) -> str | None:
     """
     if not autotune_off(choice, config):
         return None
+    from jax._src import xla_bridge
+
     flags = os.environ.get("XLA_FLAGS", "")
-    if _AUTOTUNE_FLAG in flags:
+    if add_flag(flags, AUTOTUNE_OFF_FLAG) == flags:
         return None  # the user's own level
     if xla_bridge.backends_are_initialized():
         return (
             f"--gpu-autotune {choice}: JAX's backend has already started in this process, "
             f"so XLA keeps its autotuning (set XLA_FLAGS={AUTOTUNE_OFF_FLAG} before it starts)"
         )
-    os.environ["XLA_FLAGS"] = f"{flags} {AUTOTUNE_OFF_FLAG}".strip()
+    os.environ["XLA_FLAGS"] = add_flag(flags, AUTOTUNE_OFF_FLAG)
     return None
