@@ -12,9 +12,9 @@ reference goals. ``--forms`` picks the implementations:
 For each form and shape: compile time (``lower().compile()``), then the best and median
 of ``--repeats`` calls, and the largest difference from the first form's output.
 
-``--autotune on off`` measures each setting of XLA:GPU's autotuning in a process of its
-own (``off``: ``--xla_gpu_autotune_level=0``, as ``python -m jaxsafe.train --gpu-autotune
-off`` sets it), stopped after ``--timeout`` seconds; on one H100 the ``on`` process did not
+``--autotune on off no-fusion`` measures each setting of XLA:GPU's autotuning in a process
+of its own, with the flags ``python -m jaxsafe.train --gpu-autotune SETTING`` sets
+(``jaxsafe.xla_options.SETTING_FLAGS``), stopped after ``--timeout`` seconds; on one H100 the ``on`` process did not
 print within 100 s at 6 agents x 1,024 envs (benchmarks/results/slow_compile_h100/).
 
     python benchmarks/explore_density.py --agents 12 --envs 256 1024 \
@@ -37,7 +37,7 @@ import numpy as np
 from bench_utils import device_info, write_json
 
 from jaxsafe import goal_explore
-from jaxsafe.xla_options import AUTOTUNE_OFF_FLAG, add_flag
+from jaxsafe.xla_options import SETTING_FLAGS, with_setting
 
 
 def broadcast_log_density(points, references, bandwidth):
@@ -76,7 +76,7 @@ def main() -> None:
     parser.add_argument("--forms", nargs="+", choices=sorted(FORMS), default=["axes", "broadcast"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", default=None, help="write the results here")
-    parser.add_argument("--autotune", nargs="+", choices=["on", "off"], default=None,
+    parser.add_argument("--autotune", nargs="+", choices=list(SETTING_FLAGS), default=None,
                         help="each setting of XLA:GPU's autotuning in its own process")  # fmt: skip
     parser.add_argument("--timeout", type=float, default=120.0,
                         help="seconds before an --autotune process is stopped")  # fmt: skip
@@ -108,8 +108,7 @@ def _in_child(setting: str, args) -> list[dict]:
     """This script's rows for one autotuning setting, measured by a child process (XLA
     reads ``XLA_FLAGS`` when the backend starts); one ``timed_out`` row if it overruns."""
     env = dict(os.environ)
-    if setting == "off":
-        env["XLA_FLAGS"] = add_flag(env.get("XLA_FLAGS", ""), AUTOTUNE_OFF_FLAG)
+    env["XLA_FLAGS"] = with_setting(env.get("XLA_FLAGS", ""), setting)
     with tempfile.TemporaryDirectory() as scratch:
         out = os.path.join(scratch, "rows.json")
         command = [sys.executable, os.path.abspath(__file__), "--agents", *map(str, args.agents),

@@ -137,7 +137,8 @@ class Args:
     devices). Needs --compilation-cache."""
     gpu_autotune: GpuAutotune = "auto"
     """XLA:GPU's kernel autotuning while compiling: on (XLA's default), off
-    (--xla_gpu_autotune_level=0), auto (off with --explore-goals frontier, whose program
+    (--xla_gpu_autotune_level=0; slower training), no-fusion (GEMMs and convolutions
+    autotuned, fusion emitters not), auto (off with --explore-goals frontier, whose program
     took over 10 minutes to compile on an H100 with it; on otherwise). See
     jaxsafe.xla_options."""
     compile_only: bool = False

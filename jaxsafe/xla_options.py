@@ -16,10 +16,19 @@ program in 47.1 s (docs/performance.md, "Slow compiles on the H100").
 - ``on``: XLA's default autotuning;
 - ``off``: ``--xla_gpu_autotune_level=0`` (kernels from XLA's heuristics; no effect on
   the CPU backend);
+- ``no-fusion``: XLA's autotuning of GEMMs and convolutions, without its fusion
+  autotuner (``--xla_gpu_experimental_enable_fusion_autotuner=false``), the pass that
+  compiles and times candidate emitters (XLA's own, Triton's) for some fusions. Whether
+  that is the part which held the H100 compile is to be measured
+  (``benchmarks/explore_density.py --autotune on off no-fusion``);
 - ``auto`` (default): ``off`` for programs with behaviour goals at the frontier
   (``--explore-goals frontier``), ``on`` otherwise.
 
-A ``--xla_gpu_autotune_level`` already in ``XLA_FLAGS`` wins over all three.
+``off`` costs training speed: ``push_her_wide`` on one H100 ran 14,580 env steps/s with it
+against 22,162 with XLA's autotuning (separate calls; docs/performance.md), and the
+frontier program's 6 agents 2,727 env steps/s each.
+
+A flag already in ``XLA_FLAGS`` that a setting would add wins over the setting.
 """
 
 from __future__ import annotations
@@ -27,9 +36,16 @@ from __future__ import annotations
 import os
 from typing import Literal, get_args
 
-GpuAutotune = Literal["auto", "on", "off"]
+GpuAutotune = Literal["auto", "on", "off", "no-fusion"]
 GPU_AUTOTUNE_CHOICES: tuple[str, ...] = get_args(GpuAutotune)
 AUTOTUNE_OFF_FLAG = "--xla_gpu_autotune_level=0"
+FUSION_AUTOTUNER_OFF_FLAG = "--xla_gpu_experimental_enable_fusion_autotuner=false"
+SETTING_FLAGS: dict[str, tuple[str, ...]] = {
+    "on": (),
+    "off": (AUTOTUNE_OFF_FLAG,),
+    "no-fusion": (FUSION_AUTOTUNER_OFF_FLAG,),
+}
+"""The ``XLA_FLAGS`` each resolved setting adds."""
 
 
 def add_flag(flags: str, flag: str) -> str:
@@ -40,34 +56,42 @@ def add_flag(flags: str, flag: str) -> str:
     return f"{flags} {flag}".strip()
 
 
-def autotune_off(choice: str, config) -> bool:
-    """Whether ``choice`` turns XLA:GPU's autotuning off for ``config``'s run."""
+def resolve(choice: str, config) -> str:
+    """``choice`` with ``auto`` resolved for ``config``'s run: on, off or no-fusion."""
     if choice not in GPU_AUTOTUNE_CHOICES:
         raise ValueError(
             f"--gpu-autotune {choice!r} is not allowed; choose one of {list(GPU_AUTOTUNE_CHOICES)}"
         )
     if choice == "auto":
-        return config.replay.explore_goals == "frontier"
-    return choice == "off"
+        return "off" if config.replay.explore_goals == "frontier" else "on"
+    return choice
+
+
+def with_setting(flags: str, setting: str) -> str:
+    """``flags`` (an ``XLA_FLAGS`` value) with the flags of a resolved ``setting`` added."""
+    for flag in SETTING_FLAGS[setting]:
+        flags = add_flag(flags, flag)
+    return flags
 
 
 def apply_gpu_autotune(choice: str, config) -> str | None:
-    """Adds :data:`AUTOTUNE_OFF_FLAG` to ``XLA_FLAGS`` where ``choice`` asks for it.
+    """Adds the flags of ``choice`` (resolved for ``config``) to ``XLA_FLAGS``.
 
-    Returns a note for the log when the flag was wanted but cannot apply (the backend has
-    started), else None. Leaves ``XLA_FLAGS`` alone when it already sets the level.
+    Returns a note for the log when flags were wanted but cannot apply (the backend has
+    started), else None. Leaves a flag alone that ``XLA_FLAGS`` already sets.
     """
-    if not autotune_off(choice, config):
-        return None
+    setting = resolve(choice, config)
+    flags = os.environ.get("XLA_FLAGS", "")
+    wanted = with_setting(flags, setting)
+    if wanted == flags:
+        return None  # nothing to add, or the user's own flags
     from jax._src import xla_bridge
 
-    flags = os.environ.get("XLA_FLAGS", "")
-    if add_flag(flags, AUTOTUNE_OFF_FLAG) == flags:
-        return None  # the user's own level
     if xla_bridge.backends_are_initialized():
+        added = wanted[len(flags):].strip()
         return (
             f"--gpu-autotune {choice}: JAX's backend has already started in this process, "
-            f"so XLA keeps its autotuning (set XLA_FLAGS={AUTOTUNE_OFF_FLAG} before it starts)"
+            f"so XLA keeps its autotuning (set XLA_FLAGS={added} before it starts)"
         )
-    os.environ["XLA_FLAGS"] = add_flag(flags, AUTOTUNE_OFF_FLAG)
+    os.environ["XLA_FLAGS"] = wanted
     return None

@@ -19,12 +19,23 @@ PLAIN = TrainConfig()
 
 
 def test_choice_per_config():
-    assert xla_options.autotune_off("auto", FRONTIER)
-    assert not xla_options.autotune_off("auto", PLAIN)
-    assert xla_options.autotune_off("off", PLAIN)
-    assert not xla_options.autotune_off("on", FRONTIER)
-    with pytest.raises(ValueError, match=r"--gpu-autotune 'fast' is not allowed; choose one of \['auto', 'on', 'off'\]"):
-        xla_options.autotune_off("fast", PLAIN)
+    assert xla_options.resolve("auto", FRONTIER) == "off"
+    assert xla_options.resolve("auto", PLAIN) == "on"
+    assert xla_options.resolve("off", PLAIN) == "off"
+    assert xla_options.resolve("on", FRONTIER) == "on"
+    assert xla_options.resolve("no-fusion", FRONTIER) == "no-fusion"
+    with pytest.raises(ValueError, match=r"--gpu-autotune 'fast' is not allowed; choose one of \['auto', 'on', 'off', 'no-fusion'\]"):
+        xla_options.resolve("fast", PLAIN)
+
+
+def test_setting_flags_keep_the_users_own():
+    fusion = xla_options.FUSION_AUTOTUNER_OFF_FLAG
+    assert xla_options.with_setting("", "on") == ""
+    assert xla_options.with_setting("--a=1", "off") == f"--a=1 {xla_options.AUTOTUNE_OFF_FLAG}"
+    assert xla_options.with_setting("", "no-fusion") == fusion
+    own = "--xla_gpu_experimental_enable_fusion_autotuner=true"
+    assert xla_options.with_setting(own, "no-fusion") == own
+    assert set(xla_options.SETTING_FLAGS) == set(xla_options.GPU_AUTOTUNE_CHOICES) - {"auto"}
 
 
 def test_started_backend_keeps_its_flags(monkeypatch):
@@ -83,6 +94,7 @@ def test_train_sets_the_flag_before_the_backend(tmp_path):
         (["--gpu-autotune", "off"], "", xla_options.AUTOTUNE_OFF_FLAG),
         ([], "", ""),
         (["--gpu-autotune", "off"], own, own),
+        (["--gpu-autotune", "no-fusion"], "", xla_options.FUSION_AUTOTUNER_OFF_FLAG),
         (["--out", paused, "--resume"], "", xla_options.AUTOTUNE_OFF_FLAG),
     ]
     arg = json.dumps([{"args": a, "xla_flags": f} for a, f, _ in cases])
@@ -100,11 +112,11 @@ def test_density_benchmark_measures_each_setting_in_its_own_process(tmp_path):
     base = [sys.executable, script, "--agents", "1", "--envs", "2", "--forms", "axes",
             "--repeats", "1"]  # fmt: skip
     out = tmp_path / "rows.json"
-    subprocess.run([*base, "--autotune", "on", "off", "--json", str(out)], cwd=REPO,
-                   check=True, capture_output=True, timeout=300)  # fmt: skip
+    subprocess.run([*base, "--autotune", "on", "off", "no-fusion", "--json", str(out)],
+                   cwd=REPO, check=True, capture_output=True, timeout=300)  # fmt: skip
     rows = json.loads(out.read_text())["results"]
     assert [(r["autotune"], r["form"], r["agents"], r["envs"]) for r in rows] == [
-        ("on", "axes", 1, 2), ("off", "axes", 1, 2)]  # fmt: skip
+        ("on", "axes", 1, 2), ("off", "axes", 1, 2), ("no-fusion", "axes", 1, 2)]  # fmt: skip
     subprocess.run([*base, "--autotune", "off", "--timeout", "0.01", "--json", str(out)],
                    cwd=REPO, check=True, capture_output=True, timeout=300)  # fmt: skip
     assert json.loads(out.read_text())["results"] == [
