@@ -128,6 +128,19 @@ def parse_env_options(options: tuple[str, ...]) -> dict[str, Any]:
     return parsed
 
 
+def merge_env_options(base: tuple[str, ...], given: tuple[str, ...]) -> tuple[str, ...]:
+    """``base`` (a preset's or run's env options) with ``given`` (the command line's) laid
+    over it: a key in ``given`` replaces ``base``'s entry in place, new keys follow.
+
+    ``merge_env_options(("reward_type=sparse",), ("solver_loop=fixed",))`` is
+    ``("reward_type=sparse", "solver_loop=fixed")``.
+    """
+    parse_env_options(base + given)  # every entry key=value
+    given_keys = {item.split("=", 1)[0]: item for item in given}
+    merged = [given_keys.pop(item.split("=", 1)[0], item) for item in base]
+    return tuple(merged) + tuple(item for item in given if item in given_keys.values())
+
+
 def validate_flat(fields: dict[str, Any]) -> None:
     """Eager checks of a run config with precise messages (STYLE 2). Raises ValueError.
 

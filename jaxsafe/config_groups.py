@@ -35,7 +35,9 @@ class EnvConfig:
 
     env_options: tuple[str, ...] = ()
     """Env options as ``key=value`` (value parsed as JSON, else kept as a string), e.g.
-    ``episode_length=50 reward_type=sparse``."""
+    ``episode_length=50 reward_type=sparse``. On the command line they are laid over a
+    preset's (or a resumed run's) options: a key given replaces that key's entry, the
+    others stay."""
 
     num_envs: int = 16
     """Parallel training envs per agent (E). The thesis used 1."""

@@ -60,7 +60,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Annotated, Any
 
 import jax
@@ -70,6 +70,7 @@ from jaxsafe import distributed, presets, rundir, sweep, trace_cache
 from jaxsafe import program as program_lib
 from jaxsafe.checkpoint import CheckpointMismatchError
 from jaxsafe.config import TrainConfig, to_dict
+from jaxsafe.config_checks import merge_env_options
 from jaxsafe.distributed import DistributedArgs
 from jaxsafe.logging import Progress
 from jaxsafe.program import load_run_config
@@ -324,9 +325,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
             )
         # The listed modes replace the preset's (or checkpoint's) single --cost.
         config = config.replace(cost="none")
-    return tyro.cli(
+    args = tyro.cli(
         Args, args=argv, default=Args(config=config, out=known.out, preset=known.preset)
     )
+    if _flag_given(argv, "--env-options") and config.env.env_options:
+        # Laid over the preset's (or run's) options, not in place of them: a preset's
+        # reward_type=sparse stays unless the command line sets reward_type itself.
+        options = merge_env_options(config.env.env_options, args.config.env.env_options)
+        args = replace(args, config=args.config.replace(env_options=options))
+    return args
 
 
 def _check_cache_flags(args: Args) -> None:

@@ -24,7 +24,7 @@ program in 47.1 s (docs/performance.md, "Slow compiles on the H100").
 - ``auto`` (default): ``off`` for programs with behaviour goals at the frontier
   (``--explore-goals frontier``), ``on`` otherwise.
 
-``off`` costs training speed: ``push_her_wide`` on one H100 ran 14,580 env steps/s with it
+``off`` costs training speed: ``push_her_wide`` on one H100 ran 14,563 env steps/s with it
 against 22,162 with XLA's autotuning (separate calls; docs/performance.md), and the
 frontier program's 6 agents 2,727 env steps/s each.
 

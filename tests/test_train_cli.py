@@ -277,6 +277,34 @@ def test_presets_construct_and_parse():
     assert none.teacher.run is None and none.env.name == "FetchReach"
 
 
+def test_env_options_are_laid_over_the_presets(tmp_path):
+    """``--env-options`` adds to a preset's options (push_her_wide's reward_type=sparse
+    stays) and replaces a key it names; without a preset it is the whole list. The same
+    over a run's stored options on ``--resume``."""
+    from jaxsafe.config_checks import merge_env_options
+
+    def options(*argv):
+        return train.parse_args(list(argv)).config.env.env_options
+
+    assert options("--preset", "push_her_wide") == ("reward_type=sparse",)
+    assert options("--preset", "push_her_wide", "--env-options", "solver_loop=fixed") == (
+        "reward_type=sparse", "solver_loop=fixed")  # fmt: skip
+    assert options("--preset", "push_her_wide", "--env-options", "reward_type=dense") == (
+        "reward_type=dense",)  # fmt: skip
+    assert options("--env", "FetchPush", "--env-options", "finger_condim=4") == ("finger_condim=4",)
+    assert merge_env_options(("a=1", "b=2"), ("b=3", "c=4", "c=5")) == ("a=1", "b=3", "c=5")
+    with pytest.raises(ValueError, match="env option 'c' is not of the form key=value"):
+        merge_env_options(("a=1",), ("c",))
+    run = tmp_path / "run"
+    run.mkdir()
+    config = TrainConfig.from_flat(env_options=("reward_type=sparse",))
+    (run / "config.json").write_text(json.dumps({"config": train.to_dict(config)}))
+    (run / "final.json").write_text(json.dumps({"status": "paused"}))
+    os.makedirs(run / "checkpoints" / "512")
+    assert options("--out", str(run), "--resume", "--env-options", "n_substeps=10") == (
+        "reward_type=sparse", "n_substeps=10")  # fmt: skip
+
+
 def test_cost_modes_match_the_agent():
     from jaxsafe.algos import hyperparams as hp
     from jaxsafe.config import AgentConfig, HyperparamsConfig, SweepConfig
