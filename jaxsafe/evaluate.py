@@ -52,6 +52,7 @@ from jaxsafe.distributed import DistributedArgs
 from jaxsafe.envs import FetchConfig
 from jaxsafe.evaluation import default_policy
 from jaxsafe.logging import write_json
+from jaxsafe.policy import PolicyChoice
 
 
 @dataclass(frozen=True)
@@ -68,9 +69,12 @@ class EvaluateArgs:
     """Episodes played in parallel; default: the run's --num-eval-envs."""
     eval_seed: int | None = None
     """Seed of the evaluation episodes (shared by all runs); default: the run's."""
-    policy: Literal["default", "deterministic"] = "default"
+    policy: PolicyChoice = "default"
     """default: as the final evaluation of training (the selector for safety_evaluation
-    runs, tanh(mu) otherwise); deterministic: tanh(mu) for every run."""
+    runs, tanh(mu) otherwise); deterministic: tanh(mu) for every run; selector: the
+    safety-evaluation selector for every evaluated run, whatever its cost mode (Safety
+    Evaluation's deployment of agents trained otherwise, e.g. on r alone; needs a
+    program of several cost modes or of safety_evaluation, and the cost critics)."""
     safety_eval_samples: tuple[int, ...] = ()
     """Selector candidates n to evaluate (each a separate compile); default: the run's."""
     safety_threshold: tuple[float, ...] = ()
@@ -224,6 +228,13 @@ def evaluate_run(
     subset = None if chosen == list(range(len(runs))) else np.asarray(chosen)
     runs = [runs[i] for i in chosen]
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
+    if args.policy == "selector":
+        program_lib.check_forced_selector(args.run, base)
+        # Every run selects: its traced switch on, and the critics' check for all.
+        on = jnp.ones_like(state.hparams.safety_selector)
+        state = program.place(state.replace(hparams=state.hparams.replace(safety_selector=on)))
+        runs_selecting = [dataclasses.replace(r, cost="safety_evaluation") for r in runs]
+        program_lib.check_selector_has_critics(args.run, restored, runs_selecting)
     if args.policy == "default":
         program_lib.check_selector_has_critics(args.run, restored, runs)
     best_meta = None
@@ -231,7 +242,7 @@ def evaluate_run(
         store = BestActors(args.run)
         best_meta = store.read_meta()
         state = program.place(state.replace(agent=store.into_agent(state.agent)))
-    has_selector = any(r.cost == "safety_evaluation" for r in runs)
+    has_selector = args.policy == "selector" or any(r.cost == "safety_evaluation" for r in runs)
     if (args.safety_eval_samples or args.safety_threshold) and not has_selector:
         print(
             "note: no run of this program uses the safety-evaluation selector; "
@@ -280,6 +291,7 @@ def evaluate_run(
         **distributed.describe(),
     }
     cache: dict = {}  # the tanh(mu) evaluation, the same at every (n, delta)
+    selects = (lambda run: True) if args.policy == "selector" else None
     for n in samples:
         config = base.replace(safety_eval_samples=int(n))
         # Same parameters; only the (static) selector differs.
@@ -290,6 +302,8 @@ def evaluate_run(
         )
         if args.policy == "deterministic":
             policy = "deterministic"
+        elif args.policy == "selector":
+            policy = "safety"
         else:
             policy = default_policy(config.agent_cost_mode)
         evaluator = program_lib.make_evaluator(config, env, parts_n, program.map_runs)
@@ -305,7 +319,9 @@ def evaluate_run(
                     lambda x: x[subset], (run_state.agent, run_state.hparams)
                 )
                 run_state = run_state.replace(agent=agent, hparams=hparams)
-            final = program_lib.final_evaluation(config, run_state, runs, policy, evaluator, cache)
+            final = program_lib.final_evaluation(
+                config, run_state, runs, policy, evaluator, cache, selects=selects
+            )
             final.pop("status", None)
             settings.append(
                 {

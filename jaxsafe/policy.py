@@ -24,12 +24,17 @@ are part of ``policy.agent_state`` (``obs_norm``), frozen at the checkpoint's va
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal, NamedTuple
+from dataclasses import replace
+from typing import Any, Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
 
 from jaxsafe.evaluation import default_policy
+
+PolicyChoice = Literal["default", "deterministic", "selector"]
+"""How a loaded run acts: as its final evaluation, tanh(mu), or through the selector."""
+POLICIES: tuple[str, ...] = get_args(PolicyChoice)
 
 
 class LoadedPolicy(NamedTuple):
@@ -76,7 +81,7 @@ def load_policy(
     run: int | str = 0,
     step: int | None = None,
     best_actor: bool = False,
-    policy: Literal["default", "deterministic"] = "default",
+    policy: PolicyChoice = "default",
 ) -> LoadedPolicy:
     """Loads one run of a training directory as a pure policy (host function).
 
@@ -87,18 +92,27 @@ def load_policy(
         best_actor: act with the run's actor of its best periodic evaluation
             (``--save-best-actors``) instead of the checkpoint's.
         policy: ``default``: as the final evaluation (the selector for
-            ``safety_evaluation`` runs, tanh(mu) otherwise); ``deterministic``: tanh(mu).
+            ``safety_evaluation`` runs, tanh(mu) otherwise); ``deterministic``: tanh(mu);
+            ``selector``: the selector whatever the run's cost mode (programs of several
+            cost modes or of ``safety_evaluation``).
 
     Raises:
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
     from jaxsafe.best_actors import BestActors
-    from jaxsafe.program import check_selector_has_critics, restore_for_actors
+    from jaxsafe.program import (
+        check_forced_selector,
+        check_selector_has_critics,
+        restore_for_actors,
+    )
 
-    if policy not in ("default", "deterministic"):
-        raise ValueError(f"unknown policy {policy!r}; choose 'default' or 'deterministic'")
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {list(POLICIES)}")
     restored = restore_for_actors(run_dir, best_actors=best_actor, step=step)
     chosen = _pick_run(restored.runs, run)
+    if policy == "selector":
+        check_forced_selector(run_dir, restored.config)
+        check_selector_has_critics(run_dir, restored, [replace(chosen, cost="safety_evaluation")])
     if policy == "default":
         check_selector_has_critics(run_dir, restored, [chosen])
     agent = restored.state.agent
@@ -107,8 +121,13 @@ def load_policy(
     agent_state, hparams = jax.tree.map(
         lambda x: jnp.asarray(x)[chosen.index], (agent, restored.state.hparams)
     )
-    selector = policy == "default" and default_policy(restored.config.agent_cost_mode) == "safety"
-    name = "safety" if selector and chosen.cost == "safety_evaluation" else "deterministic"
+    if policy == "selector":
+        hparams = hparams.replace(safety_selector=jnp.ones_like(hparams.safety_selector))
+    selector = policy == "selector" or (
+        policy == "default" and default_policy(restored.config.agent_cost_mode) == "safety"
+    )
+    forced = policy == "selector" or chosen.cost == "safety_evaluation"
+    name = "safety" if selector and forced else "deterministic"
     act_with = policy_act(restored.parts, selector)
 
     def apply(agent_state, obs, key):

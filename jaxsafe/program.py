@@ -387,6 +387,18 @@ def check_selector_has_critics(
         )
 
 
+def check_forced_selector(run_dir: str, config: TrainConfig) -> None:
+    """Raises ValueError unless ``config``'s evaluation can act through the selector in
+    every run (``--policy selector``): its agent must select per run (a traced switch),
+    i.e. run several cost modes (``--sweep.cost``) or ``safety_evaluation``."""
+    if config.agent_cost_mode not in ("per_run", "safety_evaluation"):
+        raise ValueError(
+            f"--policy selector: {run_dir} is a single-mode {config.agent.cost!r} program, "
+            "whose compiled evaluation has no selector; it applies to programs of several "
+            "cost modes (--sweep.cost) or of safety_evaluation"
+        )
+
+
 def load_teacher(
     run_dir: str,
     *,
@@ -515,8 +527,18 @@ def _groups(runs, per_run, key: Callable) -> dict[str, dict[str, Any]]:
     }
 
 
+def _is_safety_evaluation(run: sweep.Run) -> bool:
+    return run.cost == "safety_evaluation"
+
+
 def final_evaluation(
-    config: TrainConfig, state, runs, policy: str, evaluator, cache: dict | None = None
+    config: TrainConfig,
+    state,
+    runs,
+    policy: str,
+    evaluator,
+    cache: dict | None = None,
+    selects: Callable[[sweep.Run], bool] | None = None,
 ) -> dict[str, Any]:
     """SPEC F: ``final_eval_episodes`` episodes per run, eval seed shared by all runs.
 
@@ -536,6 +558,9 @@ def final_evaluation(
         cache: a dict kept across calls on the same parameters (an evaluation grid):
             the tanh(mu) evaluation of the selector runs, which no (n, delta) setting
             changes, then runs once.
+        selects: which runs act through the selector when ``policy`` is ``"safety"``
+            (their ``hparams.safety_selector`` must be 1); default: the
+            ``safety_evaluation`` runs.
 
     Returns:
         The ``final.json`` dict (without the training's timings).
@@ -546,7 +571,9 @@ def final_evaluation(
             state.agent, state.hparams, keys
         )
     )
-    selector_runs = [p for p, r in enumerate(runs) if r.cost == "safety_evaluation"]
+    if selects is None:
+        selects = _is_safety_evaluation
+    selector_runs = [p for p, r in enumerate(runs) if selects(r)]
     if policy == "safety" and selector_runs:
         agent_state, hparams = state.agent, state.hparams
         if len(selector_runs) < len(runs):
@@ -571,7 +598,7 @@ def final_evaluation(
             )
 
     def run_policy(run) -> str:
-        selector = policy == "safety" and run.cost == "safety_evaluation"
+        selector = policy == "safety" and selects(run)
         return "safety" if selector else "deterministic"
 
     final = {

@@ -142,6 +142,42 @@ def test_deterministic_policy_for_every_run(trained, tmp_path):
             assert run["eval/episode_return"] == first["eval_deterministic/episode_return"]
 
 
+def test_selector_policy_for_every_run(trained, tmp_path, capsys):
+    """``--policy selector``: the safety_evaluation runs as in the final evaluation, the
+    reward runs through the selector too (as ``load_policy(policy="selector")`` plays
+    them), not as their tanh(mu); a single-mode program is refused by name."""
+    import jaxsafe
+    from jaxsafe import program as program_lib
+    from jaxsafe.config import TrainConfig
+
+    out, final = trained
+    path = str(tmp_path / "selector.json")
+    assert evaluate.main([out, "--policy", "selector", "--out", path]) == 0
+    with open(path) as f:
+        result = json.load(f)
+    (setting,) = result["settings"]
+    assert result["arguments"]["policy"] == "selector"
+    assert [r["policy"] for r in setting["runs"]] == ["safety"] * len(final["runs"])
+    changed = False
+    for run, first in zip(setting["runs"], final["runs"], strict=True):
+        if first["cost_mode"] == "safety_evaluation":
+            assert _metrics(run) == _metrics(first)
+            continue
+        changed |= run["eval/episode_return"] != first["eval/episode_return"]
+        assert "eval_deterministic/success_rate" in run  # tanh(mu) beside the selector
+        assert run["eval_deterministic/episode_return"] == first["eval/episode_return"]
+        selecting = {"name": run["name"], "policy": "safety", "eval_seed": final["eval_seed"]}
+        replay = {"runs": [{**first, **_metrics(run), **selecting}], "episodes": final["episodes"],
+                  "eval_seed": final["eval_seed"], "env_steps": final["env_steps"]}  # fmt: skip
+        assert_policies_replay_final_evaluation(out, replay, choice="selector")
+    assert changed  # the selector's candidates are not tanh(mu)
+    assert jaxsafe.load_policy(out, run=1, policy="selector").policy == "safety"
+    single = TrainConfig.from_flat(cost="reward")
+    with pytest.raises(ValueError, match=r"--policy selector: R is a single-mode 'reward' program"):
+        program_lib.check_forced_selector("R", single)
+    program_lib.check_forced_selector("R", TrainConfig.from_flat(cost="safety_evaluation"))
+
+
 def test_bad_input_is_named(tmp_path, capsys, trained):
     assert evaluate.main([str(tmp_path / "missing")]) == 1
     assert "config.json" in capsys.readouterr().err
@@ -154,7 +190,7 @@ def test_bad_input_is_named(tmp_path, capsys, trained):
     assert "no checkpoint at step 12345" in err and "available steps: [64, 96]" in err
 
 
-def assert_policies_replay_final_evaluation(out: str, final: dict) -> None:
+def assert_policies_replay_final_evaluation(out: str, final: dict, choice="default") -> None:
     """Every run loaded with ``jaxsafe.load_policy`` plays the final evaluation again.
 
     make_evaluate plays batch b from fold_in(PRNGKey(eval_seed), b) with the same key
@@ -168,7 +204,7 @@ def assert_policies_replay_final_evaluation(out: str, final: dict) -> None:
     from jaxsafe.policy import play_episodes
 
     for expected in final["runs"]:
-        policy = jaxsafe.load_policy(out, run=expected["name"])
+        policy = jaxsafe.load_policy(out, run=expected["name"], policy=choice)
         assert policy.run.index == expected["index"] and policy.step == final["env_steps"]
         assert policy.policy == expected["policy"]
         key = jax.random.PRNGKey(final["eval_seed"])
