@@ -229,12 +229,8 @@ def evaluate_run(
     runs = [runs[i] for i in chosen]
     env, parts, program = restored.program.env, restored.parts, restored.program.sweep
     if args.policy == "selector":
-        program_lib.check_forced_selector(args.run, base)
-        # Every run selects: its traced switch on, and the critics' check for all.
-        on = jnp.ones_like(state.hparams.safety_selector)
-        state = program.place(state.replace(hparams=state.hparams.replace(safety_selector=on)))
-        runs_selecting = [dataclasses.replace(r, cost="safety_evaluation") for r in runs]
-        program_lib.check_selector_has_critics(args.run, restored, runs_selecting)
+        hparams = program_lib.selector_everywhere(args.run, restored, runs, state.hparams)
+        state = program.place(state.replace(hparams=hparams))
     if args.policy == "default":
         program_lib.check_selector_has_critics(args.run, restored, runs)
     best_meta = None

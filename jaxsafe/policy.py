@@ -24,7 +24,6 @@ are part of ``policy.agent_state`` (``obs_norm``), frozen at the checkpoint's va
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 from typing import Any, Literal, NamedTuple, get_args
 
 import jax
@@ -100,19 +99,12 @@ def load_policy(
         FileNotFoundError / ValueError: no such run directory, checkpoint or run.
     """
     from jaxsafe.best_actors import BestActors
-    from jaxsafe.program import (
-        check_forced_selector,
-        check_selector_has_critics,
-        restore_for_actors,
-    )
+    from jaxsafe.program import check_selector_has_critics, restore_for_actors, selector_everywhere
 
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose one of {list(POLICIES)}")
     restored = restore_for_actors(run_dir, best_actors=best_actor, step=step)
     chosen = _pick_run(restored.runs, run)
-    if policy == "selector":
-        check_forced_selector(run_dir, restored.config)
-        check_selector_has_critics(run_dir, restored, [replace(chosen, cost="safety_evaluation")])
     if policy == "default":
         check_selector_has_critics(run_dir, restored, [chosen])
     agent = restored.state.agent
@@ -122,7 +114,7 @@ def load_policy(
         lambda x: jnp.asarray(x)[chosen.index], (agent, restored.state.hparams)
     )
     if policy == "selector":
-        hparams = hparams.replace(safety_selector=jnp.ones_like(hparams.safety_selector))
+        hparams = selector_everywhere(run_dir, restored, [chosen], hparams)
     selector = policy == "selector" or (
         policy == "default" and default_policy(restored.config.agent_cost_mode) == "safety"
     )

@@ -21,6 +21,7 @@ boundary; the host logs, evaluates and checkpoints between chunks, :mod:`jaxsafe
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import os
@@ -387,16 +388,23 @@ def check_selector_has_critics(
         )
 
 
-def check_forced_selector(run_dir: str, config: TrainConfig) -> None:
-    """Raises ValueError unless ``config``'s evaluation can act through the selector in
-    every run (``--policy selector``): its agent must select per run (a traced switch),
-    i.e. run several cost modes (``--sweep.cost``) or ``safety_evaluation``."""
+def selector_everywhere(run_dir: str, restored: RestoredRun, runs: Sequence[sweep.Run], hparams):
+    """``--policy selector``: ``hparams`` with the selector switched on in every run.
+
+    Raises ValueError unless ``restored``'s evaluation can select per run (a traced
+    switch: a program of several cost modes, ``--sweep.cost``, or of
+    ``safety_evaluation``) and holds the critics the selector of ``runs`` needs.
+    """
+    config = restored.config
     if config.agent_cost_mode not in ("per_run", "safety_evaluation"):
         raise ValueError(
             f"--policy selector: {run_dir} is a single-mode {config.agent.cost!r} program, "
             "whose compiled evaluation has no selector; it applies to programs of several "
             "cost modes (--sweep.cost) or of safety_evaluation"
         )
+    selecting = [dataclasses.replace(r, cost="safety_evaluation") for r in runs]
+    check_selector_has_critics(run_dir, restored, selecting)
+    return hparams.replace(safety_selector=jnp.ones_like(hparams.safety_selector))
 
 
 def load_teacher(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -172,10 +173,10 @@ def test_selector_policy_for_every_run(trained, tmp_path, capsys):
         assert_policies_replay_final_evaluation(out, replay, choice="selector")
     assert changed  # the selector's candidates are not tanh(mu)
     assert jaxsafe.load_policy(out, run=1, policy="selector").policy == "safety"
-    single = TrainConfig.from_flat(cost="reward")
+    restored = program_lib.restore_for_actors(out, best_actors=False)
+    single = SimpleNamespace(config=TrainConfig.from_flat(cost="reward"), step=restored.step)
     with pytest.raises(ValueError, match=r"--policy selector: R is a single-mode 'reward' program"):
-        program_lib.check_forced_selector("R", single)
-    program_lib.check_forced_selector("R", TrainConfig.from_flat(cost="safety_evaluation"))
+        program_lib.selector_everywhere("R", single, restored.runs, restored.state.hparams)
 
 
 def test_bad_input_is_named(tmp_path, capsys, trained):
