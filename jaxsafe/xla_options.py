@@ -26,7 +26,8 @@ program in 47.1 s (docs/performance.md, "Slow compiles on the H100").
 
 ``off`` costs training speed: ``push_her_wide`` on one H100 ran 14,563 env steps/s with it
 against 22,162 with XLA's autotuning (separate calls; docs/performance.md), and the
-frontier program's 6 agents 2,727 env steps/s each.
+frontier program 2,654 to 2,722 env steps/s per agent (6 agents) against about 4,500
+(12 agents, with autotuning).
 
 A flag already in ``XLA_FLAGS`` that a setting would add wins over the setting.
 """
