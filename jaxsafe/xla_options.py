@@ -92,7 +92,7 @@ def apply_gpu_autotune(choice: str, config) -> str | None:
         added = wanted[len(flags):].strip()
         return (
             f"--gpu-autotune {choice}: JAX's backend has already started in this process, "
-            f"so XLA keeps its autotuning (set XLA_FLAGS={added} before it starts)"
+            f"so XLA keeps the flags it started with (set XLA_FLAGS={added} before it starts)"
         )
     os.environ["XLA_FLAGS"] = wanted
     return None

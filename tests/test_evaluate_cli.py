@@ -143,7 +143,7 @@ def test_deterministic_policy_for_every_run(trained, tmp_path):
             assert run["eval/episode_return"] == first["eval_deterministic/episode_return"]
 
 
-def test_selector_policy_for_every_run(trained, tmp_path, capsys):
+def test_selector_policy_for_every_run(trained, tmp_path):
     """``--policy selector``: the safety_evaluation runs as in the final evaluation, the
     reward runs through the selector too (as ``load_policy(policy="selector")`` plays
     them), not as their tanh(mu); a single-mode program is refused by name."""
