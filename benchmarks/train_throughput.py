@@ -26,6 +26,14 @@ The cost of the ensemble teacher in the loop (each setting with and without)::
     python benchmarks/train_throughput.py --env FetchReach --network modern --feature-dim 64 \
         --hidden-dims 128 128 --num-envs 16 256 --ratios 0.0625 --teacher runs/teacher_reach
 
+A preset's own program (its envs, update schedule, networks and replay; ``--seeds`` and
+``--sweep-cost`` still apply, ``--num-envs``, ``--ratios`` and the network flags do not),
+under each setting of XLA:GPU's autotuning, each in a process of its own (XLA reads
+``XLA_FLAGS`` once; the flags of ``python -m jaxsafe.train --gpu-autotune``)::
+
+    python benchmarks/train_throughput.py --preset push_her_wide --gpu-autotune on off no-fusion \
+        --chunk-length 64 --chunks 4 --out benchmarks/results/autotune_push_h100.json
+
 Several processes (hosts), as for ``jaxsafe.train`` (``--coordinator-address``,
 ``--num-processes``, ``--process-id`` or ``--distributed auto``): the ``--seeds`` agents are
 split over every process's ``--devices``; the rates count all of them, and process 0
@@ -40,6 +48,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
@@ -49,11 +61,12 @@ import numpy as np
 import tyro
 from bench_utils import device_info, write_json
 
-from jaxsafe import distributed
+from jaxsafe import distributed, presets
 from jaxsafe import program as program_lib
 from jaxsafe.config import TrainConfig
 from jaxsafe.config_checks import RunMap
 from jaxsafe.distributed import DistributedArgs
+from jaxsafe.xla_options import SETTING_FLAGS, with_setting
 
 
 @dataclass(frozen=True)
@@ -97,6 +110,16 @@ class Args:
     """Also measure every setting with this ensemble teacher in the loop.
     A finished state-SAC run of --env (as for jaxsafe.train --teacher);
     the table gives the rate with it over the rate without."""
+    preset: str | None = None
+    """Measure this preset's own program instead of the flat settings above (one row per
+    --run-map value)."""
+    sweep_cost: tuple[str, ...] = ()
+    """With --preset: cost modes trained side by side (as --sweep.cost)."""
+    gpu_autotune: tuple[str, ...] = ()
+    """Each of these --gpu-autotune settings (on, off, no-fusion) in a child process of its
+    own, its rows tagged with it; default: this process's XLA_FLAGS only."""
+    timeout: float = 540.0
+    """Seconds before a --gpu-autotune child is stopped (a timed_out row)."""
     out: str = "benchmarks/results/train_throughput.json"
     """Output JSON path."""
     distributed: Annotated[DistributedArgs, tyro.conf.arg(name="")] = field(
@@ -115,25 +138,50 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
     return 1, max(1, round(1 / per_iteration))
 
 
+def preset_config(args: Args, run_map: str) -> tuple[TrainConfig, int]:
+    """``--preset``'s config for a timed program, and its untimed chunks: enough for the
+    warm-up (``init_steps``) and ``batch_size`` to pass, so that updates run."""
+    config = presets.get_preset(args.preset)
+    every = config.schedule.update_every
+    chunk_length = math.ceil(args.chunk_length / every) * every
+    config = config.replace(
+        seeds=args.seeds, chunk_length=chunk_length, eval_interval=0, save_best_actors=False,
+        run_map=run_map,
+    )  # fmt: skip
+    if args.sweep_cost:
+        config = config.replace(cost="none", sweep=dataclasses.replace(config.sweep, cost=args.sweep_cost))
+    chunk_steps = chunk_length * config.env.num_envs
+    start = max(config.schedule.init_steps, config.schedule.batch_size)
+    return config, math.ceil(start / chunk_steps) + 1
+
+
 def measure(
     args: Args, num_envs: int, ratio: float, teacher: str | None = None, run_map: str = "vmap"
 ) -> dict:
-    updates, every = update_schedule(ratio, num_envs)
-    chunk_length = math.ceil(args.chunk_length / every) * every
-    chunk_steps = chunk_length * num_envs
-    # Untimed chunks until the buffer holds batch_size transitions (updates run from the
-    # round after), or, for the warm-up phase, init_steps beyond every chunk run here.
-    warmup_chunks = math.ceil(args.batch_size / chunk_steps) if args.phase == "learning" else 1
-    init_steps = (
-        args.batch_size if args.phase == "learning" else (args.chunks + 2) * chunk_steps
-    )
-    config = TrainConfig.from_flat(
-        env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
-        hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
-        replay_capacity=args.replay_capacity, updates_per_iteration=updates, update_every=every,
-        init_steps=init_steps, init_burst=False, chunk_length=chunk_length,
-        eval_interval=0, seeds=args.seeds, teacher=teacher, run_map=run_map,
-    )
+    if args.preset is not None:
+        config, warmup_chunks = preset_config(args, run_map)
+    else:
+        updates, every = update_schedule(ratio, num_envs)
+        chunk_length = math.ceil(args.chunk_length / every) * every
+        chunk_steps = chunk_length * num_envs
+        # Untimed chunks until the buffer holds batch_size transitions (updates run from
+        # the round after), or, for the warm-up phase, init_steps beyond every chunk.
+        warmup_chunks = (
+            math.ceil(args.batch_size / chunk_steps) if args.phase == "learning" else 1
+        )
+        init_steps = (
+            args.batch_size if args.phase == "learning" else (args.chunks + 2) * chunk_steps
+        )
+        config = TrainConfig.from_flat(
+            env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
+            hidden_dims=args.hidden_dims, num_envs=num_envs, batch_size=args.batch_size,
+            replay_capacity=args.replay_capacity, updates_per_iteration=updates,
+            update_every=every, init_steps=init_steps, init_burst=False,
+            chunk_length=chunk_length, eval_interval=0, seeds=args.seeds, teacher=teacher,
+            run_map=run_map,
+        )  # fmt: skip
+    num_envs, chunk_length = config.env.num_envs, config.schedule.chunk_length
+    updates, every = config.schedule.updates_per_iteration, config.schedule.update_every
     program = program_lib.build(config, devices=args.devices)  # as jaxsafe.train builds it
     runs, swept = program.runs, program.sweep
     state = jax.block_until_ready(swept.init(program.keys, program.hparams))
@@ -155,7 +203,8 @@ def measure(
     elapsed = time.perf_counter() - start
     env_steps = args.chunks * chunk_length * num_envs * len(runs)
     return {
-        "env": args.env, "num_envs": num_envs, "ratio": ratio, "updates_per_iteration": updates,
+        "env": config.env.name, "preset": args.preset, "num_envs": num_envs,
+        "ratio": updates / (every * num_envs), "updates_per_iteration": updates,
         "update_every": every, "seeds": len(runs), "devices": program.num_devices,
         "teacher": teacher,
         "run_map": run_map,
@@ -169,13 +218,66 @@ def measure(
     }
 
 
+def in_children(args: Args) -> list[dict]:
+    """This benchmark's rows once per ``--gpu-autotune`` setting, each measured by a child
+    process with that setting's ``XLA_FLAGS``; a ``timed_out`` row where it overruns."""
+    rows = []
+    for setting in args.gpu_autotune:
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = with_setting(env.get("XLA_FLAGS", ""), setting)
+        with tempfile.TemporaryDirectory() as scratch:
+            out = os.path.join(scratch, "rows.json")
+            child = dataclasses.replace(args, gpu_autotune=(), out=out)
+            command = [sys.executable, os.path.abspath(__file__), *_flags(child)]
+            try:
+                subprocess.run(command, env=env, check=True, timeout=args.timeout)
+            except subprocess.TimeoutExpired:
+                print(f"gpu-autotune {setting}: nothing within {args.timeout:g} s", flush=True)
+                rows.append({"gpu_autotune": setting, "timed_out": True, "timeout_s": args.timeout})
+                continue
+            with open(out) as f:
+                tags = {"gpu_autotune": setting, "xla_flags": env["XLA_FLAGS"]}
+                rows += [row | tags for row in json.load(f)["rows"]]
+    return rows
+
+
+def _flags(args: Args) -> list[str]:
+    """``args`` as this script's command line (every field; tuples as lists)."""
+    flags = []
+    for item in dataclasses.fields(args):
+        value = getattr(args, item.name)
+        if item.name == "distributed" or value is None:
+            continue
+        flag = "--" + item.name.replace("_", "-")
+        if isinstance(value, tuple):
+            flags += [flag, *map(str, value)] if value else []
+        else:
+            flags += [flag, str(value)]
+    return flags
+
+
 def main(args: Args) -> list[dict]:
+    if args.preset is not None and args.teacher is not None:
+        raise SystemExit("--teacher measures the flat settings; a --preset brings its own teacher")
+    if args.sweep_cost and args.preset is None:
+        raise SystemExit("--sweep-cost applies to a --preset's program")
+    if args.gpu_autotune:
+        unknown = [s for s in args.gpu_autotune if s not in SETTING_FLAGS]
+        if unknown:
+            raise SystemExit(f"--gpu-autotune {unknown}: choose from {list(SETTING_FLAGS)}")
+        rows = in_children(args)
+        write_json(args.out, {"device_info": device_info(), "args": json.loads(json.dumps(
+            dataclasses.asdict(args))), "rows": rows})  # fmt: skip
+        for row in rows:
+            print(json.dumps(row))
+        print(f"wrote {args.out}")
+        return rows
     distributed.initialize(args.distributed)  # before JAX starts its backend
     device = jax.devices()[0]
     say = print if distributed.is_primary() else (lambda *a, **k: None)
     rows = []
-    for num_envs in args.num_envs:
-        for ratio in args.ratios:
+    for num_envs in args.num_envs if args.preset is None else args.num_envs[:1]:
+        for ratio in args.ratios if args.preset is None else args.ratios[:1]:
             for run_map in args.run_map:
                 for teacher in (None, args.teacher) if args.teacher else (None,):
                     row = measure(args, num_envs, ratio, teacher, run_map)

@@ -121,3 +121,36 @@ def test_density_benchmark_measures_each_setting_in_its_own_process(tmp_path):
                    cwd=REPO, check=True, capture_output=True, timeout=300)  # fmt: skip
     assert json.loads(out.read_text())["results"] == [
         {"autotune": "off", "timed_out": True, "timeout_s": 0.01}]  # fmt: skip
+
+
+def test_training_benchmark_per_autotune_setting(tmp_path):
+    """``benchmarks/train_throughput.py``: a preset's program (warm-up chunks that pass its
+    init_steps, the swept modes), its own command line back, and ``--gpu-autotune`` rows
+    measured by a child process with that setting's flags."""
+    import math
+
+    import tyro
+
+    sys.path.insert(0, os.path.join(REPO, "benchmarks"))
+    try:
+        import train_throughput as bench
+    finally:
+        sys.path.remove(os.path.join(REPO, "benchmarks"))
+    args = bench.Args(preset="barrier_her_explore", sweep_cost=("reward", "safety_training"),
+                      seeds=3, chunk_length=100)  # fmt: skip
+    config, warmup = bench.preset_config(args, "vmap")
+    assert config.sweep.cost == ("reward", "safety_training") and config.seeds == 3
+    assert config.evaluation.eval_interval == 0 and config.schedule.chunk_length == 100
+    steps = 100 * config.env.num_envs
+    assert warmup == math.ceil(config.schedule.init_steps / steps) + 1
+    assert tyro.cli(bench.Args, args=bench._flags(args)) == args
+    out = tmp_path / "rows.json"
+    tiny = ["--env", "FetchReach", "--num-envs", "2", "--ratios", "0.5", "--network", "modern",
+            "--hidden-dims", "8", "8", "--feature-dim", "8", "--batch-size", "4",
+            "--replay-capacity", "64", "--chunk-length", "2", "--chunks", "1"]  # fmt: skip
+    subprocess.run([sys.executable, os.path.join(REPO, "benchmarks", "train_throughput.py"), *tiny,
+                    "--gpu-autotune", "off", "--out", str(out)], cwd=REPO, check=True,
+                   capture_output=True, timeout=300)  # fmt: skip
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["gpu_autotune"] == "off" and xla_options.AUTOTUNE_OFF_FLAG in row["xla_flags"]
+    assert row["num_envs"] == 2 and row["env_steps_per_s"] > 0
