@@ -145,12 +145,13 @@ def test_training_benchmark_per_autotune_setting(tmp_path):
     assert warmup == math.ceil(config.schedule.init_steps / steps) + 1
     assert tyro.cli(bench.Args, args=bench._flags(args)) == args
     out = tmp_path / "rows.json"
-    tiny = ["--env", "FetchReach", "--num-envs", "2", "--ratios", "0.5", "--network", "modern",
+    tiny = ["--env", "tests.probes:PointReach", "--num-envs", "2", "--ratios", "0.5", "--network", "modern",
             "--hidden-dims", "8", "8", "--feature-dim", "8", "--batch-size", "4",
             "--replay-capacity", "64", "--chunk-length", "2", "--chunks", "1"]  # fmt: skip
     subprocess.run([sys.executable, os.path.join(REPO, "benchmarks", "train_throughput.py"), *tiny,
                     "--gpu-autotune", "off", "--out", str(out)], cwd=REPO, check=True,
-                   capture_output=True, timeout=300)  # fmt: skip
+                   capture_output=True, timeout=300,
+                   env=dict(os.environ, PYTHONPATH=REPO))  # the probe env: tests.probes  # fmt: skip
     (row,) = json.loads(out.read_text())["rows"]
     assert row["gpu_autotune"] == "off" and xla_options.AUTOTUNE_OFF_FLAG in row["xla_flags"]
     assert row["num_envs"] == 2 and row["env_steps_per_s"] > 0
