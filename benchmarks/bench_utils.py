@@ -12,12 +12,15 @@ import resource
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
 
 from jaxsafe.distributed import device_info  # noqa: F401  (re-exported for the scripts)
+from jaxsafe.xla_options import with_setting
 
 
 def peak_memory_bytes() -> int | None:
@@ -54,3 +57,27 @@ def train_subprocess(flags: list[str], out: str) -> tuple[dict[str, Any], float]
         raise SystemExit(f"{shlex.join(command)} failed ({done.returncode}):\n{done.stderr}")
     with open(os.path.join(out, "final.json")) as f:
         return json.load(f), wall_s
+
+
+def rows_with_autotune(
+    setting: str, command: Callable[[str], list[str]], *, key: str, tag: str, timeout: float
+) -> list[dict[str, Any]]:
+    """A script's rows measured by a child process under one ``--gpu-autotune`` setting
+    (XLA reads ``XLA_FLAGS`` once, when the backend starts).
+
+    Runs ``command(out)``, which writes JSON with the rows under ``key`` to ``out``, with
+    the setting's flags added to ``XLA_FLAGS``; tags each row with ``tag: setting`` and the
+    ``xla_flags`` used. A child past ``timeout`` seconds gives one ``timed_out`` row.
+    """
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = with_setting(env.get("XLA_FLAGS", ""), setting)
+    with tempfile.TemporaryDirectory() as scratch:
+        out = os.path.join(scratch, "rows.json")
+        try:
+            subprocess.run(command(out), env=env, check=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            print(f"{tag} {setting}: nothing within {timeout:g} s", flush=True)
+            return [{tag: setting, "timed_out": True, "timeout_s": timeout}]
+        with open(out) as f:
+            rows = json.load(f)[key]
+    return [row | {tag: setting, "xla_flags": env["XLA_FLAGS"]} for row in rows]

@@ -24,20 +24,17 @@ print within 100 s at 6 agents x 1,024 envs (benchmarks/results/slow_compile_h10
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from bench_utils import device_info, write_json
+from bench_utils import device_info, rows_with_autotune, write_json
 
 from jaxsafe import goal_explore
-from jaxsafe.xla_options import SETTING_FLAGS, with_setting
+from jaxsafe.xla_options import SETTING_FLAGS
 
 
 def broadcast_log_density(points, references, bandwidth):
@@ -105,23 +102,14 @@ def main() -> None:
 
 
 def _in_child(setting: str, args) -> list[dict]:
-    """This script's rows for one autotuning setting, measured by a child process (XLA
-    reads ``XLA_FLAGS`` when the backend starts); one ``timed_out`` row if it overruns."""
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = with_setting(env.get("XLA_FLAGS", ""), setting)
-    with tempfile.TemporaryDirectory() as scratch:
-        out = os.path.join(scratch, "rows.json")
-        command = [sys.executable, os.path.abspath(__file__), "--agents", *map(str, args.agents),
-                   "--envs", *map(str, args.envs), "--forms", *args.forms,
-                   "--repeats", str(args.repeats), "--json", out]  # fmt: skip
-        try:
-            subprocess.run(command, env=env, check=True, timeout=args.timeout)
-        except subprocess.TimeoutExpired:
-            print(f"autotune {setting}: nothing within {args.timeout:g} s")
-            return [{"autotune": setting, "timed_out": True, "timeout_s": args.timeout}]
-        with open(out) as f:
-            rows = json.load(f)["results"]
-    return [row | {"autotune": setting} for row in rows]
+    """This script's rows for one autotuning setting, measured by a child process."""
+
+    def command(out: str) -> list[str]:
+        return [sys.executable, os.path.abspath(__file__), "--agents", *map(str, args.agents),
+                "--envs", *map(str, args.envs), "--forms", *args.forms,
+                "--repeats", str(args.repeats), "--json", out]  # fmt: skip
+
+    return rows_with_autotune(setting, command, key="results", tag="autotune", timeout=args.timeout)
 
 
 if __name__ == "__main__":

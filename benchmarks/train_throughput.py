@@ -49,9 +49,7 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
@@ -59,14 +57,14 @@ from typing import Annotated, Literal
 import jax
 import numpy as np
 import tyro
-from bench_utils import device_info, write_json
+from bench_utils import device_info, rows_with_autotune, write_json
 
 from jaxsafe import distributed, presets
 from jaxsafe import program as program_lib
 from jaxsafe.config import TrainConfig
 from jaxsafe.config_checks import RunMap
 from jaxsafe.distributed import DistributedArgs
-from jaxsafe.xla_options import SETTING_FLAGS, with_setting
+from jaxsafe.xla_options import SETTING_FLAGS
 
 
 @dataclass(frozen=True)
@@ -221,24 +219,18 @@ def measure(
 def in_children(args: Args) -> list[dict]:
     """This benchmark's rows once per ``--gpu-autotune`` setting, each measured by a child
     process with that setting's ``XLA_FLAGS``; a ``timed_out`` row where it overruns."""
-    rows = []
-    for setting in args.gpu_autotune:
-        env = dict(os.environ)
-        env["XLA_FLAGS"] = with_setting(env.get("XLA_FLAGS", ""), setting)
-        with tempfile.TemporaryDirectory() as scratch:
-            out = os.path.join(scratch, "rows.json")
-            child = dataclasses.replace(args, gpu_autotune=(), out=out)
-            command = [sys.executable, os.path.abspath(__file__), *_flags(child)]
-            try:
-                subprocess.run(command, env=env, check=True, timeout=args.timeout)
-            except subprocess.TimeoutExpired:
-                print(f"gpu-autotune {setting}: nothing within {args.timeout:g} s", flush=True)
-                rows.append({"gpu_autotune": setting, "timed_out": True, "timeout_s": args.timeout})
-                continue
-            with open(out) as f:
-                tags = {"gpu_autotune": setting, "xla_flags": env["XLA_FLAGS"]}
-                rows += [row | tags for row in json.load(f)["rows"]]
-    return rows
+
+    def command(out: str) -> list[str]:
+        child = dataclasses.replace(args, gpu_autotune=(), out=out)
+        return [sys.executable, os.path.abspath(__file__), *_flags(child)]
+
+    return [
+        row
+        for setting in args.gpu_autotune
+        for row in rows_with_autotune(
+            setting, command, key="rows", tag="gpu_autotune", timeout=args.timeout
+        )
+    ]
 
 
 def _flags(args: Args) -> list[str]:
