@@ -136,9 +136,14 @@ def merge_env_options(base: tuple[str, ...], given: tuple[str, ...]) -> tuple[st
     ``("reward_type=sparse", "solver_loop=fixed")``.
     """
     parse_env_options(base + given)  # every entry key=value
-    given_keys = {item.split("=", 1)[0]: item for item in given}
-    merged = [given_keys.pop(item.split("=", 1)[0], item) for item in base]
-    return tuple(merged) + tuple(item for item in given if item in given_keys.values())
+
+    def key(item: str) -> str:
+        return item.split("=", 1)[0]
+
+    latest = {key(item): item for item in given}  # a key given twice: the later entry
+    merged = [latest.get(key(item), item) for item in base]
+    known = {key(item) for item in base}
+    return (*merged, *(item for name, item in latest.items() if name not in known))
 
 
 def validate_flat(fields: dict[str, Any]) -> None:

@@ -118,8 +118,8 @@ def load_policy(
     selector = policy == "selector" or (
         policy == "default" and default_policy(restored.config.agent_cost_mode) == "safety"
     )
-    forced = policy == "selector" or chosen.cost == "safety_evaluation"
-    name = "safety" if selector and forced else "deterministic"
+    selects = policy == "selector" or chosen.cost == "safety_evaluation"  # this run's own
+    name = "safety" if selector and selects else "deterministic"
     act_with = policy_act(restored.parts, selector)
 
     def apply(agent_state, obs, key):
