@@ -289,7 +289,9 @@ def main(args: Args) -> list[dict]:
     write_json(args.out, result)
     header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'run map':>10} {'teacher':>7} {'compile s':>9} "
               f"{'env steps/s':>12} {'updates/s':>10} {'vs none':>7}")
-    print(f"\n{args.env} on {device.device_kind} ({len(rows)} settings, seeds={args.seeds})")
+    first = rows[0] if rows else {"env": args.env, "seeds": args.seeds}  # a preset's env and runs
+    print(f"\n{first['env']} on {device.device_kind} ({len(rows)} settings, "
+          f"{first['seeds']} run(s) per program)")
     print(header)
     for row in rows:
         schedule = f"{row['updates_per_iteration']}/{row['update_every']}"

@@ -139,9 +139,9 @@ class Args:
     gpu_autotune: GpuAutotune = "auto"
     """XLA:GPU's kernel autotuning while compiling: on (XLA's default), off
     (--xla_gpu_autotune_level=0; slower training), no-fusion (GEMMs and convolutions
-    autotuned, fusion emitters not), auto (off with --explore-goals frontier, whose program
-    took over 10 minutes to compile on an H100 with it; on otherwise). See
-    jaxsafe.xla_options."""
+    autotuned, fusion emitters not), auto (no-fusion with --explore-goals frontier, whose
+    program took over 10 minutes to compile on an H100 with XLA's fusion autotuner; on
+    otherwise). See jaxsafe.xla_options."""
     compile_only: bool = False
     """Compile the run's programs (the training chunk, the periodic and the final
     evaluation) into the compilation cache, then exit: nothing is trained and --out is

@@ -18,16 +18,16 @@ program in 47.1 s (docs/performance.md, "Slow compiles on the H100").
   the CPU backend);
 - ``no-fusion``: XLA's autotuning of GEMMs and convolutions, without its fusion
   autotuner (``--xla_gpu_experimental_enable_fusion_autotuner=false``), the pass that
-  compiles and times candidate emitters (XLA's own, Triton's) for some fusions. Whether
-  that is the part which held the H100 compile is to be measured
-  (``benchmarks/explore_density.py --autotune on off no-fusion``);
-- ``auto`` (default): ``off`` for programs with behaviour goals at the frontier
+  compiles and times candidate emitters (XLA's own, Triton's) for some fusions;
+- ``auto`` (default): ``no-fusion`` for programs with behaviour goals at the frontier
   (``--explore-goals frontier``), ``on`` otherwise.
 
-``off`` costs training speed: ``push_her_wide`` on one H100 ran 14,563 env steps/s with it
-against 22,162 with XLA's autotuning (separate calls; docs/performance.md), and the
-frontier program 2,654 to 2,722 env steps/s per agent (6 agents) against about 4,500
-(12 agents, with autotuning).
+Measured on one H100 in one call (2026-12-25, ``benchmarks/train_throughput.py
+--gpu-autotune``; docs/performance.md): the 6-agent ``barrier_her_explore`` program
+compiled in 40.8 s with ``no-fusion`` and 39.9 s with ``off``, and trained at 46,572 env
+steps/s (6 agents) against 16,355, 2.85x; ``push_her_wide`` trained at 26,008 (``on``),
+25,761 (``no-fusion``) and 16,344 (``off``). So the fusion autotuner is what held the
+frontier program's compile, and the GEMM autotuning is what the training rate needs.
 
 A flag already in ``XLA_FLAGS`` that a setting would add wins over the setting.
 """
@@ -64,7 +64,7 @@ def resolve(choice: str, config) -> str:
             f"--gpu-autotune {choice!r} is not allowed; choose one of {list(GPU_AUTOTUNE_CHOICES)}"
         )
     if choice == "auto":
-        return "off" if config.replay.explore_goals == "frontier" else "on"
+        return "no-fusion" if config.replay.explore_goals == "frontier" else "on"
     return choice
 
 

@@ -1,4 +1,4 @@
-"""``--gpu-autotune``: which runs turn XLA:GPU's autotuning off, and that the flag reaches
+"""``--gpu-autotune``: which runs turn (part of) XLA:GPU's autotuning off, and that the flag reaches
 ``XLA_FLAGS`` before JAX starts its backend (in a fresh process), and not after."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ PLAIN = TrainConfig()
 
 
 def test_choice_per_config():
-    assert xla_options.resolve("auto", FRONTIER) == "off"
+    assert xla_options.resolve("auto", FRONTIER) == "no-fusion"
     assert xla_options.resolve("auto", PLAIN) == "on"
     assert xla_options.resolve("off", PLAIN) == "off"
     assert xla_options.resolve("on", FRONTIER) == "on"
@@ -89,13 +89,13 @@ def test_train_sets_the_flag_before_the_backend(tmp_path):
     paused = _paused_run(tmp_path / "paused", FRONTIER)
     own = "--xla_gpu_autotune_level=2"  # a level the user set wins
     cases = [
-        (frontier, "", xla_options.AUTOTUNE_OFF_FLAG),
+        (frontier, "", xla_options.FUSION_AUTOTUNER_OFF_FLAG),
         (frontier + ["--gpu-autotune", "on"], "", ""),
         (["--gpu-autotune", "off"], "", xla_options.AUTOTUNE_OFF_FLAG),
         ([], "", ""),
         (["--gpu-autotune", "off"], own, own),
         (["--gpu-autotune", "no-fusion"], "", xla_options.FUSION_AUTOTUNER_OFF_FLAG),
-        (["--out", paused, "--resume"], "", xla_options.AUTOTUNE_OFF_FLAG),
+        (["--out", paused, "--resume"], "", xla_options.FUSION_AUTOTUNER_OFF_FLAG),
     ]
     arg = json.dumps([{"args": a, "xla_flags": f} for a, f, _ in cases])
     env = dict(os.environ, JAXSAFE_KEEP_XLA_FLAGS="1")
