@@ -11,7 +11,7 @@ Every program is a subprocess, ``python -m jaxsafe.train --preset P FLAGS --out 
 root of this file is put first on their PYTHONPATH); ``PLANS`` of
 :mod:`experiments.reproduce_plans` lists them, per protocol and table, in one place.
 ``--budget-seconds S`` is split over the training programs that still have to run, in
-proportion to their ``share`` (all 1 today), and reaches each as ``--max-train-seconds``:
+proportion to their ``share`` (1 unless the plan says otherwise), and reaches each as ``--max-train-seconds``:
 the trainer stops at the first chunk boundary after it (compile included) and then runs its
 final evaluation, so a call takes longer than S by the final evaluations, the
 ``jaxsafe.evaluate`` steps and up to one chunk per program.
@@ -119,10 +119,10 @@ def printer(table: str, out: str, steps: tuple[Step, ...], existing_only: bool):
                     argv += [TEACHER_FLAGS[step.run], path]
         return table51, (argv + json_out if argv else None)
     if table == "5.4":
-        path = os.path.join(out, "table54")
-        if existing_only and not os.path.exists(os.path.join(path, "final.json")):
-            return table54, None
-        return table54, [path, *json_out]
+        paths = [os.path.join(out, s.out) for s in steps if isinstance(s, Train)]
+        if existing_only:
+            paths = [p for p in paths if os.path.exists(os.path.join(p, "final.json"))]
+        return table54, ([*paths, *json_out] if paths else None)
     students = [
         os.path.join(out, step.out)
         for step in steps

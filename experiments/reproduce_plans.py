@@ -25,13 +25,21 @@ the preset says so, not yet measured.
   64 128, 2 M env steps, eval seed 121320, 3 seeds): adaptive alpha (reward_based,
   R_min -20) as one program, and ``--sweep.pr-alpha 0 0.5 1`` (the no-teacher row and
   constant alpha 0.5 and 1.0) as another.
-- 5.4 (and 5.5): ``barrier_her_explore --sweep.cost reward safety_training
-  safety_evaluation lagrangian`` with the Lagrangian at cost limit 3 from 31,250 updates,
-  to 6 M env steps (12 agents in one program; from random actions, as in the thesis, with
-  behaviour goals at the frontier; measured: 5.64 M env steps per agent in 27 minutes on
-  one H200), then the (n, delta) grid of Table 5.5 with ``jaxsafe.evaluate`` on the dense
-  reward (the thesis' returns are dense). ``barrier_her_wide`` in its place is the
-  scripted warm-up diagnostic (3 M env steps in about 12 minutes on one H200).
+- 5.4 (and 5.5): a curriculum from random actions. ``barrier_curriculum_r`` (r alone
+  with behaviour goals at the frontier, the cost critic trained: the Safety Evaluation
+  row, 3 seeds, 3 M env steps), then ``barrier_curriculum_cost`` warm-started from them
+  (``--init-agent``) with ``--sweep.cost reward safety_training`` and the cost's factor
+  ramped from 0 to 4 (6 agents, 6 M env steps, twice the budget share), then the (n,
+  delta) grid of Table 5.5 on the phase-1 agents with ``jaxsafe.evaluate`` on the dense
+  reward (the thesis' returns are dense). Measured in that shape on one H100:
+  Reward Based 0.960 at cost 0.675 and Safety Training 0.932 at 0.616 after 2.75 M + 6.03
+  M env steps (the presets' comments say how the measured runs differed). The earlier
+  one-program plan, all four modes from random actions (``barrier_her_explore
+  --sweep.cost reward safety_training safety_evaluation lagrangian --hparams.cost-limit 3
+  --hparams.lagrange-start 31250 --total-env-steps 6000000``; 5.64 M env steps in 27
+  minutes on one H200: Safety Evaluation 0.655 / 13.3, Reward Based 0.367 / 6.8), has the
+  Lagrangian row, which the curriculum does not train yet.
+  ``barrier_her_wide`` in its place is the scripted warm-up diagnostic.
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
   runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``.
@@ -102,10 +110,10 @@ TEACHER_SEEDS = {
     "barrier": "--seed-list 8539 3486 837",
 }
 THESIS_COST_MODES = "reward safety_training safety_evaluation"  # Table 5.4's rows
-FAST_COST_MODES = THESIS_COST_MODES + " lagrangian"  # and jaxsafe's extension
-FAST_TABLE54 = (  # the measured program; its multiplier starts at 2 M env steps
-    f"--sweep.cost {FAST_COST_MODES} --hparams.cost-limit 3 --hparams.lagrange-start 31250 "
-    "--total-env-steps 6000000"
+# The curriculum's second phase: each seed's phase-1 agent starts both modes of that seed.
+CURRICULUM_COST = (
+    "--init-agent {out}/curriculum_r --init-agent-runs 0 0 1 1 2 2 "
+    "--sweep.cost reward safety_training"
 )
 # Table 5.5's (n, delta) grid, played by the Safety Evaluation runs only (the others' numbers
 # do not change across it).
@@ -249,8 +257,9 @@ PLANS: dict[str, dict[str, tuple[Step, ...]]] = {
             *_push_students("reach_pixels_drq", FAST_PUSH, "", fast=True, paired=True),
         ),
         "5.4": (
-            Train("table54", "barrier_her_explore", FAST_TABLE54),
-            Evaluate("table54", f"{TABLE_5_5_GRID} --reward-type dense"),
+            Train("curriculum_r", "barrier_curriculum_r"),
+            Train("table54", "barrier_curriculum_cost", CURRICULUM_COST, share=2.0),
+            Evaluate("curriculum_r", f"{TABLE_5_5_GRID} --reward-type dense"),
         ),
         "5.6": (
             *_evaluated(FAST_TEACHERS["barrier"]),

@@ -253,6 +253,39 @@ BARRIER_HER_EXPLORE = BARRIER_HER_WIDE.replace(
     init_policy="random", explore_goals="frontier", total_env_steps=4_000_000
 )
 
+# Table 5.4 from random actions in two phases, the reward first and the cost after it.
+# Phase 1: BARRIER_HER_EXPLORE on r alone, with the cost critic trained (cost
+# safety_evaluation, so these are also Table 5.4's Safety Evaluation agents and those of
+# Table 5.5's grid), to the thesis' 3 M env steps. Measured as --sweep.cost reward
+# safety_training with the cost's factor 0 (r alone, cost critics trained: the same
+# objective) on one H100 to 2.75 M env steps: 0.475 success at cost 32.7, the selector at
+# n = 1 / 10 0.555 / 0.518 at cost 32.3 / 20.8 (benchmarks/results/
+# barrier_curriculum_h100_partial).
+BARRIER_CURRICULUM_R = BARRIER_HER_EXPLORE.replace(
+    cost="safety_evaluation", total_env_steps=3_000_000, eval_interval=524_288
+)
+
+# Phase 2: --init-agent PHASE1 --init-agent-runs 0 0 1 1 2 2 --sweep.cost reward
+# safety_training, the cost's factor from 0 to 4 over the first 40,000 updates (2.56 M env
+# steps), 6 M env steps. Measured on one H100 from phase 1's 2.75 M agents, but with
+# BARRIER_HER_WIDE's scripted warm-up for its first 32,768 env steps (this preset acts at
+# random there; not yet run so): Reward Based 0.960 at cost 0.675, Safety Training 0.932 at
+# cost 0.616, 7,650 to 7,830 env steps/s per agent, periodic success 0.96 / 0.89 at cost
+# 0.78 / 1.56 after 2.6 M env steps (benchmarks/results/barrier_curriculum_ft_h100).
+BARRIER_CURRICULUM_COST = BARRIER_HER_WIDE.replace(
+    init_policy="random",
+    init_steps=32_768,
+    total_env_steps=6_000_000,
+    eval_interval=524_288,
+    hparams=dataclasses.replace(
+        BARRIER_HER_WIDE.hparams,
+        cost_scale=4.0,
+        cost_scale_start=0.0,
+        cost_scale_initial=0.0,
+        cost_scale_ramp=40_000.0,
+    ),
+)
+
 # DrQ + robot on FetchReach pixels (thesis Table 5.2 networks: feature 128, hidden 256 256,
 # robot encoder 32 64, gamma 0.85, batch 256), with 16 envs, 0.5 updates per env step and
 # the bfloat16 CNN (1.5x the float32 update rate on an H100; --cnn-dtype float32 for the
@@ -378,6 +411,9 @@ PRESETS: dict[str, TrainConfig] = {
     "barrier_her_wide": BARRIER_HER_WIDE,
     "barrier_her_scaled": BARRIER_HER_SCALED,
     "barrier_her_explore": BARRIER_HER_EXPLORE,
+    # Table 5.4 from random actions as a curriculum (phase 1, then phase 2 from its agents).
+    "barrier_curriculum_r": BARRIER_CURRICULUM_R,
+    "barrier_curriculum_cost": BARRIER_CURRICULUM_COST,
     # Ensemble teachers (SPEC C.5 Teachers, E): Reach 100k, Push 2M, Barrier 4M (cost=reward).
     "teacher_reach": _teacher("FetchReach", 100_000, (9148, 6074, 46)),
     "teacher_push": _teacher("FetchPush", 2_000_000, (1261, 5643, 431)),

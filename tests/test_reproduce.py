@@ -18,7 +18,10 @@ COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1
 # the fast protocol trains several constant-alpha rows as one program (--sweep.pr-alpha):
 # 5.2 pairs each teacher row with its no-teacher row, 5.3 has the adaptive and the constant
 # program, 5.6 one program of both cost modes x both alphas (--sweep.cost)
-FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.6": (2, 1)}
+# program, 5.6 one program of both cost modes x both alphas (--sweep.cost); 5.4 is a
+# curriculum of two programs, the second with twice the budget share
+FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.4": (2, 1), "5.5": (2, 1), "5.6": (2, 1)}
+SHARES = {("fast", "5.4"): (1, 2), ("fast", "5.5"): (1, 2)}
 
 
 def _dry_run(capsys, *args: str) -> tuple[int, list[list[str]], str]:
@@ -43,8 +46,9 @@ def test_dry_run_lists_the_tables_commands_and_splits_the_budget(tmp_path, capsy
     evaluates = [c for c in commands if c[:3] == ["python", "-m", "jaxsafe.evaluate"]]
     assert (len(trains), len(evaluates)) == (FAST_COUNTS if protocol == "fast" else COUNTS)[table]
     assert len(commands) == len(trains) + len(evaluates) + 1  # and the printer
-    for argv in trains:
-        assert float(_option(argv, "--max-train-seconds")) == round(1300 / len(trains))
+    shares = SHARES.get((protocol, table), (1,) * len(trains))
+    for argv, share in zip(trains, shares, strict=True):
+        assert float(_option(argv, "--max-train-seconds")) == round(1300 * share / sum(shares))
         assert os.path.dirname(_option(argv, "--out")) == out and "--resume" not in argv
     printer = commands[-1]
     assert printer[1].startswith("experiments") and printer[-2:] == [
@@ -58,14 +62,15 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
     out = str(tmp_path)
     _, commands, _ = _dry_run(capsys, "5.4", "--budget-seconds", "600", "--out", out)
     assert [shlex.join(c) for c in commands] == [
-        "python -m jaxsafe.train --preset barrier_her_explore --sweep.cost reward "
-        "safety_training safety_evaluation lagrangian --hparams.cost-limit 3 "
-        "--hparams.lagrange-start 31250 --total-env-steps 6000000 "
-        f"--out {out}/table54 --max-train-seconds 600",
-        f"python -m jaxsafe.evaluate {out}/table54 --cost-modes safety_evaluation "
+        f"python -m jaxsafe.train --preset barrier_curriculum_r --out {out}/curriculum_r "
+        "--max-train-seconds 200",
+        f"python -m jaxsafe.train --preset barrier_curriculum_cost --init-agent {out}/curriculum_r "
+        "--init-agent-runs 0 0 1 1 2 2 --sweep.cost reward safety_training "
+        f"--out {out}/table54 --max-train-seconds 400",
+        f"python -m jaxsafe.evaluate {out}/curriculum_r --cost-modes safety_evaluation "
         "--safety-eval-samples 1 2 5 10 "
         "--safety-threshold 0.0 0.05 0.1 0.2 0.5 --reward-type dense",
-        f"python experiments/table54.py {out}/table54 --out {out}/table54.json",
+        f"python experiments/table54.py {out}/curriculum_r {out}/table54 --out {out}/table54.json",
     ]
     _, commands, _ = _dry_run(capsys, "5.6", "--budget-seconds", "500", "--out", out,
                               "--protocol", "thesis")  # fmt: skip
@@ -127,10 +132,17 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
                 assert config["teacher"] == os.path.join(out, step.needs[0])
                 assert config["teacher_checkpoint"] == "best"
         assert sorted(rows) == sorted(pixel_tables.TABLES[table].thesis), table
-    (table54, _) = reproduce.PLANS[protocol]["5.4"]
-    config = _config(reproduce.train_command(table54, out, 60.0, resume=False))
-    assert config["env"] == "FetchPushBarrier" and _seeds(config) == [211755, 368011, 771143]
-    assert {"reward", "safety_training", "safety_evaluation"} <= set(config["sweep"]["cost"])
+    modes = set()
+    for step in reproduce.PLANS[protocol]["5.4"]:
+        if not isinstance(step, reproduce.Train):
+            continue
+        config = _config(reproduce.train_command(step, out, 60.0, resume=False))
+        assert config["env"] == "FetchPushBarrier" and _seeds(config) == [211755, 368011, 771143]
+        modes |= set(config["sweep"]["cost"] or [config["cost"]])
+        if config["init_agent"] is not None:  # the curriculum: each seed from its own agent
+            assert config["init_agent"] == os.path.join(out, step.needs[0])
+            assert config["init_agent_runs"] == [0, 0, 1, 1, 2, 2]
+    assert {"reward", "safety_training", "safety_evaluation"} <= modes
     teachers = [s for s in reproduce.PLANS[protocol]["5.1"] if isinstance(s, reproduce.Train)]
     envs = [_config(reproduce.train_command(s, out, 1.0, False))["env"] for s in teachers]
     assert envs == ["FetchReach", "FetchPush", "FetchPushBarrier"]

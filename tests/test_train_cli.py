@@ -433,6 +433,19 @@ def _resolved_run_map(config):
                 eval_at_time_limit=False,  # given in the first call; --resume keeps it
             ),
         ),
+        (
+            "barrier_curriculum_cost",
+            "benchmarks/results/barrier_curriculum_ft_h100",
+            dict(
+                cost="none",
+                sweep=SweepConfig(cost=("reward", "safety_training")),
+                init_policy="scripted",  # the measured run's warm-up (barrier_her_wide's)
+                init_agent="/tmp/export_b10",  # a 6-run source: each seed's reward run
+                init_agent_runs=(0, 0, 2, 2, 4, 4),
+                max_train_seconds=520.0,
+                eval_at_time_limit=False,
+            ),
+        ),
     ],
 )
 def test_a_measured_preset_is_the_configuration_of_its_recorded_run(preset, run_dir, flags):
