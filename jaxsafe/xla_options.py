@@ -26,8 +26,9 @@ Measured on one H100 in one call (2026-12-25, ``benchmarks/train_throughput.py
 --gpu-autotune``; docs/performance.md): the 6-agent ``barrier_her_explore`` program
 compiled in 40.8 s with ``no-fusion`` and 39.9 s with ``off``, and trained at 46,572 env
 steps/s (6 agents) against 16,355, 2.85x; ``push_her_wide`` trained at 26,008 (``on``),
-25,761 (``no-fusion``) and 16,344 (``off``). So the fusion autotuner is what held the
-frontier program's compile, and the GEMM autotuning is what the training rate needs.
+25,761 (``no-fusion``) and 16,344 (``off``). With ``on``, the frontier program had not
+compiled within 600 s on the same kind of card, so the fusion autotuner is what held its
+compile, and the GEMM autotuning is what the training rate needs.
 
 A flag already in ``XLA_FLAGS`` that a setting would add wins over the setting.
 """
