@@ -110,6 +110,10 @@ def write_run(
                  "eval/episodes": 1000.0}  # fmt: skip
         if cost == "reward":
             entry["eval/episode_return_minus_cost"] = ret - c
+        if cost == "safety_evaluation":  # the trainer adds tanh(mu) beside the selector
+            entry |= {"eval_deterministic/success_rate": success,
+                      "eval_deterministic/episode_return": ret,
+                      "eval_deterministic/episode_cost": c}  # fmt: skip
         entries.append(entry)
     keys = ("eval/success_rate", "eval/episode_return", "eval/episode_cost")
     final: dict[str, Any] = {

@@ -239,6 +239,24 @@ def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monke
     assert f"holds runs of the 'fast' protocol ({out}/reproduce.json)" in capsys.readouterr().err
 
 
+def test_the_table_5_4_curriculum_trains_its_phases_in_order_and_prints_both(
+    tmp_path, capsys, monkeypatch
+):
+    out = str(tmp_path / "runs")
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "_execute", _fake_trainer(calls))
+    assert reproduce.main(["5.4", "--budget-seconds", "900", "--out", out]) == 0
+    trains, grid = calls[:2], calls[2]  # phase 1, phase 2 from its agents, then Table 5.5's grid
+    assert [os.path.basename(_option(c, "--out")) for c in trains] == ["curriculum_r", "table54"]
+    assert [_option(c, "--max-train-seconds") for c in trains] == ["300", "600"]
+    assert _option(trains[1], "--init-agent") == f"{out}/curriculum_r"
+    assert grid[2:4] == ["jaxsafe.evaluate", f"{out}/curriculum_r"] and len(calls) == 3
+    printed = capsys.readouterr().out
+    for row in ("| Reward Based |", "| Safety Training |", "| Safety Evaluation activated |"):
+        assert row in printed, row  # the second phase's modes and the first phase's
+    assert "| curriculum_r | finished |" in printed and "| table54 | finished |" in printed
+
+
 def test_a_failed_teacher_skips_its_students(tmp_path, capsys, monkeypatch):
     out = str(tmp_path)
     calls: list[list[str]] = []
