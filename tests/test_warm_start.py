@@ -143,3 +143,31 @@ def test_a_warm_start_without_updates_evaluates_as_its_source(tmp_path):
     for ours, theirs in zip(final["runs"], source["runs"], strict=True):
         for key in ("eval/success_rate", "eval/episode_return", "eval/episode_cost"):
             assert ours[key] == pytest.approx(theirs[key], rel=1e-6, abs=1e-6), key
+
+
+def test_the_curriculum_starts_both_modes_of_a_seed_from_its_safety_evaluation_agent(tmp_path):
+    """Table 5.4's curriculum (presets barrier_curriculum_r, barrier_curriculum_cost): a
+    one-mode safety_evaluation program (r alone, the cost critic trained) is the source of a
+    --sweep.cost reward safety_training program, each seed's agent starting both its modes."""
+    quick = dict(obs_norm=True, final_eval_episodes=8, num_eval_envs=8)
+    phase1 = tiny_train_config(seeds=2, cost="safety_evaluation", **quick)
+    source_dir = str(tmp_path / "r")
+    train.run(phase1, source_dir, tensorboard=False, progress=False)
+    phase2 = tiny_train_config(
+        seeds=2, sweep=SweepConfig(cost=("reward", "safety_training")), **quick,
+        init_agent=source_dir, init_agent_runs=(0, 0, 1, 1),
+    )  # fmt: skip
+    program, fresh = _fresh(phase2)
+    assert [(r.seed_index, r.cost) for r in program.runs] == [
+        (0, "reward"), (0, "safety_training"), (1, "reward"), (1, "safety_training")]  # fmt: skip
+    state, described = warm_start.warm_start(fresh, program.runs, source_dir, (0, 0, 1, 1))
+    src = program_lib.restore_for_actors(source_dir, best_actors=False)
+    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[np.array([0, 0, 1, 1])], tree)  # noqa: E731
+    agent = jax.device_get(state.agent)
+    _assert_equal(agent.actor.params, pick(src.state.agent.actor.params))
+    _assert_equal(agent.cost_critic.params, pick(src.state.agent.cost_critic.params))
+    assert [s.split(",")[0] for s in described["source_runs"]] == [
+        src.runs[i].name for i in (0, 0, 1, 1)]  # fmt: skip
+    final = train.run(phase2.replace(total_env_steps=32), str(tmp_path / "cost"),
+                      tensorboard=False, progress=False)  # fmt: skip
+    assert final["status"] == "finished" and len(final["runs"]) == 4
