@@ -148,7 +148,8 @@ def test_a_warm_start_without_updates_evaluates_as_its_source(tmp_path):
 def test_the_curriculum_starts_both_modes_of_a_seed_from_its_safety_evaluation_agent(tmp_path):
     """Table 5.4's curriculum (presets barrier_curriculum_r, barrier_curriculum_cost): a
     one-mode safety_evaluation program (r alone, the cost critic trained) is the source of a
-    --sweep.cost reward safety_training program, each seed's agent starting both its modes."""
+    --sweep.cost reward safety_training program, each seed's agent starting both its modes
+    (training from a merged state: test_train_from_a_source_and_the_errors)."""
     quick = dict(obs_norm=True, final_eval_episodes=8, num_eval_envs=8)
     phase1 = tiny_train_config(seeds=2, cost="safety_evaluation", **quick)
     source_dir = str(tmp_path / "r")
@@ -168,6 +169,3 @@ def test_the_curriculum_starts_both_modes_of_a_seed_from_its_safety_evaluation_a
     _assert_equal(agent.cost_critic.params, pick(src.state.agent.cost_critic.params))
     assert [s.split(",")[0] for s in described["source_runs"]] == [
         src.runs[i].name for i in (0, 0, 1, 1)]  # fmt: skip
-    final = train.run(phase2.replace(total_env_steps=32), str(tmp_path / "cost"),
-                      tensorboard=False, progress=False)  # fmt: skip
-    assert final["status"] == "finished" and len(final["runs"]) == 4
