@@ -245,6 +245,9 @@ def run(
             file=sys.stderr,
             flush=True,
         )
+        note = warm_up_note(config)
+        if note and not resume:
+            print(f"  note: {note}", file=sys.stderr)
     trainer = Trainer(program_lib.build(config, devices=devices), out, start_time)
     try:
         state, _ = trainer.start(resume, tensorboard)
@@ -355,6 +358,19 @@ def _check_cache_flags(args: Args) -> None:
             "--compile-only needs --compilation-cache: without a cache its programs are "
             "lost when it exits"
         )
+
+
+def warm_up_note(config) -> str | None:
+    """A line for the log when the warm-up does not act at random (``--init-policy
+    scripted``, which some presets bring), else None."""
+    schedule = config.schedule
+    if schedule.init_policy != "scripted" or schedule.init_steps <= 0:
+        return None
+    return (
+        f"the first {schedule.init_steps:,} env steps act with the scripted policy plus noise "
+        f"{schedule.init_noise} (--init-policy scripted, a diagnostic), not at random "
+        "(--init-policy random)"
+    )
 
 
 def _flag_given(argv: list[str], flag: str) -> bool:

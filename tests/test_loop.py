@@ -374,6 +374,16 @@ def test_scripted_warmup_stores_the_scripted_actions():
     assert not np.allclose(np.asarray(stored[8:]), np.asarray(expected[8:]), atol=1e-3)
 
 
+def test_the_log_names_a_scripted_warm_up():
+    from jaxsafe import train
+    from jaxsafe.presets import get_preset
+
+    note = train.warm_up_note(get_preset("barrier_her_wide").replace(init_steps=32_768))
+    assert "first 32,768 env steps act with the scripted policy plus noise 0.3" in note
+    assert train.warm_up_note(get_preset("barrier_curriculum_cost")) is None  # random
+    assert train.warm_up_note(TINY.replace(init_policy="scripted", init_steps=0)) is None
+
+
 def test_init_policy_rejects_bad_values():
     with pytest.raises(ValueError, match="unknown init_policy 'expert'.*random.*scripted"):
         TINY.replace(init_policy="expert")
