@@ -227,6 +227,29 @@ def test_mixed_program_run_equals_the_dedicated_program(mixed, mode):
             )
 
 
+def test_at_cost_factor_0_the_cost_modes_that_train_a_cost_critic_make_the_same_updates():
+    """The Table 5.4 curriculum's first phase: with the cost's factor 0 (r alone), reward and
+    safety_training runs are safety_evaluation runs (barrier_curriculum_r trains that mode
+    for them), to the last bit, the cost critics included."""
+    plain = tiny_train_config(seeds=1)
+    config = plain.replace(
+        sweep=SweepConfig(cost=("safety_evaluation", "reward", "safety_training")),
+        hparams=dataclasses.replace(plain.hparams, cost_scale=0.0),
+    )
+    parts = program_lib.make_train_parts(config, PointReach())
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    runs, hparams = _hparams(config)
+    state = program.init(sweep.run_keys(runs), hparams)
+    for _ in range(2):
+        state, metrics = program.train_chunk(state)
+    assert int(np.asarray(state.agent.update_step)[0]) > 0 and float(metrics["train/cost_scale"][0]) == 0.0
+    for field in ("actor", "critic", "cost_critic", "log_alpha"):
+        for leaf in jax.tree.leaves(getattr(state.agent, field)):
+            leaf = np.asarray(leaf)
+            np.testing.assert_array_equal(leaf[1], leaf[0], err_msg=f"reward {field}")
+            np.testing.assert_array_equal(leaf[2], leaf[0], err_msg=f"safety_training {field}")
+
+
 TINY_ARGS = [
     "--env", "tests.probes:PointReach", "--network", "modern", "--feature-dim", "8",
     "--hidden-dims", "16", "--num-envs", "4", "--total-env-steps", "64", "--batch-size", "8",
