@@ -71,16 +71,23 @@ def _evaluator(env, agent, policy):
     return jax.jit(jax.vmap(evaluate))
 
 
+def _two_chunks(config, env):
+    """Two training chunks of ``config``'s vmapped program: its parts, run table, state and
+    the second chunk's metrics."""
+    parts = program_lib.make_train_parts(config, env)
+    program = sweep.make_sweep(parts.init, parts.train_chunk)
+    runs, hparams = _hparams(config)
+    state = program.init(sweep.run_keys(runs), hparams)
+    state, _ = program.train_chunk(state)
+    state, metrics = program.train_chunk(state)
+    return parts, runs, state, metrics
+
+
 @pytest.fixture(scope="module")
 def mixed():
     """Two chunks of the one vmapped program over the five modes, and its evaluation."""
     env = PointReach()
-    parts = program_lib.make_train_parts(MIXED, env)
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
-    runs, hparams = _hparams(MIXED)
-    state = program.init(sweep.run_keys(runs), hparams)
-    state, _ = program.train_chunk(state)
-    state, metrics = program.train_chunk(state)
+    parts, runs, state, metrics = _two_chunks(MIXED, env)
     keys = jnp.stack([jax.random.PRNGKey(11)] * len(runs))
     policy = default_policy(MIXED.agent_cost_mode)
     evaluation = _evaluator(env, parts.agent, policy)(state.agent, state.hparams, keys)
@@ -236,12 +243,7 @@ def test_at_cost_factor_0_the_cost_modes_that_train_a_cost_critic_make_the_same_
         sweep=SweepConfig(cost=("safety_evaluation", "reward", "safety_training")),
         hparams=dataclasses.replace(plain.hparams, cost_scale=0.0),
     )
-    parts = program_lib.make_train_parts(config, PointReach())
-    program = sweep.make_sweep(parts.init, parts.train_chunk)
-    runs, hparams = _hparams(config)
-    state = program.init(sweep.run_keys(runs), hparams)
-    for _ in range(2):
-        state, metrics = program.train_chunk(state)
+    _, _, state, metrics = _two_chunks(config, PointReach())
     assert int(np.asarray(state.agent.update_step)[0]) > 0 and float(metrics["train/cost_scale"][0]) == 0.0
     for field in ("actor", "critic", "cost_critic", "log_alpha"):
         for leaf in jax.tree.leaves(getattr(state.agent, field)):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 
@@ -26,6 +27,11 @@ SOURCE = tiny_train_config(
 
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def _rows(tree, runs):
+    """``tree``'s leaves at these positions of the run axis (the source run of each run)."""
+    return jax.tree.map(lambda x: np.asarray(x)[np.array(runs)], tree)
 
 
 def _assert_equal(a, b):
@@ -56,7 +62,7 @@ def test_warm_start_copies_the_networks_and_keeps_the_rest(source_dir):
     program, fresh = _fresh(config)
     state, described = warm_start.warm_start(fresh, program.runs, source_dir, (1, 0))
     agent = jax.device_get(state.agent)
-    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[np.array([1, 0])], tree)  # noqa: E731
+    pick = functools.partial(_rows, runs=(1, 0))
     _assert_equal(agent.actor.params, pick(src.actor.params))
     _assert_equal(agent.critic.params, pick(src.critic.params))
     _assert_equal(agent.cost_critic.params, pick(src.cost_critic.params))
@@ -163,7 +169,7 @@ def test_the_curriculum_starts_both_modes_of_a_seed_from_its_safety_evaluation_a
         (0, "reward"), (0, "safety_training"), (1, "reward"), (1, "safety_training")]  # fmt: skip
     state, described = warm_start.warm_start(fresh, program.runs, source_dir, (0, 0, 1, 1))
     src = program_lib.restore_for_actors(source_dir, best_actors=False)
-    pick = lambda tree: jax.tree.map(lambda x: np.asarray(x)[np.array([0, 0, 1, 1])], tree)  # noqa: E731
+    pick = functools.partial(_rows, runs=(0, 0, 1, 1))
     agent = jax.device_get(state.agent)
     _assert_equal(agent.actor.params, pick(src.state.agent.actor.params))
     _assert_equal(agent.cost_critic.params, pick(src.state.agent.cost_critic.params))
