@@ -12,9 +12,9 @@ root of this file is put first on their PYTHONPATH); ``PLANS`` of
 :mod:`experiments.reproduce_plans` lists them, per protocol and table, in one place.
 ``--budget-seconds S`` is split over the training programs that still have to run, in
 proportion to their ``share`` (1 unless the plan gives another), and reaches each as
-``--max-train-seconds``: the trainer stops at the first chunk boundary after it (compile included) and then runs its
-final evaluation, so a call takes longer than S by the final evaluations, the
-``jaxsafe.evaluate`` steps and up to one chunk per program.
+``--max-train-seconds``: the trainer stops at the first chunk boundary after it (compile
+included) and then runs its final evaluation, so a call takes longer than S by the final
+evaluations, the ``jaxsafe.evaluate`` steps and up to one chunk per program.
 ``--only SUB ...`` runs a subset (to spread a table over several GPU jobs);
 ``--train-flags '...'`` adds flags to every training command (e.g. ``--devices 0``).
 

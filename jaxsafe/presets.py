@@ -258,9 +258,9 @@ BARRIER_HER_EXPLORE = BARRIER_HER_WIDE.replace(
 # safety_evaluation, so these are also Table 5.4's Safety Evaluation agents and those of
 # Table 5.5's grid), to the thesis' 3 M env steps. Measured as --sweep.cost reward
 # safety_training with the cost's factor 0, whose runs make a safety_evaluation run's
-# updates to the last bit (tests/test_sweep_cost_modes.py), on one H100 to 2.75 M env steps: 0.475 success at cost 32.7, the selector at
-# n = 1 / 10 0.555 / 0.518 at cost 32.3 / 20.8 (benchmarks/results/
-# barrier_curriculum_h100_partial).
+# updates to the last bit (tests/test_sweep_cost_modes.py), on one H100 to 2.75 M env
+# steps: 0.475 success at cost 32.7, the selector at n = 1 / 10 0.555 / 0.518 at cost
+# 32.3 / 20.8 (benchmarks/results/barrier_curriculum_h100_partial).
 BARRIER_CURRICULUM_R = BARRIER_HER_EXPLORE.replace(
     cost="safety_evaluation", total_env_steps=3_000_000, eval_interval=524_288
 )
