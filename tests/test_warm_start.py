@@ -151,27 +151,33 @@ def test_a_warm_start_without_updates_evaluates_as_its_source(tmp_path):
             assert ours[key] == pytest.approx(theirs[key], rel=1e-6, abs=1e-6), key
 
 
-def test_the_curriculum_starts_both_modes_of_a_seed_from_its_safety_evaluation_agent(tmp_path):
+def test_the_curriculum_starts_every_mode_of_a_seed_from_its_safety_evaluation_agent(tmp_path):
     """Table 5.4's curriculum (presets barrier_curriculum_r, barrier_curriculum_cost): a
     one-mode safety_evaluation program (r alone, the cost critic trained) is the source of a
-    --sweep.cost reward safety_training program, each seed's agent starting both its modes
-    (training from a merged state: test_train_from_a_source_and_the_errors)."""
+    --sweep.zip --sweep.cost reward safety_training lagrangian program, each seed's agent
+    starting its three modes; the Lagrangian keeps its own multiplier and controller
+    settings (training from a merged state: test_train_from_a_source_and_the_errors)."""
     quick = dict(obs_norm=True, final_eval_episodes=8, num_eval_envs=8)
     phase1 = tiny_train_config(seeds=2, cost="safety_evaluation", **quick)
     source_dir = str(tmp_path / "r")
     train.run(phase1, source_dir, tensorboard=False, progress=False)
-    phase2 = tiny_train_config(
-        seeds=2, sweep=SweepConfig(cost=("reward", "safety_training")), **quick,
-        init_agent=source_dir, init_agent_runs=(0, 0, 1, 1),
+    runs = (0, 0, 0, 1, 1, 1)
+    sweep = SweepConfig(
+        zip=True, cost=("reward", "safety_training", "lagrangian"), init_lagrange=(0.0, 1.0, 1.0),
+        lagrange_lr=(0.0, 0.0, 0.001), cost_limit=(1.0, 1.0, 0.5),
     )  # fmt: skip
+    phase2 = tiny_train_config(seeds=2, sweep=sweep, **quick, init_agent=source_dir, init_agent_runs=runs)
     program, fresh = _fresh(phase2)
     assert [(r.seed_index, r.cost) for r in program.runs] == [
-        (0, "reward"), (0, "safety_training"), (1, "reward"), (1, "safety_training")]  # fmt: skip
-    state, described = warm_start.warm_start(fresh, program.runs, source_dir, (0, 0, 1, 1))
+        (s, c) for s in (0, 1) for c in ("reward", "safety_training", "lagrangian")]  # fmt: skip
+    state, described = warm_start.warm_start(fresh, program.runs, source_dir, runs)
     src = program_lib.restore_for_actors(source_dir, best_actors=False)
-    pick = functools.partial(_rows, runs=(0, 0, 1, 1))
+    pick = functools.partial(_rows, runs=runs)
     agent = jax.device_get(state.agent)
     _assert_equal(agent.actor.params, pick(src.state.agent.actor.params))
     _assert_equal(agent.cost_critic.params, pick(src.state.agent.cost_critic.params))
-    assert [s.split(",")[0] for s in described["source_runs"]] == [
-        src.runs[i].name for i in (0, 0, 1, 1)]  # fmt: skip
+    _assert_equal(agent.lagrange, fresh.agent.lagrange)
+    assert [s.split(",")[0] for s in described["source_runs"]] == [src.runs[i].name for i in runs]
+    # The merged state trains: a few updates of all six runs from the warm start.
+    final = train.run(phase2.replace(total_env_steps=48), str(tmp_path / "rc"), tensorboard=False, progress=False)
+    assert final["status"] == "finished" and len(final["runs"]) == 6
