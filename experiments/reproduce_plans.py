@@ -28,17 +28,13 @@ the preset says so, not yet measured.
 - 5.4 (and 5.5): a curriculum from random actions. ``barrier_curriculum_r`` (r alone
   with behaviour goals at the frontier, the cost critic trained: the Safety Evaluation
   row, 3 seeds, 3 M env steps), then ``barrier_curriculum_cost`` warm-started from them
-  (``--init-agent``) with ``--sweep.cost reward safety_training`` and the cost's factor
-  ramped from 0 to 4 (6 agents, 6 M env steps, twice the budget share), then the (n,
-  delta) grid of Table 5.5 on the phase-1 agents with ``jaxsafe.evaluate`` on the dense
-  reward (the thesis' returns are dense). Measured in that shape on one H100:
-  Reward Based 0.960 at cost 0.675 and Safety Training 0.932 at 0.616 after 2.75 M + 6.03
-  M env steps (the presets' comments say how the measured runs differed). The earlier
-  one-program plan, all four modes from random actions (``barrier_her_explore
-  --sweep.cost reward safety_training safety_evaluation lagrangian --hparams.cost-limit 3
-  --hparams.lagrange-start 31250 --total-env-steps 6000000``; 5.64 M env steps in 27
-  minutes on one H200: Safety Evaluation 0.655 / 13.3, Reward Based 0.367 / 6.8), has the
-  Lagrangian row, which the curriculum does not train yet.
+  (``--init-agent``) with ``--sweep.zip --sweep.cost reward safety_training lagrangian``
+  (the Lagrangian's multiplier from 1, learnt from update 40,000 at limit 0.5) and the
+  cost's factor ramped from 0 to 4 (9 agents, 3.5 M env steps, twice the budget share),
+  then the (n, delta) grid of Table 5.5 on the phase-1 agents with ``jaxsafe.evaluate`` on
+  the dense reward (the thesis' returns are dense). Measured in that shape on one H200:
+  Reward Based 0.933 at cost 0.933, Safety Training 0.928 at 0.890, Lagrangian 0.929 at
+  2.03 after 3.01 M + 3.47 M env steps, 16 minutes of training.
   ``barrier_her_wide`` in its place is the scripted warm-up diagnostic.
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
@@ -110,10 +106,12 @@ TEACHER_SEEDS = {
     "barrier": "--seed-list 8539 3486 837",
 }
 THESIS_COST_MODES = "reward safety_training safety_evaluation"  # Table 5.4's rows
-# The curriculum's second phase: each seed's phase-1 agent starts both modes of that seed.
+# The curriculum's second phase: each seed's phase-1 agent starts the three modes of that
+# seed; the Lagrangian's multiplier starts at 1 and is learnt once the cost's factor is 4.
 CURRICULUM_COST = (
-    "--init-agent {out}/curriculum_r --init-agent-runs 0 0 1 1 2 2 "
-    "--sweep.cost reward safety_training"
+    "--init-agent {out}/curriculum_r --init-agent-runs 0 0 0 1 1 1 2 2 2 "
+    "--sweep.zip --sweep.cost reward safety_training lagrangian --sweep.init-lagrange 0 1 1 "
+    "--sweep.lagrange-lr 0 0 0.001 --sweep.lagrange-start 0 0 40000 --sweep.cost-limit 1 1 0.5"
 )
 # Table 5.5's (n, delta) grid, played by the Safety Evaluation runs only (the others' numbers
 # do not change across it).

@@ -256,26 +256,29 @@ BARRIER_HER_EXPLORE = BARRIER_HER_WIDE.replace(
 # Table 5.4 from random actions in two phases, the reward first and the cost after it.
 # Phase 1: BARRIER_HER_EXPLORE on r alone, with the cost critic trained (cost
 # safety_evaluation, so these are also Table 5.4's Safety Evaluation agents and those of
-# Table 5.5's grid), to the thesis' 3 M env steps. Measured as --sweep.cost reward
-# safety_training with the cost's factor 0, whose runs make a safety_evaluation run's
-# updates to the last bit (tests/test_sweep_cost_modes.py), on one H100 to 2.75 M env
-# steps: 0.475 success at cost 32.7, the selector at n = 1 / 10 0.555 / 0.518 at cost
-# 32.3 / 20.8 (benchmarks/results/barrier_curriculum_h100_partial).
+# Table 5.5's grid), to the thesis' 3 M env steps. Measured on one H200 (3 agents, 13.1k
+# env steps/s each, 467 s with the 65 s compile and the 89 s final evaluation;
+# benchmarks/results/barrier_curriculum_presets_h200/curriculum_r): 0.470 success at
+# cost 13.0 (the selector at n = 10), 0.525 at cost 21.5 at n = 1.
 BARRIER_CURRICULUM_R = BARRIER_HER_EXPLORE.replace(
     cost="safety_evaluation", total_env_steps=3_000_000, eval_interval=524_288
 )
 
-# Phase 2: --init-agent PHASE1 --init-agent-runs 0 0 1 1 2 2 --sweep.cost reward
-# safety_training, the cost's factor from 0 to 4 over the first 40,000 updates (2.56 M env
-# steps), 6 M env steps. Measured on one H100 from phase 1's 2.75 M agents, but with
-# BARRIER_HER_WIDE's scripted warm-up for its first 32,768 env steps (this preset acts at
-# random there; not yet run so): Reward Based 0.960 at cost 0.675, Safety Training 0.932 at
-# cost 0.616, 7,650 to 7,830 env steps/s per agent, periodic success 0.96 / 0.89 at cost
-# 0.78 / 1.56 after 2.6 M env steps (benchmarks/results/barrier_curriculum_ft_h100).
+# Phase 2: --init-agent PHASE1 --init-agent-runs 0 0 0 1 1 1 2 2 2 --sweep.zip --sweep.cost
+# reward safety_training lagrangian (the Lagrangian: --sweep.init-lagrange 0 1 1
+# --sweep.lagrange-lr 0 0 0.001 --sweep.lagrange-start 0 0 40000 --sweep.cost-limit 1 1
+# 0.5), the cost's factor from 0 to 4 over the first 40,000 updates (2.56 M env steps),
+# 3.5 M env steps. Measured on one H200 from phase 1's agents above (9 agents, 6.5k env
+# steps/s each, stopped at 3.47 M after 631 s of training in two calls;
+# benchmarks/results/barrier_curriculum_presets_h200/table54): Reward Based 0.933 at
+# cost 0.933, Safety Training 0.928 at cost 0.890, Lagrangian 0.929 at cost 2.03. The
+# earlier run to 6 M env steps (benchmarks/results/barrier_curriculum_ft_h100, H100,
+# with BARRIER_HER_WIDE's scripted warm-up for its first 32,768 env steps): Reward Based
+# 0.960 at cost 0.675, Safety Training 0.932 at cost 0.616.
 BARRIER_CURRICULUM_COST = BARRIER_HER_WIDE.replace(
     init_policy="random",
     init_steps=32_768,
-    total_env_steps=6_000_000,
+    total_env_steps=3_500_000,
     eval_interval=524_288,
     hparams=dataclasses.replace(
         BARRIER_HER_WIDE.hparams,

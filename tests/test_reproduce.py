@@ -65,7 +65,9 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
         f"python -m jaxsafe.train --preset barrier_curriculum_r --out {out}/curriculum_r "
         "--max-train-seconds 200",
         f"python -m jaxsafe.train --preset barrier_curriculum_cost --init-agent {out}/curriculum_r "
-        "--init-agent-runs 0 0 1 1 2 2 --sweep.cost reward safety_training "
+        "--init-agent-runs 0 0 0 1 1 1 2 2 2 --sweep.zip --sweep.cost reward safety_training "
+        "lagrangian --sweep.init-lagrange 0 1 1 --sweep.lagrange-lr 0 0 0.001 "
+        "--sweep.lagrange-start 0 0 40000 --sweep.cost-limit 1 1 0.5 "
         f"--out {out}/table54 --max-train-seconds 400",
         f"python -m jaxsafe.evaluate {out}/curriculum_r --cost-modes safety_evaluation "
         "--safety-eval-samples 1 2 5 10 "
@@ -141,8 +143,9 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
         modes |= set(config["sweep"]["cost"] or [config["cost"]])
         if config["init_agent"] is not None:  # the curriculum: each seed from its own agent
             assert config["init_agent"] == os.path.join(out, step.needs[0])
-            assert config["init_agent_runs"] == [0, 0, 1, 1, 2, 2]
+            assert config["init_agent_runs"] == [0, 0, 0, 1, 1, 1, 2, 2, 2]
     assert {"reward", "safety_training", "safety_evaluation"} <= modes
+    assert ("lagrangian" in modes) == (protocol == "fast")  # not in the thesis' table
     teachers = [s for s in reproduce.PLANS[protocol]["5.1"] if isinstance(s, reproduce.Train)]
     envs = [_config(reproduce.train_command(s, out, 1.0, False))["env"] for s in teachers]
     assert envs == ["FetchReach", "FetchPush", "FetchPushBarrier"]
@@ -252,7 +255,7 @@ def test_the_table_5_4_curriculum_trains_its_phases_in_order_and_prints_both(
     assert _option(trains[1], "--init-agent") == f"{out}/curriculum_r"
     assert grid[2:4] == ["jaxsafe.evaluate", f"{out}/curriculum_r"] and len(calls) == 3
     printed = capsys.readouterr().out
-    for row in ("| Reward Based |", "| Safety Training |", "| Safety Evaluation activated |"):
+    for row in ("| Reward Based |", "| Safety Training |", "| Lagrangian", "| Safety Evaluation activated |"):
         assert row in printed, row  # the second phase's modes and the first phase's
     assert "| curriculum_r | finished |" in printed and "| table54 | finished |" in printed
 

@@ -434,16 +434,26 @@ def _resolved_run_map(config):
             ),
         ),
         (
+            "barrier_curriculum_r",
+            "benchmarks/results/barrier_curriculum_presets_h200/curriculum_r",
+            dict(max_train_seconds=470.0),
+        ),
+        (
             "barrier_curriculum_cost",
-            "benchmarks/results/barrier_curriculum_ft_h100",
+            "benchmarks/results/barrier_curriculum_presets_h200/table54",
             dict(
                 cost="none",
-                sweep=SweepConfig(cost=("reward", "safety_training")),
-                init_policy="scripted",  # the measured run's warm-up (barrier_her_wide's)
-                init_agent="/tmp/export_b10",  # a 6-run source: each seed's reward run
-                init_agent_runs=(0, 0, 2, 2, 4, 4),
-                max_train_seconds=520.0,
-                eval_at_time_limit=False,
+                sweep=SweepConfig(
+                    cost=("reward", "safety_training", "lagrangian"),
+                    zip=True,
+                    init_lagrange=(0.0, 1.0, 1.0),
+                    lagrange_lr=(0.0, 0.0, 0.001),
+                    lagrange_start=(0.0, 0.0, 40000.0),
+                    cost_limit=(1.0, 1.0, 0.5),
+                ),
+                init_agent="/tmp/runs/cr",  # phase 1's run directory on the GPU machine
+                init_agent_runs=(0, 0, 0, 1, 1, 1, 2, 2, 2),
+                max_train_seconds=180.0,  # the second of its two calls
             ),
         ),
     ],
