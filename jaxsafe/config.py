@@ -247,6 +247,14 @@ class TrainConfig:
         return "per_run" if self.sweep.cost else self.agent.cost
 
     @property
+    def imitates_teacher(self) -> bool:
+        """Some run has ``imitation_weight > 0`` (``--hparams`` or ``--sweep``): the replay
+        then stores the teacher's action and confidence at s_t for the actor's imitation
+        term (``jaxsafe.algos.common.imitation_loss``)."""
+        values = list(self.sweep.imitation_weight) or [self.hparams.imitation_weight or 0.0]
+        return any(v > 0 for v in values)
+
+    @property
     def run_seeds(self) -> tuple[int, ...]:
         """The seeds of the agents: ``seed_list`` or ``seed, seed + 1, ...``."""
         if self.seed_list:

@@ -287,6 +287,12 @@ def validate_flat(fields: dict[str, Any]) -> None:
             "episode's own goal and is not recomputed for a relabelled one; use --her none "
             "with a teacher, or train without --teacher"
         )
+    weights = [w for w in (config.hparams.imitation_weight, *config.sweep.imitation_weight) if w]
+    if weights and config.teacher is None:
+        raise ValueError(
+            f"imitation_weight {' '.join(f'{w:g}' for w in weights)} needs --teacher RUN (the "
+            "term imitates the teacher's actions); leave it at 0 without a teacher"
+        )
     if config.pixels and config.episode_replay:
         raise ValueError(
             f"her={config.her!r} / n_step={config.n_step} apply to the state agents only "
@@ -343,6 +349,7 @@ _HPARAM_RANGES = {
     "cost_scale_ramp": ("must be >= 0 (gradient updates)", lambda v: v >= 0.0),
     "cost_entropy": ("must be in [0, 1] (the entropy term's weight)", lambda v: 0.0 <= v <= 1.0),
     "pr_alpha": ("must be in [0, 1] (the Preference-Reward alpha)", lambda v: 0.0 <= v <= 1.0),
+    "imitation_weight": ("must be >= 0 (the teacher-imitation term's weight)", lambda v: v >= 0.0),
 }
 
 

@@ -104,6 +104,7 @@ def build_replay(
         spec.observation_fn,
         teacher=config.teacher.run is not None,
         episode_step=config.replay.episode_replay,
+        imitation=config.imitates_teacher,
     )
     if config.replay.episode_replay:
         return her.make_goal_replay(
@@ -139,11 +140,17 @@ def observation_dim(env, observation_fn=flatten_obs) -> int:
 
 
 def example_transition(
-    env, observation_fn=flatten_obs, *, teacher: bool = False, episode_step: bool = False
+    env,
+    observation_fn=flatten_obs,
+    *,
+    teacher: bool = False,
+    episode_step: bool = False,
+    imitation: bool = False,
 ) -> Transition:
     """A zero :class:`Transition` with the per-transition shapes/dtypes of the buffer
     (``teacher_alpha`` stored only with a ``teacher``, ``episode_step`` only with
-    ``episode_step``)."""
+    ``episode_step``, ``teacher_action`` and ``teacher_confidence`` only with
+    ``imitation``)."""
     state = jax.eval_shape(env.reset, jax.ShapeDtypeStruct((2,), jnp.uint32))
     obs = jax.eval_shape(observation_fn, state.obs)
     zeros_obs = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), obs)
@@ -160,6 +167,8 @@ def example_transition(
         next_obs=zeros_obs,
         teacher_alpha=scalar if teacher else None,
         episode_step=jnp.zeros((), jnp.int32) if episode_step else None,
+        teacher_action=jnp.zeros((env.action_size,), jnp.float32) if imitation else None,
+        teacher_confidence=scalar if imitation else None,
     )
 
 
@@ -248,6 +257,7 @@ def make_train_parts(
             "jaxsafe.program.load_teacher, or build with jaxsafe.program.make_train_parts)"
         )
     teacher_model, teacher_ensemble = teacher if config.teacher.run is not None else (None, None)
+    imitation = config.imitates_teacher
 
     num_envs = config.env.num_envs
     update_every = config.schedule.update_every
@@ -372,8 +382,13 @@ def make_train_parts(
         env_state = step_envs(state.env, action)
         teacher_reward = jnp.zeros((num_envs,), jnp.float32)
         teacher_alpha, teacher_state = None, state.teacher
+        teacher_action = teacher_confidence = None
         if teacher_model is not None:
             teacher_reward, teacher_alpha, teacher_state = teach(state, env_state, action)
+        if imitation:  # the teacher's action at s_t, for the actor's imitation term
+            teacher_action, teacher_confidence = jax.vmap(
+                lambda o: pr.imitation_target(teacher_model, state.teacher.ensemble, o)
+            )(flatten_obs(state.env.obs))
         transition = Transition(
             obs=obs,
             action=action,
@@ -385,6 +400,8 @@ def make_train_parts(
             next_obs=observation_fn(env_state.final_obs),
             teacher_alpha=teacher_alpha,
             episode_step=state.env.step_count.astype(jnp.int32) if episode_replay else None,
+            teacher_action=teacher_action,
+            teacher_confidence=teacher_confidence,
         )
         replay_state = replay.add(state.replay, transition)
         episodes = state.episodes.record(

@@ -108,6 +108,16 @@ def pick_member(actions: jax.Array, key: PRNGKey) -> jax.Array:
     return actions[jax.random.randint(key, (), 0, actions.shape[0])]
 
 
+def imitation_target(
+    model: TeacherModel, teacher: EnsembleTeacher, obs: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The members' mean action and their :func:`confidence` at one state: float32[O] ->
+    (float32[A], float32[]), the target of the actor's imitation term
+    (``jaxsafe.algos.common.imitation_loss``)."""
+    actions = member_actions(model, teacher, obs)
+    return jnp.mean(actions, axis=0), confidence(actions)
+
+
 def teacher_reward(
     action: jax.Array, teacher_action: jax.Array, teacher_confidence: jax.Array
 ) -> jax.Array:

@@ -36,6 +36,11 @@ class Transition(NamedTuple):
         discount: float32[], the discount of the bootstrap term of a sampled n-step
             transition, ``gamma ** n_eff``; None (the critic uses ``gamma``) otherwise.
             Never stored in the buffer.
+        teacher_action: float32[A], the teacher members' mean action at s_t, or None
+            (not stored) unless a run of the program imitates the teacher
+            (``imitation_weight > 0``).
+        teacher_confidence: float32[], the members' confidence at s_t (stored with
+            ``teacher_action``).
     """
 
     obs: Any
@@ -49,3 +54,5 @@ class Transition(NamedTuple):
     teacher_alpha: Any = None
     episode_step: Any = None
     discount: Any = None
+    teacher_action: Any = None
+    teacher_confidence: Any = None

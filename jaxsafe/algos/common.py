@@ -29,6 +29,7 @@ import optax
 from flax import struct
 
 from jaxsafe import networks as nets
+from jaxsafe import teacher as teacher_lib
 from jaxsafe.algos import safety
 from jaxsafe.algos.hyperparams import COST_MODES, LAGRANGE_MODES, PER_RUN, SELECTOR_MODES
 from jaxsafe.envs.base import flatten_obs
@@ -60,11 +61,14 @@ class ActorAux(NamedTuple):
         log_prob: float32[B], ``log pi(a|s)`` of the reparameterised sample.
         q_pi: float32[B], ``min(Q1, Q2)(s, a)``.
         cost_q_pi: float32[B], ``max(QC1, QC2)(s, a)`` (zeros without cost critic).
+        imitation_error: float32[B], :func:`imitation_loss`'s per-sample error, or None
+            without a teacher-imitation target.
     """
 
     log_prob: jax.Array
     q_pi: jax.Array
     cost_q_pi: jax.Array
+    imitation_error: Any = None
 
 
 
@@ -236,6 +240,8 @@ def apply_actor_step(
     metrics["train/entropy"] = -jnp.mean(actor_aux.log_prob)
     metrics["train/q_pi_mean"] = jnp.mean(actor_aux.q_pi)
     metrics["train/alpha"] = alpha
+    if actor_aux.imitation_error is not None:
+        metrics["train/imitation_error"] = jnp.mean(actor_aux.imitation_error)
 
     loss, grad = jax.value_and_grad(alpha_loss)(state.log_alpha.params, actor_aux.log_prob)
     log_alpha = apply_gradients(alpha_tx, state.log_alpha, grad, hparams.alpha_lr)
@@ -368,6 +374,38 @@ def actor_objective(
         if config.lagrange_normalize:
             per_sample = per_sample / (1.0 + penalty)
     return jnp.mean(per_sample)
+
+
+def imitation_target(batch: Transition, hparams) -> tuple | None:
+    """``(teacher_action [B, A], teacher_confidence [B], imitation_weight [])`` of a batch
+    that carries the teacher's actions (:func:`imitation_loss`), else None."""
+    if batch.teacher_action is None:
+        return None
+    return batch.teacher_action, batch.teacher_confidence, hparams.imitation_weight
+
+
+def imitation_loss(mu: jax.Array, q_pi: jax.Array, target) -> tuple[jax.Array, jax.Array]:
+    """The teacher-imitation term of the actor loss and its per-sample error.
+
+    ``w * mean|Q(s, a)| * mean_b(e_b)`` with ``e = c * mean((tanh(mu)[:3] - a_T[:3])^2) /
+    4`` (:func:`jaxsafe.teacher.teacher_reward` of the student's mean action, in [0, 1]),
+    ``a_T`` the teacher members' mean action and ``c`` their confidence at s_t. The
+    factor ``mean|Q|`` (without gradient) puts ``w`` on the scale of the Q term, so ``w =
+    1`` weighs imitation about as much as the critic whatever the task's reward scale
+    (the normalisation of TD3+BC); ``w = 0`` leaves the loss as it was.
+
+    Args:
+        mu: float32[B, A], the actor's pre-tanh mean.
+        q_pi: float32[B], the Q term of the actor loss.
+        target: :func:`imitation_target`'s tuple.
+
+    Returns:
+        ``(loss [], error [B])``.
+    """
+    teacher_action, confidence, weight = target
+    error = teacher_lib.teacher_reward(jnp.tanh(mu), teacher_action, confidence)
+    scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(q_pi)))
+    return weight * scale * jnp.mean(error), error
 
 
 def cost_scale_at(hparams, update_step: jax.Array) -> jax.Array:

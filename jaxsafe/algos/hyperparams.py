@@ -142,6 +142,12 @@ HYPERPARAMETERS: tuple[Hyperparameter, ...] = (
         "once).",
     ),
     Hyperparameter(
+        "imitation_weight", 0.0, "Weight of the teacher-imitation term in the actor loss (a "
+        "jaxsafe extension, needs --teacher): w * mean|Q| * mean(c * mean((tanh(mu)[:3] - "
+        "a_T[:3])^2) / 4), with a_T the teacher members' mean action and c their confidence at "
+        "s_t. 0: the thesis' actor loss (the teacher acts through the Preference Reward only).",
+    ),
+    Hyperparameter(
         "autoencoder_lr", 1e-5, "Adam learning rate of the SAC-AE reconstruction step (pixel "
         "agents only; SPEC C.2: 1e-5).", pixel_only=True,
     ),

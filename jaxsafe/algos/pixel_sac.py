@@ -85,6 +85,8 @@ from jaxsafe.algos.common import (
     apply_target_step,
     cost_scale_at,
     eval_action,
+    imitation_loss,
+    imitation_target,
     init_learner,
     make_adam,
     make_alpha_loss,
@@ -219,8 +221,11 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         robot,
         key,
         cost_scale=1.0,
+        imitation=None,
     ):
-        """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` on detached features."""
+        """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` on detached features,
+        plus the teacher-imitation term with an ``imitation`` target
+        (:func:`jaxsafe.algos.common.imitation_loss`)."""
         features, robot_features = jax.lax.stop_gradient(
             encode(critic_params["encoder"], pixels, robot)
         )
@@ -234,7 +239,11 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
         loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier, cost_scale)
-        aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
+        error = None
+        if imitation is not None:
+            term, error = imitation_loss(mu, q_pi, imitation)
+            loss = loss + term
+        aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi, imitation_error=error)
         return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
     alpha_loss = make_alpha_loss(target_entropy)
@@ -391,6 +400,7 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
             None if obs_views.robot is None else obs_views.robot[0],
             key_actor,
             cost_scale,
+            imitation_target(batch, hparams),
         )
         actor, log_alpha, lagrange = apply_actor_step(
             config,

@@ -86,6 +86,8 @@ from jaxsafe.algos.common import (
     as_flat_obs,
     cost_scale_at,
     eval_action,
+    imitation_loss,
+    imitation_target,
     init_learner,
     make_adam,
     make_alpha_loss,
@@ -199,22 +201,36 @@ def make_sac(config: SACConfig) -> Agent:
         return safety.twin_mse(cost_q, target), {"q": cost_q, "target": target}
 
     def actor_loss(
-        actor_params, critic_params, cost_critic_params, alpha, multiplier, obs, key, cost_scale=1.0
+        actor_params,
+        critic_params,
+        cost_critic_params,
+        alpha,
+        multiplier,
+        obs,
+        key,
+        cost_scale=1.0,
+        imitation=None,
     ):
         """``mean(a log pi - min Q (+ max QC | + lambda max QC))`` (SPEC C.2/C.3).
 
         ``+ max QC`` for ``safety_training``, ``+ lambda max QC`` for ``lagrangian``
         (optionally over ``1 + lambda``) and ``per_run`` (never normalised), the cost
-        term times ``cost_scale`` (:func:`cost_scale_at`).
+        term times ``cost_scale`` (:func:`cost_scale_at`); plus the teacher-imitation term
+        with an ``imitation`` target (:func:`jaxsafe.algos.common.imitation_loss`).
         """
-        action, log_prob = sample_action(actor_params, obs, key)
+        mu, log_std = actor_apply(actor_params, obs)
+        action, log_prob = nets.sample_tanh_gaussian(mu, log_std, key)
         q_pi = jnp.min(q_values(critic_params, obs, action), axis=0)
         if use_cost_critic:
             cost_q_pi = jnp.max(cost_critic_apply(cost_critic_params, obs, action), axis=0)
         else:
             cost_q_pi = jnp.zeros_like(q_pi)
         loss = actor_objective(config, alpha, log_prob, q_pi, cost_q_pi, multiplier, cost_scale)
-        aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi)
+        error = None
+        if imitation is not None:
+            term, error = imitation_loss(mu, q_pi, imitation)
+            loss = loss + term
+        aux = ActorAux(log_prob=log_prob, q_pi=q_pi, cost_q_pi=cost_q_pi, imitation_error=error)
         return loss, jax.tree.map(jax.lax.stop_gradient, aux)
 
     alpha_loss = make_alpha_loss(target_entropy)
@@ -362,6 +378,7 @@ def make_sac(config: SACConfig) -> Agent:
                 batch.obs,
                 key_actor,
                 cost_scale,
+                imitation_target(batch, hparams),
             )
             actor, log_alpha, lagrange = apply_actor_step(
                 config,
