@@ -235,7 +235,12 @@ COMMITTED_TABLES = sorted(ROOT.glob("benchmarks/results/*/table54.json"))
 
 @pytest.mark.parametrize("written", COMMITTED_TABLES, ids=lambda p: p.parent.name)
 def test_the_committed_tables_are_what_the_printer_makes_of_their_runs(written, tmp_path):
-    # docs/results.md quotes these files: their rows must still come from the committed runs.
+    # docs/results.md quotes these files: their rows must still come from the committed runs
+    # (the run beside the file, or the runs inside its folder, e.g. a curriculum's phases).
     out = tmp_path / "table54.json"
-    assert table54.main([str(written.parent), "--out", str(out)]) == 0
+    folder = written.parent
+    runs = [folder] if (folder / "final.json").exists() else sorted(
+        p.parent for p in folder.glob("*/final.json"))  # fmt: skip
+    assert runs, f"{folder}: no final.json beside table54.json or in its subfolders"
+    assert table54.main([*map(str, runs), "--out", str(out)]) == 0
     assert json.loads(out.read_text()) == json.loads(written.read_text())
