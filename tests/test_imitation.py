@@ -145,6 +145,28 @@ def test_a_pixel_student_imitates_from_its_state_part(teacher_run):
     assert 0.0 < float(metrics["train/imitation_error"]) < 1.0
 
 
+def test_a_resumed_imitation_run_equals_the_uninterrupted_one(teacher_run, tmp_path):
+    """The teacher's stored actions and confidences go through a checkpoint and back."""
+    from jaxsafe.checkpoint import Checkpointer
+    from tests.test_loop import assert_trees_close
+
+    program = program_lib.build(_student(teacher_run, sweep=SweepConfig(imitation_weight=(0.0, 4.0))))
+    straight = program.sweep.init(program.keys, program.hparams)
+    for _ in range(3):
+        straight, straight_metrics = program.sweep.train_chunk(straight)
+    state = program.sweep.init(program.keys, program.hparams)
+    state, _ = program.sweep.train_chunk(state)
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    checkpointer.save(int(state.env_steps.value()), state, {})
+    del state
+    state, _ = checkpointer.restore(program.sweep.abstract_state(program.keys, program.hparams))
+    assert state.replay.data.teacher_action is not None
+    for _ in range(2):
+        state, metrics = program.sweep.train_chunk(state)
+    assert_trees_close(state, straight, rtol=0, atol=0)
+    np.testing.assert_array_equal(metrics["train/imitation_error"], straight_metrics["train/imitation_error"])
+
+
 def test_bad_weights_are_refused(teacher_run):
     with pytest.raises(ValueError, match="imitation_weight 2 needs --teacher RUN"):
         tiny_train_config(hparams=HyperparamsConfig(imitation_weight=2.0))
