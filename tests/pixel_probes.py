@@ -94,3 +94,18 @@ class PixelPointReach:
             step_count=jnp.where(done, 0, nxt.step_count),
             key=jax.tree.map(pick, fresh.key, nxt.key),
         )
+
+
+def pixel_student_config(teacher_run: str, **hparams):
+    """DrQ + robot on :class:`PixelPointReach`, tiny networks, guided by member 2 of the
+    state teacher ``teacher_run`` (the teacher tests' pixel student), with these traced
+    hyper-parameters (``HyperparamsConfig`` fields)."""
+    from jaxsafe.config import HyperparamsConfig, TrainConfig
+
+    return TrainConfig.from_flat(
+        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
+        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
+        total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,
+        init_steps=16, chunk_length=10, eval_interval=0, teacher=teacher_run,
+        teacher_members=(2,), hparams=HyperparamsConfig(gamma=0.9, **hparams),
+    )  # fmt: skip

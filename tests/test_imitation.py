@@ -120,16 +120,9 @@ def test_the_term_brings_the_actor_to_the_teacher(teacher_run):
 def test_a_pixel_student_imitates_from_its_state_part(teacher_run):
     """DrQ on the pixel probe: the replay keeps the one-member teacher's action for the
     state entries of each stored step (confidence 1), and the actor's update reads it."""
-    from jaxsafe.config import TrainConfig
-    from tests.pixel_probes import PixelPointReach
+    from tests.pixel_probes import PixelPointReach, pixel_student_config
 
-    config = TrainConfig.from_flat(
-        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
-        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
-        total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,
-        init_steps=16, chunk_length=10, eval_interval=0, teacher=teacher_run,
-        teacher_members=(2,), hparams=HyperparamsConfig(gamma=0.9, imitation_weight=1.0),
-    )  # fmt: skip
+    config = pixel_student_config(teacher_run, imitation_weight=1.0)
     model, one = program_lib.load_teacher(teacher_run, members=[2])
     env = PixelPointReach(cost_center=None)
     parts = program_lib.make_train_parts(config, env, teacher=(model, one))

@@ -428,16 +428,9 @@ def test_cli_student_with_teacher_logs_and_reevaluates(teacher_run, tmp_path):
 def test_pixel_student_gets_the_teachers_reward_for_the_state_part(teacher_run):
     """DrQ on the pixel probe with a one-member state teacher: the stored r_teacher of the
     newest env step is the teacher's for the state entries of the env's final_obs."""
-    from jaxsafe.config import HyperparamsConfig, TrainConfig
-    from tests.pixel_probes import PixelPointReach
+    from tests.pixel_probes import PixelPointReach, pixel_student_config
 
-    config = TrainConfig.from_flat(
-        env="tests.pixel_probes:PixelPointReach", algo="drq", pixels=True, network="modern",
-        feature_dim=8, hidden_dims=(16,), robot_hidden_dims=(8,), num_envs=4,
-        total_env_steps=80, batch_size=8, replay_capacity=400, updates_per_iteration=1,
-        init_steps=16, chunk_length=10, eval_interval=0, teacher=teacher_run,
-        teacher_members=(2,), hparams=HyperparamsConfig(gamma=0.9, pr_alpha=0.5),
-    )
+    config = pixel_student_config(teacher_run, pr_alpha=0.5)
     # The probe's state part is PointReach's: the state teacher applies (the env names
     # differ, so the teacher is handed over instead of loaded with the name check).
     model, one = program_lib.load_teacher(teacher_run, members=[2])
