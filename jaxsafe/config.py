@@ -42,7 +42,7 @@ from typing import Annotated, Any
 import tyro
 
 from jaxsafe.algos.hyperparams import STATE_DEFAULTS, USER_HYPERPARAMETERS, CostMode
-from jaxsafe.config_checks import RunMapChoice, validate_flat
+from jaxsafe.config_checks import RunMapChoice, imitation_weights, validate_flat
 from jaxsafe.config_groups import (
     AgentConfig,
     CheckpointConfig,
@@ -251,8 +251,7 @@ class TrainConfig:
         """Some run has ``imitation_weight > 0`` (``--hparams`` or ``--sweep``): the replay
         then stores the teacher's action and confidence at s_t for the actor's imitation
         term (``jaxsafe.algos.common.imitation_loss``)."""
-        values = list(self.sweep.imitation_weight) or [self.hparams.imitation_weight or 0.0]
-        return any(v > 0 for v in values)
+        return bool(imitation_weights(self.hparams.imitation_weight, self.sweep.imitation_weight))
 
     @property
     def run_seeds(self) -> tuple[int, ...]:

@@ -146,6 +146,14 @@ def merge_env_options(base: tuple[str, ...], given: tuple[str, ...]) -> tuple[st
     return (*merged, *(item for name, item in latest.items() if name not in known))
 
 
+def imitation_weights(hparam: float | None, sweep: tuple[float, ...] | list[float]) -> list[float]:
+    """The non-zero teacher-imitation weights of a program's runs: the ``--sweep`` values
+    where there are some, else the ``--hparams`` value (unset = 0). The one rule behind
+    ``TrainConfig.imitates_teacher`` and the ``--teacher`` check."""
+    values = list(sweep) or [hparam or 0.0]
+    return [float(v) for v in values if v]
+
+
 def validate_flat(fields: dict[str, Any]) -> None:
     """Eager checks of a run config with precise messages (STYLE 2). Raises ValueError.
 
@@ -287,7 +295,7 @@ def validate_flat(fields: dict[str, Any]) -> None:
             "episode's own goal and is not recomputed for a relabelled one; use --her none "
             "with a teacher, or train without --teacher"
         )
-    weights = [w for w in (config.hparams.imitation_weight, *config.sweep.imitation_weight) if w]
+    weights = imitation_weights(config.hparams.imitation_weight, config.sweep.imitation_weight)
     if weights and config.teacher is None:
         raise ValueError(
             f"imitation_weight {' '.join(f'{w:g}' for w in weights)} needs --teacher RUN (the "

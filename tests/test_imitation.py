@@ -165,3 +165,10 @@ def test_bad_weights_are_refused(teacher_run):
         tiny_train_config(hparams=HyperparamsConfig(imitation_weight=2.0))
     with pytest.raises(ValueError, match=r"--sweep.imitation-weight -1: imitation_weight must be >= 0"):
         _student(teacher_run, sweep=SweepConfig(imitation_weight=(0.0, -1.0)))
+    # the sweep's values are the runs' weights: a swept 0 0 over --hparams 2 stores nothing
+    # and needs no teacher (one rule for both, config_checks.imitation_weights)
+    zeros = tiny_train_config(
+        hparams=HyperparamsConfig(imitation_weight=2.0), sweep=SweepConfig(imitation_weight=(0.0, 0.0))
+    )
+    assert not zeros.imitates_teacher
+    assert _student(teacher_run, sweep=SweepConfig(imitation_weight=(0.0, 3.0))).imitates_teacher
