@@ -23,8 +23,10 @@ per alpha, from its final.json runs of that alpha (``grid.pr_alpha``), labelled
 ``DIR#pr_alpha=A``; a ``--sweep.cost`` program (several cost modes in one directory, e.g.
 Table 5.6's Reward Based and Safety Training DrQ students) one row per cost mode, from
 its runs of that mode (``cost_mode``), labelled ``DIR#cost=MODE``; a program with both one
-row per mode and alpha (``DIR#cost=MODE,pr_alpha=A``). Such a row's wall-clock is the
-whole program's. A constant alpha of 0 counts as
+row per mode and alpha (``DIR#cost=MODE,pr_alpha=A``); a ``--sweep.imitation-weight``
+program one row per weight (``DIR#imitation_weight=W``), the rows with the actor's
+imitation term (not in the thesis) labelled ``α = A, imitation W``. Such a row's
+wall-clock is the whole program's. A constant alpha of 0 counts as
 "no teacher": r_pr = r_env, and such a run trains as one without a teacher up to float
 rounding (tests/test_teacher.py), so a teacher / no-teacher pair can be one program.
 """
@@ -109,9 +111,14 @@ def _number(value: float) -> str:
 
 def teacher_label(config: dict[str, Any]) -> str:
     """How a run used the Preference Reward: ``no teacher``, ``α = 0.5``, ``adaptive α``
-    (reward_based with the thesis' R_min -20; another R_min is named) or ``steps-based α``."""
+    (reward_based with the thesis' R_min -20; another R_min is named) or ``steps-based α``,
+    followed by ``, imitation W`` where the actor imitates the teacher with weight W."""
     if not config.get("teacher"):
         return "no teacher"
+    return _alpha_label(config) + _imitation_label(config)
+
+
+def _alpha_label(config: dict[str, Any]) -> str:
     schedule = config.get("pr_alpha_schedule", "constant")
     if schedule == "constant":
         alpha = float(config.get("pr_alpha", 1.0))
@@ -120,6 +127,13 @@ def teacher_label(config: dict[str, Any]) -> str:
         r_min = float(config.get("pr_reward_min", THESIS_R_MIN))
         return "adaptive α" + ("" if r_min == THESIS_R_MIN else f" (R_min {r_min:g})")
     return f"{schedule.replace('_', '-')} α"
+
+
+def _imitation_label(config: dict[str, Any]) -> str:
+    """``, imitation W`` for a run with the actor's teacher-imitation term (not in the
+    thesis), else nothing."""
+    weight = float((config.get("hparams") or {}).get("imitation_weight") or 0.0)
+    return f", imitation {weight:g}" if weight > 0 else ""
 
 
 def _key_5_2(config: dict[str, Any]) -> Key:
@@ -191,8 +205,8 @@ class Table:
         ]
         if swept:  # a row per program, cost mode or alpha: other sweeps' runs not told apart
             return (
-                f"a sweep over {', '.join(swept)} (only --sweep.cost and --sweep.pr-alpha are "
-                "split into rows)"
+                f"a sweep over {', '.join(swept)} (only --sweep.cost, --sweep.pr-alpha and "
+                "--sweep.imitation-weight are split into rows)"
             )
         return None
 
@@ -254,19 +268,24 @@ def _settings(config: dict[str, Any], info: dict[str, Any]) -> dict[str, Any]:
     return {field: config.get(field) for field in fields} | {"seeds": seeds}
 
 
-SPLIT_SWEEPS = ("cost", "pr_alpha")
-"""The sweeps whose programs are split into one row per value (cost mode, alpha)."""
+GRID_SPLITS = ("pr_alpha", "imitation_weight")
+"""The swept hyper-parameters whose programs are split into one row per value (each
+final.json run names its value in ``grid``)."""
+SPLIT_SWEEPS = ("cost", *GRID_SPLITS)
+"""The sweeps whose programs are split into one row per value (cost mode, alpha,
+imitation weight)."""
 
 
 def _row_values(config: dict[str, Any]) -> list[dict[str, Any]]:
-    """``[{"cost": mode, "pr_alpha": alpha}]`` of each row of a program, cost mode major
-    (only the swept ones; ``[{}]`` for a program that sweeps neither)."""
+    """``[{"cost": mode, "pr_alpha": alpha, "imitation_weight": w}]`` of each row of a
+    program, cost mode major (only the swept ones; ``[{}]`` for a program that sweeps none)."""
     sweep = config.get("sweep") or {}
     values: list[dict[str, Any]] = [{}]
     if sweep.get("cost"):
         values = [{"cost": mode} for mode in sweep["cost"]]
-    if sweep.get("pr_alpha"):
-        values = [v | {"pr_alpha": float(a)} for v in values for a in sweep["pr_alpha"]]
+    for name in GRID_SPLITS:
+        if sweep.get(name):
+            values = [v | {name: float(a)} for v in values for a in sweep[name]]
     return values
 
 
@@ -279,7 +298,13 @@ def sweep_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
         return [config]
     sweep = config["sweep"]
     emptied = sweep | {name: [] for name in SPLIT_SWEEPS if name in sweep}
-    return [config | v | {"sweep": emptied} for v in values]
+    rows = []
+    for v in values:
+        row = config | {k: x for k, x in v.items() if k != "imitation_weight"}
+        if "imitation_weight" in v:  # a hyper-parameter without a flat field of its own
+            row["hparams"] = (config.get("hparams") or {}) | {"imitation_weight": v["imitation_weight"]}
+        rows.append(row | {"sweep": emptied})
+    return rows
 
 
 def _in_row(entry: dict[str, Any], values: dict[str, Any]) -> bool:
@@ -310,7 +335,7 @@ def split_sweeps(run: rundirs.RunDir) -> list[rundirs.RunDir]:
             if not entries:
                 sweep = run.config["sweep"]
                 wanted = " and ".join(
-                    f"cost mode {v}" if name == "cost" else f"grid pr_alpha {v:g}"
+                    f"cost mode {v}" if name == "cost" else f"grid {name} {v:g}"
                     for name, v in values.items()
                 )
                 listed = ", ".join(f"{name} {list(sweep[name])}" for name in values)
@@ -320,7 +345,7 @@ def split_sweeps(run: rundirs.RunDir) -> list[rundirs.RunDir]:
                 )
             final = final | {"runs": entries}
         label = ",".join(
-            f"cost={v}" if name == "cost" else f"pr_alpha={v:g}" for name, v in values.items()
+            f"cost={v}" if name == "cost" else f"{name}={v:g}" for name, v in values.items()
         )
         path = f"{os.path.normpath(run.path)}#{label}"
         parts.append(dataclasses.replace(run, path=path, config=config, final=final))

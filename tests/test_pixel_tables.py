@@ -315,6 +315,32 @@ def test_a_sweep_cost_program_gives_a_row_per_cost_mode(tmp_path, capsys):
     assert "has no run with cost mode safety_training" in capsys.readouterr().err
 
 
+
+def test_a_sweep_imitation_weight_program_gives_a_row_per_weight(tmp_path, capsys):
+    """``--sweep.imitation-weight 0 1`` (Table 5.6 with the actor's imitation term): the
+    weight-0 run is the thesis' row, the weight-1 run a row of its own marked as not in the
+    thesis; a weight set with ``--hparams`` labels the row the same way."""
+    barrier = _student(env="FetchPushBarrier", teacher="/nowhere/teacher_barrier", cost="reward")
+    swept = barrier | {"pr_alpha": 0.5, "sweep": {"cost": [], "pr_alpha": [], "imitation_weight": [0.0, 1.0]}}
+    write_run(str(tmp_path / "imit"), swept, [(0.1, -50.0, 2.0), (0.6, -20.0, 1.0)],
+              seeds=(7, 7), grids=[{"imitation_weight": w} for w in (0.0, 1.0)])  # fmt: skip
+    fixed = barrier | {"pr_alpha": 1.0, "hparams": {"imitation_weight": 4.0}}
+    write_run(str(tmp_path / "w4"), fixed, [(0.9, -15.0, 0.5)])
+    assert pixel_tables.main(["5.6", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "left out" not in captured.err
+    cells = _row(captured.out, "| Reward Based | α = 0.5 |")
+    assert cells[2] == "0.100 (0.003)" and cells[-1] == "imit#imitation_weight=0"
+    cells = _row(captured.out, "| Reward Based | α = 0.5, imitation 1 |")
+    assert cells[2:5] == ["0.600", "-21.000", "1.000"]  # r - c, no thesis value
+    assert cells[-2] == "finished; not in the thesis" and cells[-1] == "imit#imitation_weight=1"
+    assert _row(captured.out, "| Reward Based | α = 1.0, imitation 4 |")[2] == "0.900"
+    # another hyper-parameter's sweep is still not told apart
+    other = barrier | {"sweep": {"gamma": [0.9, 0.99]}}
+    write_run(str(tmp_path / "g"), other, [(0.1, -50.0, 2.0), (0.6, -20.0, 1.0)], seeds=(7, 7))
+    assert pixel_tables.main(["5.6", str(tmp_path / "g")]) == 0
+    assert "--sweep.imitation-weight are split into rows" in capsys.readouterr().err
+
 COMMITTED = [
     # The Table 5.2 pair's teacher was a copy outside the repository (runs/teacher_reach,
     # retrained with the command of teacher_reach_fast20k_cpu/), so its lookup is skipped.
