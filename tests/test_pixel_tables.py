@@ -347,6 +347,7 @@ COMMITTED = [
     ("5.2", "table52_drq_robot_pair_h100_partial", "table52_drq_robot_pair_h100_partial/table52.json", False),
     ("5.3", "table53_h200_partial", "table53_h200_partial/table53.json", True),
     ("5.6", "table56_h100_partial/barrier", "table56_h100_partial/table56.json", True),
+    ("5.6", "table56_imitation_h100", "table56_imitation_h100/table56.json", True),
 ]  # fmt: skip
 
 
