@@ -38,7 +38,10 @@ the preset says so, not yet measured.
   ``barrier_her_wide`` in its place is the scripted warm-up diagnostic.
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
-  runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``.
+  runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``, then the same 4
+  with the actor's imitation term (``--hparams.imitation-weight 1``; rows marked as not in
+  the thesis). Measured on one H100 for the Reward Based, alpha 0.5 row: 0.416 with the
+  term, 0.000 without, at 482k env steps.
 
 A paired program's no-teacher row (alpha 0) waits for the teacher like its other rows.
 
@@ -129,6 +132,9 @@ FAST_BARRIER = (
     "--env FetchPushBarrier --robot-hidden-dims 64 128 --total-env-steps 2000000 "
     "--eval-seed 652508 --log-interval 10000 --eval-interval 50000 --num-envs 64"
 )
+# The actor's teacher-imitation term (a jaxsafe extension): with weight 1 the Reward Based
+# pixel student of Table 5.6 reached 0.416 at 482k env steps where the thesis' had 0.000.
+IMITATION = "--hparams.imitation-weight 1"
 ALPHA = {
     "adaptive": "--pr-alpha-schedule reward_based --pr-reward-min -20",
     "alpha0.5": "--pr-alpha-schedule constant --hparams.pr-alpha 0.5",
@@ -204,11 +210,15 @@ def _barrier_students(
     preset: str, common: str, fast: bool, paired: bool = False
 ) -> tuple[Train, ...]:
     """Table 5.6's 4 rows: cost reward / safety_training x alpha 0.5 / 1.0; with ``paired``
-    one program of the 4 (``--sweep.cost`` x ``--sweep.pr-alpha``)."""
+    one program of the 4 (``--sweep.cost`` x ``--sweep.pr-alpha``) and a second of the same
+    4 with the actor's imitation term (:data:`IMITATION`, jaxsafe's rows)."""
     teacher = _teacher(fast, "barrier")
     if paired:
         flags = f"{common} {teacher} --sweep.cost reward safety_training {alpha_sweep('0.5', '1')}"
-        return (Train("barrier", preset, flags.strip()),)
+        return (
+            Train("barrier", preset, flags.strip()),
+            Train("barrier_imitation", preset, f"{flags} {IMITATION}".strip()),
+        )
     return tuple(
         Train(
             f"barrier_{cost}_alpha{alpha}",

@@ -17,10 +17,10 @@ from tests.table_runs import write_run, write_teacher_evaluation
 COUNTS = {"5.1": (3, 3), "5.2": (13, 1), "5.3": (5, 1), "5.4": (1, 1), "5.5": (1, 1), "5.6": (5, 1)}
 # the fast protocol trains several constant-alpha rows as one program (--sweep.pr-alpha):
 # 5.2 pairs each teacher row with its no-teacher row, 5.3 has the adaptive and the constant
-# program, 5.6 one program of both cost modes x both alphas (--sweep.cost)
-# program, 5.6 one program of both cost modes x both alphas (--sweep.cost); 5.4 is a
-# curriculum of two programs, the second with twice the budget share
-FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.4": (2, 1), "5.5": (2, 1), "5.6": (2, 1)}
+# program, 5.6 one program of both cost modes x both alphas (--sweep.cost) and the same
+# with the actor's imitation term; 5.4 is a curriculum of two programs, the second with
+# twice the budget share
+FAST_COUNTS = COUNTS | {"5.2": (7, 1), "5.3": (3, 1), "5.4": (2, 1), "5.5": (2, 1), "5.6": (3, 1)}
 SHARES = {("fast", "5.4"): (1, 2), ("fast", "5.5"): (1, 2)}
 
 
@@ -89,9 +89,13 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
         f"--out {out}/barrier_safety_training_alpha1.0 --max-train-seconds 100"
     )
     _, commands, _ = _dry_run(capsys, "5.6", "--budget-seconds", "300", "--out", out)
-    assert shlex.join(commands[-2]).endswith(
+    assert shlex.join(commands[-3]).endswith(
         "--teacher-checkpoint best --sweep.cost reward safety_training --pr-alpha-schedule "
-        f"constant --sweep.pr-alpha 0.5 1 --out {out}/barrier --max-train-seconds 150"
+        f"constant --sweep.pr-alpha 0.5 1 --out {out}/barrier --max-train-seconds 100"
+    )
+    assert shlex.join(commands[-2]).endswith(
+        "--sweep.pr-alpha 0.5 1 --hparams.imitation-weight 1 "
+        f"--out {out}/barrier_imitation --max-train-seconds 100"
     )
 
 
@@ -133,7 +137,10 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
             if config["teacher"] is not None:
                 assert config["teacher"] == os.path.join(out, step.needs[0])
                 assert config["teacher_checkpoint"] == "best"
-        assert sorted(rows) == sorted(pixel_tables.TABLES[table].thesis), table
+        thesis = pixel_tables.TABLES[table].thesis
+        if protocol == "fast" and table == "5.6":  # and the same 4 rows with imitation
+            thesis = {**thesis, **{(a, f"{b}, imitation 1"): None for a, b in thesis}}
+        assert sorted(rows) == sorted(thesis), table
     modes = set()
     for step in reproduce.PLANS[protocol]["5.4"]:
         if not isinstance(step, reproduce.Train):
@@ -212,13 +219,14 @@ def test_run_executes_the_programs_then_prints_the_table(tmp_path, capsys, monke
     assert reproduce.main(["5.6", "--budget-seconds", "500", "--out", out]) == 0
     printed = capsys.readouterr().out
     assert [os.path.basename(c[3] if "jaxsafe.evaluate" in c else _option(c, "--out"))
-            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier"]  # fmt: skip
+            for c in calls] == ["teacher_barrier", "teacher_barrier", "barrier",
+                                "barrier_imitation"]  # fmt: skip
     row = [line for line in printed.splitlines() if line.startswith("| Reward Based | α = 1.0 |")]
     assert "| 0.500 (0.003) | -22.000 (-52.985) | 2.000 (6.809) |" in row[0]
     assert "| 0.800 (0.761) |" in row[0]  # the teacher's own success beside the thesis'
     assert "| teacher_barrier | finished | 100,000 | 305 s (40 s compile) |" in printed
     log = json.loads((tmp_path / "runs" / "reproduce.json").read_text())
-    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 3
+    assert log["protocol"] == "fast" and [s["rc"] for s in log["calls"][0]["steps"]] == [0] * 4
     assert os.path.exists(os.path.join(out, "table56.json"))
 
     calls.clear()  # everything is done: a second call runs nothing
