@@ -132,7 +132,7 @@ def _alpha_label(config: dict[str, Any]) -> str:
 def _imitation_label(config: dict[str, Any]) -> str:
     """``, imitation W`` for a run with the actor's teacher-imitation term (not in the
     thesis), else nothing."""
-    weight = float((config.get("hparams") or {}).get("imitation_weight") or 0.0)
+    weight = float(config.get("imitation_weight") or 0.0)
     return f", imitation {weight:g}" if weight > 0 else ""
 
 
@@ -298,13 +298,7 @@ def sweep_configs(config: dict[str, Any]) -> list[dict[str, Any]]:
         return [config]
     sweep = config["sweep"]
     emptied = sweep | {name: [] for name in SPLIT_SWEEPS if name in sweep}
-    rows = []
-    for v in values:
-        row = config | {k: x for k, x in v.items() if k != "imitation_weight"}
-        if "imitation_weight" in v:  # a hyper-parameter without a flat field of its own
-            row["hparams"] = (config.get("hparams") or {}) | {"imitation_weight": v["imitation_weight"]}
-        rows.append(row | {"sweep": emptied})
-    return rows
+    return [config | v | {"sweep": emptied} for v in values]
 
 
 def _in_row(entry: dict[str, Any], values: dict[str, Any]) -> bool:

@@ -64,6 +64,10 @@ GROUPED_NAMES = {pair: flat for flat, pair in FLAT_FIELDS.items() if pair[0] is 
 UNGROUPED = ("hparams", "sweep")  # objects that stay objects in either layout
 
 
+LIFTED_HPARAMS = ("pr_alpha", "imitation_weight")
+"""Traced hyper-parameters that label table rows, read by flag name like a field."""
+
+
 def flat_config(config: dict[str, Any]) -> dict[str, Any]:
     """``config.json["config"]`` by flag name (``algo``, ``pixel_robot``, ``teacher`` ...).
 
@@ -72,7 +76,8 @@ def flat_config(config: dict[str, Any]) -> dict[str, Any]:
     {"algo": "drq", ...}, "pixels": {"enabled": true, ...}, ...}``); both read the same.
     ``pr_alpha`` is the static one of earlier versions (flat, or under ``teacher``) or, since
     it is traced, ``hparams.pr_alpha`` when set (a run of ``--sweep.pr-alpha`` has one per
-    run in ``config.json["hyperparams"]``).
+    run in ``config.json["hyperparams"]``). ``imitation_weight`` is lifted from ``hparams``
+    the same way.
     """
     flat: dict[str, Any] = {}
     for key, value in config.items():
@@ -82,8 +87,9 @@ def flat_config(config: dict[str, Any]) -> dict[str, Any]:
         else:
             flat[key] = value
     hparams = flat.get("hparams")
-    if isinstance(hparams, dict) and hparams.get("pr_alpha") is not None:
-        flat.setdefault("pr_alpha", hparams["pr_alpha"])
+    for name in LIFTED_HPARAMS:
+        if isinstance(hparams, dict) and hparams.get(name) is not None:
+            flat.setdefault(name, hparams[name])
     return flat
 
 
