@@ -83,6 +83,8 @@ class Args:
     """Update batch size."""
     cost: str = "safety_training"
     """Cost mode of the update (safety modes add the cost critic)."""
+    flat_optimizer: bool = False
+    """Adam on one flat parameter vector (--flat-optimizer of jaxsafe.train)."""
     parts: tuple[str, ...] = ("env", "update")
     """Which parts to run."""
     trace: str | None = None
@@ -336,6 +338,7 @@ def profile_update(args: Args) -> dict:
     config = TrainConfig.from_flat(
         env=args.env, cost=args.cost, network=args.network, feature_dim=args.feature_dim,
         hidden_dims=args.hidden_dims, batch_size=args.batch_size, num_envs=1,
+        flat_optimizer=args.flat_optimizer,
     )  # fmt: skip
     env = program_lib.make_env(config)
     spec = registry.get_algo(config.agent.algo, config.pixels.enabled)
@@ -372,7 +375,8 @@ def profile_update(args: Args) -> dict:
     counts, phase_of_instr = count_kernels(compiled, update_phase)
     save_hlo(args.hlo_dir, "update", compiled)
     return {
-        "batch_size": b, "cost": args.cost, "updates_per_s": 1.0 / seconds,
+        "batch_size": b, "cost": args.cost, "flat_optimizer": args.flat_optimizer,
+        "updates_per_s": 1.0 / seconds,
         "us_per_update": seconds * 1e6, **counts,
         "device_us_per_phase": _per_phase(device_ns, phase_of_instr, args.repeats),
     }  # fmt: skip

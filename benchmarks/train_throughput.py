@@ -26,6 +26,12 @@ The cost of the ensemble teacher in the loop (each setting with and without)::
     python benchmarks/train_throughput.py --env FetchReach --network modern --feature-dim 64 \
         --hidden-dims 128 128 --num-envs 16 256 --ratios 0.0625 --teacher runs/teacher_reach
 
+Adam leaf by leaf against one flat vector per optimiser (``--flat-optimizer`` of
+jaxsafe.train), each setting with both, in one invocation::
+
+    python benchmarks/train_throughput.py --num-envs 256 --ratios 0.0625 --flat-optimizer False True \
+        --out benchmarks/results/flat_optimizer_h100.json
+
 A preset's own program (its envs, update schedule, networks and replay; ``--seeds`` and
 ``--sweep-cost`` still apply, ``--num-envs``, ``--ratios`` and the network flags do not),
 under each setting of XLA:GPU's autotuning, each in a process of its own (XLA reads
@@ -104,6 +110,9 @@ class Args:
     run_map: tuple[RunMap, ...] = ("vmap",)
     """How the --seeds agents share the program (as --run-map of jaxsafe.train); several
     values: each setting once per value, in the same invocation."""
+    flat_optimizer: tuple[bool, ...] = (False,)
+    """Adam leaf by leaf (False) or on one flat vector (True, as --flat-optimizer of
+    jaxsafe.train); several values: each setting once per value, in the same invocation."""
     teacher: str | None = None
     """Also measure every setting with this ensemble teacher in the loop.
     A finished state-SAC run of --env (as for jaxsafe.train --teacher);
@@ -136,7 +145,7 @@ def update_schedule(ratio: float, num_envs: int) -> tuple[int, int]:
     return 1, max(1, round(1 / per_iteration))
 
 
-def preset_config(args: Args, run_map: str) -> tuple[TrainConfig, int]:
+def preset_config(args: Args, run_map: str, flat_optimizer: bool = False) -> tuple[TrainConfig, int]:
     """``--preset``'s config for a timed program, and its untimed chunks: enough for the
     warm-up (``init_steps``) and ``batch_size`` to pass, so that updates run."""
     config = presets.get_preset(args.preset)
@@ -144,7 +153,7 @@ def preset_config(args: Args, run_map: str) -> tuple[TrainConfig, int]:
     chunk_length = math.ceil(args.chunk_length / every) * every
     config = config.replace(
         seeds=args.seeds, chunk_length=chunk_length, eval_interval=0, save_best_actors=False,
-        run_map=run_map,
+        run_map=run_map, flat_optimizer=flat_optimizer,
     )  # fmt: skip
     if args.sweep_cost:
         config = config.replace(cost="none", sweep=dataclasses.replace(config.sweep, cost=args.sweep_cost))
@@ -154,10 +163,15 @@ def preset_config(args: Args, run_map: str) -> tuple[TrainConfig, int]:
 
 
 def measure(
-    args: Args, num_envs: int, ratio: float, teacher: str | None = None, run_map: str = "vmap"
+    args: Args,
+    num_envs: int,
+    ratio: float,
+    teacher: str | None = None,
+    run_map: str = "vmap",
+    flat_optimizer: bool = False,
 ) -> dict:
     if args.preset is not None:
-        config, warmup_chunks = preset_config(args, run_map)
+        config, warmup_chunks = preset_config(args, run_map, flat_optimizer)
     else:
         updates, every = update_schedule(ratio, num_envs)
         chunk_length = math.ceil(args.chunk_length / every) * every
@@ -176,7 +190,7 @@ def measure(
             replay_capacity=args.replay_capacity, updates_per_iteration=updates,
             update_every=every, init_steps=init_steps, init_burst=False,
             chunk_length=chunk_length, eval_interval=0, seeds=args.seeds, teacher=teacher,
-            run_map=run_map,
+            run_map=run_map, flat_optimizer=flat_optimizer,
         )  # fmt: skip
     num_envs, chunk_length = config.env.num_envs, config.schedule.chunk_length
     updates, every = config.schedule.updates_per_iteration, config.schedule.update_every
@@ -205,7 +219,7 @@ def measure(
         "ratio": updates / (every * num_envs), "updates_per_iteration": updates,
         "update_every": every, "seeds": len(runs), "devices": program.num_devices,
         "teacher": teacher,
-        "run_map": run_map,
+        "run_map": run_map, "flat_optimizer": flat_optimizer,
         "processes": jax.process_count(), "phase": args.phase,
         "chunk_length": chunk_length,
         "compile_s": compile_s, "seconds": elapsed, "env_steps_per_s": env_steps / elapsed,
@@ -271,14 +285,15 @@ def main(args: Args) -> list[dict]:
     for num_envs in args.num_envs if args.preset is None else args.num_envs[:1]:
         for ratio in args.ratios if args.preset is None else args.ratios[:1]:
             for run_map in args.run_map:
-                for teacher in (None, args.teacher) if args.teacher else (None,):
-                    row = measure(args, num_envs, ratio, teacher, run_map)
-                    if teacher is not None:  # the row before is the same setting without
-                        row["rate_vs_no_teacher"] = (
-                            row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
-                        )
-                    rows.append(row)
-                    say(json.dumps(row), flush=True)
+                for flat in args.flat_optimizer:
+                    for teacher in (None, args.teacher) if args.teacher else (None,):
+                        row = measure(args, num_envs, ratio, teacher, run_map, flat)
+                        if teacher is not None:  # the row before is the same setting without
+                            row["rate_vs_no_teacher"] = (
+                                row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
+                            )
+                        rows.append(row)
+                        say(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
         "device_info": device_info() | distributed.describe(),
@@ -287,7 +302,7 @@ def main(args: Args) -> list[dict]:
     if not distributed.is_primary():
         return rows
     write_json(args.out, result)
-    header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'run map':>10} {'teacher':>7} {'compile s':>9} "
+    header = (f"{'num_envs':>8} {'ratio':>7} {'U/n':>7} {'run map':>10} {'flat opt':>8} {'teacher':>7} {'compile s':>9} "
               f"{'env steps/s':>12} {'updates/s':>10} {'vs none':>7}")
     first = rows[0] if rows else {"env": args.env, "seeds": args.seeds}  # a preset's env and runs
     print(f"\n{first['env']} on {device.device_kind} ({len(rows)} settings, "
@@ -297,6 +312,7 @@ def main(args: Args) -> list[dict]:
         schedule = f"{row['updates_per_iteration']}/{row['update_every']}"
         versus = row.get("rate_vs_no_teacher")
         print(f"{row['num_envs']:>8} {row['ratio']:>7.4g} {schedule:>7} {row['run_map']:>10} "
+              f"{'yes' if row['flat_optimizer'] else 'no':>8} "
               f"{'yes' if row['teacher'] else 'no':>7} {row['compile_s']:>9.1f} "
               f"{row['env_steps_per_s']:>12,.0f} {row['updates_per_s']:>10,.0f} "
               f"{'' if versus is None else f'{versus:.2f}x':>7}")

@@ -97,6 +97,12 @@ class AgentConfig:
     critics, projection layer included (the thesis' networks, SPEC C.1, have them; so has
     FastSAC's critic). --no-layer-norm: plain MLPs (state SAC only)."""
 
+    flat_optimizer: bool = False
+    """Run each Adam on one flat vector of its parameters (optax.flatten) instead of leaf
+    by leaf: the same arithmetic in fewer, larger operations (for the launch-bound update
+    on a GPU). Changes the optimiser state's layout, so a checkpoint of one setting does
+    not restore into the other; exported and warm-started agents do not carry it."""
+
     obs_norm: bool = False
     """Normalise the state agent's flat observation with a running mean and variance
     (jaxsafe.normalization), updated from every collected observation; the statistics

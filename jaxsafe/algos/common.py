@@ -134,15 +134,21 @@ def with_policy_params(agent_state: Any, params: Params) -> Any:
 
 
 
-def make_adam(b1: float) -> optax.GradientTransformation:
+def make_adam(b1: float, flat: bool = False) -> optax.GradientTransformation:
     """Adam with a learning rate injected into its state (traced, sweepable).
 
     The constructed learning rate is a placeholder: :func:`init_learner` and
     :func:`apply_gradients` write the hyperparameter value into the state.
+
+    ``flat`` (``--flat-optimizer``): Adam on one vector of all the parameters
+    (``optax.flatten``) instead of leaf by leaf, the same arithmetic per element in fewer,
+    larger operations; its moments are then one vector each, so a checkpoint of one
+    layout does not restore into the other.
     """
-    return optax.inject_hyperparams(
+    adam = optax.inject_hyperparams(
         optax.adam, static_args=("b1", "b2"), hyperparam_dtype=jnp.float32
     )(learning_rate=0.0, b1=b1, b2=0.999)
+    return optax.flatten(adam) if flat else adam
 
 
 def _with_learning_rate(opt_state: Any, learning_rate: jax.Array) -> Any:

@@ -132,11 +132,11 @@ def make_pixel_sac(config: PixelSACConfig) -> Agent:
     use_cost_critic = config.use_cost_critic
     target_entropy = config.target_entropy
 
-    actor_tx = make_adam(0.9)
-    critic_tx = make_adam(0.9)
-    cost_critic_tx = make_adam(0.9)
-    alpha_tx = make_adam(0.5)
-    autoencoder_tx = make_adam(0.9)
+    actor_tx = make_adam(0.9, config.flat_optimizer)
+    critic_tx = make_adam(0.9, config.flat_optimizer)
+    cost_critic_tx = make_adam(0.9, config.flat_optimizer)
+    alpha_tx = make_adam(0.5, config.flat_optimizer)
+    autoencoder_tx = make_adam(0.9, config.flat_optimizer)
 
     def encode_views(encoder_params: Params, views: PixelViews):
         return encode(encoder_params, views.pixels, views.robot)

@@ -64,6 +64,8 @@ class PixelSACConfig:
         latent_penalty: weight of SAC-AE's latent L2 term (0: none, as in the thesis).
         reproduce_drq_robot_bug: SPEC H.5; target views k >= 1 use augmented copies of the
             current obs (image and robot) instead of next_obs (only with a robot vector).
+        flat_optimizer: every Adam on one flat parameter vector
+            (:func:`jaxsafe.algos.common.make_adam`).
     """
 
     image_shape: tuple[int, int, int]
@@ -92,6 +94,7 @@ class PixelSACConfig:
     autoencoder_update_freq: int = 1
     latent_penalty: float = 0.0
     reproduce_drq_robot_bug: bool = False
+    flat_optimizer: bool = False
 
     def __post_init__(self):
         for name in ("image_shape", "hidden_dims", "robot_hidden_dims"):

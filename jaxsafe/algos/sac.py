@@ -138,10 +138,10 @@ def make_sac(config: SACConfig) -> Agent:
             obs_norm, obs, clip=config.obs_norm_clip, eps=config.obs_norm_eps
         )
 
-    actor_tx = make_adam(0.9)
-    critic_tx = make_adam(0.9)
-    cost_critic_tx = make_adam(0.9)
-    alpha_tx = make_adam(0.5)
+    actor_tx = make_adam(0.9, config.flat_optimizer)
+    critic_tx = make_adam(0.9, config.flat_optimizer)
+    cost_critic_tx = make_adam(0.9, config.flat_optimizer)
+    alpha_tx = make_adam(0.5, config.flat_optimizer)
 
     def sample_action(
         actor_params: Params, obs: jax.Array, key: PRNGKey

@@ -63,6 +63,8 @@ class SACConfig:
         v_max: highest atom of the support (``num_atoms > 0``).
         target_entropy: the temperature's entropy target; None: ``-action_dim`` (SPEC
             C.2). The field holds the resolved value after construction.
+        flat_optimizer: every Adam on one flat parameter vector
+            (:func:`jaxsafe.algos.common.make_adam`).
     """
 
     obs_dim: int
@@ -85,6 +87,7 @@ class SACConfig:
     v_min: float = -50.0
     v_max: float = 50.0
     target_entropy: float | None = None
+    flat_optimizer: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -107,7 +110,7 @@ class SACConfig:
             raise ValueError(
                 f"SACConfig.hidden_dims must be non-empty positive ints, got {self.hidden_dims}"
             )
-        for name in ("layer_norm", "obs_norm"):
+        for name in ("layer_norm", "obs_norm", "flat_optimizer"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
                     f"SACConfig.{name} must be True or False, got {getattr(self, name)!r}"

@@ -303,3 +303,32 @@ def test_drq_training_run_lowers_the_critic_loss_and_stores_raw_frames():
                                   np.asarray(run.env.final_obs["pixels"]))
     np.testing.assert_array_equal(np.asarray(stored.next_obs["robot"]),
                                   np.asarray(run.env.final_obs["robot"]))
+
+
+def test_flat_optimizer_gives_the_pixel_agent_the_same_updates(setup):
+    """``flat_optimizer`` on DrQ (encoder, heads, cost critic, temperature): two updates
+    equal the leaf-by-leaf Adam's."""
+    import dataclasses
+
+    from tests.algos.test_sac_recipe import assert_same_learners
+
+    config = setup["config"]
+    flat_agent = make_pixel_sac(dataclasses.replace(config, flat_optimizer=True))
+    hparams = default_hyperparams()
+    rng = np.random.default_rng(3)
+    obs, next_obs = _views(rng, 1), _views(rng, 1)
+    batch = Transition(
+        obs={"pixels": obs.pixels[0], "robot": obs.robot[0]}, action=setup["action"],
+        reward=setup["reward"], cost=setup["cost"], teacher_reward=jnp.zeros(B),
+        terminated=setup["terminated"], truncated=jnp.zeros(B, bool),
+        next_obs={"pixels": next_obs.pixels[0], "robot": next_obs.robot[0]},
+    )  # fmt: skip
+    tree_state = setup["state"]
+    flat_state = jit(flat_agent.init)(jax.random.PRNGKey(0), hparams)
+    tree_update, flat_update = jit(setup["agent"].update), jit(flat_agent.update)
+    for i in range(2):
+        key = jax.random.PRNGKey(30 + i)
+        tree_state, _ = tree_update(tree_state, batch, hparams, key)
+        flat_state, _ = flat_update(flat_state, batch, hparams, key)
+    assert_same_learners(flat_state, tree_state, rtol=1e-5, atol=1e-6)
+    assert flat_state.critic.opt_state.inner_state[0].mu.ndim == 1

@@ -274,3 +274,49 @@ def test_flags_and_their_refusals():
     ):
         with pytest.raises(ValueError, match=f"{flag}: supported by the state agent only"):
             default.replace(pixels=True, algo="drq", **fields)
+
+
+# --- the flat optimiser ------------------------------------------------------------------
+
+
+def assert_same_learners(state, other, rtol: float, atol: float) -> None:
+    """The parameters of every learner of two agent states agree."""
+    for name in ("actor", "critic", "cost_critic", "log_alpha"):
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=rtol, atol=atol),
+            getattr(state, name).params,
+            getattr(other, name).params,
+        )
+
+
+def test_flat_optimizer_makes_the_same_updates_with_one_vector_per_moment():
+    """``flat_optimizer`` changes only the optimiser state's layout: three updates of the
+    lagrangian agent (every Adam: actor, critic, cost critic, temperature) give the same
+    parameters and metrics as the leaf-by-leaf Adam, and each moment is one vector."""
+    cfg = dict(TINY, cost_mode="lagrangian")
+    tree_agent, flat_agent = make_sac(SACConfig(**cfg)), make_sac(SACConfig(**cfg, flat_optimizer=True))
+    tree_state = tree_agent.init(jax.random.PRNGKey(0), HP)
+    flat_state = flat_agent.init(jax.random.PRNGKey(0), HP)
+    jax.tree.map(np.testing.assert_array_equal, flat_state.critic.params, tree_state.critic.params)
+    adam = flat_state.critic.opt_state.inner_state[0]
+    size = sum(x.size for x in jax.tree.leaves(flat_state.critic.params))
+    assert adam.mu.shape == adam.nu.shape == (size,)
+    assert len(jax.tree.leaves(tree_state.critic.opt_state.inner_state[0].mu)) > 1
+    tree_update, flat_update = jit(tree_agent.update), jit(flat_agent.update)
+    for i in range(3):
+        batch, key = make_batch(jax.random.PRNGKey(10 + i)), jax.random.PRNGKey(20 + i)
+        tree_state, tree_metrics = tree_update(tree_state, batch, HP, key)
+        flat_state, flat_metrics = flat_update(flat_state, batch, HP, key)
+        assert_same_learners(flat_state, tree_state, rtol=1e-6, atol=1e-7)
+        jax.tree.map(
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+            flat_metrics,
+            tree_metrics,
+        )
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
+                         flat_state.critic.params, flat_agent.init(jax.random.PRNGKey(0), HP).critic.params)  # fmt: skip
+    assert max(jax.tree.leaves(moved)) > 1e-4  # the updates did move the parameters
+    with pytest.raises(ValueError, match="flat_optimizer must be True or False"):
+        SACConfig(**cfg, flat_optimizer=1)
+    with pytest.raises(ValueError, match="flat_optimizer must be true or false"):
+        TrainConfig.from_flat(flat_optimizer="yes")
