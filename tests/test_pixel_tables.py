@@ -348,6 +348,7 @@ COMMITTED = [
     ("5.3", "table53_h200_partial", "table53_h200_partial/table53.json", True),
     ("5.6", "table56_h100_partial/barrier", "table56_h100_partial/table56.json", True),
     ("5.6", "table56_imitation_h100", "table56_imitation_h100/table56.json", True),
+    ("5.6", "table56_imitation4_h200", "table56_imitation4_h200/table56.json", True),
 ]  # fmt: skip
 
 
