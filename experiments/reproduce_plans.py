@@ -39,9 +39,10 @@ the preset says so, not yet measured.
 - 5.6: the barrier teacher, then ``reach_pixels_drq`` moved to FetchPushBarrier (robot
   encoder 64 128, 64 envs, 2 M env steps, eval seed 652508, 1 seed) as one program of 4
   runs: ``--sweep.cost reward safety_training --sweep.pr-alpha 0.5 1``, then the same 4
-  with the actor's imitation term (``--hparams.imitation-weight 1``; rows marked as not in
-  the thesis). Measured on one H100 for the Reward Based, alpha 0.5 row: 0.416 with the
-  term, 0.000 without, at 482k env steps.
+  with the actor's imitation term (``--hparams.imitation-weight 4``; rows marked as not in
+  the thesis). Measured for the alpha 0.5 rows: with weight 4 Safety Training 0.573 and
+  Reward Based 0.518 at 512k env steps (one H200), with weight 1 Reward Based 0.416, and
+  0.000 without the term, at 482k (one H100).
 
 A paired program's no-teacher row (alpha 0) waits for the teacher like its other rows.
 
@@ -133,8 +134,10 @@ FAST_BARRIER = (
     "--eval-seed 652508 --log-interval 10000 --eval-interval 50000 --num-envs 64"
 )
 # The actor's teacher-imitation term (a jaxsafe extension): with weight 1 the Reward Based
-# pixel student of Table 5.6 reached 0.416 at 482k env steps where the thesis' had 0.000.
-IMITATION = "--hparams.imitation-weight 1"
+# pixel student of Table 5.6 reached 0.416 at 482k env steps where the thesis' had 0.000; with
+# weight 4 (better on the barrier's state task too) Safety Training 0.573 and Reward Based
+# 0.518 at 512k (alpha 0.5, one seed each, docs/results.md).
+IMITATION = "--hparams.imitation-weight 4"
 ALPHA = {
     "adaptive": "--pr-alpha-schedule reward_based --pr-reward-min -20",
     "alpha0.5": "--pr-alpha-schedule constant --hparams.pr-alpha 0.5",

@@ -94,7 +94,7 @@ def test_dry_run_commands_of_table_5_4_and_5_6(tmp_path, capsys):
         f"constant --sweep.pr-alpha 0.5 1 --out {out}/barrier --max-train-seconds 100"
     )
     assert shlex.join(commands[-2]).endswith(
-        "--sweep.pr-alpha 0.5 1 --hparams.imitation-weight 1 "
+        "--sweep.pr-alpha 0.5 1 --hparams.imitation-weight 4 "
         f"--out {out}/barrier_imitation --max-train-seconds 100"
     )
 
@@ -139,7 +139,7 @@ def test_every_program_parses_into_its_table_row(tmp_path, protocol):
                 assert config["teacher_checkpoint"] == "best"
         thesis = pixel_tables.TABLES[table].thesis
         if protocol == "fast" and table == "5.6":  # and the same 4 rows with imitation
-            thesis = {**thesis, **{(a, f"{b}, imitation 1"): None for a, b in thesis}}
+            thesis = {**thesis, **{(a, f"{b}, imitation 4"): None for a, b in thesis}}
         assert sorted(rows) == sorted(thesis), table
     modes = set()
     for step in reproduce.PLANS[protocol]["5.4"]:
