@@ -53,21 +53,29 @@ def test_round_trip_gives_identical_state_and_actions(program, tmp_path):
     np.testing.assert_array_equal(_actions(program["parts"], restored), _actions(program["parts"], state))
 
 
-def test_resume_equals_uninterrupted(program, tmp_path):
-    program_sweep = program["sweep"]
-    straight = program_sweep.init(program["keys"], program["hparams"])
-    for _ in range(3):
+def _straight_and_resumed(program_sweep, keys, hparams, checkpointer, config=None, chunks=3):
+    """``chunks`` chunks straight through, and 1 chunk, a checkpoint, a restore and the rest:
+    ``(straight, its last metrics, resumed, its last metrics)``."""
+    straight = program_sweep.init(keys, hparams)
+    for _ in range(chunks):
         straight, straight_metrics = program_sweep.train_chunk(straight)
-
-    state = program_sweep.init(program["keys"], program["hparams"])
+    state = program_sweep.init(keys, hparams)
     state, _ = program_sweep.train_chunk(state)
-    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
-    checkpointer.save(int(state.env_steps.value()), state, {})
+    meta = {} if config is None else {"config": to_dict(config)}
+    checkpointer.save(int(state.env_steps.value()), state, meta)
     del state
-    target = program_sweep.abstract_state(program["keys"], program["hparams"])
-    state, _ = checkpointer.restore(target)
-    for _ in range(2):
+    target = program_sweep.abstract_state(keys, hparams)
+    state, _ = checkpointer.restore(target, config=meta.get("config"))
+    for _ in range(chunks - 1):
         state, metrics = program_sweep.train_chunk(state)
+    return straight, straight_metrics, state, metrics
+
+
+def test_resume_equals_uninterrupted(program, tmp_path):
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    straight, straight_metrics, state, metrics = _straight_and_resumed(
+        program["sweep"], program["keys"], program["hparams"], checkpointer
+    )
     assert_trees_close(state, straight, rtol=0, atol=0)
     for key in straight_metrics:
         np.testing.assert_array_equal(np.asarray(metrics[key]), np.asarray(straight_metrics[key]))
@@ -359,3 +367,22 @@ def test_a_restored_state_lowers_to_the_fresh_program(program, tmp_path):
     assert lowered[0] == lowered[1]
     # Placing a fresh state (as the trainer does with a host-made field) changes nothing.
     assert program_sweep.train_chunk.lower(program_sweep.place(fresh)).as_text() == lowered[0]
+
+
+def test_a_flat_optimizer_run_resumes_exactly_and_refuses_the_other_layout(program, tmp_path):
+    """``--flat-optimizer``'s one-vector Adam moments survive a checkpoint (resume equals
+    no interruption), and its checkpoint does not restore into a leaf-by-leaf program."""
+    flat = TINY.replace(flat_optimizer=True)
+    parts = program_lib.make_train_parts(flat, PointReach())
+    flat_sweep = sweep.make_sweep(parts.init, parts.train_chunk)
+    checkpointer = Checkpointer(str(tmp_path / "ckpt"))
+    straight, _, restored, _ = _straight_and_resumed(
+        flat_sweep, program["keys"], program["hparams"], checkpointer, config=flat, chunks=2
+    )
+    assert_trees_close(restored, straight, rtol=0, atol=0)
+    assert restored.agent.critic.opt_state.inner_state[0].mu.ndim == 2  # [runs, parameters]
+    with pytest.raises(CheckpointMismatchError, match="flat_optimizer"):
+        checkpointer.restore(
+            program["sweep"].abstract_state(program["keys"], program["hparams"]),
+            config=to_dict(TINY),
+        )
