@@ -1,7 +1,7 @@
 """The teachers kept in ``benchmarks/results/`` (config.json + best_actors/, no checkpoints)
 still load into today's code, and act as their evaluation says.
 
-They are the Table 5.1 members that the pixel students of Tables 5.3 and 5.6 learn from
+They are the Table 5.1 members that the pixel students of Tables 5.2, 5.3 and 5.6 learn from
 (``--teacher DIR --teacher-checkpoint best``); a change to the networks' layout or to the
 config format that breaks them fails here, not on a GPU. (``jaxsafe.evaluate
 --best-actors`` on such a directory is checked in ``tests/test_teacher.py``.)
@@ -20,6 +20,7 @@ from jaxsafe import program as program_lib
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmarks", "results")
 TEACHERS = {
+    "FetchReach": os.path.join(RESULTS, "teacher_reach_cpu_run2"),
     "FetchPush": os.path.join(RESULTS, "teacher_push_scripted_cpu_run3"),
     "FetchPushBarrier": os.path.join(RESULTS, "table56_h100_partial", "teacher_barrier"),
 }
