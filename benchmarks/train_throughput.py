@@ -52,6 +52,7 @@ Not part of the test suite.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -282,18 +283,19 @@ def main(args: Args) -> list[dict]:
     device = jax.devices()[0]
     say = print if distributed.is_primary() else (lambda *a, **k: None)
     rows = []
-    for num_envs in args.num_envs if args.preset is None else args.num_envs[:1]:
-        for ratio in args.ratios if args.preset is None else args.ratios[:1]:
-            for run_map in args.run_map:
-                for flat in args.flat_optimizer:
-                    for teacher in (None, args.teacher) if args.teacher else (None,):
-                        row = measure(args, num_envs, ratio, teacher, run_map, flat)
-                        if teacher is not None:  # the row before is the same setting without
-                            row["rate_vs_no_teacher"] = (
-                                row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
-                            )
-                        rows.append(row)
-                        say(json.dumps(row), flush=True)
+    settings = itertools.product(
+        args.num_envs if args.preset is None else args.num_envs[:1],
+        args.ratios if args.preset is None else args.ratios[:1],
+        args.run_map,
+        args.flat_optimizer,
+        (None, args.teacher) if args.teacher else (None,),  # innermost: the pair is adjacent
+    )
+    for num_envs, ratio, run_map, flat, teacher in settings:
+        row = measure(args, num_envs, ratio, teacher, run_map, flat)
+        if teacher is not None:  # the row before is the same setting without
+            row["rate_vs_no_teacher"] = row["env_steps_per_s"] / rows[-1]["env_steps_per_s"]
+        rows.append(row)
+        say(json.dumps(row), flush=True)
     result = {
         "device": device.device_kind, "platform": device.platform, "jax_version": jax.__version__,
         "device_info": device_info() | distributed.describe(),

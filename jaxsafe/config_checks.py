@@ -419,7 +419,7 @@ def _validate_init_policy(config) -> None:
 
 
 def _validate_recipe(config) -> None:
-    """Checks of --layer-norm, --obs-norm and --num-atoms/--v-min/--v-max."""
+    """Checks of --layer-norm, --obs-norm, --flat-optimizer and --num-atoms/--v-min/--v-max."""
     for name in ("layer_norm", "obs_norm", "flat_optimizer"):
         if not isinstance(getattr(config, name), bool):
             raise ValueError(f"{name} must be true or false, got {getattr(config, name)!r}")
